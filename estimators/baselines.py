@@ -1,0 +1,85 @@
+"""Baselines that read no geometry: ``identity`` and ``constant-velocity``.
+
+They are the floors of every results table: an estimator that does not beat them has learned
+nothing from the scans. Both still walk the sequence's scan frames (so their trajectories cover
+the same frames as every other scan estimator) but ignore the points.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from estimators.base import Estimator, Frame
+from kittiodom.transforms import from_rt, inverse
+
+KITTI_MEAN_FORWARD_M_PER_FRAME = 0.958
+"""Mean forward ego-motion per frame (+x, velodyne frame, metres) of the ground truth of KITTI
+sequences 00–08: 0.9576 m over their 20,400 frame pairs (lateral 0.0001 m, vertical 0.011 m,
+mean yaw −0.001°), i.e. about 34.5 km/h at 10 Hz."""
+
+
+class IdentityEstimator(Estimator):
+    """Predicts no motion: ``T = I`` for every pair."""
+
+    name = "identity"
+    description = "floor: no motion between frames (T = I); reads no geometry"
+    input_kind = "raw"
+
+    def register(self, source: object, target: object, init: np.ndarray | None = None) -> np.ndarray:
+        return np.eye(4)
+
+    def reset(self) -> None:
+        super().reset()
+        self._started = False
+
+    def step(self, frame: Frame) -> np.ndarray | None:
+        started, self._started = getattr(self, "_started", False), True
+        return np.eye(4) if started else None
+
+
+@dataclass
+class ConstantVelocityConfig:
+    """A fixed ego-motion per frame in the velodyne frame (x forward, y left, z up)."""
+
+    speed: float = KITTI_MEAN_FORWARD_M_PER_FRAME
+    """Forward motion per frame along +x, metres (default: the KITTI 00–08 ground-truth mean)."""
+    lateral: float = 0.0
+    """Motion per frame along +y (left), metres."""
+    vertical: float = 0.0
+    """Motion per frame along +z (up), metres."""
+    yaw_rate: float = 0.0
+    """Rotation per frame about +z, degrees (positive: turning left)."""
+
+
+class ConstantVelocityEstimator(Estimator):
+    """Predicts the same ego-motion for every pair, from its parameters (not from the scans).
+
+    The ego-motion ``M`` (pose of frame i+1 seen from frame i) is a rotation of ``yaw_rate``
+    about z and the translation ``(speed, lateral, vertical)``; the returned label is
+    ``T_{i,i+1} = M⁻¹``. With the defaults it drives straight ahead at KITTI's mean speed.
+    """
+
+    name = "constant-velocity"
+    description = "floor: the same ego-motion every frame (default: straight ahead at KITTI's mean 0.958 m/frame)"
+    Config = ConstantVelocityConfig
+    input_kind = "raw"
+
+    def motion(self) -> np.ndarray:
+        """The ego-motion ``M`` per frame (4x4, velodyne frame)."""
+        c = self.config
+        a = np.radians(c.yaw_rate)
+        R = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        return from_rt(R, [c.speed, c.lateral, c.vertical])
+
+    def register(self, source: object, target: object, init: np.ndarray | None = None) -> np.ndarray:
+        return inverse(self.motion())
+
+    def reset(self) -> None:
+        super().reset()
+        self._started = False
+
+    def step(self, frame: Frame) -> np.ndarray | None:
+        started, self._started = getattr(self, "_started", False), True
+        return self.register(None, None) if started else None

@@ -1,0 +1,75 @@
+"""Finding estimators by name: the built-ins and the ``kittiodom.estimators`` entry points.
+
+A spec on the command line is ``NAME`` or ``NAME:ARG``; ``ARG`` fills the estimator's
+``spec_param`` (``file:RESULTS_DIR`` → ``dir``, ``deep:RUN_DIR`` → ``checkpoint``).
+"""
+
+from __future__ import annotations
+
+import importlib
+from importlib.metadata import entry_points
+
+from estimators.base import Estimator
+from kittiodom.errors import InputError
+
+ENTRY_POINT_GROUP = "kittiodom.estimators"
+
+BUILTIN: dict[str, str] = {
+    "file": "estimators.file:FileEstimator",
+    "identity": "estimators.baselines:IdentityEstimator",
+    "constant-velocity": "estimators.baselines:ConstantVelocityEstimator",
+    "icp": "estimators.icp:ICPEstimator",
+    "kiss-icp": "estimators.kiss:KissICPEstimator",
+    "deep": "estimators.deep.estimator:DeepEstimator",
+    "deep+icp": "estimators.deep.estimator:DeepICPEstimator",
+}
+
+
+def _plugin_targets() -> dict[str, str]:
+    return {ep.name: ep.value for ep in entry_points(group=ENTRY_POINT_GROUP)}
+
+
+def available() -> dict[str, str]:
+    """``{name: "module:Class"}`` of every known estimator (built-ins first, then plugins)."""
+    targets = {name: t for name, t in BUILTIN.items() if importlib.util.find_spec(t.split(":")[0]) is not None}
+    for name, target in _plugin_targets().items():
+        targets.setdefault(name, target)
+    return targets
+
+
+def load(name: str) -> type[Estimator]:
+    """The estimator class registered under ``name``."""
+    targets = available()
+    if name not in targets:
+        raise InputError(f"unknown estimator {name!r}; available: {', '.join(sorted(targets))}")
+    module_name, _, attr = targets[name].partition(":")
+    try:
+        cls = getattr(importlib.import_module(module_name), attr)
+    except (ImportError, AttributeError) as exc:
+        raise InputError(f"estimator {name!r} cannot be loaded from {targets[name]}: {exc}") from None
+    if not (isinstance(cls, type) and issubclass(cls, Estimator)):
+        raise InputError(f"estimator {name!r} ({targets[name]}) is not an estimators.base.Estimator subclass")
+    return cls
+
+
+def parse_spec(spec: str) -> tuple[str, str | None]:
+    """``"file:DIR"`` → ``("file", "DIR")``; ``"icp"`` → ``("icp", None)``."""
+    name, sep, arg = spec.partition(":")
+    if name not in available() and sep:
+        # names may contain ':' only through plugins; fall back to the whole spec
+        if spec in available():
+            return spec, None
+    return name, (arg if sep else None)
+
+
+def create(spec: str, params: dict[str, str] | None = None) -> Estimator:
+    """Instantiate the estimator of ``spec`` with ``--param`` strings."""
+    name, arg = parse_spec(spec)
+    cls = load(name)
+    params = dict(params or {})
+    if arg is not None:
+        key = getattr(cls, "spec_param", None)
+        if not key:
+            raise InputError(f"estimator {name!r} takes no argument after ':' (got {spec!r})")
+        params.setdefault(key, arg)
+    return cls.from_params(params)

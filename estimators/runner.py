@@ -1,0 +1,116 @@
+"""Running an estimator over a sequence's scans.
+
+The runner feeds frames in order to :meth:`Estimator.step`, times each step, checks every
+returned transform, integrates the frame-to-frame transforms ``T_{i,i+1}`` (velodyne frame)
+into LiDAR poses ``Q_i`` and converts them to camera-0 poses ``P_i = Tr · Q_i · Tr⁻¹``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from estimators.base import Estimator, Frame
+from kittiodom.dataset import Sequence
+from kittiodom.errors import KittiodomError
+from kittiodom.labels import integrate, lidar_to_camera
+from kittiodom.progress import progress
+from kittiodom.trajectory import Trajectory
+from kittiodom.transforms import is_rigid
+
+
+class EstimatorFailure(KittiodomError):
+    """An estimator raised, or returned a non-finite or non-rigid transform."""
+
+
+@dataclass
+class RunResult:
+    """What one estimator produced on one sequence."""
+
+    sequence: str
+    trajectory: Trajectory
+    """Camera-0 poses ``P̂_i`` (``P̂_0 = I`` at the first processed frame)."""
+    step_seconds: np.ndarray | None = None
+    """Seconds spent in the estimator per frame (preprocessing included, scan loading excluded)."""
+    load_seconds: np.ndarray | None = None
+    failures: list[dict] = field(default_factory=list)
+    """``{"frame": i, "stage": "load" | "estimate", "error": "..."}`` per affected frame."""
+
+
+def _check_transform(T: object) -> np.ndarray:
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise ValueError(f"returned an array of shape {T.shape}, not 4x4")
+    if not np.isfinite(T).all():
+        raise ValueError("returned a non-finite transform")
+    if not bool(is_rigid(T)):
+        raise ValueError("returned a non-rigid transform")
+    return T
+
+
+def run_sequence(
+    estimator: Estimator,
+    sequence: Sequence,
+    frames: np.ndarray | None = None,
+    keep_going: bool = False,
+    show_progress: bool = True,
+) -> RunResult:
+    """Run ``estimator`` over ``frames`` (default: every scan of ``sequence``) in order.
+
+    Without ``keep_going`` the first failure raises :class:`EstimatorFailure` (or the scan's
+    :class:`~kittiodom.errors.InputError`) naming the frame. With it, a failed frame is
+    recorded and its motion is taken as the previous one (constant velocity); after a scan that
+    cannot be loaded the estimator is reset, so the pair after it is filled the same way.
+    """
+    if getattr(estimator, "input_kind", "raw") == "none":
+        return RunResult(sequence.id, estimator.trajectory(sequence))
+    frames = sequence.scan_frames if frames is None else np.asarray(frames, dtype=np.int64)
+    if len(frames) == 0:
+        raise KittiodomError(f"sequence {sequence.id} has no scans in {sequence.velodyne_dir}")
+    times = sequence.times if sequence.times_file.is_file() else None
+    estimator.reset()
+    steps: list[np.ndarray] = []
+    step_s = np.zeros(len(frames))
+    load_s = np.zeros(len(frames))
+    failures: list[dict] = []
+    last = np.eye(4)
+    bar = progress(frames, desc=f"{estimator.name} {sequence.id}", unit="scan") if show_progress else frames
+    for k, frame in enumerate(bar):
+        frame = int(frame)
+        t0 = time.perf_counter()
+        try:
+            points = sequence.scan(frame)
+        except KittiodomError as exc:
+            if not keep_going:
+                raise
+            failures.append({"frame": frame, "stage": "load", "error": str(exc)})
+            estimator.reset()
+            if k > 0:
+                steps.append(last)
+            continue
+        t1 = time.perf_counter()
+        stamp = float(times[frame]) if times is not None and frame < len(times) else 0.1 * frame
+        try:
+            T = estimator.step(Frame(frame, points, stamp))
+            if T is not None:
+                T = _check_transform(T)
+        except Exception as exc:  # an estimator's bug or numeric failure must name the frame
+            message = f"estimator {estimator.name!r} failed on sequence {sequence.id} frame {frame}: {exc}"
+            if not keep_going:
+                raise EstimatorFailure(message) from exc
+            failures.append({"frame": frame, "stage": "estimate", "error": str(exc)})
+            T = last if k > 0 else None
+        t2 = time.perf_counter()
+        load_s[k], step_s[k] = t1 - t0, t2 - t1
+        if k == 0:
+            continue
+        if T is None:  # first frame after a reset
+            failures.append({"frame": frame, "stage": "estimate", "error": "no motion after reset"})
+            T = last
+        steps.append(T)
+        last = T
+    Q = integrate(np.array(steps).reshape(-1, 4, 4))
+    P = lidar_to_camera(Q, sequence.Tr)
+    return RunResult(sequence.id, Trajectory(P, frames), step_s, load_s, failures)

@@ -1,0 +1,106 @@
+"""KITTI drift: the official odometry devkit's segment errors, vectorized.
+
+For every start frame (every ``step`` frames) and every segment length, the end frame is the
+first frame whose distance along the ground-truth path exceeds start + length; the segment
+error is ``E = (P̂_a⁻¹ P̂_b)⁻¹ (P_a⁻¹ P_b)``. ``t_err = ‖trans(E)‖ / length`` and
+``r_err = angle(E) / length``; speed = length / (0.1 s · (b − a + 1)). Inverses are general
+matrix inverses, as in the devkit, so results agree with it to rounding on files whose
+rotations are stored with few digits.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from kittiodom.transforms import rotation_angle
+
+LENGTHS: tuple[float, ...] = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
+STEP = 10
+SPEEDS: tuple[float, ...] = tuple(float(s) for s in range(2, 25, 2))
+MIN_SEGMENTS = 3
+"""The devkit plots a length or speed bin only when it holds more than 2.5 segments."""
+
+
+@dataclass(frozen=True)
+class Segments:
+    """All devkit segments of one sequence (one entry per segment)."""
+
+    first_frame: np.ndarray
+    length: np.ndarray
+    """Segment length in metres along the ground-truth path."""
+    speed: np.ndarray
+    """m/s, assuming 10 Hz."""
+    t_err: np.ndarray
+    """Translation error per metre (fraction, ×100 for %)."""
+    r_err: np.ndarray
+    """Rotation error in radians per metre."""
+
+    def __len__(self) -> int:
+        return len(self.length)
+
+    @property
+    def t_rel_pct(self) -> float:
+        """Mean translational drift in percent (nan without segments)."""
+        return float(np.mean(self.t_err) * 100.0) if len(self) else float("nan")
+
+    @property
+    def r_rel_deg_per_100m(self) -> float:
+        """Mean rotational drift in degrees per 100 m (nan without segments)."""
+        return float(np.degrees(np.mean(self.r_err)) * 100.0) if len(self) else float("nan")
+
+    def by_length(self, lengths: tuple[float, ...] = LENGTHS) -> list[tuple[float, float, float, int]]:
+        """Devkit per-length curve: ``(length_m, t_rel_pct, r_rel_deg_per_100m, segments)``."""
+        return self._binned(self.length, lengths, 1.0)
+
+    def by_speed(self, speeds: tuple[float, ...] = SPEEDS) -> list[tuple[float, float, float, int]]:
+        """Devkit per-speed curve (bins ±2 m/s around 2, 4, … 24 m/s)."""
+        return self._binned(self.speed, speeds, 2.0)
+
+    def _binned(self, values: np.ndarray, centres: tuple[float, ...], half: float):
+        out = []
+        for c in centres:
+            m = np.abs(values - c) < half
+            n = int(m.sum())
+            if n >= MIN_SEGMENTS:
+                out.append((c, float(self.t_err[m].mean() * 100), float(np.degrees(self.r_err[m].mean()) * 100), n))
+        return out
+
+
+def path_distances(poses: np.ndarray) -> np.ndarray:
+    """Cumulative distance in metres along the positions of (N, 4, 4) poses (first is 0)."""
+    steps = np.sqrt((np.diff(poses[:, :3, 3], axis=0) ** 2).sum(axis=1))
+    return np.concatenate([[0.0], np.cumsum(steps)])
+
+
+def segment_errors(
+    gt: np.ndarray,
+    est: np.ndarray,
+    available: np.ndarray | None = None,
+    lengths: tuple[float, ...] = LENGTHS,
+    step: int = STEP,
+) -> Segments:
+    """Devkit segment errors of estimated poses ``est`` against ground truth ``gt`` (N, 4, 4).
+
+    ``available`` marks the frames that have an estimate (all by default): a segment counts
+    only when both its ends have one, as in the kitti-odom-eval toolbox for sparse results.
+    """
+    n = len(gt)
+    dist = path_distances(gt)
+    firsts = np.arange(0, n, step)
+    L = np.asarray(lengths, dtype=np.float64)
+    first = np.repeat(firsts, len(L))
+    length = np.tile(L, len(firsts))
+    last = np.searchsorted(dist, dist[first] + length, side="right")
+    ok = last < n
+    if available is not None:
+        ok &= available[first] & available[np.minimum(last, n - 1)]
+    first, last, length = first[ok], last[ok], length[ok]
+    delta_gt = np.linalg.inv(gt[first]) @ gt[last]
+    delta_est = np.linalg.inv(est[first]) @ est[last]
+    E = np.linalg.inv(delta_est) @ delta_gt
+    t_err = np.sqrt((E[:, :3, 3] ** 2).sum(axis=1)) / length
+    r_err = rotation_angle(E) / length
+    speed = length / (0.1 * (last - first + 1))
+    return Segments(first, length, speed, t_err, r_err)

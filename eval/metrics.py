@@ -1,0 +1,92 @@
+"""All metrics of one sequence: KITTI drift, ATE, RTE/RRE.
+
+Inputs are camera-0 trajectories. The ground truth is dense (frames 0..N-1); the estimate may
+cover a subset of its frames (13-column files), in which case drift uses the segments whose ends
+both have an estimate, RTE/RRE the pairs of adjacent frames, and ATE the common frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from eval.align import align
+from eval.ate import ate_rmse
+from eval.drift import LENGTHS, Segments, segment_errors
+from eval.rpe import frame_errors
+from kittiodom.trajectory import Trajectory
+
+METRIC_KEYS = (
+    "t_rel_pct",
+    "r_rel_deg_per_100m",
+    "ate_m",
+    "rte_m",
+    "rte_rmse_m",
+    "rre_deg",
+    "rre_rmse_deg",
+    "frames",
+    "segments",
+    "path_length_m",
+)
+
+
+@dataclass
+class SequenceMetrics:
+    """The scores of one estimated trajectory against its ground truth."""
+
+    values: dict[str, float]
+    segments: Segments
+    pair_frames: np.ndarray
+    """Source frame index of each scored consecutive pair."""
+    rte_m: np.ndarray
+    rre_deg: np.ndarray
+    gt_aligned: Trajectory
+    est_aligned: Trajectory
+    alignment: dict
+
+
+def evaluate_sequence(
+    gt: Trajectory, est: Trajectory, alignment: str = "none", lengths: tuple[float, ...] = LENGTHS
+) -> SequenceMetrics:
+    """Score ``est`` against ``gt`` (camera-0 poses) after ``alignment`` (see :mod:`eval.align`)."""
+    if not gt.is_dense:
+        raise ValueError("ground truth must hold frames 0..N-1")
+    n = len(gt)
+    frames = est.frames
+    if len(frames) < 2:
+        raise ValueError("an estimate needs at least two frames")
+    if frames[-1] >= n:
+        raise ValueError(f"estimate has frame {int(frames[-1])} but the ground truth only {n} frames")
+    gt_common, est_common, info = align(gt.poses[frames], est.poses, alignment)
+    anchor = np.linalg.inv(gt.poses[frames[0]])
+    gt_full = anchor @ gt.poses
+    est_full = gt_full.copy()
+    est_full[frames] = est_common
+    available = np.zeros(n, dtype=bool)
+    available[frames] = True
+    segments = segment_errors(gt_full, est_full, None if len(frames) == n else available, lengths)
+    consecutive = np.diff(frames) == 1
+    rte, rre = frame_errors(gt_common, est_common, consecutive)
+    values = {
+        "t_rel_pct": segments.t_rel_pct,
+        "r_rel_deg_per_100m": segments.r_rel_deg_per_100m,
+        "ate_m": ate_rmse(gt_common, est_common),
+        "rte_m": float(rte.mean()) if len(rte) else float("nan"),
+        "rte_rmse_m": float(np.sqrt((rte**2).mean())) if len(rte) else float("nan"),
+        "rre_deg": float(rre.mean()) if len(rre) else float("nan"),
+        "rre_rmse_deg": float(np.sqrt((rre**2).mean())) if len(rre) else float("nan"),
+        "frames": int(len(frames)),
+        "segments": int(len(segments)),
+        "path_length_m": float(Trajectory.dense(gt_full).path_length()),
+    }
+    return SequenceMetrics(
+        values,
+        segments,
+        frames[:-1][consecutive],
+        rte,
+        rre,
+        Trajectory(gt_common, frames),
+        Trajectory(est_common, frames),
+        info,
+    )

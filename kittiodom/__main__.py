@@ -1,0 +1,5 @@
+import sys
+
+from kittiodom.cli import main
+
+sys.exit(main())

@@ -1,0 +1,73 @@
+"""``kittiodom evaluate``: run or read estimators on sequences and score them like the KITTI devkit."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "score estimators (or trajectory files) against KITTI ground truth: drift, ATE, RTE/RRE, plots"
+
+
+class _EstimatorAction(argparse.Action):
+    def __call__(self, parser, namespace, values, option_string=None):
+        items = getattr(namespace, "estimators", None) or []
+        items.append({"spec": values, "params": {}})
+        namespace.estimators = items
+
+
+class _ParamAction(argparse.Action):
+    def __call__(self, parser, namespace, values, option_string=None):
+        items = getattr(namespace, "estimators", None)
+        if not items:
+            parser.error("--param must follow the --estimator it belongs to")
+        key, sep, value = values.partition("=")
+        if not sep or not key:
+            parser.error(f"--param expects key=value, got {values!r}")
+        items[-1]["params"][key] = value
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--estimator",
+        dest="estimators",
+        action=_EstimatorAction,
+        required=True,
+        metavar="SPEC",
+        help="estimator NAME or NAME:ARG (file:RESULTS_DIR, deep:RUN_DIR); repeat to compare several",
+    )
+    p.add_argument(
+        "--param",
+        action=_ParamAction,
+        metavar="KEY=VALUE",
+        help="a parameter of the --estimator before it (see `kittiodom estimators --verbose`)",
+    )
+    p.add_argument("--dataset", required=True, metavar="KITTI_ROOT", help="folder holding poses/ and sequences/")
+    p.add_argument("--sequences", nargs="+", required=True, metavar="SEQ", help="ids or ranges: 09 10, 00-10")
+    p.add_argument("--align", default="none", choices=("none", "se3", "sim3", "scale"), help="alignment (default none)")
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="OUT_DIR",
+        help="output folder (replaced if it holds an earlier evaluation)",
+    )
+    p.add_argument("--frames", metavar="A:B", help="only frames A..B-1 of each sequence (scan estimators)")
+    p.add_argument("--keep-going", action="store_true", help="record failed frames and go on instead of stopping")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    from kittiodom.evaluation import EvaluateRequest, evaluate
+
+    request = EvaluateRequest(
+        estimators=[(e["spec"], e["params"]) for e in args.estimators],
+        dataset=args.dataset,
+        sequences=args.sequences,
+        align=args.align,
+        out=args.out,
+        frames=args.frames,
+        keep_going=args.keep_going,
+        plots=not args.no_plots,
+        progress=not args.quiet,
+    )
+    evaluate(request)
+    return 0

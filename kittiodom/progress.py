@@ -1,0 +1,17 @@
+"""Progress bars for long work (tqdm, on stderr; quiet when ``KITTIODOM_NO_PROGRESS`` is set)."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable
+from typing import TypeVar
+
+T = TypeVar("T")
+
+
+def progress(iterable: Iterable[T], desc: str, total: int | None = None, unit: str = "it") -> Iterable[T]:
+    """Wrap ``iterable`` in a tqdm bar labelled ``desc``."""
+    from tqdm import tqdm
+
+    disable = bool(os.environ.get("KITTIODOM_NO_PROGRESS"))
+    return tqdm(iterable, desc=desc, total=total, unit=unit, disable=disable, dynamic_ncols=True, leave=False)

@@ -1,0 +1,242 @@
+"""Per-frame down-sampling of the paper (Section 3): crop, ground split, farthest point sampling.
+
+A scan (velodyne frame, metres) is cropped to ``|x| ≤ crop`` and ``|y| ≤ crop`` (the paper's
+camera x/z), split into ground and non-ground points with Patchwork++ (``pypatchworkpp``), and
+each part is reduced by farthest point sampling (``fpsample.bucket_fps_kdline_sampling``, an exact
+bucket-accelerated FPS, "QuickFPS"). The ``6k`` configuration samples the cropped cloud globally,
+without the split.
+
+When a part holds fewer points than asked, all of its points are taken (in FPS order) and the
+list is repeated cyclically up to the asked size; ``SampledFrame.*_unique`` say how many distinct
+points there are. A part with no point at all is filled from the other part (unique count 0).
+Sampling is deterministic for a given ``seed`` (it picks the FPS start points).
+
+Estimators can call :func:`sample_frame` on the fly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from kittiodom.errors import InputError
+
+PRESETS: dict[str, tuple[int, int, bool]] = {
+    "8k4k": (8000, 4000, True),
+    "4k2k": (4000, 2000, True),
+    "6k": (6000, 0, False),
+}
+"""The paper's configurations: name → (non-ground count, ground count, split)."""
+
+_COUNT = r"(\d+)(k?)"
+
+
+def _count(number: str, kilo: str) -> int:
+    return int(number) * (1000 if kilo else 1)
+
+
+@dataclass(frozen=True)
+class GroundConfig:
+    """Patchwork++ settings that differ from its defaults (KITTI HDL-64E defaults otherwise)."""
+
+    sensor_height: float = 1.723
+    """Height of the LiDAR above the ground, metres (KITTI: 1.73 m)."""
+    max_range: float = 80.0
+    min_range: float = 2.7
+
+
+@dataclass(frozen=True)
+class SamplingConfig:
+    """How a frame is down-sampled. Defaults are the paper's main ``8k4k`` configuration.
+
+    With ``split`` False, ``nonground`` points are sampled from the whole cropped cloud (the
+    ``6k`` ablation) and ``ground`` must be 0.
+    """
+
+    name: str = "8k4k"
+    nonground: int = 8000
+    ground: int = 4000
+    split: bool = True
+    crop: float = 50.0
+    """Half-width of the square crop in metres: keep ``|x| ≤ crop`` and ``|y| ≤ crop``."""
+    fps_height: int = 6
+    """Height ``h`` of fpsample's bucket KD-tree (2**h buckets); lowered for small parts."""
+    ground_params: GroundConfig = field(default_factory=GroundConfig)
+
+    def __post_init__(self) -> None:
+        if self.nonground < 1 or self.ground < 0 or (self.split and self.ground < 1):
+            raise InputError(f"sampling {self.name!r}: counts must be positive")
+        if not self.split and self.ground:
+            raise InputError(f"sampling {self.name!r}: a configuration without split has no ground part")
+        if self.crop <= 0 or self.fps_height < 1:
+            raise InputError(f"sampling {self.name!r}: crop and fps_height must be positive")
+
+    @classmethod
+    def parse(cls, spec: str, **overrides) -> SamplingConfig:
+        """A configuration from its name.
+
+        ``8k4k``, ``4k2k``, ``6k`` (the paper's); ``N+M`` or ``NkMk`` for N non-ground + M ground
+        points (e.g. ``2000+1000``, ``2k+1k``, ``2k1k``); ``N`` or ``Nk`` for N points sampled
+        globally without the split (e.g. ``3000``, ``3k``).
+        """
+        text = str(spec).strip().lower()
+        if text in PRESETS:
+            ng, g, split = PRESETS[text]
+        elif m := re.fullmatch(_COUNT, text):
+            ng, g, split = _count(m.group(1), m.group(2)), 0, False
+        elif (m := re.fullmatch(_COUNT + r"\+?" + _COUNT, text)) and ("+" in text or (m.group(2) and m.group(4))):
+            ng, g, split = _count(m.group(1), m.group(2)), _count(m.group(3), m.group(4)), True
+        else:
+            raise InputError(f"unknown sampling {spec!r} (expected 8k4k, 4k2k, 6k, N+M or N)")
+        return cls(name=text, nonground=ng, ground=g, split=split, **overrides)
+
+    @property
+    def total(self) -> int:
+        return self.nonground + self.ground
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> SamplingConfig:
+        data = dict(data)
+        data["ground_params"] = GroundConfig(**data.get("ground_params", {}))
+        return cls(**data)
+
+
+@dataclass
+class SampledFrame:
+    """Sampled points of one frame (velodyne frame, metres, float32).
+
+    ``nonground`` is (n, 3), ``ground`` (m, 3) — (0, 3) without the split. ``*_unique`` count the
+    distinct points in each (less than the size when the part was too small and repeated).
+    ``n_raw``/``n_cropped``/``n_ground`` describe the input: points read, kept by the crop, and
+    classified as ground.
+    """
+
+    nonground: np.ndarray
+    ground: np.ndarray
+    nonground_unique: int
+    ground_unique: int
+    n_raw: int
+    n_cropped: int
+    n_ground: int
+
+    @property
+    def repeated(self) -> bool:
+        """True when a part had fewer points than asked and points were repeated."""
+        return self.nonground_unique < len(self.nonground) or self.ground_unique < len(self.ground)
+
+    @property
+    def counts(self) -> np.ndarray:
+        """``[n_raw, n_cropped, n_ground, nonground_unique, ground_unique]`` as int32."""
+        return np.array(
+            [self.n_raw, self.n_cropped, self.n_ground, self.nonground_unique, self.ground_unique], dtype=np.int32
+        )
+
+
+def crop(points: np.ndarray, half_width: float = 50.0) -> np.ndarray:
+    """Points with ``|x| ≤ half_width`` and ``|y| ≤ half_width`` (velodyne frame, metres)."""
+    x = points[:, 0]
+    y = points[:, 1]
+    keep = (x <= half_width) & (x >= -half_width) & (y <= half_width) & (y >= -half_width)
+    return points[keep]
+
+
+def _patchwork(config: GroundConfig):
+    """A fresh Patchwork++ estimator.
+
+    Patchwork++ adapts its elevation and flatness thresholds from the frames it has seen; a new
+    instance per frame (about 0.1 ms) makes each frame's split depend on that frame only, so the
+    result does not depend on processing order, workers or resumption.
+    """
+    import pypatchworkpp
+
+    params = pypatchworkpp.Parameters()
+    params.verbose = False
+    params.sensor_height = config.sensor_height
+    params.max_range = config.max_range
+    params.min_range = config.min_range
+    return pypatchworkpp.patchworkpp(params)
+
+
+def ground_mask(points: np.ndarray, config: GroundConfig | None = None) -> np.ndarray:
+    """Boolean mask of ground points of (N, 4) ``x y z reflectance`` points, by Patchwork++.
+
+    Points Patchwork++ leaves out of both classes (none in practice) count as non-ground.
+    """
+    points = np.ascontiguousarray(points, dtype=np.float32)
+    mask = np.zeros(len(points), dtype=bool)
+    if len(points) == 0:
+        return mask
+    estimator = _patchwork(config or GroundConfig())
+    estimator.estimateGround(points)
+    mask[estimator.getGroundIndices()] = True
+    return mask
+
+
+def fps_indices(points: np.ndarray, n: int, start: int, height: int = 6) -> np.ndarray:
+    """Indices of ``n`` farthest-point samples of (N, 3) points, starting at index ``start``.
+
+    Exact FPS (``fpsample.bucket_fps_kdline_sampling``). With ``N < n`` every point is taken
+    in FPS order and the order is repeated cyclically up to ``n`` indices.
+    """
+    import fpsample
+
+    count = len(points)
+    if count == 0:
+        raise ValueError("cannot sample an empty point set")
+    k = min(n, count)
+    if k == count and count <= 2:
+        order = np.arange(count, dtype=np.int64)
+    else:
+        h = max(1, min(height, int(np.log2(count)) - 1 if count >= 4 else 1))
+        order = fpsample.bucket_fps_kdline_sampling(points, k, h, start_idx=int(start) % count).astype(np.int64)
+    if k < n:
+        order = np.resize(order, n)
+    return order
+
+
+def _sample_part(points: np.ndarray, n: int, rng: np.random.Generator, height: int) -> tuple[np.ndarray, int]:
+    start = int(rng.integers(0, max(len(points), 1)))
+    idx = fps_indices(points, n, start, height)
+    return points[idx], min(n, len(points))
+
+
+def sample_frame(
+    points: np.ndarray, config: SamplingConfig | None = None, seed: int | list[int] | np.random.SeedSequence = 0
+) -> SampledFrame:
+    """Crop, split and FPS-sample one scan: (N, 4) float32 ``x y z r`` (velodyne) → :class:`SampledFrame`.
+
+    ``seed`` (an int, a list of ints such as ``[seed, sequence, frame]``, or a SeedSequence) fixes
+    the FPS start points, so the result is reproducible.
+    """
+    config = config or SamplingConfig()
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise ValueError(f"points must be (N, 4), got {points.shape}")
+    rng = np.random.default_rng(seed)
+    cropped = crop(points, config.crop)
+    if len(cropped) == 0:
+        raise InputError(f"no point inside the ±{config.crop:g} m crop")
+    if points.shape[1] < 4:
+        cropped = np.concatenate([cropped[:, :3], np.zeros((len(cropped), 1), cropped.dtype)], axis=1)
+    xyz = np.ascontiguousarray(cropped[:, :3], dtype=np.float32)
+    if not config.split:
+        ng, ng_unique = _sample_part(xyz, config.nonground, rng, config.fps_height)
+        return SampledFrame(ng, np.zeros((0, 3), np.float32), ng_unique, 0, len(points), len(cropped), 0)
+    is_ground = ground_mask(cropped, config.ground_params)
+    ground = xyz[is_ground]
+    nonground = xyz[~is_ground]
+    parts = []
+    for part, n, other in ((nonground, config.nonground, ground), (ground, config.ground, nonground)):
+        if len(part):
+            parts.append(_sample_part(part, n, rng, config.fps_height))
+        else:
+            filled, _ = _sample_part(other, n, rng, config.fps_height)
+            parts.append((filled, 0))
+    (ng, ng_unique), (g, g_unique) = parts
+    return SampledFrame(ng, g, ng_unique, g_unique, len(points), len(cropped), int(is_ground.sum()))

@@ -1,0 +1,326 @@
+"""HDF5 shards of sampled frames and labelled pairs: writer, reader, manifest (``docs/prepare.md``).
+
+Layout of a shards folder::
+
+    SHARDS_DIR/manifest.json            configuration, sources, counts, statistics (JSON)
+    SHARDS_DIR/index.h5                 the frame table and the pair table
+    SHARDS_DIR/frames/NN_FFFFFF.h5      sampled points of consecutive frames of sequence NN,
+                                        starting at frame FFFFFF (at most ``frames_per_shard``)
+
+Frame shard datasets (F frames): ``frame`` (F,) int32; ``nonground`` (F, n, 3) float32;
+``ground`` (F, m, 3) float32 (m = 0 without the split); ``counts`` (F, 5) int32
+``[n_raw, n_cropped, n_ground, nonground_unique, ground_unique]``; ``source_size`` and
+``source_mtime_ns`` (F,) int64. Attributes: ``format``, ``sequence``, ``key`` (digest of the
+configuration and the source files, for resumption), ``skipped`` (JSON list).
+
+``index.h5``: group ``frames`` (one row per stored frame: ``sequence`` S2, ``frame`` int32,
+``shard`` int32 index into the ``shards`` attribute, ``row`` int32, ``repeated`` bool) and group
+``pairs`` (one row per distinct pair; consecutive pairs in sequence order first, then identity
+pairs): ``sequence`` S2, ``source_frame``/``target_frame`` int32, ``source``/``target`` int64 rows
+of the frame table, ``T`` (P, 4, 4) float64 velodyne label ``T_{i,i+1}`` (NaN without ground
+truth), ``vector`` (P, 6) float64 ``[α, β, γ, tx, ty, tz]``, ``has_label``/``identity``/``both``
+bool, ``rotation_copies``/``translation_copies`` int32, ``repeats`` int64. The camera-frame label
+is ``Tr · T · Tr⁻¹`` with ``Tr`` from ``manifest["sequences"][NN]["Tr"]``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from kittiodom.atomic import atomic_path
+from kittiodom.errors import InputError
+
+FORMAT = "kittiodom-shards/1"
+FRAME_FORMAT = "kittiodom-frames/1"
+MANIFEST = "manifest.json"
+INDEX = "index.h5"
+FRAMES_DIR = "frames"
+
+
+@dataclass(frozen=True)
+class Storage:
+    """HDF5 storage of the point datasets; defaults chosen by ``bench/bench_prepare.py --storage``."""
+
+    compression: str | None = None
+    """``None``, ``"lzf"`` or ``"gzip"``."""
+    level: int | None = None
+    shuffle: bool = False
+    frames_per_chunk: int = 1
+    """Frames per HDF5 chunk; 1 makes reading one pair touch only its two frames."""
+    max_shard_mb: float = 256.0
+    """Upper bound of a frame shard's size (uncompressed point data), MiB."""
+
+    def frames_per_shard(self, points_per_frame: int) -> int:
+        frame_bytes = points_per_frame * 3 * 4 + 64
+        return max(1, int(self.max_shard_mb * 2**20 // frame_bytes))
+
+    def to_dict(self) -> dict:
+        return {
+            "compression": self.compression,
+            "level": self.level,
+            "shuffle": self.shuffle,
+            "frames_per_chunk": self.frames_per_chunk,
+            "max_shard_mb": self.max_shard_mb,
+        }
+
+
+def shard_name(sequence: str, first_frame: int) -> str:
+    return f"{sequence}_{int(first_frame):06d}.h5"
+
+
+def write_frame_shard(
+    path: str | os.PathLike,
+    sequence: str,
+    frames: np.ndarray,
+    nonground: np.ndarray,
+    ground: np.ndarray,
+    counts: np.ndarray,
+    source_size: np.ndarray,
+    source_mtime_ns: np.ndarray,
+    key: str,
+    skipped: list[dict] | None = None,
+    storage: Storage | None = None,
+) -> None:
+    """Write one frame shard atomically (temporary name, renamed when complete)."""
+    import h5py
+
+    storage = storage or Storage()
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        f.attrs["format"] = FRAME_FORMAT
+        f.attrs["sequence"] = sequence
+        f.attrs["key"] = key
+        f.attrs["skipped"] = json.dumps(skipped or [])
+        f.create_dataset("frame", data=np.asarray(frames, dtype=np.int32))
+        for name, data in (("nonground", nonground), ("ground", ground)):
+            data = np.asarray(data, dtype=np.float32)
+            kwargs = {}
+            if data.size:
+                kwargs = {
+                    "chunks": (min(storage.frames_per_chunk, len(data)), data.shape[1], 3),
+                    "compression": storage.compression,
+                    "compression_opts": storage.level if storage.compression == "gzip" else None,
+                    "shuffle": storage.shuffle,
+                }
+            f.create_dataset(name, data=data, **kwargs)
+        f.create_dataset("counts", data=np.asarray(counts, dtype=np.int32).reshape(-1, 5))
+        f.create_dataset("source_size", data=np.asarray(source_size, dtype=np.int64))
+        f.create_dataset("source_mtime_ns", data=np.asarray(source_mtime_ns, dtype=np.int64))
+
+
+def read_shard_header(path: str | os.PathLike) -> dict | None:
+    """``{"key", "frame", "counts", "skipped"}`` of a complete frame shard, or None if unreadable."""
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            if f.attrs.get("format") != FRAME_FORMAT:
+                return None
+            return {
+                "key": str(f.attrs["key"]),
+                "frame": f["frame"][:],
+                "counts": f["counts"][:],
+                "skipped": json.loads(f.attrs["skipped"]),
+            }
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+def write_index(path: str | os.PathLike, shards: list[str], frames: dict, pairs: dict) -> None:
+    """Write ``index.h5`` atomically from column dicts (see the module docstring)."""
+    import h5py
+
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        f.attrs["format"] = FORMAT
+        f.attrs["shards"] = json.dumps(shards)
+        for group, table in (("frames", frames), ("pairs", pairs)):
+            g = f.create_group(group)
+            for name, column in table.items():
+                g.create_dataset(name, data=column)
+
+
+def write_manifest(out_dir: str | os.PathLike, manifest: dict) -> Path:
+    """Write ``manifest.json`` atomically; returns its path."""
+    from kittiodom.atomic import write_text
+
+    path = Path(out_dir) / MANIFEST
+    write_text(path, json.dumps(manifest, indent=1, sort_keys=False) + "\n")
+    return path
+
+
+def read_manifest(shards_dir: str | os.PathLike) -> dict:
+    """The ``manifest.json`` of a shards folder; InputError if missing or corrupt."""
+    path = Path(shards_dir) / MANIFEST
+    try:
+        manifest = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError("manifest not found (not a prepared shards folder)", path) from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"corrupt manifest ({exc})", path) from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise InputError(f"not a {FORMAT} manifest", path)
+    return manifest
+
+
+@dataclass
+class Pair:
+    """One pair of sampled frames; points in each frame's own velodyne coordinates (float32, metres).
+
+    ``T`` maps source points into the target frame (``T_{i,i+1}``, velodyne), NaN without a label.
+    """
+
+    index: int
+    sequence: str
+    source_frame: int
+    target_frame: int
+    source_nonground: np.ndarray
+    source_ground: np.ndarray
+    target_nonground: np.ndarray
+    target_ground: np.ndarray
+    T: np.ndarray
+    vector: np.ndarray
+    has_label: bool
+    identity: bool
+    repeats: int
+
+
+class ShardDataset:
+    """Numpy access to a prepared shards folder: ``ds.pair(i)``, ``len(ds)``, iteration in order.
+
+    Files are opened lazily and reopened in a forked process (safe with DataLoader workers).
+    """
+
+    def __init__(self, shards_dir: str | os.PathLike):
+        self.dir = Path(shards_dir)
+        self.manifest = read_manifest(self.dir)
+        if self.manifest.get("dry_run"):
+            raise InputError("dry-run manifest: no frames were prepared", self.dir / MANIFEST)
+        index_path = self.dir / INDEX
+        import h5py
+
+        try:
+            with h5py.File(index_path, "r") as f:
+                self.shards = json.loads(f.attrs["shards"])
+                frames = {k: f["frames"][k][:] for k in f["frames"]}
+                pairs = {k: f["pairs"][k][:] for k in f["pairs"]}
+        except FileNotFoundError:
+            raise InputError("index not found", index_path) from None
+        except (OSError, KeyError, ValueError) as exc:
+            raise InputError(f"corrupt index ({exc})", index_path) from None
+        self._frame_shard = frames["shard"].astype(np.int64)
+        self._frame_row = frames["row"].astype(np.int64)
+        self.frame_sequence = frames["sequence"].astype(str)
+        self.frame_index = frames["frame"].astype(np.int64)
+        self._pairs = pairs
+        self._sequence = pairs["sequence"].astype(str)
+        self.repeats = pairs["repeats"].astype(np.int64)
+        self._handles: dict[int, object] = {}
+        self._pid = os.getpid()
+
+    @property
+    def sampling(self) -> dict:
+        s = self.manifest["sampling"]
+        return {"name": s["name"], "nonground": s["nonground"], "ground": s["ground"], "split": s["split"]}
+
+    @property
+    def has_labels(self) -> bool:
+        """True when every pair has a ground-truth label."""
+        return bool(np.all(self._pairs["has_label"])) if len(self) else False
+
+    @property
+    def label_stats(self) -> dict:
+        return self.manifest["label_stats"]
+
+    @property
+    def labels(self) -> np.ndarray:
+        """All labels (len, 4, 4) float64."""
+        return self._pairs["T"]
+
+    @property
+    def vectors(self) -> np.ndarray:
+        """All 6-vectors (len, 6) float64."""
+        return self._pairs["vector"]
+
+    def __len__(self) -> int:
+        return len(self._sequence)
+
+    def _shard(self, i: int):
+        import h5py
+
+        if os.getpid() != self._pid:
+            self._handles = {}
+            self._pid = os.getpid()
+        handle = self._handles.get(i)
+        if handle is None:
+            path = self.dir / FRAMES_DIR / self.shards[i]
+            try:
+                handle = h5py.File(path, "r")
+            except OSError as exc:
+                raise InputError(f"cannot open shard ({exc})", path) from None
+            self._handles[i] = handle
+        return handle
+
+    def frame(self, row: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(nonground, ground)`` points of row ``row`` of the frame table."""
+        f = self._shard(int(self._frame_shard[row]))
+        r = int(self._frame_row[row])
+        return f["nonground"][r], f["ground"][r]
+
+    def pair(self, i: int) -> Pair:
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f"pair {i} out of range ({n} pairs)")
+        i = int(i) % n
+        p = self._pairs
+        sng, sg = self.frame(int(p["source"][i]))
+        if p["target"][i] == p["source"][i]:
+            tng, tg = sng.copy(), sg.copy()
+        else:
+            tng, tg = self.frame(int(p["target"][i]))
+        return Pair(
+            index=i,
+            sequence=str(self._sequence[i]),
+            source_frame=int(p["source_frame"][i]),
+            target_frame=int(p["target_frame"][i]),
+            source_nonground=sng,
+            source_ground=sg,
+            target_nonground=tng,
+            target_ground=tg,
+            T=p["T"][i].copy(),
+            vector=p["vector"][i].copy(),
+            has_label=bool(p["has_label"][i]),
+            identity=bool(p["identity"][i]),
+            repeats=int(self.repeats[i]),
+        )
+
+    def __getitem__(self, i: int) -> Pair:
+        return self.pair(i)
+
+    def __iter__(self) -> Iterator[Pair]:
+        for i in range(len(self)):
+            yield self.pair(i)
+
+    def epoch_indices(self) -> np.ndarray:
+        """Pair indices of one rebalanced epoch: pair i appears ``repeats[i]`` times (in order)."""
+        return np.repeat(np.arange(len(self)), self.repeats)
+
+    def close(self) -> None:
+        for handle in self._handles.values():
+            handle.close()
+        self._handles = {}
+
+    def __enter__(self) -> ShardDataset:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_handles"] = {}
+        return state

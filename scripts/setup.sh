@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# Set up kittiodom on a Debian machine with Python >= 3.11: system libraries and a virtual
+# environment in .venv with the package (editable), PyTorch (CPU build) and the test tools.
+# Idempotent: a second run only checks. Set KITTIODOM_TEST_DEPS=1 to add the browser used by
+# the report tests (Debian's chromium).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+SUDO=""
+if [ "$(id -u)" != "0" ]; then SUDO="sudo"; fi
+need_apt=()
+dpkg -s libusb-1.0-0 >/dev/null 2>&1 || need_apt+=(libusb-1.0-0)          # open3d needs it at import
+dpkg -s libgomp1 >/dev/null 2>&1 || need_apt+=(libgomp1)
+if [ "${KITTIODOM_TEST_DEPS:-0}" = "1" ]; then
+  command -v chromium >/dev/null 2>&1 || need_apt+=(chromium)
+fi
+if [ ${#need_apt[@]} -gt 0 ]; then
+  echo "setup: installing ${need_apt[*]} (apt-get)"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${need_apt[@]}" >/dev/null
+fi
+
+PY="${PYTHON:-python3}"
+if [ ! -x .venv/bin/python ]; then
+  echo "setup: creating .venv with $($PY --version)"
+  "$PY" -m venv .venv
+fi
+. .venv/bin/activate
+python -m pip install -q --disable-pip-version-check --upgrade pip 2>/dev/null || true
+# The CPU build of PyTorch; a plain `torch` requirement would pull a multi-GB CUDA build.
+# Users with a GPU install their CUDA build of torch (>= 2.1) first and this step keeps it.
+if ! python -c "import torch" >/dev/null 2>&1; then
+  python -m pip install -q --disable-pip-version-check "torch==2.13.0"
+fi
+python -m pip install -q --disable-pip-version-check -e ".[deep,test]"
+python -c "import open3d, kiss_icp, pypatchworkpp, fpsample, h5py, torch" \
+  || { echo "setup: an installed package fails to import" >&2; exit 1; }
+echo "setup: ready (.venv)"
