@@ -128,8 +128,8 @@ class KissICPEstimator(Estimator):
 
         ``init`` (a guess of ``T``) becomes kiss-icp's motion prediction for the second scan.
         """
-        source = np.asarray(source, dtype=np.float64)
-        target = np.asarray(target, dtype=np.float64)
+        source = np.ascontiguousarray(np.asarray(source)[:, :3], dtype=np.float64)
+        target = np.ascontiguousarray(np.asarray(target)[:, :3], dtype=np.float64)
         pipeline = self.new_pipeline()
         pipeline.register_frame(source, self._times(source))
         if init is not None:

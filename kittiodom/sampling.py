@@ -16,8 +16,11 @@ Estimators can call :func:`sample_frame` on the fly.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import os
 import re
+import sys
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -160,7 +163,31 @@ def _patchwork(config: GroundConfig):
     params.sensor_height = config.sensor_height
     params.max_range = config.max_range
     params.min_range = config.min_range
-    return pypatchworkpp.patchworkpp(params)
+    with _quiet_stdout():
+        return pypatchworkpp.patchworkpp(params)
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """Silence file descriptor 1 (Patchwork++'s constructor prints a line to it on every call)."""
+    try:
+        fd = sys.stdout.fileno() if sys.stdout is not None else 1
+    except (AttributeError, OSError, ValueError):
+        fd = 1
+    try:
+        sys.stdout.flush()
+        saved = os.dup(fd)
+    except (AttributeError, OSError, ValueError):
+        yield
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, fd)
+        yield
+    finally:
+        os.dup2(saved, fd)
+        os.close(saved)
+        os.close(devnull)
 
 
 def ground_mask(points: np.ndarray, config: GroundConfig | None = None) -> np.ndarray:

@@ -20,19 +20,22 @@ if [ ${#need_apt[@]} -gt 0 ]; then
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${need_apt[@]}" >/dev/null
 fi
 
+# pip's own notes about local mirror folders are noise here; real errors still show.
+pipq() { python -m pip "$@" 2>&1 | { grep -v -e "is neither a file nor a directory" -e "BuildBackendWarning" || true; }; return "${PIPESTATUS[0]}"; }
+
 PY="${PYTHON:-python3}"
 if [ ! -x .venv/bin/python ]; then
   echo "setup: creating .venv with $($PY --version)"
   "$PY" -m venv .venv
 fi
 . .venv/bin/activate
-python -m pip install -q --disable-pip-version-check --upgrade pip 2>/dev/null || true
+pipq install -q --disable-pip-version-check --upgrade pip || true
 # The CPU build of PyTorch; a plain `torch` requirement would pull a multi-GB CUDA build.
 # Users with a GPU install their CUDA build of torch (>= 2.1) first and this step keeps it.
 if ! python -c "import torch" >/dev/null 2>&1; then
-  python -m pip install -q --disable-pip-version-check "torch==2.13.0"
+  pipq install -q --disable-pip-version-check "torch==2.13.0"
 fi
-python -m pip install -q --disable-pip-version-check -e ".[deep,test]"
+pipq install -q --disable-pip-version-check -e ".[deep,test]"
 python -c "import open3d, kiss_icp, pypatchworkpp, fpsample, h5py, torch" \
   || { echo "setup: an installed package fails to import" >&2; exit 1; }
 echo "setup: ready (.venv)"

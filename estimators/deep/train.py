@@ -1,0 +1,464 @@
+"""Hierarchical training of the deep odometry model (``kittiodom train``).
+
+Iteration 1 learns the label ``T_gt``. Iteration k > 1 is a fresh network trained on the
+residual left by the frozen best networks of iterations 1..k−1 (``docs/conventions.md``): with
+``P = T̂_{k−1} ⋯ T̂_1`` the source cloud is moved by ``P`` and the label becomes
+``R = T_gt · P⁻¹``. ``P`` is computed once per iteration for every pair (eval mode), and the
+residuals' own statistics normalize iteration k's labels (iteration 1 uses the shards'
+``label_stats``).
+
+Each epoch writes ``iter_K/metrics.csv``, ``iter_K/last.pt`` (everything needed for an exact
+resume) and, when the validation error improved, ``iter_K/best.pt``; ``run.json`` summarizes the
+run. Optimizer: Adam with a step learning-rate decay; adaptive OHEM; mixed precision on CUDA.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from estimators.deep import checkpoint as ckpt
+from estimators.deep.config import ModelConfig, TrainConfig, preset
+from estimators.deep.loss import LabelCodec, LabelStats, UncertaintyLoss, ohem_fraction
+from estimators.deep.model import OdometryNet
+from kittiodom import __version__
+from kittiodom.atomic import write_text
+from kittiodom.errors import InputError, KittiodomError
+from kittiodom.progress import progress
+from kittiodom.transforms import inverse, rotation_angle
+
+Chain = list[tuple[OdometryNet, LabelCodec]]
+METRIC_FIELDS = (
+    "epoch", "train_loss", "train_error", "val_error", "val_rte_mean", "val_rte_rmse", "val_rre_mean",
+    "val_rre_rmse", "lr", "ohem_fraction", "w", "seconds",
+)
+
+
+def resolve_device(name: str) -> torch.device:
+    """``cpu`` or ``cuda[:N]``; :class:`KittiodomError` when CUDA is asked for but unavailable."""
+    if name == "cpu":
+        return torch.device("cpu")
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise KittiodomError(
+                f"--device {name}: CUDA is not available (torch {torch.__version__}, "
+                f"built with CUDA {torch.version.cuda or 'none'}); use --device cpu"
+            )
+        return torch.device(name)
+    raise InputError(f"unknown device {name!r} (cpu or cuda)")
+
+
+def open_shards(path: str | Path, role: str = "--shards"):
+    """A labelled :class:`~kittiodom.shards.ShardDataset`; InputError when unusable for training."""
+    from kittiodom.shards import MANIFEST, ShardDataset
+
+    ds = ShardDataset(path)
+    if len(ds) == 0:
+        raise InputError(f"{role}: the shards hold no pairs", Path(path) / MANIFEST)
+    if not ds.has_labels:
+        raise InputError(
+            f"{role}: the shards have pairs without ground-truth labels (prepared from sequences without poses); "
+            "training needs labelled pairs",
+            Path(path) / MANIFEST,
+        )
+    return ds
+
+
+def move_points(P: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Apply transforms (B, 4, 4) to clouds (B, N, 3): ``x' = R x + t``."""
+    P = P.to(points.dtype)
+    return points @ P[:, :3, :3].transpose(1, 2) + P[:, :3, 3].unsqueeze(1)
+
+
+def _batch_clouds(batch: dict, device: torch.device, prior: np.ndarray | None):
+    clouds = [batch[k].to(device, non_blocking=True) for k in
+              ("source_nonground", "source_ground", "target_nonground", "target_ground")]
+    if prior is not None:
+        P = torch.from_numpy(prior).to(device)
+        clouds[0], clouds[1] = move_points(P, clouds[0]), move_points(P, clouds[1])
+    return clouds
+
+
+@torch.no_grad()
+def predict(chain: Chain, clouds: Sequence[torch.Tensor], prior: np.ndarray | None = None) -> np.ndarray:
+    """Compose the chain's estimates for one batch: ``T̂_K ⋯ T̂_1 · prior`` (B, 4, 4) float64.
+
+    ``clouds`` are (source non-ground, source ground, target non-ground, target ground) on the
+    chain's device; each network sees the source moved by the product so far.
+    """
+    B = clouds[0].shape[0]
+    P = np.broadcast_to(np.eye(4), (B, 4, 4)).copy() if prior is None else np.asarray(prior, dtype=np.float64)
+    for net, codec in chain:
+        device = clouds[0].device
+        Pt = torch.from_numpy(P).to(device)
+        rot, trans = net(move_points(Pt, clouds[0]), move_points(Pt, clouds[1]), clouds[2], clouds[3])
+        P = codec.decode(rot.float().cpu().numpy(), trans.float().cpu().numpy()) @ P
+    return P
+
+
+def _loader(dataset, batch_size: int, shuffle_seed: int | None, workers: int) -> DataLoader:
+    generator = None
+    if shuffle_seed is not None:
+        generator = torch.Generator().manual_seed(shuffle_seed)
+    return DataLoader(
+        dataset, batch_size=batch_size, shuffle=shuffle_seed is not None, generator=generator,
+        num_workers=workers, drop_last=False,
+    )
+
+
+def chain_priors(chain: Chain, ds, batch_size: int, device: torch.device, workers: int, desc: str) -> np.ndarray:
+    """``T̂_K ⋯ T̂_1`` for every pair of ``ds`` (len, 4, 4); identities for an empty chain."""
+    from kittiodom.torch_data import TorchPairs
+
+    out = np.broadcast_to(np.eye(4), (len(ds), 4, 4)).copy()
+    if not chain:
+        return out
+    for batch in progress(_loader(TorchPairs(ds, expand_repeats=False), batch_size, None, workers), desc, unit="batch"):
+        out[batch["index"].numpy()] = predict(chain, _batch_clouds(batch, device, None))
+    return out
+
+
+def rte_rre(T_gt: np.ndarray, T_est: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Frame-to-frame errors of estimates: translation (m) and rotation (deg) of ``T_gt · T̂⁻¹``.
+
+    ``T_gt · T̂⁻¹`` is the error of the ego-motion estimate ``M̂ = T̂⁻¹`` against ``M = T_gt⁻¹``
+    (``E = M⁻¹ M̂``), in the velodyne frame.
+    """
+    E = np.asarray(T_gt) @ inverse(T_est)
+    return np.linalg.norm(E[:, :3, 3], axis=1), np.degrees(rotation_angle(E))
+
+
+def _rng_state(device: torch.device) -> dict:
+    state = {"torch": torch.get_rng_state()}
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: dict, device: torch.device) -> None:
+    torch.set_rng_state(state["torch"])
+    if device.type == "cuda" and "cuda" in state:
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _write_metrics(path: Path, history: list[dict]) -> None:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=METRIC_FIELDS, extrasaction="ignore")
+    w.writeheader()
+    for row in history:
+        w.writerow({k: (json.dumps(v) if isinstance(v, list) else v) for k, v in row.items()})
+    write_text(path, buf.getvalue())
+
+
+def _tensorboard(log_dir: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:  # tensorboard is optional
+        return None
+    return SummaryWriter(str(log_dir))
+
+
+def _compare_configs(saved: dict, wanted: dict, where: Path) -> None:
+    ignore = {"device", "num_workers"}
+    for key in sorted(set(saved) | set(wanted)):
+        if key in ignore:
+            continue
+        if saved.get(key) != wanted.get(key):
+            raise InputError(
+                f"cannot resume: {key} is {saved.get(key)!r} in the run but {wanted.get(key)!r} was asked", where
+            )
+
+
+def _summary_row(history: list[dict], best_epoch: int | None) -> dict:
+    rows = [r for r in history if r["epoch"] == best_epoch]
+    return dict(rows[0]) if rows else {}
+
+
+class Trainer:
+    """Trains all iterations of one run folder (see the module docstring)."""
+
+    def __init__(
+        self,
+        shards: str | Path,
+        out: str | Path,
+        config: TrainConfig,
+        val_shards: str | Path | None = None,
+        resume: bool = False,
+        model_config: ModelConfig | None = None,
+        stop_after: int | None = None,
+        show_progress: bool = True,
+    ):
+        """``stop_after``: leave after that many epochs in this invocation, as if interrupted (a job
+        limited in time; ``--resume`` continues exactly)."""
+        self.config = config
+        self.out = Path(out)
+        self.device = resolve_device(config.device)
+        self.model_config = model_config or preset(config.preset)
+        self.ds = open_shards(shards)
+        from kittiodom.shards import MANIFEST
+
+        self.sampling = self.ds.manifest["sampling"]
+        self.model_config.check_sampling(self.ds.sampling, Path(shards) / MANIFEST)
+        self.val = None
+        if val_shards is not None:
+            self.val = open_shards(val_shards, "--val-shards")
+            if self.val.sampling != self.ds.sampling:
+                raise InputError(
+                    f"--val-shards are sampled as {self.val.sampling} but --shards as {self.ds.sampling}",
+                    Path(val_shards) / MANIFEST,
+                )
+        self.shards_path, self.val_path = str(Path(shards).resolve()), (
+            str(Path(val_shards).resolve()) if val_shards is not None else None
+        )
+        self.stop_after = stop_after
+        self.epochs_run = 0
+        self.show_progress = show_progress
+        self._prepare_out(resume)
+
+    # --- run folder -----------------------------------------------------------------------------
+
+    def _prepare_out(self, resume: bool) -> None:
+        run_file = self.out / ckpt.RUN_FILE
+        if run_file.exists():
+            if not resume:
+                raise InputError("a training run already exists here; pass --resume to continue it", self.out)
+            run = ckpt.read_run(self.out)
+            _compare_configs(run["train_config"], self.config.to_dict(), run_file)
+            if run["model_config"] != self.model_config.to_dict():
+                raise InputError(
+                    f"cannot resume: the run's model configuration ({run['model_config']['name']!r}) differs from the "
+                    f"requested preset {self.model_config.name!r}",
+                    run_file,
+                )
+            if run["sampling"] != self.sampling:
+                raise InputError(
+                    f"cannot resume: the run was trained on sampling {run['sampling'].get('name')!r}, the shards are "
+                    f"sampled as {self.sampling.get('name')!r}",
+                    run_file,
+                )
+            self.summary = run
+        else:
+            if self.out.exists() and any(self.out.iterdir()):
+                raise InputError("output folder exists and is not a training run; choose an empty --out", self.out)
+            self.summary = {
+                "format": ckpt.RUN_FORMAT,
+                "version": __version__,
+                "train_config": self.config.to_dict(),
+                "model_config": self.model_config.to_dict(),
+                "sampling": self.sampling,
+                "shards": self.shards_path,
+                "val_shards": self.val_path,
+                "iterations": [],
+                "complete": False,
+            }
+            self._write_summary()
+
+    def _write_summary(self) -> None:
+        write_text(self.out / ckpt.RUN_FILE, json.dumps(self.summary, indent=1) + "\n")
+
+    # --- training -------------------------------------------------------------------------------
+
+    def run(self) -> dict:
+        """Train every iteration (skipping finished ones); returns the run summary."""
+        chain: Chain = []
+        for k in range(1, self.config.iterations + 1):
+            finished = self._train_iteration(k, chain)
+            if not finished:
+                return self.summary
+            payload = ckpt.load(ckpt.iteration_dir(self.out, k) / "best.pt")
+            chain.append(ckpt.build_model(payload, self.device))
+        self.summary["complete"] = True
+        self._write_summary()
+        return self.summary
+
+    def _train_iteration(self, k: int, chain: Chain) -> bool:
+        cfg = self.config
+        it_dir = ckpt.iteration_dir(self.out, k)
+        last_path = it_dir / "last.pt"
+        state = ckpt.load(last_path, self.device) if last_path.is_file() else None
+        if state is not None and state.get("complete"):
+            return True
+        bs, workers = cfg.batch_size, cfg.num_workers
+        train_priors = chain_priors(chain, self.ds, bs, self.device, workers, f"iter {k}: previous estimates (train)")
+        val_priors = None
+        if self.val is not None:
+            val_priors = chain_priors(chain, self.val, bs, self.device, workers, f"iter {k}: previous estimates (val)")
+        labels = self.ds.labels
+        if k == 1:
+            stats = LabelStats.from_dict(self.ds.label_stats)
+        else:
+            stats = LabelStats.of(labels @ inverse(train_priors))
+        codec = LabelCodec(cfg.labels, stats)
+
+        torch.manual_seed(cfg.seed * 1000 + k)
+        net = OdometryNet(self.model_config, codec.rotation_outputs).to(self.device)
+        criterion = UncertaintyLoss(cfg.loss, codec.rotation_outputs).to(self.device)
+        optimizer = torch.optim.Adam(
+            list(net.parameters()) + list(criterion.parameters()), lr=cfg.lr, weight_decay=cfg.weight_decay
+        )
+        scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.lr_step, gamma=cfg.lr_gamma)
+        use_amp = cfg.amp and self.device.type == "cuda"
+        scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
+        history: list[dict] = []
+        best = {"epoch": None, "score": math.inf}
+        start = 0
+        if state is not None:
+            net.load_state_dict(state["model"])
+            criterion.load_state_dict(state["loss"])
+            optimizer.load_state_dict(state["optimizer"])
+            scheduler.load_state_dict(state["scheduler"])
+            scaler.load_state_dict(state["scaler"])
+            history, best, start = list(state["history"]), dict(state["best"]), int(state["epoch"])
+            _set_rng_state(state["rng"], self.device)
+            stats = LabelStats.from_dict(state["stats"])
+            codec = LabelCodec(cfg.labels, stats)
+
+        from kittiodom.torch_data import TorchPairs
+
+        train_set = TorchPairs(self.ds, expand_repeats=True)
+        val_set = TorchPairs(self.val, expand_repeats=False) if self.val is not None else None
+        writer = _tensorboard(it_dir / "tensorboard")
+        base = {
+            "format": ckpt.FORMAT, "version": __version__, "iteration": k,
+            "model_config": self.model_config.to_dict(), "train_config": cfg.to_dict(), "sampling": self.sampling,
+            "labels": cfg.labels, "stats": stats.to_dict(),
+        }
+        try:
+            for epoch in range(start, cfg.epochs):
+                if self.stop_after is not None and self.epochs_run >= self.stop_after:
+                    return False
+                t0 = time.perf_counter()
+                keep = ohem_fraction(epoch, cfg.epochs, cfg.ohem_start, cfg.ohem_ramp)
+                loader = _loader(train_set, bs, cfg.seed * 1_000_003 + k * 1009 + epoch, workers)
+                train_loss, train_error = self._train_epoch(
+                    net, criterion, optimizer, scaler, loader, codec, labels, train_priors, keep, use_amp,
+                    f"iter {k} epoch {epoch + 1}/{cfg.epochs}",
+                )
+                row = {
+                    "epoch": epoch + 1, "train_loss": train_loss, "train_error": train_error,
+                    "lr": optimizer.param_groups[0]["lr"], "ohem_fraction": keep,
+                    "w": [round(float(x), 6) for x in criterion.w.detach().cpu()],
+                }
+                scheduler.step()
+                if val_set is not None:
+                    row.update(self._validate(net, chain, codec, val_set, val_priors, k))
+                row["seconds"] = round(time.perf_counter() - t0, 3)
+                history.append(row)
+                score = row.get("val_error", train_error)
+                improved = score < best["score"]
+                if improved:
+                    best = {"epoch": epoch + 1, "score": float(score)}
+                payload = dict(
+                    base, model=net.state_dict(), loss=criterion.state_dict(), optimizer=optimizer.state_dict(),
+                    scheduler=scheduler.state_dict(), scaler=scaler.state_dict(), epoch=epoch + 1,
+                    complete=epoch + 1 == cfg.epochs, best=best, history=history, rng=_rng_state(self.device),
+                )
+                if improved:
+                    ckpt.save(it_dir / "best.pt", payload)
+                ckpt.save(last_path, payload)
+                _write_metrics(it_dir / "metrics.csv", history)
+                if writer is not None:
+                    for key, value in row.items():
+                        if isinstance(value, (int, float)) and key != "epoch":
+                            writer.add_scalar(f"iter_{k}/{key}", value, epoch + 1)
+                self.epochs_run += 1
+                self._record(k, history, best, stats)
+        finally:
+            if writer is not None:
+                writer.close()
+        return True
+
+    def _record(self, k: int, history: list[dict], best: dict, stats: LabelStats) -> None:
+        entry = {"iteration": k, "best_epoch": best["epoch"], "epochs_done": len(history), "stats": stats.to_dict()}
+        entry.update({f"best_{key}": v for key, v in _summary_row(history, best["epoch"]).items() if key != "epoch"})
+        its = [e for e in self.summary["iterations"] if e["iteration"] != k] + [entry]
+        self.summary["iterations"] = sorted(its, key=lambda e: e["iteration"])
+        self._write_summary()
+
+    def _train_epoch(
+        self, net, criterion, optimizer, scaler, loader, codec, labels, priors, keep, use_amp, desc
+    ) -> tuple[float, float]:
+        net.train()
+        total_loss = total_error = 0.0
+        count = 0
+        bar = progress(loader, desc, unit="batch") if self.show_progress else loader
+        for batch in bar:
+            idx = batch["index"].numpy()
+            clouds = _batch_clouds(batch, self.device, priors[idx])
+            residual = labels[idx] @ inverse(priors[idx])
+            rot_t, trans_t = (torch.from_numpy(a).float().to(self.device) for a in codec.encode(residual))
+            with torch.autocast(device_type=self.device.type, dtype=torch.float16, enabled=use_amp):
+                rot, trans = net(*clouds)
+            loss, error = criterion(rot, trans, rot_t, trans_t, keep)
+            optimizer.zero_grad(set_to_none=True)
+            scaler.scale(loss).backward()
+            if self.config.grad_clip:
+                scaler.unscale_(optimizer)
+                torch.nn.utils.clip_grad_norm_(net.parameters(), self.config.grad_clip)
+            scaler.step(optimizer)
+            scaler.update()
+            n = len(idx)
+            total_loss += float(loss.detach()) * n
+            total_error += float(error.detach()) * n
+            count += n
+        return total_loss / count, total_error / count
+
+    @torch.no_grad()
+    def _validate(self, net, chain: Chain, codec, val_set, priors, k: int) -> dict:
+        net.eval()
+        errors, rte, rre = [], [], []
+        labels = self.val.labels
+        for batch in _loader(val_set, self.config.batch_size, None, self.config.num_workers):
+            idx = batch["index"].numpy()
+            clouds = _batch_clouds(batch, self.device, priors[idx])
+            rot, trans = net(*clouds)
+            rot_t, trans_t = (torch.from_numpy(a).float() for a in codec.encode(labels[idx] @ inverse(priors[idx])))
+            errors.append(((rot.float().cpu() - rot_t).norm(dim=1) + (trans.float().cpu() - trans_t).norm(dim=1)).numpy())
+            estimate = codec.decode(rot.float().cpu().numpy(), trans.float().cpu().numpy()) @ priors[idx]
+            t_err, r_err = rte_rre(labels[idx], estimate)
+            rte.append(t_err)
+            rre.append(r_err)
+        rte_a, rre_a = np.concatenate(rte), np.concatenate(rre)
+        return {
+            "val_error": float(np.concatenate(errors).mean()),
+            "val_rte_mean": float(rte_a.mean()), "val_rte_rmse": float(np.sqrt((rte_a**2).mean())),
+            "val_rre_mean": float(rre_a.mean()), "val_rre_rmse": float(np.sqrt((rre_a**2).mean())),
+        }
+
+
+def train(
+    shards: str | Path,
+    out: str | Path,
+    config: TrainConfig,
+    val_shards: str | Path | None = None,
+    resume: bool = False,
+    model_config: ModelConfig | None = None,
+    stop_after: int | None = None,
+    show_progress: bool = True,
+    on_start: Callable[[Trainer], None] | None = None,
+) -> dict:
+    """Train a hierarchical run into ``out``; returns the ``run.json`` summary."""
+    trainer = Trainer(shards, out, config, val_shards, resume, model_config, stop_after, show_progress)
+    if on_start is not None:
+        on_start(trainer)
+    return trainer.run()
+
+
+def default_config(preset_name: str, **overrides: Any) -> TrainConfig:
+    """A :class:`TrainConfig` with the preset's defaults, then ``overrides`` (None values ignored)."""
+    from estimators.deep.config import TRAIN_DEFAULTS, preset as _preset
+
+    _preset(preset_name)  # validates the name
+    values = dict(TRAIN_DEFAULTS.get(preset_name, {}))
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    return TrainConfig(preset=preset_name, **values)

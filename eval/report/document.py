@@ -1,0 +1,174 @@
+"""A tiny document model rendered both as GitHub-flavoured Markdown and as self-contained HTML.
+
+Inline text supports ``**bold**`` and ```code``` only; everything else is literal (escaped for
+HTML, ``|`` escaped inside Markdown tables). Images are files beside the report; the HTML
+embeds them as base64 ``data:`` URIs so that it needs neither the files nor a network.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+@dataclass
+class Heading:
+    text: str
+    level: int = 2
+
+
+@dataclass
+class Paragraph:
+    text: str
+
+
+@dataclass
+class Bullets:
+    items: list[str]
+
+
+@dataclass
+class Table:
+    header: list[str]
+    rows: list[list[str]]
+    align: list[str] | None = None
+    """Per column ``"l"`` or ``"r"``; default: first column left, the rest right."""
+    caption: str | None = None
+
+
+@dataclass
+class Image:
+    path: str
+    """Relative to the report folder."""
+    alt: str
+    caption: str | None = None
+
+
+@dataclass
+class Code:
+    text: str
+    language: str = ""
+
+
+@dataclass
+class Document:
+    title: str
+    blocks: list = field(default_factory=list)
+
+    def add(self, *blocks) -> None:
+        self.blocks.extend(blocks)
+
+
+_INLINE = re.compile(r"\*\*(.+?)\*\*|`([^`]+)`")
+
+
+def _inline_html(text: str) -> str:
+    out, pos = [], 0
+    for m in _INLINE.finditer(text):
+        out.append(html.escape(text[pos:m.start()]))
+        if m.group(1) is not None:
+            out.append(f"<strong>{html.escape(m.group(1))}</strong>")
+        else:
+            out.append(f"<code>{html.escape(m.group(2))}</code>")
+        pos = m.end()
+    out.append(html.escape(text[pos:]))
+    return "".join(out)
+
+
+def _md_cell(text: str) -> str:
+    return text.replace("|", "\\|").replace("\n", " ")
+
+
+def _aligns(table: Table) -> list[str]:
+    return table.align or ["l"] + ["r"] * (len(table.header) - 1)
+
+
+def to_markdown(doc: Document) -> str:
+    """The document as GitHub-flavoured Markdown."""
+    lines = [f"# {doc.title}", ""]
+    for b in doc.blocks:
+        if isinstance(b, Heading):
+            lines += ["#" * b.level + " " + b.text, ""]
+        elif isinstance(b, Paragraph):
+            lines += [b.text, ""]
+        elif isinstance(b, Bullets):
+            lines += [f"- {item}" for item in b.items] + [""]
+        elif isinstance(b, Table):
+            if b.caption:
+                lines += [b.caption, ""]
+            lines.append("| " + " | ".join(_md_cell(h) for h in b.header) + " |")
+            lines.append("|" + "|".join("---:" if a == "r" else ":---" for a in _aligns(b)) + "|")
+            for row in b.rows:
+                lines.append("| " + " | ".join(_md_cell(c) for c in row) + " |")
+            lines.append("")
+        elif isinstance(b, Image):
+            lines += [f"![{b.alt}]({b.path})", ""]
+            if b.caption:
+                lines += [f"*{b.caption}*", ""]
+        elif isinstance(b, Code):
+            lines += [f"```{b.language}", b.text.rstrip("\n"), "```", ""]
+        else:  # pragma: no cover - programming error
+            raise TypeError(f"unknown block {b!r}")
+    return "\n".join(lines).rstrip("\n") + "\n"
+
+
+_CSS = """
+body{font-family:-apple-system,"Segoe UI",Helvetica,Arial,sans-serif;max-width:1100px;margin:2em auto;
+padding:0 1em;color:#1f2328;line-height:1.45}
+h1{border-bottom:1px solid #d0d7de;padding-bottom:.3em}h2{border-bottom:1px solid #d0d7de;padding-bottom:.2em;
+margin-top:1.6em}
+table{border-collapse:collapse;margin:.6em 0 1.2em;font-size:.92em}
+th,td{border:1px solid #d0d7de;padding:4px 9px}th{background:#f6f8fa}tr:nth-child(even) td{background:#fbfcfd}
+td.r,th.r{text-align:right}td.l,th.l{text-align:left}
+figure{margin:1em 0}figure img{max-width:100%;height:auto;border:1px solid #eee}
+figcaption{font-style:italic;color:#57606a;font-size:.9em}
+code{background:#f6f8fa;padding:.1em .3em;border-radius:4px;font-size:.9em}
+pre{background:#f6f8fa;padding:.8em;overflow-x:auto;font-size:.85em}pre code{background:none;padding:0}
+.caption{color:#57606a}
+"""
+
+# Everything the page needs is inline; the policy forbids any fetch, so a viewer needs no network.
+_CSP = "default-src 'none'; img-src data:; style-src 'unsafe-inline'"
+
+
+def to_html(doc: Document, root: Path) -> str:
+    """The document as one self-contained HTML page; image files are read from ``root``."""
+    parts = [
+        "<!DOCTYPE html>",
+        '<html lang="en"><head><meta charset="utf-8">',
+        f'<meta http-equiv="Content-Security-Policy" content="{_CSP}">',
+        '<meta name="viewport" content="width=device-width, initial-scale=1">',
+        f"<title>{html.escape(doc.title)}</title><style>{_CSS}</style></head><body>",
+        f"<h1>{_inline_html(doc.title)}</h1>",
+    ]
+    for b in doc.blocks:
+        if isinstance(b, Heading):
+            parts.append(f"<h{b.level}>{_inline_html(b.text)}</h{b.level}>")
+        elif isinstance(b, Paragraph):
+            parts.append(f"<p>{_inline_html(b.text)}</p>")
+        elif isinstance(b, Bullets):
+            parts.append("<ul>" + "".join(f"<li>{_inline_html(i)}</li>" for i in b.items) + "</ul>")
+        elif isinstance(b, Table):
+            aligns = _aligns(b)
+            if b.caption:
+                parts.append(f'<p class="caption">{_inline_html(b.caption)}</p>')
+            head = "".join(f'<th class="{a}">{_inline_html(h)}</th>' for h, a in zip(b.header, aligns, strict=True))
+            body = "".join(
+                "<tr>" + "".join(f'<td class="{a}">{_inline_html(c)}</td>' for c, a in zip(row, aligns, strict=True))
+                + "</tr>"
+                for row in b.rows
+            )
+            parts.append(f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>")
+        elif isinstance(b, Image):
+            data = base64.b64encode((root / b.path).read_bytes()).decode("ascii")
+            cap = f"<figcaption>{_inline_html(b.caption)}</figcaption>" if b.caption else ""
+            parts.append(f'<figure><img alt="{html.escape(b.alt)}" src="data:image/png;base64,{data}">{cap}</figure>')
+        elif isinstance(b, Code):
+            parts.append(f"<pre><code>{html.escape(b.text)}</code></pre>")
+        else:  # pragma: no cover - programming error
+            raise TypeError(f"unknown block {b!r}")
+    parts.append("</body></html>")
+    return "\n".join(parts) + "\n"

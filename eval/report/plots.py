@@ -1,0 +1,190 @@
+"""The report's figures (matplotlib, Agg, no pyplot state).
+
+One colour per estimator label for the whole report (:func:`colour_map`), ground truth in black.
+Every axis carries its unit, every figure with more than one line a legend. Each function writes
+one PNG and returns ``False`` (writing nothing) when it has nothing to draw.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+from matplotlib import colormaps  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+from eval.report.runs import EstimatorResult  # noqa: E402
+from kittiodom.errors import InputError  # noqa: E402
+from kittiodom.kitti import read_poses  # noqa: E402
+
+DPI = 100
+GT_COLOUR = "black"
+MPS_TO_KMH = 3.6
+
+
+def colour_map(labels: list[str]) -> dict[str, tuple]:
+    """A fixed colour per estimator label, in the order given (tab10, tab20 beyond ten)."""
+    cmap = colormaps["tab10" if len(labels) <= 10 else "tab20"]
+    return {label: cmap(i % cmap.N) for i, label in enumerate(labels)}
+
+
+def _save(fig: Figure, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=DPI, bbox_inches="tight")
+
+
+def _read_csv(path: Path | None) -> pd.DataFrame | None:
+    if path is None:
+        return None
+    try:
+        df = pd.read_csv(path)
+    except (pd.errors.EmptyDataError, pd.errors.ParserError) as exc:
+        raise InputError(f"cannot read CSV: {exc}", path) from None
+    return df if len(df) else None
+
+
+def trajectory_plot(results: list[EstimatorResult], sequence: str, colours: dict, path: Path) -> bool:
+    """Top view (camera-0 x right, z forward) of every estimate against the ground truth."""
+    gt_file = next((f for r in results if (f := r.file(f"gt/{sequence}.txt"))), None)
+    estimates = [(r, f) for r in results if (f := r.file(f"{sequence}.txt"))]
+    if not estimates:
+        return False
+    fig = Figure(figsize=(6.4, 5.6))
+    ax = fig.add_subplot()
+    if gt_file is not None:
+        p = read_poses(gt_file).positions
+        ax.plot(p[:, 0], p[:, 2], color=GT_COLOUR, lw=2.0, label="ground truth")
+        ax.plot(p[0, 0], p[0, 2], "o", color=GT_COLOUR, ms=6, label="start")
+    for r, f in estimates:
+        p = read_poses(f).positions
+        ax.plot(p[:, 0], p[:, 2], color=colours[r.label], lw=1.3, label=r.label)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("z (m)")
+    ax.set_title(f"Sequence {sequence}: trajectories, top view (camera-0 frame)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize="small")
+    _save(fig, path)
+    return True
+
+
+def drift_plot(results: list[EstimatorResult], sequence: str, colours: dict, path: Path) -> bool:
+    """The devkit's four curves: t and r drift against segment length and against speed."""
+    curves = []
+    for r in results:
+        by_len = _read_csv(r.file(f"{sequence}_drift_length.csv"))
+        by_speed = _read_csv(r.file(f"{sequence}_drift_speed.csv"))
+        if by_len is not None or by_speed is not None:
+            curves.append((r, by_len, by_speed))
+    if not curves:
+        return False
+    fig = Figure(figsize=(11, 7.5))
+    axes = fig.subplots(2, 2)
+    spec = [
+        (axes[0, 0], 1, "length_m", "t_rel_pct", 1.0, "path length (m)", "translation error (%)"),
+        (axes[0, 1], 1, "length_m", "r_rel_deg_per_100m", 1.0, "path length (m)", "rotation error (deg/100 m)"),
+        (axes[1, 0], 2, "speed_mps", "t_rel_pct", MPS_TO_KMH, "speed (km/h)", "translation error (%)"),
+        (axes[1, 1], 2, "speed_mps", "r_rel_deg_per_100m", MPS_TO_KMH, "speed (km/h)", "rotation error (deg/100 m)"),
+    ]
+    for ax, which, xkey, ykey, xscale, xlabel, ylabel in spec:
+        for entry in curves:
+            df = entry[which]
+            if df is None:
+                continue
+            df = df.dropna(subset=[ykey])
+            ax.plot(df[xkey] * xscale, df[ykey], "o-", ms=4, color=colours[entry[0].label], label=entry[0].label)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize="small")
+    fig.suptitle(f"Sequence {sequence}: drift per segment length and per speed (KITTI devkit)")
+    fig.tight_layout()
+    _save(fig, path)
+    return True
+
+
+def error_histogram(results: list[EstimatorResult], sequence: str, colours: dict, path: Path) -> bool:
+    """Histograms of the frame-to-frame translation (m) and rotation (deg) errors."""
+    data = [(r, df) for r in results if (df := _read_csv(r.file(f"{sequence}_errors.csv"))) is not None]
+    if not data:
+        return False
+    fig = Figure(figsize=(11, 4.2))
+    axes = fig.subplots(1, 2)
+    for ax, key, xlabel in ((axes[0], "rte_m", "RTE, frame-to-frame translation error (m)"),
+                            (axes[1], "rre_deg", "RRE, frame-to-frame rotation error (deg)")):
+        values = [df[key].to_numpy(float) for _, df in data]
+        finite = np.concatenate([v[np.isfinite(v)] for v in values])
+        if finite.size == 0:
+            continue
+        hi = float(np.percentile(finite, 99.5)) or float(finite.max()) or 1.0
+        bins = np.linspace(0.0, hi, 41)
+        for (r, _), v in zip(data, values, strict=True):
+            v = np.clip(v[np.isfinite(v)], 0.0, hi)
+            ax.hist(v, bins=bins, histtype="step", lw=1.5, color=colours[r.label], label=r.label)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("frame pairs (count)")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize="small")
+    fig.suptitle(f"Sequence {sequence}: frame-to-frame errors (values above the 99.5th percentile in the last bin)")
+    fig.tight_layout()
+    _save(fig, path)
+    return True
+
+
+def training_plot(logs: dict[int, pd.DataFrame], title: str, path: Path) -> bool:
+    """Training loss and validation RTE / RRE against epoch, one line per hierarchical iteration."""
+    if not logs:
+        return False
+    fig = Figure(figsize=(13, 4.2))
+    axes = fig.subplots(1, 3)
+    cmap = colormaps["viridis"]
+    n = max(len(logs) - 1, 1)
+    for i, (k, df) in enumerate(sorted(logs.items())):
+        colour = cmap(0.85 * i / n)
+        for ax, key in zip(axes, ("train_loss", "val_rte_m", "val_rre_deg"), strict=True):
+            if key in df and df[key].notna().any():
+                ax.plot(df["epoch"], df[key], "o-", ms=3, color=colour, label=f"iteration {k}")
+    for ax, ylabel in zip(axes, ("training loss (weighted, dimensionless)", "validation RTE (m)",
+                                 "validation RRE (deg)"), strict=True):
+        ax.set_xlabel("epoch")
+        ax.set_ylabel(ylabel)
+        ax.grid(True, alpha=0.3)
+        if ax.lines:
+            ax.legend(fontsize="small")
+    fig.suptitle(title)
+    fig.tight_layout()
+    _save(fig, path)
+    return True
+
+
+def ablation_plot(variants: list[tuple[str, str]], values: dict[str, dict[str, float | None]], setting: str,
+                  colours: dict, path: Path) -> bool:
+    """RTE and RRE (mean over the summary sequences) per variant of one setting, as in Figures 5–9.
+
+    ``variants`` is ``[(estimator label, setting value)]``; ``values[label]`` holds ``rte_m`` and
+    ``rre_deg``.
+    """
+    if len(variants) < 2:
+        return False
+    fig = Figure(figsize=(10, 4.0))
+    axes = fig.subplots(1, 2)
+    x = np.arange(len(variants))
+    for ax, key, ylabel in ((axes[0], "rte_m", "RTE mean (m)"), (axes[1], "rre_deg", "RRE mean (deg)")):
+        heights = [values[label].get(key) for label, _ in variants]
+        heights = [np.nan if h is None else h for h in heights]
+        for xi, (label, value), h in zip(x, variants, heights, strict=True):
+            ax.bar(xi, h, color=colours[label], label=f"{label} ({setting}={value})")
+        ax.set_xticks(x, [v for _, v in variants])
+        ax.set_xlabel(setting)
+        ax.set_ylabel(ylabel)
+        ax.grid(True, axis="y", alpha=0.3)
+    axes[0].legend(fontsize="small")
+    fig.suptitle(f"Ablation over {setting}")
+    fig.tight_layout()
+    _save(fig, path)
+    return True

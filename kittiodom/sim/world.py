@@ -1,0 +1,427 @@
+"""A procedural street world built along a trajectory, deterministic from a seed.
+
+Everything is laid out in road coordinates ``(s, d, h)``: ``s`` the path length along the
+trajectory, ``d`` the lateral offset (left > 0), ``h`` the height above the road surface, which
+lies ``mount_height`` below the sensor. The road, lane markings, kerbs, pavements and terrain form
+one ribbon mesh; buildings (with gaps, setbacks and a second row), hedges, fences, poles with
+signs, trees and parked cars stand beside it. Objects that would reach into the road of another
+part of the trajectory (inside of turns, revisited streets) are dropped.
+
+Moving vehicles drive in the two outer lanes (``±lane_offset``) with a constant speed per lane,
+opposing traffic on the left; their poses are a function of time (:meth:`World.vehicles_at`).
+Coordinates are the velodyne frame of the first written frame (x forward, y left, z up).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation, Slerp
+
+from kittiodom.sim import classes as C
+from kittiodom.sim.config import SensorConfig, WorldConfig
+from kittiodom.sim.mesh import Mesh, place, unit_box, unit_cylinder, unit_sphere
+
+PATH_STEP = 0.5
+GROUND_STEP = 1.0
+MARK_HALF = 0.07
+LANE_LINE = 1.45
+
+
+@dataclass
+class RoadPath:
+    """Stations every ``PATH_STEP`` m: ``s`` (M,), road-surface ``origin`` (M, 3), road frame ``R`` (M, 3, 3)."""
+
+    s: np.ndarray
+    origin: np.ndarray
+    R: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.tree = cKDTree(self.origin[:, :2])
+
+    def frame(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Road origin (K, 3) and frame (K, 3, 3) at path lengths ``s``, interpolated."""
+        s = np.clip(np.asarray(s, float), self.s[0], self.s[-1])
+        u = (s - self.s[0]) / PATH_STEP
+        i = np.minimum(u.astype(np.int64), len(self.s) - 2)
+        w = (u - i)[:, None]
+        origin = self.origin[i] * (1 - w) + self.origin[i + 1] * w
+        x = self.R[i, :, 0] * (1 - w) + self.R[i + 1, :, 0] * w
+        z = self.R[i, :, 2] * (1 - w) + self.R[i + 1, :, 2] * w
+        x /= np.linalg.norm(x, axis=1, keepdims=True)
+        y = np.cross(z, x)
+        y /= np.linalg.norm(y, axis=1, keepdims=True)
+        z = np.cross(x, y)
+        return origin, np.stack([x, y, z], axis=2)
+
+    def to_world(self, s: np.ndarray, d: np.ndarray, h: np.ndarray) -> np.ndarray:
+        """World points (K, 3) of road coordinates."""
+        o, R = self.frame(s)
+        return o + R[:, :, 1] * np.asarray(d)[:, None] + R[:, :, 2] * np.asarray(h)[:, None]
+
+    def clearance(self, xy: np.ndarray) -> np.ndarray:
+        """Horizontal distance (m) from points (..., 2) to the nearest station."""
+        dist, _ = self.tree.query(np.asarray(xy).reshape(-1, 2))
+        return dist.reshape(np.shape(xy)[:-1])
+
+
+def build_path(Q: np.ndarray, mount_height: float, extension: float) -> RoadPath:
+    """Stations along the sensor poses ``Q`` (N, 4, 4), extended straight at both ends."""
+    p = Q[:, :3, 3]
+    ground = p - mount_height * Q[:, :3, 2]
+    seg = np.linalg.norm(np.diff(ground, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    keep = np.concatenate([[True], np.diff(cum) > 1e-3])
+    key_s, key_o, key_R = cum[keep], ground[keep], Q[keep, :3, :3]
+    length = key_s[-1]
+    s = np.arange(-extension, length + extension + PATH_STEP, PATH_STEP)
+    origin = np.empty((len(s), 3))
+    rot = np.empty((len(s), 3, 3))
+    inside = (s >= 0) & (s <= length)
+    if len(key_s) >= 2:
+        for k in range(3):
+            origin[inside, k] = np.interp(s[inside], key_s, key_o[:, k])
+        rot[inside] = Slerp(key_s, Rotation.from_matrix(key_R))(s[inside]).as_matrix()
+    else:
+        origin[inside] = key_o[0]
+        rot[inside] = key_R[0]
+    for mask, o0, R0, s0 in ((s < 0, key_o[0], key_R[0], 0.0), (s > length, key_o[-1], key_R[-1], length)):
+        x = R0[:, 0].copy()
+        origin[mask] = o0 + (s[mask] - s0)[:, None] * x
+        rot[mask] = R0
+    return RoadPath(s, origin, rot)
+
+
+@dataclass
+class Vehicles:
+    """Moving vehicles: start path length ``s0`` (K,) at t = 0, signed speed along s (m/s),
+    lateral offset ``d`` (m), size ``dims`` (K, 3) L W H, ``albedo`` and ``instance`` ids."""
+
+    s0: np.ndarray
+    speed: np.ndarray
+    d: np.ndarray
+    dims: np.ndarray
+    albedo: np.ndarray
+    instance: np.ndarray
+
+
+@dataclass
+class World:
+    """Static mesh, road path and moving vehicles of one simulated sequence."""
+
+    static: Mesh
+    path: RoadPath
+    vehicles: Vehicles
+
+    def vehicle_poses(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Vehicles present at time ``t`` (s): indices (K,), world rotations (K, 3, 3), positions (K, 3)."""
+        v = self.vehicles
+        s = v.s0 + v.speed * t
+        idx = np.flatnonzero((s > self.path.s[0] + 5) & (s < self.path.s[-1] - 5))
+        o, R = self.path.frame(s[idx])
+        pos = o + R[:, :, 1] * v.d[idx, None]
+        back = v.speed[idx] < 0
+        R = R.copy()
+        R[back, :, 0] *= -1
+        R[back, :, 1] *= -1
+        return idx, R, pos
+
+    def vehicles_at(self, t: float, center: np.ndarray | None = None, radius: float = np.inf) -> Mesh:
+        """Mesh of the moving vehicles at time ``t`` (s), those within ``radius`` of ``center`` (not closer than 4 m)."""
+        idx, R, pos = self.vehicle_poses(t)
+        if center is not None:
+            dist = np.linalg.norm(pos[:, :2] - np.asarray(center)[:2], axis=1)
+            near = (dist < radius) & (dist > 4.0)
+            idx, R, pos = idx[near], R[near], pos[near]
+        v = self.vehicles
+        label = C.MOVING_CAR | (v.instance[idx].astype(np.uint32) << 16)
+        return car_meshes(v.dims[idx], R, pos, label, v.albedo[idx])
+
+
+def car_meshes(dims: np.ndarray, R: np.ndarray, pos: np.ndarray, label: np.ndarray, albedo: np.ndarray) -> Mesh:
+    """Simple car shapes (body, cabin, four wheels) with size ``dims`` (K, 3) L W H at poses R, pos."""
+    k = len(pos)
+    if k == 0:
+        return Mesh.empty()
+    L, W, H = dims[:, 0], dims[:, 1], dims[:, 2]
+    body_h = 0.5 * H
+    parts = [
+        place(unit_box(), np.c_[L, W, body_h], R, pos, label, albedo, np.c_[np.zeros(k), np.zeros(k), 0.28 * H]),
+        place(unit_box(), np.c_[0.52 * L, 0.9 * W, 0.3 * H], R, pos, label, albedo * 0.6,
+              np.c_[-0.06 * L, np.zeros(k), 0.78 * H]),
+    ]
+    wv, wf = unit_cylinder(8)
+    wheel = (np.c_[wv[:, 0], wv[:, 2] - 0.5, wv[:, 1]], wf)
+    for fx in (-0.34, 0.34):
+        for fy in (-1, 1):
+            off = np.c_[fx * L, fy * (W / 2 - 0.1), np.full(k, 0.31)]
+            parts.append(place(wheel, np.tile([0.31, 0.2, 0.31], (k, 1)), R, pos, label, 0.05, off))
+    return Mesh.concat(parts)
+
+
+@dataclass
+class _Segment:
+    s0: float
+    s1: float
+    zone: str
+
+
+class _Builder:
+    def __init__(self, path: RoadPath, cfg: WorldConfig, rng: np.random.Generator, s_range: tuple[float, float]):
+        self.path, self.cfg, self.rng = path, cfg, rng
+        self.s_lo, self.s_hi = s_range
+        lo, hi = cfg.segment_length
+        knots = [path.s[0]]
+        while knots[-1] < path.s[-1]:
+            knots.append(knots[-1] + rng.uniform(lo, hi))
+        self.knots = np.array(knots)
+        n = len(knots)
+        self.w_knots = rng.uniform(*cfg.road_half_width, size=n)
+        self.ws_knots = rng.uniform(*cfg.sidewalk_width, size=(2, n))
+        zones = rng.choice(["urban", "residential", "open"], p=[0.35, 0.45, 0.2], size=(2, n - 1))
+        self.segments = [[_Segment(knots[i], knots[i + 1], zones[side, i]) for i in range(n - 1)] for side in (0, 1)]
+        self.instance = 1
+        self.objects: dict[str, list] = {k: [] for k in ("box", "tree", "pole", "car")}
+
+    def w(self, s: np.ndarray) -> np.ndarray:
+        return np.interp(s, self.knots, self.w_knots)
+
+    def ws(self, s: np.ndarray, side: int) -> np.ndarray:
+        return np.interp(s, self.knots, self.ws_knots[side])
+
+    # --- ground ribbon -------------------------------------------------------------------
+    def ground(self) -> Mesh:
+        cfg, path = self.cfg, self.path
+        s = np.arange(path.s[0], path.s[-1], GROUND_STEP)
+        m = len(s)
+        o, R = path.frame(s)
+        w = self.w(s)
+        meshes = []
+        road_alb = np.interp(s, self.knots, self.rng.uniform(0.2, 0.27, len(self.knots)))
+        dash = (np.floor(s / 3.0) % 2 == 0)[:-1]
+        terrain_steps = np.array([0.0, 3.0, 7.0, 13.0, 21.0, 31.0, 43.0, cfg.terrain_width])
+        for side, sign in ((0, 1.0), (1, -1.0)):
+            ws = self.ws(s, side)
+            road_cols = [np.zeros(m), np.full(m, LANE_LINE - MARK_HALF), np.full(m, LANE_LINE + MARK_HALF),
+                         w - 0.35, w - 0.2, w, w]
+            D = road_cols + [w + ws] + [w + ws + t for t in terrain_steps[1:]]
+            D = np.stack(D, axis=1)
+            H = np.zeros_like(D)
+            H[:, 6:] = cfg.kerb_height
+            H[:, 9:] += self.rng.normal(0.0, 0.04, size=(m, D.shape[1] - 9))
+            nb = D.shape[1] - 1
+            lab = np.full((m - 1, nb), C.TERRAIN, np.uint32)
+            lab[:, :5] = C.ROAD
+            lab[dash, 1] = C.LANE_MARKING
+            lab[:, 3] = C.LANE_MARKING
+            lab[:, 5:7] = C.SIDEWALK
+            alb = np.full((m - 1, nb), 0.0, np.float32)
+            alb[:] = road_alb[:-1, None]
+            alb[lab == C.LANE_MARKING] = 0.62
+            alb[:, 5] = 0.34
+            alb[:, 6] = 0.28
+            terrain_alb = np.interp(s[:-1], self.knots, self.rng.uniform(0.3, 0.45, len(self.knots)))
+            alb[:, 7:] = terrain_alb[:, None]
+            V = o[:, None, :] + sign * D[..., None] * R[:, None, :, 1] + H[..., None] * R[:, None, :, 2]
+            clear = path.clearance(V[..., :2])
+            valid = clear >= D - (0.75 + 0.08 * D)
+            idx = np.arange(m * D.shape[1]).reshape(m, D.shape[1])
+            a, b, c, e = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
+            ok = valid[:-1, :-1] & valid[1:, :-1] & valid[1:, 1:] & valid[:-1, 1:]
+            ok &= self._in_range(s[:-1])[:, None]
+            tris = np.concatenate([np.stack([a[ok], b[ok], c[ok]], 1), np.stack([a[ok], c[ok], e[ok]], 1)])
+            meshes.append(Mesh(V.reshape(-1, 3), tris, np.tile(lab[ok], 2), np.tile(alb[ok], 2)))
+        return Mesh.concat(meshes)
+
+    def _in_range(self, s: np.ndarray) -> np.ndarray:
+        return (s >= self.s_lo) & (s <= self.s_hi)
+
+    # --- objects -------------------------------------------------------------------------
+    def add_box(self, s, d, h0, length, depth, height, yaw, label, albedo, clearance):
+        self.objects["box"].append((s, d, h0, length, depth, height, yaw, label, albedo, clearance))
+
+    def populate(self) -> None:
+        cfg, rng = self.cfg, self.rng
+        for side, sign in ((0, 1.0), (1, -1.0)):
+            for seg in self.segments[side]:
+                if seg.s1 < self.s_lo or seg.s0 > self.s_hi:
+                    continue
+                self._buildings(seg, side, sign)
+                self._street_furniture(seg, side, sign)
+        del cfg, rng
+
+    def _buildings(self, seg: _Segment, side: int, sign: float) -> None:
+        cfg, rng = self.cfg, self.rng
+        if seg.zone == "open":
+            s = seg.s0
+            while s < seg.s1:
+                if rng.random() < 0.3:
+                    ln = rng.uniform(3, 25)
+                    edge = float(self.w(s) + self.ws(s, side))
+                    self.add_box(s + ln / 2, sign * (edge + 0.4), -0.2, ln, 0.06, rng.uniform(1.0, 1.8), 0.0,
+                                 C.FENCE, rng.uniform(0.25, 0.5), edge + 0.2)
+                s += rng.uniform(10, 40)
+        else:
+            s = seg.s0
+            urban = seg.zone == "urban"
+            while s < seg.s1:
+                if rng.random() < cfg.building_gap_probability:
+                    s += rng.uniform(*cfg.building_gap)
+                    continue
+                ln = rng.uniform(*cfg.building_length)
+                edge = float(self.w(s) + self.ws(s, side))
+                back = rng.uniform(0.2, 2.0) if urban else rng.uniform(*cfg.building_setback)
+                depth = rng.uniform(*cfg.building_depth)
+                height = rng.uniform(8.0, cfg.building_height[1]) if urban else rng.uniform(cfg.building_height[0], 10)
+                alb = rng.uniform(0.2, 0.45)
+                self.add_box(s + ln / 2, sign * (edge + back + depth / 2), -0.5, ln, depth, height + 0.5, 0.0,
+                             C.BUILDING, alb, edge + back)
+                if rng.random() < 0.35:  # a lower annex or shopfront stepping out of the façade
+                    an = rng.uniform(0.3, 0.8) * ln
+                    self.add_box(s + ln / 2 + rng.uniform(-0.2, 0.2) * ln, sign * (edge + back - 0.6 + 1.0), -0.5,
+                                 an, 2.0, rng.uniform(2.5, 4.0), 0.0, C.BUILDING, alb * 0.8, edge + back - 0.6)
+                if not urban and back > 2.5 and rng.random() < cfg.hedge_probability:
+                    self.add_box(s + ln / 2, sign * (edge + 0.5), -0.2, ln * rng.uniform(0.6, 1.0), 0.7,
+                                 rng.uniform(0.8, 1.6), 0.0, C.VEGETATION, rng.uniform(0.35, 0.5), edge + 0.1)
+                s += ln
+        if rng.random() < cfg.background_building_probability:
+            s = seg.s0
+            while s < seg.s1:
+                ln = rng.uniform(15, 40)
+                edge = float(self.w(s) + self.ws(s, side)) + rng.uniform(22, 45)
+                depth = rng.uniform(10, 20)
+                self.add_box(s + ln / 2, sign * (edge + depth / 2), -0.5, ln, depth, rng.uniform(8, 25), 0.0,
+                             C.BUILDING, rng.uniform(0.2, 0.45), edge)
+                s += ln + rng.uniform(5, 30)
+
+    def _street_furniture(self, seg: _Segment, side: int, sign: float) -> None:
+        cfg, rng = self.cfg, self.rng
+        s = seg.s0 + rng.uniform(0, cfg.pole_spacing[0])
+        while s < seg.s1:
+            self.objects["pole"].append((s, sign * (self.w(s) + 0.45), rng.uniform(4, 9), rng.random() < 0.35))
+            s += rng.uniform(*cfg.pole_spacing)
+        tree_p = {"urban": 0.35, "residential": 0.8, "open": 0.9}[seg.zone]
+        s = seg.s0 + rng.uniform(0, cfg.tree_spacing[0])
+        while s < seg.s1:
+            if rng.random() < tree_p:
+                ws = self.ws(s, side)
+                off = ws - 0.9 if seg.zone != "open" else ws + rng.uniform(1, 12)
+                self.objects["tree"].append((s, sign * (self.w(s) + off), float(self.w(s) + off)))
+            s += rng.uniform(*cfg.tree_spacing)
+        if rng.random() < cfg.parked_car_probability and seg.zone != "open":
+            s = seg.s0 + rng.uniform(0, 5)
+            while s < seg.s1:
+                length = rng.uniform(3.8, 4.9)
+                if rng.random() < 0.8:
+                    self.objects["car"].append((s, sign * (self.w(s) - 1.1), length, rng.uniform(1.65, 1.9),
+                                                rng.uniform(1.4, 1.7), rng.normal(0, 0.03), self.instance))
+                    self.instance += 1
+                s += length + rng.uniform(0.6, 1.0) * rng.uniform(*cfg.parked_car_spacing) * 0.4
+
+    # --- placing -------------------------------------------------------------------------
+    def _frames(self, s, d, h0, yaw):
+        o, R = self.path.frame(s)
+        pos = o + R[:, :, 1] * d[:, None] + R[:, :, 2] * h0[:, None]
+        c, sn = np.cos(yaw), np.sin(yaw)
+        Rz = np.zeros((len(s), 3, 3))
+        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -sn, sn, c, 1
+        return R @ Rz, pos
+
+    def _clear(self, R, pos, half_len, half_dep, need):
+        """Keep objects whose footprint stays ``need`` metres from every station."""
+        fx = np.array([-1, -1, 1, 1, 0, -0.5, 0.5, 0, 0])
+        fy = np.array([-1, 1, -1, 1, 0, 0, 0, -1, 1])
+        local = np.stack([fx[None] * half_len[:, None], fy[None] * half_dep[:, None]], axis=-1)
+        xy = pos[:, None, :2] + np.einsum("kij,kpj->kpi", R[:, :2, :2], local)
+        return self.path.clearance(xy).min(axis=1) >= np.asarray(need) - 0.35
+
+    def meshes(self) -> Mesh:
+        rng = self.rng
+        out = [self.ground()]
+        if self.objects["box"]:
+            b = np.array(self.objects["box"], dtype=float)
+            s, d, h0, ln, dep, hgt, yaw, lab, alb, need = b.T
+            R, pos = self._frames(s, d, h0, yaw)
+            ok = self._clear(R, pos, ln / 2, dep / 2, need) & self._in_range(s)
+            out.append(place(unit_box(), np.c_[ln, dep, hgt][ok], R[ok], pos[ok], lab[ok].astype(np.uint32), alb[ok]))
+        if self.objects["pole"]:
+            p = np.array(self.objects["pole"], dtype=float)
+            s, d, hgt, sign = p.T
+            R, pos = self._frames(s, d, np.zeros(len(s)), np.zeros(len(s)))
+            r = rng.uniform(0.07, 0.12, len(s))
+            ok = self._clear(R, pos, r, r, np.abs(d) - 0.1) & self._in_range(s)
+            out.append(place(unit_cylinder(8), np.c_[r, r, hgt][ok], R[ok], pos[ok], C.POLE, 0.35))
+            sg = ok & (sign > 0)
+            off = np.c_[np.zeros(len(s)), np.zeros(len(s)), rng.uniform(2.0, 2.8, len(s))]
+            out.append(place(unit_box(), np.tile([0.06, 0.65, 0.65], (int(sg.sum()), 1)), R[sg], pos[sg],
+                             C.TRAFFIC_SIGN, 0.9, off[sg]))
+        if self.objects["tree"]:
+            t = np.array(self.objects["tree"], dtype=float)
+            s, d, need = t.T
+            k = len(s)
+            R, pos = self._frames(s, d, np.zeros(k), rng.uniform(0, 2 * np.pi, k))
+            trunk_r, trunk_h = rng.uniform(0.12, 0.25, k), rng.uniform(1.8, 3.2, k)
+            ok = self._clear(R, pos, trunk_r, trunk_r, need - 0.2) & self._in_range(s)
+            out.append(place(unit_cylinder(8), np.c_[trunk_r, trunk_r, trunk_h + 0.5][ok], R[ok], pos[ok],
+                             C.TRUNK, 0.3))
+            sv, sf = unit_sphere(2)
+            rxy, rz = rng.uniform(1.5, 3.3, k), rng.uniform(1.3, 2.8, k)
+            crowns = []
+            for i in np.flatnonzero(ok):
+                bumpy = sv * rng.uniform(0.82, 1.15, (len(sv), 1))
+                crowns.append(place((bumpy, sf), np.array([[rxy[i], rxy[i], rz[i]]]), R[i : i + 1], pos[i : i + 1],
+                                    C.VEGETATION, rng.uniform(0.38, 0.55),
+                                    np.array([[0, 0, trunk_h[i] + 0.75 * rz[i]]])))
+            out.append(Mesh.concat(crowns))
+        if self.objects["car"]:
+            c = np.array(self.objects["car"], dtype=float)
+            s, d, ln, wd, hg, yaw, inst = c.T
+            R, pos = self._frames(s, d, np.zeros(len(s)), yaw)
+            ok = self._clear(R, pos, ln / 2, wd / 2, np.abs(d) - 0.1) & self._in_range(s)
+            label = C.CAR | (inst[ok].astype(np.uint32) << 16)
+            alb = rng.choice([0.08, 0.15, 0.3, 0.5, 0.7], size=int(ok.sum()))
+            out.append(car_meshes(np.c_[ln, wd, hg][ok], R[ok], pos[ok], label, alb))
+        return Mesh.concat(out)
+
+    def vehicles(self, duration: float) -> Vehicles:
+        cfg, rng = self.cfg, self.rng
+        length = self.s_hi - self.s_lo
+        rows = []
+        for direction, d in ((-1.0, cfg.lane_offset), (1.0, -cfg.lane_offset)):
+            speed = rng.uniform(*cfg.moving_speed)
+            span = length + speed * duration
+            n = rng.poisson(cfg.moving_vehicles_per_100m * span / 200.0)
+            if n == 0:
+                continue
+            gaps = rng.exponential(span / n, n) + 12.0
+            pos = np.cumsum(gaps) - gaps[0] + rng.uniform(0, 12)
+            pos = pos[pos < span]
+            s0 = self.s_lo - speed * duration + pos if direction > 0 else self.s_lo + pos
+            for x in s0:
+                rows.append((x, direction * speed, d, rng.uniform(3.9, 4.8), rng.uniform(1.7, 1.9),
+                             rng.uniform(1.4, 1.8), rng.choice([0.1, 0.2, 0.35, 0.6]), self.instance))
+                self.instance += 1
+        if not rows:
+            z = np.zeros(0)
+            return Vehicles(z, z, z, np.zeros((0, 3)), z, np.zeros(0, np.int64))
+        r = np.array(rows)
+        return Vehicles(r[:, 0], r[:, 1], r[:, 2], r[:, 3:6], r[:, 6], r[:, 7].astype(np.int64))
+
+
+def build_world(Q: np.ndarray, duration: float, seed: int, cfg: WorldConfig, sensor: SensorConfig) -> World:
+    """The world around sensor poses ``Q`` (N, 4, 4), for a drive of ``duration`` seconds.
+
+    Geometry is made only within ``sensor.max_range`` of the trajectory's path, so long
+    trajectories cost in proportion to their length.
+    """
+    path = build_path(Q, sensor.mount_height, cfg.extension)
+    length = float(path.s[-1] - cfg.extension)
+    rng = np.random.default_rng([seed, 3])
+    margin = min(sensor.max_range + 10.0, cfg.extension)
+    builder = _Builder(path, cfg, rng, (-margin, length + margin))
+    builder.populate()
+    static = builder.meshes()
+    vehicles = builder.vehicles(duration)
+    return World(static, path, vehicles)

@@ -1,0 +1,42 @@
+"""Shared fixtures: paths of the real test data and a factory for small KITTI roots."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+DATA = Path(__file__).resolve().parent / "data"
+KITTI = DATA / "kitti"
+TRAJECTORIES = DATA / "trajectories"
+
+
+@pytest.fixture
+def kitti_root() -> Path:
+    """The real (read-only) KITTI sample: poses 00–10, calib per sequence, 4 scans of 00."""
+    return KITTI
+
+
+@pytest.fixture
+def tiny_kitti_root(tmp_path):
+    """Factory ``make(sequences={"09": n_frames_or_None}, scans=False) -> root``.
+
+    Builds a KITTI root under ``tmp_path`` with the first ``n_frames`` lines of the real
+    ground truth of each sequence (all with ``None``) and its real ``calib.txt``; with
+    ``scans`` the four real scans of sequence 00 are copied too (frames 94, 95, 198, 199).
+    """
+
+    def make(sequences: dict[str, int | None] | None = None, scans: bool = False, name: str = "kitti") -> Path:
+        root = tmp_path / name
+        (root / "poses").mkdir(parents=True)
+        for seq, n in (sequences or {"09": None}).items():
+            lines = (KITTI / "poses" / f"{seq}.txt").read_text().splitlines(keepends=True)
+            (root / "poses" / f"{seq}.txt").write_text("".join(lines if n is None else lines[:n]))
+            (root / "sequences" / seq).mkdir(parents=True)
+            shutil.copy(KITTI / "sequences" / seq / "calib.txt", root / "sequences" / seq / "calib.txt")
+        if scans:
+            shutil.copytree(KITTI / "sequences" / "00" / "velodyne", root / "sequences" / "00" / "velodyne")
+        return root
+
+    return make
