@@ -35,6 +35,8 @@ class ICPConfig:
     max_correspondence_distance: float = 1.0
     """Pairs farther apart than this (metres) are not matched."""
     max_iterations: int = 100
+    tolerance: float = 1e-6
+    """Stop when fitness and inlier RMSE change by less than this (relative; Open3D's default)."""
     normal_radius: float = 1.0
     """Search radius (metres, at most 30 neighbours) of the normals for point-to-plane."""
     init: Literal["constant-velocity", "identity"] = "constant-velocity"
@@ -109,7 +111,7 @@ class ICPEstimator(Estimator):
         else:
             estimation = reg.TransformationEstimationPointToPoint()
         criteria = reg.ICPConvergenceCriteria(
-            relative_fitness=1e-8, relative_rmse=1e-8, max_iteration=int(c.max_iterations)
+            relative_fitness=float(c.tolerance), relative_rmse=float(c.tolerance), max_iteration=int(c.max_iterations)
         )
         guess = np.eye(4) if init is None else np.asarray(init, dtype=np.float64)
         result = reg.registration_icp(src, tgt, float(c.max_correspondence_distance), guess, estimation, criteria)

@@ -143,10 +143,11 @@ class SampledFrame:
 
 def crop(points: np.ndarray, half_width: float = 50.0) -> np.ndarray:
     """Points with ``|x| ≤ half_width`` and ``|y| ≤ half_width`` (velodyne frame, metres)."""
+    w = np.asarray(half_width, dtype=points.dtype) if points.dtype.kind == "f" else half_width
     x = points[:, 0]
     y = points[:, 1]
-    keep = (x <= half_width) & (x >= -half_width) & (y <= half_width) & (y >= -half_width)
-    return points[keep]
+    keep = (x <= w) & (x >= -w) & (y <= w) & (y >= -w)
+    return np.compress(keep, points, axis=0)
 
 
 def _patchwork(config: GroundConfig):
@@ -171,37 +172,39 @@ def _patchwork(config: GroundConfig):
 def _quiet_stdout():
     """Silence file descriptor 1 (Patchwork++'s constructor prints a line to it on every call)."""
     try:
-        fd = sys.stdout.fileno() if sys.stdout is not None else 1
-    except (AttributeError, OSError, ValueError):
-        fd = 1
-    try:
-        sys.stdout.flush()
-        saved = os.dup(fd)
+        if sys.stdout is not None:
+            sys.stdout.flush()
+        saved = os.dup(1)
     except (AttributeError, OSError, ValueError):
         yield
         return
     devnull = os.open(os.devnull, os.O_WRONLY)
     try:
-        os.dup2(devnull, fd)
+        os.dup2(devnull, 1)
         yield
     finally:
-        os.dup2(saved, fd)
+        os.dup2(saved, 1)
         os.close(saved)
         os.close(devnull)
 
 
-def ground_mask(points: np.ndarray, config: GroundConfig | None = None) -> np.ndarray:
-    """Boolean mask of ground points of (N, 4) ``x y z reflectance`` points, by Patchwork++.
+def split_ground(points: np.ndarray, config: GroundConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Indices ``(ground, nonground)`` of (N, 4) ``x y z reflectance`` points, by Patchwork++.
 
-    Points Patchwork++ leaves out of both classes (none in practice) count as non-ground.
+    Every point is in exactly one of the two (Patchwork++ classifies all of its input).
     """
     points = np.ascontiguousarray(points, dtype=np.float32)
-    mask = np.zeros(len(points), dtype=bool)
     if len(points) == 0:
-        return mask
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
     estimator = _patchwork(config or GroundConfig())
     estimator.estimateGround(points)
-    mask[estimator.getGroundIndices()] = True
+    return estimator.getGroundIndices(), estimator.getNongroundIndices()
+
+
+def ground_mask(points: np.ndarray, config: GroundConfig | None = None) -> np.ndarray:
+    """Boolean mask of the ground points of (N, 4) ``x y z reflectance`` points, by Patchwork++."""
+    mask = np.zeros(len(points), dtype=bool)
+    mask[split_ground(points, config)[0]] = True
     return mask
 
 
@@ -251,13 +254,13 @@ def sample_frame(
         raise InputError(f"no point inside the ±{config.crop:g} m crop")
     if points.shape[1] < 4:
         cropped = np.concatenate([cropped[:, :3], np.zeros((len(cropped), 1), cropped.dtype)], axis=1)
-    xyz = np.ascontiguousarray(cropped[:, :3], dtype=np.float32)
     if not config.split:
+        xyz = np.ascontiguousarray(cropped[:, :3], dtype=np.float32)
         ng, ng_unique = _sample_part(xyz, config.nonground, rng, config.fps_height)
         return SampledFrame(ng, np.zeros((0, 3), np.float32), ng_unique, 0, len(points), len(cropped), 0)
-    is_ground = ground_mask(cropped, config.ground_params)
-    ground = xyz[is_ground]
-    nonground = xyz[~is_ground]
+    ground_idx, nonground_idx = split_ground(cropped, config.ground_params)
+    ground = np.ascontiguousarray(np.take(cropped, ground_idx, axis=0)[:, :3], dtype=np.float32)
+    nonground = np.ascontiguousarray(np.take(cropped, nonground_idx, axis=0)[:, :3], dtype=np.float32)
     parts = []
     for part, n, other in ((nonground, config.nonground, ground), (ground, config.ground, nonground)):
         if len(part):
@@ -266,4 +269,4 @@ def sample_frame(
             filled, _ = _sample_part(other, n, rng, config.fps_height)
             parts.append((filled, 0))
     (ng, ng_unique), (g, g_unique) = parts
-    return SampledFrame(ng, g, ng_unique, g_unique, len(points), len(cropped), int(is_ground.sum()))
+    return SampledFrame(ng, g, ng_unique, g_unique, len(points), len(cropped), len(ground))

@@ -276,6 +276,8 @@ def frame_errors(gt: dict, res: dict) -> tuple[list[int], list[float], list[floa
 
 
 def _mean(v: list[float]) -> float:
+    if not v:
+        return math.nan
     total = 0.0
     for x in v:
         total += x
@@ -283,6 +285,8 @@ def _mean(v: list[float]) -> float:
 
 
 def _rms(v: list[float]) -> float:
+    if not v:
+        return math.nan
     total = 0.0
     for x in v:
         total += x * x

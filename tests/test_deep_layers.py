@@ -8,6 +8,15 @@ torch = pytest.importorskip("torch")
 from estimators.deep import layers  # noqa: E402
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Small tensors: one thread is faster than several, and far faster on a shared machine."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def _cloud(B, N, seed, scale=2.0):
     g = torch.Generator().manual_seed(seed)
     return torch.rand(B, N, 3, generator=g) * scale

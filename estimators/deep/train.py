@@ -116,14 +116,17 @@ def _loader(dataset, batch_size: int, shuffle_seed: int | None, workers: int) ->
     )
 
 
-def chain_priors(chain: Chain, ds, batch_size: int, device: torch.device, workers: int, desc: str) -> np.ndarray:
+def chain_priors(
+    chain: Chain, ds, batch_size: int, device: torch.device, workers: int, desc: str, show: bool = True
+) -> np.ndarray:
     """``T̂_K ⋯ T̂_1`` for every pair of ``ds`` (len, 4, 4); identities for an empty chain."""
     from kittiodom.torch_data import TorchPairs
 
     out = np.broadcast_to(np.eye(4), (len(ds), 4, 4)).copy()
     if not chain:
         return out
-    for batch in progress(_loader(TorchPairs(ds, expand_repeats=False), batch_size, None, workers), desc, unit="batch"):
+    loader = _loader(TorchPairs(ds, expand_repeats=False), batch_size, None, workers)
+    for batch in progress(loader, desc, unit="batch") if show else loader:
         out[batch["index"].numpy()] = predict(chain, _batch_clouds(batch, device, None))
     return out
 
@@ -234,7 +237,7 @@ class Trainer:
                 raise InputError("a training run already exists here; pass --resume to continue it", self.out)
             run = ckpt.read_run(self.out)
             _compare_configs(run["train_config"], self.config.to_dict(), run_file)
-            if run["model_config"] != self.model_config.to_dict():
+            if ModelConfig.from_dict(run["model_config"]) != self.model_config:
                 raise InputError(
                     f"cannot resume: the run's model configuration ({run['model_config']['name']!r}) differs from the "
                     f"requested preset {self.model_config.name!r}",
@@ -289,10 +292,11 @@ class Trainer:
         if state is not None and state.get("complete"):
             return True
         bs, workers = cfg.batch_size, cfg.num_workers
-        train_priors = chain_priors(chain, self.ds, bs, self.device, workers, f"iter {k}: previous estimates (train)")
+        show = self.show_progress
+        train_priors = chain_priors(chain, self.ds, bs, self.device, workers, f"iter {k}: earlier estimates", show)
         val_priors = None
         if self.val is not None:
-            val_priors = chain_priors(chain, self.val, bs, self.device, workers, f"iter {k}: previous estimates (val)")
+            val_priors = chain_priors(chain, self.val, bs, self.device, workers, f"iter {k}: earlier (val)", show)
         labels = self.ds.labels
         if k == 1:
             stats = LabelStats.from_dict(self.ds.label_stats)
@@ -456,7 +460,8 @@ def train(
 
 def default_config(preset_name: str, **overrides: Any) -> TrainConfig:
     """A :class:`TrainConfig` with the preset's defaults, then ``overrides`` (None values ignored)."""
-    from estimators.deep.config import TRAIN_DEFAULTS, preset as _preset
+    from estimators.deep.config import TRAIN_DEFAULTS
+    from estimators.deep.config import preset as _preset
 
     _preset(preset_name)  # validates the name
     values = dict(TRAIN_DEFAULTS.get(preset_name, {}))

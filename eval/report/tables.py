@@ -17,7 +17,7 @@ from eval.report.runs import EstimatorResult, mean_sequences, summary_value
 
 T_KEY, R_KEY = "t_rel_pct", "r_rel_deg_per_100m"
 DASH = "—"
-QUOTED_SUFFIX = " (quoted)"
+QUOTED_SUFFIX = " [quoted]"
 
 ERROR_COLUMNS = [
     # (metrics key, header, decimals)

@@ -255,12 +255,14 @@ def _sample_frames(plans: list[_SequencePlan], config, options: PrepareOptions, 
             name = shard_name(plan.id, frames[0])
             key = _unit_key(config_dict, options, storage, plan, frames)
             header = read_shard_header(frames_dir / name) if (frames_dir / name).is_file() else None
-            units.append((plan, frames, name, key, header if header and header["key"] == key else None))
+            usable = header is not None and header["key"] == key and (options.skip_bad or not header["skipped"])
+            units.append((plan, frames, name, key, header if usable else None))
 
-    todo = [u for u in units if u[4] is None]
+    todo = [k for k, u in enumerate(units) if u[4] is None]
     tasks = [
         (str(Path(options.dataset) / "sequences" / plan.id / "velodyne" / f"{f:06d}.bin"), [options.seed, int(plan.id), f])
-        for plan, frames, _, _, _ in todo
+        for k in todo
+        for plan, frames in [units[k][:2]]
         for f in frames
     ]
     reused = sum(len(u[1]) for u in units if u[4] is not None)
@@ -280,7 +282,8 @@ def _sample_frames(plans: list[_SequencePlan], config, options: PrepareOptions, 
         if options.progress:
             results = iter(progress(results, desc="prepare", total=len(tasks), unit="frame"))
     try:
-        for plan, frames, name, key, _ in todo:
+        for k in todo:
+            plan, frames, name, key, _ = units[k]
             ng = np.empty((len(frames), config.nonground, 3), np.float32)
             g = np.empty((len(frames), config.ground, 3), np.float32)
             counts = np.empty((len(frames), 5), np.int32)
@@ -291,7 +294,7 @@ def _sample_frames(plans: list[_SequencePlan], config, options: PrepareOptions, 
                 path = Path(options.dataset) / "sequences" / plan.id / "velodyne" / f"{f:06d}.bin"
                 if result[0] == "error":
                     if not options.skip_bad:
-                        raise InputError(result[1] + " (use --skip-bad to skip it)")
+                        raise InputError(result[1] + " (use --skip-bad to skip it)", path)
                     unit_skipped.append({"sequence": plan.id, "frame": f, "file": str(path), "reason": result[1]})
                     continue
                 row = len(kept)
@@ -303,9 +306,7 @@ def _sample_frames(plans: list[_SequencePlan], config, options: PrepareOptions, 
                 np.array([plan.sizes[f] for f in kept], np.int64), np.array([plan.mtimes[f] for f in kept], np.int64),
                 key, unit_skipped, storage,
             )
-            units[units.index(next(u for u in units if u[2] == name))] = (
-                plan, frames, name, key, {"frame": np.array(kept), "counts": counts[:n], "skipped": unit_skipped},
-            )
+            units[k] = (plan, frames, name, key, {"frame": np.array(kept), "counts": counts[:n], "skipped": unit_skipped})
     finally:
         if pool is not None:
             pool.terminate()
@@ -541,7 +542,9 @@ def print_summary(manifest: dict) -> None:
     if c["skipped_frames"]:
         print(f"skipped {c['skipped_frames']} bad frames (listed in the manifest)")
     r = manifest["rebalancing"]
-    if r["enabled"]:
+    if r["enabled"] and r["rotation"] is None:
+        print("rebalancing: no labelled pair of a training sequence, nothing to rebalance")
+    elif r["enabled"]:
         print(f"rebalancing: rule {r['rule']}, a = {r['a']:g}, D = {r['D']:g}, "
               f"identity probability {r['identity_probability']:g}; rotation mu = {r['rotation']['mean']:.5f} rad, "
               f"sigma = {r['rotation']['std']:.5f}; translation mu = {r['translation']['mean']:.4f} m, "

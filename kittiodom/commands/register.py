@@ -55,14 +55,15 @@ def read_points(path: str):
     elif suffix in (".ply", ".pcd"):
         import open3d as o3d
 
-        cloud = o3d.io.read_point_cloud(str(p), format=suffix[1:])
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            cloud = o3d.io.read_point_cloud(str(p), format=suffix[1:])
         xyz = np.asarray(cloud.points)
         points = np.zeros((len(xyz), 4), np.float32)
         points[:, :3] = xyz
     else:
         raise InputError(f"unsupported scan format {suffix or '(none)'!r}: use .bin (KITTI), .ply or .pcd", p)
     if len(points) == 0:
-        raise InputError("scan holds no point (unreadable or empty)", p)
+        raise InputError(f"scan holds no point (empty, or not a valid {suffix[1:]} file)", p)
     if not np.isfinite(points[:, :3]).all():
         raise InputError("scan holds non-finite coordinates", p)
     return points

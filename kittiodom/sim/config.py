@@ -32,6 +32,10 @@ class SensorConfig:
     weak_return_range: float = 70.0
     """Range (m) at which a return of reflectance 0.1 is lost half of the time (1/r² law)."""
     reflectance_noise_std: float = 0.04
+    occlusion_rear_deg: float = -16.0
+    """Beams below this elevation see the car's own roof within ±30° of straight back (None: off)."""
+    occlusion_front_deg: float = -21.5
+    """Beams below this elevation see the bonnet within ±30° of straight ahead."""
 
 
 @dataclass(frozen=True)
@@ -41,26 +45,29 @@ class WorldConfig:
     Ranges ``(lo, hi)`` are drawn uniformly per street segment or object from the seed.
     """
 
-    road_half_width: tuple[float, float] = (5.6, 7.5)
-    sidewalk_width: tuple[float, float] = (2.0, 4.0)
+    road_left: tuple[float, float] = (4.4, 6.5)
+    """Road edge left of the ego path: opposing lane, then parking where wide enough."""
+    road_right: tuple[float, float] = (3.2, 4.4)
+    """Road edge right of the ego path: a parking strip."""
+    sidewalk_width: tuple[float, float] = (1.5, 3.0)
     kerb_height: float = 0.13
-    terrain_width: float = 55.0
+    terrain_width: float = 42.0
     segment_length: tuple[float, float] = (60.0, 160.0)
     building_length: tuple[float, float] = (8.0, 30.0)
     building_gap: tuple[float, float] = (1.0, 12.0)
     building_gap_probability: float = 0.35
-    building_setback: tuple[float, float] = (0.5, 7.0)
+    building_setback: tuple[float, float] = (0.5, 5.0)
     building_depth: tuple[float, float] = (8.0, 16.0)
     building_height: tuple[float, float] = (5.0, 18.0)
-    background_building_probability: float = 0.5
-    parked_car_spacing: tuple[float, float] = (5.0, 14.0)
-    parked_car_probability: float = 0.6
-    tree_spacing: tuple[float, float] = (7.0, 20.0)
+    background_building_probability: float = 0.35
+    parked_car_spacing: tuple[float, float] = (0.6, 6.0)
+    parked_car_probability: float = 0.5
+    tree_spacing: tuple[float, float] = (6.0, 15.0)
     pole_spacing: tuple[float, float] = (15.0, 40.0)
-    hedge_probability: float = 0.5
+    hedge_probability: float = 0.9
     moving_vehicles_per_100m: float = 1.2
     moving_speed: tuple[float, float] = (6.0, 13.0)
-    lane_offset: float = 2.9
+    lane_offset: float = 3.2
     extension: float = 150.0
     """Straight road added before the first and after the last pose."""
 

@@ -11,10 +11,12 @@ import open3d as o3d
 
 from kittiodom.sim.config import SensorConfig
 from kittiodom.sim.mesh import Mesh
-from kittiodom.sim.sensor import keep_mask, ray_directions, reflectance
+from kittiodom.sim.sensor import ego_occlusion, keep_mask, ray_directions, reflectance
 from kittiodom.sim.world import World
 
 INVALID = o3d.t.geometry.RaycastingScene.INVALID_ID
+VEHICLE_RADIUS = 3.0
+"""Metres; half the diagonal of the largest vehicle footprint (4.8 x 1.9 m) is 2.6 m."""
 
 
 def make_scene(mesh: Mesh) -> o3d.t.geometry.RaycastingScene:
@@ -37,7 +39,11 @@ class Scanner:
         self.seed = seed
         self.nthreads = nthreads
         self.scene = make_scene(world.static)
-        self.directions = ray_directions(sensor.azimuth_steps)
+        directions = ray_directions(sensor.azimuth_steps)
+        visible = ~ego_occlusion(sensor.azimuth_steps, sensor)
+        self.directions = directions[visible].astype(np.float32)
+        self.columns = np.tile(np.arange(sensor.azimuth_steps), 64)[visible]
+        """Azimuth column of each ray."""
 
     def cast(self, pose: np.ndarray, t: float) -> dict[str, np.ndarray]:
         """Cast every ray from sensor pose ``pose`` (4x4, velodyne → world) at time ``t`` (s).
@@ -46,10 +52,12 @@ class Scanner:
         (cosine of the incidence angle).
         """
         R, origin = pose[:3, :3], pose[:3, 3]
-        dirs = self.directions @ R.T
-        rays = np.empty((len(dirs), 6), np.float32)
+        d = self.directions
+        rays = np.empty((len(d), 6), np.float32)
         rays[:, :3] = origin
-        rays[:, 3:] = dirs
+        for i in range(3):  # R · d without BLAS, whose threads contend with the other workers
+            rays[:, 3 + i] = d[:, 0] * R[i, 0] + d[:, 1] * R[i, 1] + d[:, 2] * R[i, 2]
+        dirs = rays[:, 3:]
         rays_t = o3d.core.Tensor(rays)
         hit = self.scene.cast_rays(rays_t, nthreads=self.nthreads)
         rng_ = hit["t_hit"].numpy()
@@ -60,19 +68,38 @@ class Scanner:
         pid = np.where(ok, prim, 0)
         label = np.where(ok, mesh.label[pid], 0).astype(np.uint32)
         albedo = np.where(ok, mesh.albedo[pid], 0).astype(np.float32)
-        dyn = self.world.vehicles_at(t, origin, self.sensor.max_range + 10)
+        dyn, centres = self.world.vehicles_at(t, origin, self.sensor.max_range + 10)
         if len(dyn):
-            hit2 = make_scene(dyn).cast_rays(rays_t, nthreads=self.nthreads)
+            sub = self._rays_towards(centres, origin, R)
+            hit2 = make_scene(dyn).cast_rays(o3d.core.Tensor(rays[sub]), nthreads=self.nthreads)
             t2 = hit2["t_hit"].numpy()
-            closer = t2 < rng_
+            closer = t2 < rng_[sub]
             if closer.any():
+                idx = sub[closer]
                 p2 = hit2["primitive_ids"].numpy()[closer]
-                rng_ = np.where(closer, t2, rng_)
-                label[closer] = dyn.label[p2]
-                albedo[closer] = dyn.albedo[p2]
-                normals[closer] = hit2["primitive_normals"].numpy()[closer]
-        cos = np.abs(np.einsum("ij,ij->i", normals, dirs))
+                rng_[idx] = t2[closer]
+                label[idx] = dyn.label[p2]
+                albedo[idx] = dyn.albedo[p2]
+                normals[idx] = hit2["primitive_normals"].numpy()[closer]
+        cos = np.abs(normals[:, 0] * dirs[:, 0] + normals[:, 1] * dirs[:, 1] + normals[:, 2] * dirs[:, 2])
         return {"range": rng_, "label": label, "albedo": albedo, "cos": cos}
+
+    def _rays_towards(self, centres: np.ndarray, origin: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """Indices of the rays whose azimuth column can meet a vehicle at ``centres`` (K, 3).
+
+        A vehicle fits in a vertical cylinder of radius ``VEHICLE_RADIUS`` about its centre.
+        """
+        local = (centres - origin) @ R
+        dist = np.hypot(local[:, 0], local[:, 1])
+        centre = np.arctan2(local[:, 1], local[:, 0])
+        half = np.arcsin(np.minimum(VEHICLE_RADIUS / dist, 1.0))
+        steps = self.sensor.azimuth_steps
+        col = 2 * np.pi / steps
+        cols = np.zeros(steps, bool)
+        for c, h in zip(centre, half, strict=True):
+            k = np.arange(np.floor((c - h) / col), np.ceil((c + h) / col) + 1).astype(np.int64) % steps
+            cols[k] = True
+        return np.flatnonzero(cols[self.columns])
 
     def scan(self, frame: int, pose: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """One scan: points (N, 4) float32 ``x y z reflectance`` in the velodyne frame, labels (N,) uint32.
@@ -83,15 +110,14 @@ class Scanner:
         cfg = self.sensor
         rng = np.random.default_rng([self.seed, 11, int(frame)])
         c = self.cast(pose, t)
-        finite = np.isfinite(c["range"])
-        r = c["range"][finite]
-        refl = reflectance(c["albedo"][finite], c["cos"][finite], rng, cfg.reflectance_noise_std)
+        idx = np.flatnonzero(c["range"] <= cfg.max_range)
+        r = c["range"][idx]
+        refl = reflectance(c["albedo"][idx], c["cos"][idx], rng, cfg.reflectance_noise_std)
         keep = keep_mask(r, refl, cfg, rng)
-        r, refl = r[keep], refl[keep]
+        idx, r, refl = idx[keep], r[keep], refl[keep]
         if cfg.range_noise_std > 0:
-            r = r + rng.normal(0.0, cfg.range_noise_std, size=r.shape)
-        dirs = self.directions[finite][keep]
+            r = r + np.float32(cfg.range_noise_std) * rng.standard_normal(len(r), dtype=np.float32)
         points = np.empty((len(r), 4), np.float32)
-        points[:, :3] = dirs * r[:, None]
+        points[:, :3] = self.directions[idx] * r[:, None]
         points[:, 3] = refl
-        return points, c["label"][finite][keep]
+        return points, c["label"][idx]

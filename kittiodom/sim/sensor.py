@@ -31,8 +31,20 @@ def ray_directions(azimuth_steps: int) -> np.ndarray:
     """Unit ray directions (64 * azimuth_steps, 3) float64, ring-major, top ring first."""
     el = np.radians(beam_elevations())[:, None]
     az = (2.0 * np.pi / azimuth_steps) * np.arange(azimuth_steps)[None, :]
-    d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.broadcast_to(np.sin(el), az.shape)], axis=-1)
+    d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.broadcast_to(np.sin(el), (el.size, az.size))], axis=-1)
     return d.reshape(-1, 3)
+
+
+def ego_occlusion(azimuth_steps: int, config: SensorConfig) -> np.ndarray:
+    """Rays (ring-major mask) blocked by the KITTI car itself: the rear for beams below
+    ``occlusion_rear_deg`` within ±30° of straight back, the bonnet below ``occlusion_front_deg``
+    within ±30° of straight ahead (as the azimuth gaps of the lowest rings of real scans show)."""
+    el = beam_elevations()[:, None]
+    az = np.degrees(2.0 * np.pi / azimuth_steps * np.arange(azimuth_steps))[None, :]
+    az = (az + 180.0) % 360.0 - 180.0
+    rear = (np.abs(az) > 150.0) & (el < config.occlusion_rear_deg)
+    front = (np.abs(az) < 30.0) & (el < config.occlusion_front_deg)
+    return (rear | front).reshape(-1)
 
 
 def reflectance(
@@ -43,25 +55,24 @@ def reflectance(
     A Lambertian-like fall-off softened towards grazing angles (real remission does not vanish
     there), plus speckle noise.
     """
-    cos_i = np.clip(np.abs(cos_incidence), 0.0, 1.0)
-    value = albedo * (0.45 + 0.55 * cos_i)
+    cos_i = np.minimum(np.abs(cos_incidence), 1.0)
+    value = albedo * (0.53 + 0.35 * cos_i)
     if noise_std > 0:
-        value = value + rng.normal(0.0, noise_std, size=value.shape)
-    return np.clip(value, 0.0, 1.0)
+        value += np.float32(noise_std) * rng.standard_normal(len(value), dtype=np.float32)
+    return np.clip(value, 0.0, 1.0).astype(np.float32, copy=False)
 
 
 def keep_mask(ranges: np.ndarray, refl: np.ndarray, config: SensorConfig, rng: np.random.Generator) -> np.ndarray:
     """Which returns survive: random dropouts, and weak far returns lost by a 1/r² signal law.
 
-    A return of reflectance 0.1 at ``weak_return_range`` is kept half of the time; brighter
-    surfaces reach further.
+    A return of reflectance 0.1 at ``weak_return_range`` is kept half of the time
+    (``p = 1 / (1 + (r / r_half)⁴)``, ``r_half ∝ √reflectance``); brighter surfaces reach further.
     """
-    n = len(ranges)
-    keep = (ranges >= config.min_range) & (ranges <= config.max_range)
-    if config.dropout > 0:
-        keep &= rng.random(n) >= config.dropout
+    keep = ranges >= config.min_range
+    p = np.float32(1.0 - config.dropout)
     if config.weak_return_range > 0:
-        half = config.weak_return_range * np.sqrt(np.maximum(refl, 1e-3) / 0.1)
-        p_keep = 1.0 / (1.0 + (ranges / half) ** 4)
-        keep &= rng.random(n) < p_keep
+        ratio = ranges * ranges / (np.float32(config.weak_return_range**2 / 0.1) * np.maximum(refl, 1e-3))
+        p = p / (1.0 + ratio * ratio)
+    if config.dropout > 0 or config.weak_return_range > 0:
+        keep &= rng.random(len(ranges), dtype=np.float32) < p
     return keep

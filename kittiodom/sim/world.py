@@ -7,8 +7,10 @@ one ribbon mesh; buildings (with gaps, setbacks and a second row), hedges, fence
 signs, trees and parked cars stand beside it. Objects that would reach into the road of another
 part of the trajectory (inside of turns, revisited streets) are dropped.
 
-Moving vehicles drive in the two outer lanes (``±lane_offset``) with a constant speed per lane,
-opposing traffic on the left; their poses are a function of time (:meth:`World.vehicles_at`).
+The ego vehicle drives in the right lane: the road reaches ``road_right`` metres to its right
+(a parking strip) and ``road_left`` to its left (the opposing lane and another parking strip).
+Moving vehicles are the opposing traffic, at ``lane_offset`` left of the ego path, with one
+speed for the lane; their poses are a function of time (:meth:`World.vehicles_at`).
 Coordinates are the velodyne frame of the first written frame (x forward, y left, z up).
 """
 
@@ -27,7 +29,12 @@ from kittiodom.sim.mesh import Mesh, place, unit_box, unit_cylinder, unit_sphere
 PATH_STEP = 0.5
 GROUND_STEP = 1.0
 MARK_HALF = 0.07
-LANE_LINE = 1.45
+LANE_LINE = 1.6
+PARK_MIN = 3.9
+"""Smallest lateral offset (m) of a parked car's centre from the ego path."""
+CROWN_CLEARANCE = 3.0
+"""Lowest height (m) of a tree crown, above the roofs of cars."""
+"""Offset (m) of the dashed centre line, left of the ego lane's centre."""
 
 
 @dataclass
@@ -60,6 +67,13 @@ class RoadPath:
         """World points (K, 3) of road coordinates."""
         o, R = self.frame(s)
         return o + R[:, :, 1] * np.asarray(d)[:, None] + R[:, :, 2] * np.asarray(h)[:, None]
+
+    def curvature(self, s: np.ndarray, window: float = 15.0) -> np.ndarray:
+        """Mean absolute heading change (rad/m) over ``s ± window`` metres."""
+        _, Ra = self.frame(np.asarray(s) - window)
+        _, Rb = self.frame(np.asarray(s) + window)
+        cos = np.clip(np.einsum("ki,ki->k", Ra[:, :, 0], Rb[:, :, 0]), -1.0, 1.0)
+        return np.arccos(cos) / (2 * window)
 
     def clearance(self, xy: np.ndarray) -> np.ndarray:
         """Horizontal distance (m) from points (..., 2) to the nearest station."""
@@ -128,8 +142,12 @@ class World:
         R[back, :, 1] *= -1
         return idx, R, pos
 
-    def vehicles_at(self, t: float, center: np.ndarray | None = None, radius: float = np.inf) -> Mesh:
-        """Mesh of the moving vehicles at time ``t`` (s), those within ``radius`` of ``center`` (not closer than 4 m)."""
+    def vehicles_at(self, t: float, center: np.ndarray | None = None, radius: float = np.inf) -> tuple[Mesh, np.ndarray]:
+        """Mesh and positions (K, 3) of the moving vehicles at time ``t`` (s).
+
+        With ``center``, only those within ``radius`` of it and not closer than 4 m (a vehicle
+        of another pass of the trajectory must not sit on the sensor).
+        """
         idx, R, pos = self.vehicle_poses(t)
         if center is not None:
             dist = np.linalg.norm(pos[:, :2] - np.asarray(center)[:2], axis=1)
@@ -137,7 +155,7 @@ class World:
             idx, R, pos = idx[near], R[near], pos[near]
         v = self.vehicles
         label = C.MOVING_CAR | (v.instance[idx].astype(np.uint32) << 16)
-        return car_meshes(v.dims[idx], R, pos, label, v.albedo[idx])
+        return car_meshes(v.dims[idx], R, pos, label, v.albedo[idx]), pos
 
 
 def car_meshes(dims: np.ndarray, R: np.ndarray, pos: np.ndarray, label: np.ndarray, albedo: np.ndarray) -> Mesh:
@@ -178,15 +196,16 @@ class _Builder:
             knots.append(knots[-1] + rng.uniform(lo, hi))
         self.knots = np.array(knots)
         n = len(knots)
-        self.w_knots = rng.uniform(*cfg.road_half_width, size=n)
+        self.w_knots = np.stack([rng.uniform(*cfg.road_left, size=n), rng.uniform(*cfg.road_right, size=n)])
         self.ws_knots = rng.uniform(*cfg.sidewalk_width, size=(2, n))
         zones = rng.choice(["urban", "residential", "open"], p=[0.35, 0.45, 0.2], size=(2, n - 1))
         self.segments = [[_Segment(knots[i], knots[i + 1], zones[side, i]) for i in range(n - 1)] for side in (0, 1)]
         self.instance = 1
-        self.objects: dict[str, list] = {k: [] for k in ("box", "tree", "pole", "car")}
+        self.objects: dict[str, list] = {k: [] for k in ("box", "tree", "pole", "car", "bush")}
 
-    def w(self, s: np.ndarray) -> np.ndarray:
-        return np.interp(s, self.knots, self.w_knots)
+    def w(self, s: np.ndarray, side: int) -> np.ndarray:
+        """Road edge distance (m) from the ego path on ``side`` (0 left, 1 right)."""
+        return np.interp(s, self.knots, self.w_knots[side])
 
     def ws(self, s: np.ndarray, side: int) -> np.ndarray:
         return np.interp(s, self.knots, self.ws_knots[side])
@@ -197,32 +216,38 @@ class _Builder:
         s = np.arange(path.s[0], path.s[-1], GROUND_STEP)
         m = len(s)
         o, R = path.frame(s)
-        w = self.w(s)
         meshes = []
-        road_alb = np.interp(s, self.knots, self.rng.uniform(0.2, 0.27, len(self.knots)))
+        road_alb = np.interp(s, self.knots, self.rng.uniform(0.3, 0.38, len(self.knots)))
         dash = (np.floor(s / 3.0) % 2 == 0)[:-1]
-        terrain_steps = np.array([0.0, 3.0, 7.0, 13.0, 21.0, 31.0, 43.0, cfg.terrain_width])
+        terrain_steps = np.array([0.0, 3.0, 7.0, 13.0, 21.0, 31.0, cfg.terrain_width])
         for side, sign in ((0, 1.0), (1, -1.0)):
             ws = self.ws(s, side)
+            w = self.w(s, side)
             road_cols = [np.zeros(m), np.full(m, LANE_LINE - MARK_HALF), np.full(m, LANE_LINE + MARK_HALF),
                          w - 0.35, w - 0.2, w, w]
             D = road_cols + [w + ws] + [w + ws + t for t in terrain_steps[1:]]
             D = np.stack(D, axis=1)
             H = np.zeros_like(D)
             H[:, 6:] = cfg.kerb_height
-            H[:, 9:] += self.rng.normal(0.0, 0.04, size=(m, D.shape[1] - 9))
+            # a road crown falling to the kerbs, and terrain sloping up or down from the pavement
+            H[:, :7] -= 0.02 * D[:, :7]
+            H[:, 6:] -= 0.02 * w[:, None]
+            slope = np.interp(s, self.knots, self.rng.uniform(-0.06, 0.1, len(self.knots)))
+            H[:, 8:] += slope[:, None] * (D[:, 8:] - D[:, 7:8])
+            H[:, 8:] += self.rng.normal(0.0, 0.08, size=(m, D.shape[1] - 8))
             nb = D.shape[1] - 1
             lab = np.full((m - 1, nb), C.TERRAIN, np.uint32)
             lab[:, :5] = C.ROAD
-            lab[dash, 1] = C.LANE_MARKING
+            if side == 0:
+                lab[dash, 1] = C.LANE_MARKING
             lab[:, 3] = C.LANE_MARKING
             lab[:, 5:7] = C.SIDEWALK
             alb = np.full((m - 1, nb), 0.0, np.float32)
             alb[:] = road_alb[:-1, None]
-            alb[lab == C.LANE_MARKING] = 0.62
-            alb[:, 5] = 0.34
-            alb[:, 6] = 0.28
-            terrain_alb = np.interp(s[:-1], self.knots, self.rng.uniform(0.3, 0.45, len(self.knots)))
+            alb[lab == C.LANE_MARKING] = 0.75
+            alb[:, 5] = 0.42
+            alb[:, 6] = 0.38
+            terrain_alb = np.interp(s[:-1], self.knots, self.rng.uniform(0.4, 0.55, len(self.knots)))
             alb[:, 7:] = terrain_alb[:, None]
             V = o[:, None, :] + sign * D[..., None] * R[:, None, :, 1] + H[..., None] * R[:, None, :, 2]
             clear = path.clearance(V[..., :2])
@@ -254,15 +279,20 @@ class _Builder:
 
     def _buildings(self, seg: _Segment, side: int, sign: float) -> None:
         cfg, rng = self.cfg, self.rng
-        if seg.zone == "open":
+        if seg.zone != "urban":  # the property line: fences and hedges behind the pavement
             s = seg.s0
             while s < seg.s1:
-                if rng.random() < 0.3:
-                    ln = rng.uniform(3, 25)
-                    edge = float(self.w(s) + self.ws(s, side))
-                    self.add_box(s + ln / 2, sign * (edge + 0.4), -0.2, ln, 0.06, rng.uniform(1.0, 1.8), 0.0,
-                                 C.FENCE, rng.uniform(0.25, 0.5), edge + 0.2)
-                s += rng.uniform(10, 40)
+                ln = rng.uniform(4, 25)
+                edge = float(self.w(s, side) + self.ws(s, side))
+                u = rng.random()
+                if u < 0.35:
+                    self.add_box(s + ln / 2, sign * (edge + 0.35), -0.2, ln, 0.08, rng.uniform(1.0, 1.9), 0.0,
+                                 C.FENCE, rng.uniform(0.3, 0.55), edge + 0.2)
+                elif u < 0.35 + 0.5 * cfg.hedge_probability:
+                    dep = rng.uniform(0.6, 1.2)
+                    self.add_box(s + ln / 2, sign * (edge + 0.3 + dep / 2), -0.2, ln, dep, rng.uniform(1.0, 2.2), 0.0,
+                                 C.VEGETATION, rng.uniform(0.45, 0.65), edge + 0.2)
+                s += ln + rng.uniform(0.5, 6.0)
         else:
             s = seg.s0
             urban = seg.zone == "urban"
@@ -271,54 +301,64 @@ class _Builder:
                     s += rng.uniform(*cfg.building_gap)
                     continue
                 ln = rng.uniform(*cfg.building_length)
-                edge = float(self.w(s) + self.ws(s, side))
+                edge = float(self.w(s, side) + self.ws(s, side))
                 back = rng.uniform(0.2, 2.0) if urban else rng.uniform(*cfg.building_setback)
                 depth = rng.uniform(*cfg.building_depth)
                 height = rng.uniform(8.0, cfg.building_height[1]) if urban else rng.uniform(cfg.building_height[0], 10)
-                alb = rng.uniform(0.2, 0.45)
+                alb = rng.uniform(0.28, 0.55)
                 self.add_box(s + ln / 2, sign * (edge + back + depth / 2), -0.5, ln, depth, height + 0.5, 0.0,
                              C.BUILDING, alb, edge + back)
                 if rng.random() < 0.35:  # a lower annex or shopfront stepping out of the façade
                     an = rng.uniform(0.3, 0.8) * ln
                     self.add_box(s + ln / 2 + rng.uniform(-0.2, 0.2) * ln, sign * (edge + back - 0.6 + 1.0), -0.5,
                                  an, 2.0, rng.uniform(2.5, 4.0), 0.0, C.BUILDING, alb * 0.8, edge + back - 0.6)
-                if not urban and back > 2.5 and rng.random() < cfg.hedge_probability:
-                    self.add_box(s + ln / 2, sign * (edge + 0.5), -0.2, ln * rng.uniform(0.6, 1.0), 0.7,
-                                 rng.uniform(0.8, 1.6), 0.0, C.VEGETATION, rng.uniform(0.35, 0.5), edge + 0.1)
                 s += ln
         if rng.random() < cfg.background_building_probability:
             s = seg.s0
             while s < seg.s1:
                 ln = rng.uniform(15, 40)
-                edge = float(self.w(s) + self.ws(s, side)) + rng.uniform(22, 45)
+                edge = float(self.w(s, side) + self.ws(s, side)) + rng.uniform(15, 35)
                 depth = rng.uniform(10, 20)
                 self.add_box(s + ln / 2, sign * (edge + depth / 2), -0.5, ln, depth, rng.uniform(8, 25), 0.0,
-                             C.BUILDING, rng.uniform(0.2, 0.45), edge)
+                             C.BUILDING, rng.uniform(0.28, 0.55), edge)
                 s += ln + rng.uniform(5, 30)
 
     def _street_furniture(self, seg: _Segment, side: int, sign: float) -> None:
         cfg, rng = self.cfg, self.rng
         s = seg.s0 + rng.uniform(0, cfg.pole_spacing[0])
         while s < seg.s1:
-            self.objects["pole"].append((s, sign * (self.w(s) + 0.45), rng.uniform(4, 9), rng.random() < 0.35))
+            self.objects["pole"].append((s, sign * (self.w(s, side) + 0.45), rng.uniform(4, 9), rng.random() < 0.35))
             s += rng.uniform(*cfg.pole_spacing)
-        tree_p = {"urban": 0.35, "residential": 0.8, "open": 0.9}[seg.zone]
+        tree_p = {"urban": 0.5, "residential": 0.9, "open": 0.9}[seg.zone]
         s = seg.s0 + rng.uniform(0, cfg.tree_spacing[0])
         while s < seg.s1:
             if rng.random() < tree_p:
                 ws = self.ws(s, side)
                 off = ws - 0.9 if seg.zone != "open" else ws + rng.uniform(1, 12)
-                self.objects["tree"].append((s, sign * (self.w(s) + off), float(self.w(s) + off)))
+                self.objects["tree"].append((s, sign * (self.w(s, side) + off), float(self.w(s, side) + off)))
             s += rng.uniform(*cfg.tree_spacing)
-        if rng.random() < cfg.parked_car_probability and seg.zone != "open":
-            s = seg.s0 + rng.uniform(0, 5)
+        fill = rng.uniform(0.5, 1.0) * cfg.parked_car_probability if seg.zone != "open" else 0.1
+        s = seg.s0 + rng.uniform(0, 5)
+        while s < seg.s1:
+            length = rng.uniform(3.8, 4.9)
+            # parked along the kerb, half on the pavement where the road is narrow; not at junctions
+            d_min = PARK_MIN if side == 1 else cfg.lane_offset + 2.05
+            room = float(self.path.curvature(np.array([s]))[0]) < 1.0 / 60.0
+            if room and rng.random() < fill:
+                d = max(float(self.w(s, side)) - 1.05, d_min)
+                self.objects["car"].append((s, sign * d, length, rng.uniform(1.65, 1.9),
+                                            rng.uniform(1.4, 1.7), rng.normal(0, 0.03), self.instance))
+                self.instance += 1
+            s += length + rng.uniform(*cfg.parked_car_spacing)
+        if seg.zone != "urban":
+            s = seg.s0 + rng.uniform(0, 6)
             while s < seg.s1:
-                length = rng.uniform(3.8, 4.9)
-                if rng.random() < 0.8:
-                    self.objects["car"].append((s, sign * (self.w(s) - 1.1), length, rng.uniform(1.65, 1.9),
-                                                rng.uniform(1.4, 1.7), rng.normal(0, 0.03), self.instance))
-                    self.instance += 1
-                s += length + rng.uniform(0.6, 1.0) * rng.uniform(*cfg.parked_car_spacing) * 0.4
+                if rng.random() < cfg.hedge_probability:
+                    ln = rng.uniform(3, 15)
+                    edge = float(self.w(s, side) + self.ws(s, side))
+                    off = rng.uniform(1.5, 4.0) if seg.zone == "residential" else rng.uniform(1.0, 8.0)
+                    self.objects["bush"].append((s, sign * (edge + off), ln, rng.uniform(1.0, 3.0), edge))
+                s += rng.uniform(5, 14)
 
     # --- placing -------------------------------------------------------------------------
     def _frames(self, s, d, h0, yaw):
@@ -352,7 +392,7 @@ class _Builder:
             R, pos = self._frames(s, d, np.zeros(len(s)), np.zeros(len(s)))
             r = rng.uniform(0.07, 0.12, len(s))
             ok = self._clear(R, pos, r, r, np.abs(d) - 0.1) & self._in_range(s)
-            out.append(place(unit_cylinder(8), np.c_[r, r, hgt][ok], R[ok], pos[ok], C.POLE, 0.35))
+            out.append(place(unit_cylinder(8), np.c_[r, r, hgt][ok], R[ok], pos[ok], C.POLE, 0.42))
             sg = ok & (sign > 0)
             off = np.c_[np.zeros(len(s)), np.zeros(len(s)), rng.uniform(2.0, 2.8, len(s))]
             out.append(place(unit_box(), np.tile([0.06, 0.65, 0.65], (int(sg.sum()), 1)), R[sg], pos[sg],
@@ -365,23 +405,34 @@ class _Builder:
             trunk_r, trunk_h = rng.uniform(0.12, 0.25, k), rng.uniform(1.8, 3.2, k)
             ok = self._clear(R, pos, trunk_r, trunk_r, need - 0.2) & self._in_range(s)
             out.append(place(unit_cylinder(8), np.c_[trunk_r, trunk_r, trunk_h + 0.5][ok], R[ok], pos[ok],
-                             C.TRUNK, 0.3))
+                             C.TRUNK, 0.38))
             sv, sf = unit_sphere(2)
-            rxy, rz = rng.uniform(1.5, 3.3, k), rng.uniform(1.3, 2.8, k)
+            rxy, rz = rng.uniform(1.8, 3.8, k), rng.uniform(1.5, 3.2, k)
             crowns = []
             for i in np.flatnonzero(ok):
                 bumpy = sv * rng.uniform(0.82, 1.15, (len(sv), 1))
                 crowns.append(place((bumpy, sf), np.array([[rxy[i], rxy[i], rz[i]]]), R[i : i + 1], pos[i : i + 1],
-                                    C.VEGETATION, rng.uniform(0.38, 0.55),
-                                    np.array([[0, 0, trunk_h[i] + 0.75 * rz[i]]])))
+                                    C.VEGETATION, rng.uniform(0.45, 0.65),
+                                    np.array([[0, 0, max(trunk_h[i] + 0.6 * rz[i], CROWN_CLEARANCE + rz[i])]])))
             out.append(Mesh.concat(crowns))
+        if self.objects["bush"]:
+            sv, sf = unit_sphere(1)
+            parts = []
+            for s, d, ln, hg, edge in self.objects["bush"]:
+                R, pos = self._frames(np.array([s]), np.array([d]), np.array([-0.3]), np.zeros(1))
+                if not (self._clear(R, pos, np.array([ln / 2]), np.array([0.8]), [edge])[0] and self._in_range(s)):
+                    continue
+                bumpy = sv * rng.uniform(0.8, 1.2, (len(sv), 1))
+                parts.append(place((bumpy, sf), np.array([[ln / 2, 0.9, hg]]), R, pos, C.VEGETATION,
+                                   rng.uniform(0.45, 0.65)))
+            out.append(Mesh.concat(parts))
         if self.objects["car"]:
             c = np.array(self.objects["car"], dtype=float)
             s, d, ln, wd, hg, yaw, inst = c.T
             R, pos = self._frames(s, d, np.zeros(len(s)), yaw)
-            ok = self._clear(R, pos, ln / 2, wd / 2, np.abs(d) - 0.1) & self._in_range(s)
+            ok = self._clear(R, pos, ln / 2, wd / 2, np.abs(d) - wd / 2 - 0.1) & self._in_range(s)
             label = C.CAR | (inst[ok].astype(np.uint32) << 16)
-            alb = rng.choice([0.08, 0.15, 0.3, 0.5, 0.7], size=int(ok.sum()))
+            alb = rng.choice([0.12, 0.2, 0.35, 0.55, 0.75], size=int(ok.sum()))
             out.append(car_meshes(np.c_[ln, wd, hg][ok], R[ok], pos[ok], label, alb))
         return Mesh.concat(out)
 
@@ -389,10 +440,10 @@ class _Builder:
         cfg, rng = self.cfg, self.rng
         length = self.s_hi - self.s_lo
         rows = []
-        for direction, d in ((-1.0, cfg.lane_offset), (1.0, -cfg.lane_offset)):
+        for direction, d in ((-1.0, cfg.lane_offset),):
             speed = rng.uniform(*cfg.moving_speed)
             span = length + speed * duration
-            n = rng.poisson(cfg.moving_vehicles_per_100m * span / 200.0)
+            n = rng.poisson(cfg.moving_vehicles_per_100m * span / 100.0)
             if n == 0:
                 continue
             gaps = rng.exponential(span / n, n) + 12.0
@@ -401,7 +452,7 @@ class _Builder:
             s0 = self.s_lo - speed * duration + pos if direction > 0 else self.s_lo + pos
             for x in s0:
                 rows.append((x, direction * speed, d, rng.uniform(3.9, 4.8), rng.uniform(1.7, 1.9),
-                             rng.uniform(1.4, 1.8), rng.choice([0.1, 0.2, 0.35, 0.6]), self.instance))
+                             rng.uniform(1.4, 1.8), rng.choice([0.12, 0.2, 0.35, 0.55, 0.75]), self.instance))
                 self.instance += 1
         if not rows:
             z = np.zeros(0)

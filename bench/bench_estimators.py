@@ -1,0 +1,130 @@
+"""Benchmark: kittiodom's ``kiss-icp`` estimator against the bare ``kiss_icp`` pipeline, and frames/s of every estimator.
+
+1. Wrapper overhead. The same scans (held in memory) go through ``KissICP.register_frame`` directly
+   (kiss-icp's default config, its KITTI scan correction, as its own KITTI pipeline does) and through
+   ``estimators.kiss.KissICPEstimator.step``; runs alternate, best of ``--repeat``. The ratio of
+   frames/s is the figure to look at (target: overhead ≤ 10 %). The two must give the same poses.
+2. Every installed scan estimator (defaults) through ``estimators.runner.run_sequence``: frames/s
+   of the estimator alone (``step_s``) and with scan loading.
+
+By default a sequence is simulated along KITTI 00 into a temporary folder; ``--dataset ROOT
+--sequence NN`` uses scans on disk (e.g. the real KITTI odometry set).
+
+    python bench/bench_estimators.py [--frames 100] [--repeat 3] [--dataset ROOT --sequence NN]
+
+Wall-clock timings; on a shared machine they are noisy (the alternation keeps the comparison fair).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from estimators.base import Frame  # noqa: E402
+from estimators.kiss import KissICPEstimator, correct_kitti_scan  # noqa: E402
+from estimators.registry import available, create  # noqa: E402
+from estimators.runner import run_sequence  # noqa: E402
+from kittiodom.dataset import KittiOdometry  # noqa: E402
+
+
+def bare_kiss(scans: list[np.ndarray]) -> tuple[float, np.ndarray]:
+    """Seconds and final pose of the bare kiss-icp pipeline over ``scans``."""
+    from kiss_icp.config import load_config
+    from kiss_icp.kiss_icp import KissICP
+
+    pipeline = KissICP(config=load_config(None))
+    t0 = time.perf_counter()
+    for scan in scans:
+        xyz = correct_kitti_scan(scan[:, :3].astype(np.float64))
+        pipeline.register_frame(xyz, np.array([]))
+    return time.perf_counter() - t0, pipeline.last_pose.copy()
+
+
+def wrapped_kiss(scans: list[np.ndarray]) -> tuple[float, np.ndarray]:
+    """Seconds and final pose (integrated from the returned T) of kittiodom's kiss-icp estimator."""
+    est = KissICPEstimator()
+    est.reset()
+    Q = np.eye(4)
+    t0 = time.perf_counter()
+    for i, scan in enumerate(scans):
+        T = est.step(Frame(i, scan, 0.1 * i))
+        if T is not None:
+            Q = Q @ np.linalg.inv(T)
+    return time.perf_counter() - t0, Q
+
+
+def simulate_sequence(root: Path, frames: int) -> None:
+    from kittiodom.sim import SimConfig, simulate
+
+    simulate(root, SimConfig(sequence_id="00", frames=(0, frames), trajectory=ROOT / "tests/data/kitti/poses/00.txt",
+                             seed=0), workers=2, progress=False)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=100, help="frames to use (default 100)")
+    parser.add_argument("--repeat", type=int, default=3, help="alternating runs of each kiss variant (default 3)")
+    parser.add_argument("--dataset", help="KITTI root with scans (default: simulate into a temporary folder)")
+    parser.add_argument("--sequence", default="00")
+    parser.add_argument("--skip", nargs="*", default=[], help="estimators not to time")
+    args = parser.parse_args()
+
+    with tempfile.TemporaryDirectory(prefix="bench_estimators_") as tmp:
+        if args.dataset:
+            root = Path(args.dataset)
+        else:
+            root = Path(tmp)
+            t0 = time.perf_counter()
+            simulate_sequence(root, args.frames)
+            print(f"simulated {args.frames} frames along KITTI 00 in {time.perf_counter() - t0:.1f} s")
+        seq = KittiOdometry(root)[args.sequence]
+        frames = seq.scan_frames[: args.frames]
+        scans = [seq.scan(int(f)) for f in frames]
+        print(f"sequence {seq.id}: {len(scans)} scans, {np.mean([len(s) for s in scans]):.0f} points each\n")
+
+        print("1. kiss-icp: bare pipeline vs kittiodom estimator (same scans, in memory; best of "
+              f"{args.repeat}, alternating)")
+        bare, wrapped = [], []
+        for _ in range(args.repeat):
+            s, Q_bare = bare_kiss(scans)
+            bare.append(s)
+            s, Q_wrapped = wrapped_kiss(scans)
+            wrapped.append(s)
+        fps_bare, fps_wrapped = len(scans) / min(bare), len(scans) / min(wrapped)
+        drift = np.abs(Q_bare - Q_wrapped).max()
+        print(f"   bare kiss_icp.KissICP     {fps_bare:8.1f} frames/s")
+        print(f"   kittiodom kiss-icp        {fps_wrapped:8.1f} frames/s")
+        print(f"   ratio bare/kittiodom      {fps_bare / fps_wrapped:8.3f}  (overhead {100 * (fps_bare / fps_wrapped - 1):+.1f} %, "
+              "target <= +10 %)")
+        print(f"   same poses: max |Q_bare - Q_kittiodom| = {drift:.2e}\n")
+
+        print("2. every scan estimator through the runner (defaults; scans read from disk)")
+        print(f"   {'estimator':<20} {'frames/s':>10} {'with load':>10}  note")
+        for name in available():
+            if name in args.skip:
+                continue
+            try:
+                est = create(name)
+            except Exception as exc:  # e.g. deep needs a trained model
+                print(f"   {name:<20} {'-':>10} {'-':>10}  skipped: {str(exc).splitlines()[0][:80]}")
+                continue
+            if getattr(est, "input_kind", "raw") == "none":
+                print(f"   {name:<20} {'-':>10} {'-':>10}  reads no scans")
+                continue
+            result = run_sequence(est, seq, frames, show_progress=False)
+            step, load = result.step_seconds.sum(), result.load_seconds.sum()
+            note = f"{len(result.failures)} failed frames" if result.failures else ""
+            print(f"   {name:<20} {len(frames) / step:10.1f} {len(frames) / (step + load):10.1f}  {note}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,190 @@
+"""``deep`` and ``deep+icp``: the trained hierarchical model as an estimator.
+
+``deep`` (``--estimator deep:RUN_DIR``) loads the best network of each finished iteration of a
+run folder (``iterations=k`` stops after k) and composes their estimates ``T̂_k ⋯ T̂_1``. Its
+input is the paper's sampled clouds: :meth:`DeepEstimator.preprocess` samples a raw scan on the
+fly with the sampling configuration the model was trained on (``kittiodom.sampling.sample_frame``,
+recorded from the shards' manifest); :meth:`register` also accepts already sampled clouds, as
+``(nonground, ground)`` tuples or objects with ``nonground``/``ground`` attributes.
+
+``deep+icp`` (the paper's "Ours+ICP") refines the network's estimate with the ``icp`` estimator
+(``estimators.icp``), started from it, on the same sampled clouds (``icp_input=sampled``) or on
+the voxel-downsampled full scan (``icp_input=voxel``).
+
+Torch is imported only when an estimator is built.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from estimators.base import Estimator
+from kittiodom.errors import InputError
+
+
+@dataclass
+class DeepConfig:
+    """Parameters of the ``deep`` estimator."""
+
+    checkpoint: str = ""
+    """Run folder of ``kittiodom train`` (``RUN_DIR``)."""
+    iterations: int | None = None
+    """Use iterations 1..k of the hierarchy (default: all finished ones)."""
+    preset: str = ""
+    """If set, the run's model preset must be this one (a guard against using the wrong run)."""
+    device: str = "cpu"
+    seed: int = 0
+    """Seed of the farthest-point-sampling start points when sampling raw scans."""
+    threads: int = 0
+    """CPU threads for torch (0: torch's default)."""
+
+
+@dataclass
+class DeepICPConfig(DeepConfig):
+    """``deep`` parameters plus those of the ICP refinement (see the ``icp`` estimator)."""
+
+    icp_input: Literal["sampled", "voxel"] = "sampled"
+    """``sampled``: ICP on the sampled clouds the network saw (the paper's); ``voxel``: the full scan."""
+    icp_method: Literal["point-to-plane", "point-to-point"] = "point-to-plane"
+    icp_voxel_size: float = 0.3
+    icp_max_correspondence_distance: float = 1.0
+    icp_max_iterations: int = 100
+
+
+@dataclass
+class DeepInput:
+    """A preprocessed scan: sampled clouds (float32 (n, 3) / (m, 3), velodyne frame) and, for
+    ``deep+icp``, the ICP estimator's own preprocessed cloud."""
+
+    nonground: np.ndarray
+    ground: np.ndarray
+    icp: Any = None
+
+
+def _as_input(value: Any) -> DeepInput:
+    if isinstance(value, DeepInput):
+        return value
+    if isinstance(value, tuple) and len(value) == 2:
+        return DeepInput(np.asarray(value[0], np.float32), np.asarray(value[1], np.float32))
+    if hasattr(value, "nonground") and hasattr(value, "ground"):
+        return DeepInput(np.asarray(value.nonground, np.float32), np.asarray(value.ground, np.float32))
+    raise TypeError("deep estimators register sampled clouds: DeepInput, (nonground, ground) or a SampledFrame")
+
+
+class DeepEstimator(Estimator):
+    """The paper's hierarchical registration network (``kittiodom train`` run folder)."""
+
+    name = "deep"
+    description = "hierarchical PointNet++/FlowNet3D odometry network of the paper; use deep:RUN_DIR"
+    Config = DeepConfig
+    input_kind = "raw"
+    spec_param = "checkpoint"
+
+    def __init__(self, config: DeepConfig | None = None):
+        super().__init__(config)
+        c = self.config
+        if not c.checkpoint:
+            raise InputError(f"estimator {self.name!r} needs a run folder: --estimator {self.name}:RUN_DIR")
+        run_dir = Path(c.checkpoint)
+        if not run_dir.is_dir():
+            raise InputError("run folder not found", run_dir)
+        try:
+            import torch
+        except ImportError:
+            raise InputError(f"estimator {self.name!r} needs PyTorch: pip install 'kittiodom[deep]'") from None
+        from estimators.deep import checkpoint as ckpt
+        from estimators.deep.train import resolve_device
+        from kittiodom.sampling import SamplingConfig
+
+        if c.threads:
+            torch.set_num_threads(c.threads)
+        self.device = resolve_device(c.device)
+        self.chain, payloads = ckpt.load_chain(run_dir, c.iterations, self.device)
+        first = payloads[0]
+        model_name = first["model_config"]["name"]
+        if c.preset and c.preset != model_name:
+            raise InputError(f"the run was trained with preset {model_name!r}, not {c.preset!r}", run_dir)
+        for p in payloads[1:]:
+            if p["sampling"] != first["sampling"]:
+                raise InputError(f"iteration {p['iteration']} was trained on another sampling", run_dir)
+        fields = {f.name for f in dataclasses.fields(SamplingConfig)}
+        self.sampling = SamplingConfig.from_dict({k: v for k, v in first["sampling"].items() if k in fields})
+        self.model_config = self.chain[0][0].config
+
+    # --- input ----------------------------------------------------------------------------------
+
+    def preprocess(self, points: np.ndarray) -> DeepInput:
+        """Sample a raw (N, 4) velodyne scan like the training shards: crop, ground split, FPS."""
+        from kittiodom.sampling import sample_frame
+
+        frame = sample_frame(points, self.sampling, seed=self.config.seed)
+        return DeepInput(frame.nonground, frame.ground)
+
+    def _clouds(self, source: DeepInput, target: DeepInput):
+        import torch
+
+        self.model_config.check_sampling(
+            {"name": "input", "nonground": len(source.nonground), "ground": len(source.ground),
+             "split": self.model_config.split}
+        )
+        return [torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))[None].to(self.device)
+                for a in (source.nonground, source.ground, target.nonground, target.ground)]
+
+    # --- work -----------------------------------------------------------------------------------
+
+    def estimate(self, source: Any, target: Any) -> np.ndarray:
+        """The network's ``T̂_k ⋯ T̂_1`` (4x4 float64) for sampled clouds."""
+        from estimators.deep.train import predict
+
+        return predict(self.chain, self._clouds(_as_input(source), _as_input(target)))[0]
+
+    def register(self, source: Any, target: Any, init: np.ndarray | None = None) -> np.ndarray:
+        """``T`` mapping ``source`` onto ``target`` (velodyne frame). ``init`` is not used: every
+        iteration was trained starting from the identity."""
+        return self.estimate(source, target)
+
+
+class DeepICPEstimator(DeepEstimator):
+    """``deep`` followed by Open3D ICP started from its estimate (the paper's "Ours+ICP")."""
+
+    name = "deep+icp"
+    description = "deep estimate refined by the icp estimator started from it (the paper's Ours+ICP); use deep+icp:RUN_DIR"
+    Config = DeepICPConfig
+
+    def __init__(self, config: DeepICPConfig | None = None):
+        super().__init__(config)
+        from estimators.registry import create
+
+        c = self.config
+        self.icp = create("icp", {
+            "input": "voxel",
+            "voxel_size": "0" if c.icp_input == "sampled" else str(c.icp_voxel_size),
+            "method": c.icp_method,
+            "max_correspondence_distance": str(c.icp_max_correspondence_distance),
+            "max_iterations": str(c.icp_max_iterations),
+            "init": "identity",
+        })
+        self.last_deep: np.ndarray | None = None
+
+    def preprocess(self, points: np.ndarray) -> DeepInput:
+        frame = super().preprocess(points)
+        if self.config.icp_input == "sampled":
+            frame.icp = self.icp.preprocess(np.concatenate([frame.nonground, frame.ground]))
+        else:
+            frame.icp = self.icp.preprocess(points)
+        return frame
+
+    def register(self, source: Any, target: Any, init: np.ndarray | None = None) -> np.ndarray:
+        src, tgt = _as_input(source), _as_input(target)
+        self.last_deep = self.estimate(src, tgt)
+        for item in (src, tgt):
+            if item.icp is None:
+                if self.config.icp_input == "voxel":
+                    raise ValueError("icp_input=voxel needs raw scans (use step / preprocess)")
+                item.icp = self.icp.preprocess(np.concatenate([item.nonground, item.ground]))
+        return self.icp.register(src.icp, tgt.icp, init=self.last_deep)

@@ -1,0 +1,237 @@
+"""Assemble a report from ``kittiodom evaluate`` outputs: tables, plots, Markdown and HTML.
+
+Layout of the report folder::
+
+    report.md              GitHub-flavoured Markdown (images as relative links)
+    report.html            the same, self-contained (images embedded, no network)
+    plots/*.png            every figure
+    tables/*.csv           every table, full precision
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import matplotlib.colors
+
+from eval.report import plots
+from eval.report.ablation import find_ablations
+from eval.report.document import Bullets, Document, Heading, Image, Paragraph, Table, to_html, to_markdown
+from eval.report.literature import Literature, load_literature
+from eval.report.provenance import command_line, provenance_blocks
+from eval.report.runs import EstimatorResult, load_results, mean_sequences, summary_value
+from eval.report.tables import QUOTED_SUFFIX, drift_table, errors_table, fmt, pooled_row, runtime_table
+from eval.report.training import TrainingRun, find_training_runs
+from kittiodom.atomic import atomic_dir, write_text
+from kittiodom.errors import InputError
+
+REPORT_FILES = ("report.md", "report.html")
+
+
+@dataclass
+class ReportRequest:
+    inputs: list[str]
+    out: str
+    title: str | None = None
+    literature: str | None = None
+    command: list[str] = field(default_factory=list)
+
+
+def _check_out(out: Path, inputs: list[str]) -> None:
+    """Refuse to replace a folder that is not an earlier report (or one that holds the inputs)."""
+    if out.exists():
+        if not out.is_dir():
+            raise InputError("exists and is not a folder", out)
+        if any(out.iterdir()) and not any((out / f).is_file() for f in REPORT_FILES):
+            raise InputError("exists and is not a kittiodom report; refusing to replace it", out)
+    for i in inputs:
+        if Path(i).resolve().is_relative_to(out.resolve()):
+            raise InputError("the report folder must not contain its inputs", i)
+
+
+def build_report(request: ReportRequest) -> Path:
+    """Write the report folder (atomically: complete or not at all); returns its ``report.html``."""
+    results, sequences = load_results(request.inputs)
+    aligns = {str(r.run.get("align", r.metrics.get("align"))) for r in results}
+    if len(aligns) > 1:
+        raise InputError(f"results were aligned differently ({', '.join(sorted(aligns))}); "
+                         "ATE figures would not compare — evaluate them with the same --align")
+    literature = load_literature(request.literature) if request.literature else None
+    out = Path(request.out)
+    _check_out(out, request.inputs)
+    with atomic_dir(out) as tmp:
+        write_report(tmp, results, sequences, literature, request.title, command_line(request.command))
+        _readable(tmp)
+    return out / "report.html"
+
+
+def _readable(root: Path) -> None:
+    """Temporary files are private (0600); a finished report is as readable as the umask allows."""
+    umask = os.umask(0)
+    os.umask(umask)
+    for path in [root, *root.rglob("*")]:
+        path.chmod((0o777 if path.is_dir() else 0o666) & ~umask)
+
+
+def _csv(folder: Path, name: str, frame) -> str:
+    path = folder / "tables" / name
+    write_text(path, frame.to_csv(index=False, float_format="%.10g"))
+    return f"tables/{name}"
+
+
+def _drift_section(doc, root, results, sequences, literature: Literature | None) -> None:
+    table, frame = drift_table(results, sequences, literature)
+    csv = _csv(root, "drift.csv", frame)
+    doc.add(Heading("Drift per sequence (KITTI devkit, segments of 100–800 m)"))
+    over, title = mean_sequences(sequences)
+    notes = (
+        "Cells are `t_rel (%) / r_rel (deg/100 m)`: the devkit's mean over all segments of a sequence. "
+        "The best measured value of each row is **bold**."
+    )
+    if len(sequences) > 1:
+        notes += f" Row *{title}* is the unweighted mean over sequences {', '.join(over)}."
+    doc.add(Paragraph(notes))
+    doc.add(table)
+    if len(sequences) > 1:
+        cells = pooled_row(results)
+        doc.add(Paragraph("Pooled over every segment of every sequence (the devkit's overall figure): "
+                          + "; ".join(f"{r.label} {c}" for r, c in zip(results, cells, strict=True)) + "."))
+    if literature:
+        doc.add(Paragraph(
+            f"Columns marked *{QUOTED_SUFFIX.strip()}* are **quoted, not measured**: {literature.title}. "
+            f"Source: {literature.citation} {literature.note} They refer to the real KITTI sequences; "
+            "beside results on other data (e.g. simulated drives) they are context only."
+        ))
+        doc.add(Bullets([f"{m.label}: {m.source}" for m in literature.methods]))
+    doc.add(Paragraph(f"Table: `{csv}`."))
+
+
+def _errors_section(doc, root, results, sequences) -> None:
+    table, frame = errors_table(results, sequences)
+    csv = _csv(root, "errors.csv", frame)
+    doc.add(Heading("Absolute and frame-to-frame errors"))
+    align = results[0].run.get("align", results[0].metrics.get("align", "none"))
+    doc.add(Paragraph(
+        f"ATE: RMSE of positions after alignment `{align}`. RTE / RRE: error of each frame-to-frame motion "
+        "(translation in m, rotation in degrees), mean and RMSE. Best per row group in **bold**."
+    ))
+    doc.add(table)
+    doc.add(Paragraph(f"Table: `{csv}`."))
+    timed = runtime_table(results, sequences)
+    if timed:
+        table, frame = timed
+        csv = _csv(root, "runtime.csv", frame)
+        doc.add(Heading("Runtime"))
+        doc.add(Paragraph("Wall-clock time per frame of the estimator (mean over sequences; trajectories read "
+                          "from files have none). Measured on the machine that ran `kittiodom evaluate`."))
+        doc.add(table)
+        doc.add(Paragraph(f"Table: `{csv}`."))
+
+
+def _plot_sections(doc, root, results, sequences, colours) -> None:
+    sections = [
+        ("Trajectories", "trajectory", plots.trajectory_plot,
+         "Top view of every estimate and the ground truth (black), camera-0 frame, metres."),
+        ("Drift curves", "drift", plots.drift_plot,
+         "The devkit's four curves: translation and rotation drift per segment length and per speed."),
+        ("Frame-to-frame error distribution", "errors_hist", plots.error_histogram,
+         "Histograms of RTE and RRE over all frame pairs."),
+    ]
+    for title, stem, fn, caption in sections:
+        images = []
+        for s in sequences:
+            rel = f"plots/{s}_{stem}.png"
+            if fn(results, s, colours, root / rel):
+                images.append(Image(rel, f"{title}, sequence {s}", f"{caption} Sequence {s}."))
+        if images:
+            doc.add(Heading(title), *images)
+
+
+def _training_section(doc, root, runs: list[TrainingRun]) -> None:
+    blocks = []
+    for i, run in enumerate(runs, start=1):
+        rel = f"plots/training_{i}.png"
+        name = run.folder.name
+        if plots.training_plot(run.logs, f"Training run {name} (used by {', '.join(run.used_by)})", root / rel):
+            blocks.append(Image(rel, f"training curves of {name}",
+                                "Training loss and validation RTE / RRE per epoch, one line per hierarchical "
+                                "iteration."))
+        rows = []
+        for k, df in sorted(run.logs.items()):
+            last = df.iloc[-1]
+            best_rte = df["val_rte_m"].min() if df["val_rte_m"].notna().any() else None
+            best_rre = df["val_rre_deg"].min() if df["val_rre_deg"].notna().any() else None
+            rows.append([str(k), str(int(last["epoch"])), fmt(float(last["train_loss"]), 4),
+                         fmt(best_rte, 4), fmt(best_rre, 4)])
+            csv_frame = df.assign(iteration=k)
+            _csv(root, f"training_{i}_iter_{k}.csv", csv_frame)
+        blocks.append(Table(header=["iteration", "epochs", "final training loss", "best val RTE (m)",
+                                    "best val RRE (°)"], rows=rows, caption=f"Training run `{name}`."))
+    if blocks:
+        doc.add(Heading("Training"), *blocks)
+
+
+def _ablation_section(doc, root, results, sequences, runs, colours) -> None:
+    ablations = find_ablations(results, runs)
+    if not ablations:
+        return
+    over, title = mean_sequences(sequences) if len(sequences) > 1 else (sequences, sequences[0])
+    doc.add(Heading("Ablation"))
+    for i, ab in enumerate(ablations, start=1):
+        rows, values, records = [], {}, []
+        keys = ("t_rel_pct", "r_rel_deg_per_100m", "rte_m", "rre_deg")
+        for r, variant in ab.variants:
+            v = {k: summary_value(r, k, over) if len(over) > 1 else r.value(over[0], k) for k in keys}
+            values[r.label] = v
+            rows.append([r.label] + [variant[k] for k in ab.keys]
+                        + [fmt(v["t_rel_pct"], 2), fmt(v["r_rel_deg_per_100m"], 2), fmt(v["rte_m"], 4),
+                           fmt(v["rre_deg"], 4)])
+            records.append({"estimator": r.label, **dict(zip(ab.headers, variant.values(), strict=True)), **v})
+        header = ["Estimator"] + ab.headers + ["t_rel (%)", "r_rel (deg/100 m)", "RTE mean (m)", "RRE mean (°)"]
+        doc.add(Paragraph(f"`{ab.name}` variants differing in {', '.join(f'`{k}`' for k in ab.headers)}; figures: "
+                          f"{title}."))
+        doc.add(Table(header=header, rows=rows, align=["l"] * (1 + len(ab.keys)) + ["r"] * 4))
+        import pandas as pd
+
+        _csv(root, f"ablation_{i}.csv", pd.DataFrame.from_records(records))
+        rel = f"plots/ablation_{i}.png"
+        variants = [(r.label, ab.value(v)) for r, v in ab.variants]
+        if plots.ablation_plot(variants, values, ab.setting, colours, root / rel):
+            doc.add(Image(rel, f"ablation over {ab.setting}", f"RTE and RRE per `{ab.setting}` ({title})."))
+
+
+def write_report(
+    root: Path,
+    results: list[EstimatorResult],
+    sequences: list[str],
+    literature: Literature | None,
+    title: str | None,
+    report_command: str,
+) -> None:
+    """Write report.md, report.html, plots/ and tables/ into ``root``."""
+    created = _dt.datetime.now(_dt.UTC).replace(microsecond=0).isoformat()
+    colours = plots.colour_map([r.label for r in results])
+    doc = Document(title or "Odometry report")
+    doc.add(Paragraph(
+        f"{len(results)} estimator{'s' if len(results) != 1 else ''} "
+        f"({', '.join(f'`{r.label}`' for r in results)}) on sequence{'s' if len(sequences) != 1 else ''} "
+        f"{', '.join(sequences)}; written {created}."
+    ))
+    _drift_section(doc, root, results, sequences, literature)
+    _errors_section(doc, root, results, sequences)
+    _plot_sections(doc, root, results, sequences, colours)
+    runs = find_training_runs(results)
+    _training_section(doc, root, runs)
+    _ablation_section(doc, root, results, sequences, runs, colours)
+    doc.add(*provenance_blocks(results, sequences, runs, report_command, created))
+    write_text(root / "report.md", to_markdown(doc))
+    write_text(root / "report.html", to_html(doc, root))
+    hexes = {label: matplotlib.colors.to_hex(c) for label, c in colours.items()}
+    write_text(root / "tables" / "colours.json", json.dumps(hexes, indent=1) + "\n")
+
+
+__all__ = ["ReportRequest", "build_report", "write_report", "Table"]

@@ -1,0 +1,95 @@
+"""Provenance: how every figure of a report was made (commands, configurations, versions, data)."""
+
+from __future__ import annotations
+
+import json
+import platform
+import shlex
+from importlib import metadata
+from pathlib import Path
+
+from eval.report.document import Bullets, Code, Heading, Paragraph, Table
+from eval.report.runs import EstimatorResult
+from eval.report.training import TrainingRun
+
+PACKAGES = ("kittiodom", "numpy", "scipy", "pandas", "matplotlib", "open3d", "kiss-icp", "torch")
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of Python and the packages a report's figures depend on (``—`` if not installed)."""
+    out = {"python": platform.python_version()}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            if name == "kittiodom":
+                from kittiodom import __version__
+
+                out[name] = __version__
+            else:
+                out[name] = "—"
+    return out
+
+
+def command_line(argv: list[str] | None) -> str:
+    """A run's argv as a shell command, the program shown as ``kittiodom``."""
+    if not argv:
+        return "—"
+    args = [str(a) for a in argv]
+    prog = Path(args[0]).name
+    if prog in ("__main__.py", "kittiodom", "cli.py") or args[0].endswith(("kittiodom", "kittiodom/__main__.py")):
+        args = args[1:]
+    return "kittiodom " + shlex.join(args)
+
+
+def display_path(path: Path) -> str:
+    """``path`` relative to the working directory where it lies below it, else absolute."""
+    p, cwd = path.resolve(), Path.cwd().resolve()
+    return str(p.relative_to(cwd)) if p.is_relative_to(cwd) else str(p)
+
+
+def provenance_blocks(
+    results: list[EstimatorResult], sequences: list[str], training: list[TrainingRun], report_command: str,
+    created: str,
+) -> list:
+    blocks: list = [Heading("Provenance")]
+    versions = package_versions()
+    blocks.append(Paragraph(f"Report written {created} by `{report_command}`."))
+    blocks.append(Table(header=["package", "version (report)"], rows=[[k, v] for k, v in versions.items()],
+                        align=["l", "l"]))
+
+    first = results[0]
+    root = (first.run.get("dataset") or {}).get("root", "—")
+    seq_info = (first.run.get("dataset") or {}).get("sequences") or {}
+    rows = []
+    for s in sequences:
+        info = seq_info.get(s) or {}
+        sha = first.ground_truth_sha256(s)
+        rows.append([s, str(info.get("frames", first.value(s, "frames") or "—")), f"`{sha}`" if sha else "—"])
+    blocks.append(Paragraph(f"Dataset `{root}` (every result was checked to use the same ground truth):"))
+    blocks.append(Table(header=["sequence", "frames", "ground truth sha256"], rows=rows, align=["l", "r", "l"]))
+
+    for r in results:
+        est = r.run.get("estimator") or {}
+        items = [
+            f"folder: `{display_path(r.folder)}`",
+            f"evaluated: {r.run.get('created', '—')} with kittiodom {r.run.get('version', '—')}",
+            f"estimator: `{est.get('spec', r.name)}`, alignment `{r.run.get('align', r.metrics.get('align', '—'))}`",
+        ]
+        if r.run.get("frames"):
+            items.append(f"frames: `{r.run['frames']}`")
+        blocks.append(Heading(f"{r.label}", 3))
+        blocks.append(Bullets(items))
+        blocks.append(Code("$ " + command_line(r.run.get("command")), "console"))
+        config = {"params": est.get("params") or {}, "config": est.get("config") or {}}
+        if r.run.get("versions"):
+            config["versions"] = r.run["versions"]
+        blocks.append(Code(json.dumps(config, indent=2, default=str), "json"))
+
+    for run in training:
+        blocks.append(Heading(f"Training run {display_path(run.folder)}", 3))
+        summary = {k: v for k, v in run.summary.items() if k not in ("history",)}
+        if summary.get("command"):
+            blocks.append(Code("$ " + command_line(summary.get("command")), "console"))
+        blocks.append(Code(json.dumps(summary, indent=2, default=str)[:20000], "json"))
+    return blocks

@@ -1,0 +1,195 @@
+"""The quick-start pipeline: simulate → evaluate the baselines → prepare → train → evaluate the
+deep model → report, each step exactly the ``kittiodom`` command a user would type.
+
+Every step runs in-process through :func:`kittiodom.cli.main` with its command line printed
+first. A finished step leaves a marker ``WORK/.demo/<step>.json`` holding its command line; a
+rerun skips steps whose marker matches, so an interrupted demo resumes where it stopped and
+a finished one only rewrites the report.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import shlex
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from kittiodom.atomic import write_text
+from kittiodom.errors import KittiodomError
+
+MARKERS = ".demo"
+STATE = "demo.json"
+TRAIN_SEQUENCE, TEST_SEQUENCE = "00", "09"
+BASELINES = ("identity", "constant-velocity", "icp", "kiss-icp")
+DEEP = ("deep", "deep+icp")
+SAMPLING = "1024+512"
+"""Clouds for the ``tiny`` preset: 1024 non-ground + 512 ground points (its layers sample 96 + 32)."""
+TRAIN_OFFSET, TEST_OFFSET = 100, 400
+"""Where the two drives start in the procedural drive: different pieces (each with a 90° turn),
+both already moving; the test drive also gets another world (seed + 1)."""
+
+
+@dataclass
+class DemoConfig:
+    """Options of ``kittiodom demo``."""
+
+    work: Path = Path("runs/demo")
+    """Simulated data, shards, model and evaluate outputs."""
+    report: Path = Path("reports/demo")
+    frames: int = 150
+    """Frames of each simulated drive (training and test)."""
+    deep: bool = True
+    """Train and evaluate the deep model (needs PyTorch)."""
+    fresh: bool = False
+    seed: int = 0
+    workers: int = 2
+
+
+@dataclass
+class Step:
+    name: str
+    argv: list[str]
+    needs: tuple[str, ...] = ()
+    """Estimators the step needs (besides its command)."""
+    always: bool = False
+    """Run even when an earlier run finished it (the report)."""
+
+
+@dataclass
+class DemoResult:
+    report: Path
+    seconds: float
+    steps: dict[str, float] = field(default_factory=dict)
+    """Seconds per step that ran (skipped steps absent)."""
+    skipped: list[str] = field(default_factory=list)
+
+
+def torch_available() -> bool:
+    return importlib.util.find_spec("torch") is not None
+
+
+def plan(config: DemoConfig) -> list[Step]:
+    """The demo's commands in order."""
+    w, n = config.work, config.frames
+    kitti, results = w / "kitti", w / "results"
+    steps = [
+        Step("simulate-test", ["simulate", "--out", str(kitti), "--sequence-id", TEST_SEQUENCE,
+                               "--frames", f"{TEST_OFFSET}:{TEST_OFFSET + n}", "--seed", str(config.seed + 1),
+                               "--workers", str(config.workers)]),
+        Step("evaluate-baselines", ["evaluate", *[a for e in BASELINES for a in ("--estimator", e)],
+                                    "--dataset", str(kitti), "--sequences", TEST_SEQUENCE,
+                                    "--out", str(results / "baselines")], needs=BASELINES),
+    ]
+    inputs = [str(results / "baselines")]
+    if config.deep:
+        shards, run = w / "shards", w / "train"
+        steps += [
+            Step("simulate-train", ["simulate", "--out", str(kitti), "--sequence-id", TRAIN_SEQUENCE,
+                                    "--frames", f"{TRAIN_OFFSET}:{TRAIN_OFFSET + n}", "--seed", str(config.seed), "--workers",
+                                    str(config.workers)]),
+            Step("prepare-train", ["prepare", "--dataset", str(kitti), "--sequences", TRAIN_SEQUENCE,
+                                   "--sampling", SAMPLING, "--augment", "--train-sequences", TRAIN_SEQUENCE,
+                                   "--out", str(shards / "train"), "--workers", str(config.workers)]),
+            Step("prepare-val", ["prepare", "--dataset", str(kitti), "--sequences", TEST_SEQUENCE,
+                                 "--sampling", SAMPLING, "--out", str(shards / "val"),
+                                 "--workers", str(config.workers)]),
+            Step("train", ["train", "--shards", str(shards / "train"), "--val-shards", str(shards / "val"),
+                           "--out", str(run), "--preset", "tiny"]),
+            Step("evaluate-deep", ["evaluate", *[a for e in DEEP for a in ("--estimator", f"{e}:{run}")],
+                                   "--dataset", str(kitti), "--sequences", TEST_SEQUENCE,
+                                   "--out", str(results / "deep")], needs=DEEP),
+        ]
+        inputs.append(str(results / "deep"))
+    steps.append(Step("report", ["report", *inputs, "--out", str(config.report), "--title",
+                                 "kittiodom demo: odometry on a simulated drive"], always=True))
+    return steps
+
+
+def check_available(steps: list[Step]) -> None:
+    """Fail before starting when a command or estimator the demo needs is not installed."""
+    missing = []
+    for cmd in dict.fromkeys(s.argv[0] for s in steps):
+        if importlib.util.find_spec(f"kittiodom.commands.{cmd}") is None:
+            missing.append(f"`kittiodom {cmd}` (module kittiodom/commands/{cmd}.py)")
+    needed = [e for s in steps for e in s.needs]
+    if needed:
+        from estimators.registry import available
+
+        have = available()
+        missing += [f"estimator `{e}`" for e in dict.fromkeys(needed) if e not in have]
+    if missing:
+        raise KittiodomError("the demo cannot run: not installed: " + ", ".join(missing))
+
+
+def _display(argv: list[str]) -> str:
+    return "kittiodom " + shlex.join(argv)
+
+
+def _marker(config: DemoConfig, step: Step) -> Path:
+    return config.work / MARKERS / f"{step.name}.json"
+
+
+def _done(config: DemoConfig, step: Step) -> bool:
+    path = _marker(config, step)
+    try:
+        return json.loads(path.read_text()).get("argv") == step.argv
+    except (OSError, json.JSONDecodeError):
+        return False
+
+
+def _prepare_work(config: DemoConfig) -> None:
+    work = config.work
+    if config.fresh and work.exists():
+        if not (work / STATE).is_file() and any(work.iterdir()):
+            raise KittiodomError(f"{work}: --fresh would delete a folder the demo did not make; choose another --out")
+        shutil.rmtree(work)
+    if work.exists() and any(work.iterdir()) and not (work / STATE).is_file():
+        raise KittiodomError(f"{work}: exists and was not made by `kittiodom demo`; choose another --out")
+    work.mkdir(parents=True, exist_ok=True)
+    state = work / STATE
+    if not state.is_file():
+        write_text(state, json.dumps({"kind": "kittiodom-demo", "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}))
+
+
+def run_demo(config: DemoConfig, out=sys.stdout) -> DemoResult:
+    """Run (or resume) the demo; returns where the report is and how long each step took."""
+    from kittiodom.cli import main
+
+    if config.frames < 20:
+        raise KittiodomError(f"--frames must be at least 20 (got {config.frames})")
+    if config.deep and not torch_available():
+        print("PyTorch is not installed: skipping the deep model (pip install 'kittiodom[deep]')", file=out)
+        config.deep = False
+    steps = plan(config)
+    check_available(steps)
+    _prepare_work(config)
+    start = time.perf_counter()
+    result = DemoResult(report=config.report / "report.html", seconds=0.0)
+    for i, step in enumerate(steps, start=1):
+        line = _display(step.argv)
+        if not step.always and _done(config, step):
+            print(f"[{i}/{len(steps)}] {step.name}: done earlier, skipped ($ {line})", file=out, flush=True)
+            result.skipped.append(step.name)
+            continue
+        if step.name == "train" and Path(step.argv[step.argv.index("--out") + 1]).exists():
+            step = Step(step.name, [*step.argv, "--resume"], step.needs)
+            line = _display(step.argv)
+        print(f"[{i}/{len(steps)}] {step.name}\n$ {line}", file=out, flush=True)
+        t0 = time.perf_counter()
+        code = main(step.argv)
+        if code != 0:
+            raise KittiodomError(f"demo step {step.name!r} failed (exit {code}): {line}; rerun `kittiodom demo` "
+                                 "to resume once fixed")
+        result.steps[step.name] = time.perf_counter() - t0
+        write_text(_marker(config, steps[i - 1]), json.dumps({"argv": steps[i - 1].argv,
+                                                               "seconds": result.steps[step.name]}))
+    result.seconds = time.perf_counter() - start
+    state = json.loads((config.work / STATE).read_text())
+    state.setdefault("runs", []).append({"seconds": round(result.seconds, 1),
+                                         "steps": {k: round(v, 1) for k, v in result.steps.items()}})
+    write_text(config.work / STATE, json.dumps(state, indent=1))
+    return result

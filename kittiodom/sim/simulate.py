@@ -1,0 +1,214 @@
+"""Writing a simulated sequence in the KITTI odometry layout, resumably, with worker processes.
+
+::
+
+    OUT/sequences/NN/velodyne/FFFFFF.bin   float32 x y z reflectance (velodyne frame)
+    OUT/sequences/NN/labels/FFFFFF.label   uint32 SemanticKITTI class | instance << 16
+    OUT/sequences/NN/calib.txt             Tr (velodyne → camera-0)
+    OUT/sequences/NN/times.txt             seconds, 1 / rate_hz apart
+    OUT/sequences/NN/simulation.json       the configuration (a rerun must match it)
+    OUT/poses/NN.txt                       camera-0 poses P_i = Tr Q_i Tr⁻¹
+
+Every file is written atomically; a scan counts as done when its ``.bin`` and ``.label`` hold the
+same number of points, so an interrupted run resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import json
+import multiprocessing as mp
+import re
+from pathlib import Path
+
+import numpy as np
+
+from kittiodom import kitti
+from kittiodom.atomic import write_text
+from kittiodom.calibration import DEFAULT_TR
+from kittiodom.errors import InputError
+from kittiodom.labels import lidar_to_camera
+from kittiodom.sim.config import SimConfig
+from kittiodom.sim.drive import procedural_drive
+from kittiodom.sim.world import World, build_world
+from kittiodom.transforms import inverse
+
+MANIFEST = "simulation.json"
+MANIFEST_VERSION = 1
+MAX_STEP = 8.0
+"""Largest sensor displacement (m) between consecutive frames of a valid trajectory (290 km/h at 10 Hz)."""
+
+
+def sequence_id(value: str | int) -> str:
+    """Two-digit sequence id, or an :class:`InputError`."""
+    text = str(value)
+    if not re.fullmatch(r"\d{1,2}", text):
+        raise InputError(f"invalid sequence id {text!r} (expected 00..99)")
+    return f"{int(text):02d}"
+
+
+def load_poses(config: SimConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Velodyne poses ``Q`` (n, 4, 4) of the written frames, relative to the first, and ``Tr``.
+
+    Raises :class:`InputError` for an unreadable or implausible pose file, or a frame range
+    outside it.
+    """
+    start, stop = (int(v) for v in config.frames)
+    if start < 0 or stop <= start:
+        raise InputError(f"invalid frame range {start}:{stop} (need 0 <= start < stop)")
+    Tr = DEFAULT_TR if config.calib is None else kitti.read_tr(config.calib)
+    if config.trajectory is None:
+        Q = procedural_drive(stop, config.seed, config.sensor.rate_hz)[start:stop]
+        return Q, Tr
+    path = Path(config.trajectory)
+    traj = kitti.read_poses(path)
+    frames = traj.frames
+    if stop > frames[-1] + 1 or start < frames[0]:
+        raise InputError(f"frame range {start}:{stop} is outside the trajectory (frames {frames[0]}:{frames[-1] + 1})",
+                         path)
+    sel = (frames >= start) & (frames < stop)
+    if sel.sum() != stop - start:
+        raise InputError(f"the trajectory lacks some of the frames {start}:{stop}", path)
+    lines = np.flatnonzero(sel) + 1
+    P = traj.poses[sel]
+    Q = np.linalg.inv(Tr) @ P @ Tr
+    step = np.linalg.norm(np.diff(Q[:, :3, 3], axis=0), axis=1)
+    if len(step) and step.max() > MAX_STEP:
+        i = int(np.argmax(step))
+        raise InputError(
+            f"not a valid trajectory: the sensor jumps {step[i]:.1f} m between frames (more than {MAX_STEP} m)",
+            path, int(lines[i + 1]),
+        )
+    up = Q[:, 2, 2] if len(Q) else np.ones(1)
+    Q = inverse(Q[0]) @ Q
+    if np.any(Q[:, 2, 2] < 0.5):
+        i = int(np.argmax(Q[:, 2, 2] < 0.5))
+        raise InputError("not a valid trajectory: the sensor tilts more than 60° from its first pose "
+                         "(wrong calib or not a KITTI pose file?)", path, int(lines[i]))
+    del up
+    return Q, Tr
+
+
+def _manifest(config: SimConfig) -> dict:
+    return {"kittiodom_simulate": MANIFEST_VERSION, "config": config.to_dict()}
+
+
+def _check_out(out_root: Path, seq: str, config: SimConfig) -> bool:
+    """Check that ``out_root`` is empty, or holds this very simulation; True if it is complete."""
+    if out_root.exists() and not out_root.is_dir():
+        raise InputError("output path exists and is not a folder", out_root)
+    if not out_root.exists():
+        return False
+    other = [p.name for p in out_root.iterdir() if p.name not in ("poses", "sequences") and not p.name.startswith(".")]
+    if other:
+        raise InputError(f"output folder holds something else ({', '.join(sorted(other)[:3])}); use an empty folder",
+                         out_root)
+    seq_dir = out_root / "sequences" / seq
+    manifest = seq_dir / MANIFEST
+    if manifest.is_file():
+        try:
+            recorded = json.loads(manifest.read_text())
+        except (OSError, ValueError) as exc:
+            raise InputError(f"unreadable simulation manifest ({exc})", manifest) from None
+        expected = _manifest(config)
+        if {k: recorded.get(k) for k in expected} != expected:
+            diff = [k for k, v in expected["config"].items() if recorded.get("config", {}).get(k) != v]
+            raise InputError(
+                f"folder holds a simulation with another configuration (differs in: {', '.join(diff) or 'version'}); "
+                "use another --out or --sequence-id",
+                manifest,
+            )
+        return bool(recorded.get("complete"))
+    if seq_dir.exists() and any(seq_dir.iterdir()):
+        raise InputError(f"sequence {seq} already exists and was not written by 'simulate'", seq_dir)
+    if (out_root / "poses" / f"{seq}.txt").exists():
+        raise InputError(f"poses/{seq}.txt already exists and was not written by 'simulate'", out_root)
+    return False
+
+
+def _done(seq_dir: Path, k: int) -> bool:
+    bin_, lab = seq_dir / "velodyne" / f"{k:06d}.bin", seq_dir / "labels" / f"{k:06d}.label"
+    try:
+        nb, nl = bin_.stat().st_size, lab.stat().st_size
+    except FileNotFoundError:
+        return False
+    return nb % 16 == 0 and nb // 16 == nl // 4 and nl % 4 == 0
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(world: World, config: SimConfig, seq_dir: Path, Q: np.ndarray) -> None:
+    from kittiodom.sim.scanner import Scanner
+
+    _WORKER.update(scanner=Scanner(world, config.sensor, config.seed), seq_dir=seq_dir, Q=Q,
+                   rate=config.sensor.rate_hz)
+
+
+def _write_frame(k: int) -> int:
+    w = _WORKER
+    points, labels = w["scanner"].scan(k, w["Q"][k], k / w["rate"])
+    kitti.write_label(w["seq_dir"] / "labels" / f"{k:06d}.label", labels)
+    kitti.write_scan(w["seq_dir"] / "velodyne" / f"{k:06d}.bin", points)
+    return len(points)
+
+
+def prepare_world(config: SimConfig) -> tuple[np.ndarray, np.ndarray, World]:
+    """Validated poses ``Q`` (velodyne, relative to the first written frame), ``Tr`` and the world."""
+    Q, Tr = load_poses(config)
+    world = build_world(Q, len(Q) / config.sensor.rate_hz, config.seed, config.world, config.sensor)
+    return Q, Tr, world
+
+
+def simulate(out_root: str | Path, config: SimConfig, workers: int = 1, progress: bool = True) -> Path:
+    """Simulate ``config`` into the KITTI layout under ``out_root``; returns the sequence folder.
+
+    Resumes an interrupted run, does nothing for a complete one, and raises :class:`InputError`
+    (before writing anything) for bad input or a folder holding something else.
+    """
+    out_root = Path(out_root)
+    seq = sequence_id(config.sequence_id)
+    config = SimConfig(**{**config.__dict__, "sequence_id": seq})
+    seq_dir = out_root / "sequences" / seq
+    Q, Tr = load_poses(config)
+    if _check_out(out_root, seq, config):
+        n = len(Q)
+        if all(_done(seq_dir, k) for k in range(n)):
+            return seq_dir
+    manifest = _manifest(config)
+    seq_dir.mkdir(parents=True, exist_ok=True)
+    write_text(seq_dir / MANIFEST, json.dumps({**manifest, "complete": False}, indent=1) + "\n")
+    kitti.write_calib(seq_dir / "calib.txt", Tr)
+    kitti.write_times(seq_dir / "times.txt", np.arange(len(Q)) / config.sensor.rate_hz)
+    kitti.write_poses(out_root / "poses" / f"{seq}.txt", lidar_to_camera(Q, Tr))
+    (seq_dir / "velodyne").mkdir(exist_ok=True)
+    (seq_dir / "labels").mkdir(exist_ok=True)
+    todo = [k for k in range(len(Q)) if not _done(seq_dir, k)]
+    if todo:
+        world = build_world(Q, len(Q) / config.sensor.rate_hz, config.seed, config.world, config.sensor)
+        _run(todo, world, config, seq_dir, Q, workers, progress)
+    write_text(seq_dir / MANIFEST, json.dumps({**manifest, "complete": True}, indent=1) + "\n")
+    return seq_dir
+
+
+def _run(todo: list[int], world: World, config: SimConfig, seq_dir: Path, Q: np.ndarray, workers: int,
+         progress: bool) -> None:
+    from kittiodom.progress import progress as bar
+
+    workers = max(1, min(int(workers), len(todo)))
+    wrap = (lambda it: bar(it, desc=f"simulate {seq_dir.name}", total=len(todo), unit="scan")) if progress else iter
+    if workers == 1:
+        _init_worker(world, config, seq_dir, Q)
+        try:
+            for k in wrap(todo):
+                _write_frame(k)
+        finally:
+            _WORKER.clear()
+        return
+    methods = mp.get_all_start_methods()
+    ctx = mp.get_context("fork" if "fork" in methods else "spawn")
+    with cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
+                                initargs=(world, config, seq_dir, Q)) as pool:
+        chunk = max(1, min(8, len(todo) // (4 * workers)))
+        for _ in wrap(pool.map(_write_frame, todo, chunksize=chunk)):
+            pass

@@ -1,0 +1,122 @@
+"""Hierarchical training: overfitting, exact resume, checkpoints, run folder, bad input (CLI)."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from test_deep_shards_fixture import make_shards  # noqa: E402
+
+from estimators.deep import checkpoint as ckpt  # noqa: E402
+from estimators.deep.train import default_config, train  # noqa: E402
+from kittiodom.cli import main  # noqa: E402
+from kittiodom.errors import InputError  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Small tensors: one thread is faster than several, and far faster on a shared machine."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory):
+    return make_shards(tmp_path_factory.mktemp("deep") / "shards", frames=5, nonground=384, ground=128)
+
+
+def _metrics(run, k):
+    with open(run / f"iter_{k}" / "metrics.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def test_tiny_overfits_a_handful_of_pairs(shards, tmp_path):
+    cfg = default_config("tiny", epochs=60, iterations=1, lr=3e-3, lr_step=30, ohem_start=1.0, batch_size=4)
+    summary = train(shards, tmp_path / "run", cfg, val_shards=shards, show_progress=False)
+    rows = _metrics(tmp_path / "run", 1)
+    assert len(rows) == 60 and summary["complete"]
+    first, last = float(rows[0]["val_error"]), float(rows[-1]["val_error"])
+    assert last <= first / 10, (first, last)  # eval-mode error on the training pairs
+    assert float(rows[-1]["val_rte_mean"]) < float(rows[0]["val_rte_mean"]) / 5
+    it = summary["iterations"][0]
+    assert it["best_epoch"] is not None and it["best_val_error"] <= last + 1e-12
+
+
+def _tensors(state):
+    return {k: v.clone() for k, v in state.items()}
+
+
+def test_resume_is_exact_and_checkpoints_round_trip(shards, tmp_path):
+    cfg = default_config("tiny", epochs=3, iterations=2, batch_size=2)
+    full = train(shards, tmp_path / "full", cfg, val_shards=shards, show_progress=False)
+    part = train(shards, tmp_path / "part", cfg, val_shards=shards, show_progress=False, stop_after=4)
+    assert not part["complete"] and ckpt.trained_iterations(tmp_path / "part") == 1
+    with pytest.raises(InputError, match="--resume"):
+        train(shards, tmp_path / "part", cfg, show_progress=False)
+    resumed = train(shards, tmp_path / "part", cfg, val_shards=shards, resume=True, show_progress=False)
+    assert resumed["complete"] and full["complete"]
+    for k in (1, 2):
+        a = ckpt.load(tmp_path / "full" / f"iter_{k}" / "last.pt")
+        b = ckpt.load(tmp_path / "part" / f"iter_{k}" / "last.pt")
+        for name in a["model"]:
+            assert torch.equal(a["model"][name], b["model"][name]), (k, name)
+        assert a["history"][-1]["train_loss"] == b["history"][-1]["train_loss"]
+        assert _metrics(tmp_path / "full", k)[-1]["val_rte_mean"] == _metrics(tmp_path / "part", k)[-1]["val_rte_mean"]
+
+    # a checkpoint holds weights, config, statistics, version, optimizer and RNG state ...
+    path = tmp_path / "full" / "iter_2" / "best.pt"
+    payload = ckpt.load(path)
+    for key in ("model", "model_config", "train_config", "stats", "version", "optimizer", "rng", "sampling"):
+        assert key in payload
+    from kittiodom import __version__
+
+    assert payload["version"] == __version__ and payload["iteration"] == 2
+    # ... and round-trips bit for bit
+    copy = tmp_path / "copy.pt"
+    ckpt.save(copy, payload)
+    again = ckpt.load(copy)
+    for name, value in payload["model"].items():
+        assert torch.equal(value, again["model"][name]) and value.dtype == again["model"][name].dtype
+    assert again["stats"] == payload["stats"] and again["model_config"] == payload["model_config"]
+    assert torch.equal(again["rng"]["torch"], payload["rng"]["torch"])
+    net_a, codec = ckpt.build_model(payload)
+    net_b, _ = ckpt.build_model(again)
+    pair = [torch.from_numpy(np.random.default_rng(0).normal(0, 10, (1, n, 3)).astype(np.float32))
+            for n in (384, 128, 384, 128)]
+    with torch.no_grad():
+        assert all(torch.equal(x, y) for x, y in zip(net_a(*pair), net_b(*pair), strict=True))
+
+    run = json.loads((tmp_path / "full" / "run.json").read_text())
+    assert [it["iteration"] for it in run["iterations"]] == [1, 2]
+    assert run["sampling"]["nonground"] == 384 and run["model_config"]["name"] == "tiny"
+
+
+def test_cli_train_and_bad_input(shards, tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["train", "--shards", str(shards), "--out", str(out), "--preset", "tiny", "--iterations", "1",
+            "--epochs", "1", "--loss", "indiv", "--labels", "tmat"]
+    assert main(args) == 0
+    payload = ckpt.load(out / "iter_1" / "last.pt")
+    assert payload["labels"] == "tmat" and payload["loss"]["w"].shape == (12,)
+    # resuming with another configuration
+    assert main(args[:-4] + ["--loss", "comp", "--labels", "tmat", "--resume"]) == 2
+    assert "cannot resume: loss is 'indiv' in the run but 'comp' was asked" in capsys.readouterr().err
+    assert main(args + ["--resume"]) == 0  # the same configuration: nothing left to do
+    # the model does not fit the shards' sampling
+    assert main(["train", "--shards", str(shards), "--out", str(tmp_path / "p"), "--preset", "paper"]) == 2
+    assert "expects 8000 nonground" in capsys.readouterr().err
+    # shards without labels
+    unlabelled = make_shards(tmp_path / "unlabelled", frames=3, nonground=384, ground=128, labelled=False)
+    assert main(["train", "--shards", str(unlabelled), "--out", str(tmp_path / "u"), "--preset", "tiny"]) == 2
+    err = capsys.readouterr().err
+    assert "without ground-truth labels" in err and "manifest.json" in err
+    assert not (tmp_path / "u").exists()
+    if not torch.cuda.is_available():
+        assert main(["train", "--shards", str(shards), "--out", str(tmp_path / "c"), "--preset", "tiny",
+                     "--device", "cuda"]) == 2
+        assert "CUDA is not available" in capsys.readouterr().err

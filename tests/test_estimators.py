@@ -1,0 +1,163 @@
+"""Estimators on real data: KITTI sequence 00 pairs 94→95, 198→199 and the small_gicp pair."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from estimators.base import Frame
+from estimators.registry import available, create
+from kittiodom.dataset import KittiOdometry
+from kittiodom.errors import InputError
+from kittiodom.transforms import inverse, rotation_angle, translation_norm
+
+DATA = Path(__file__).parent / "data"
+KITTI = DATA / "kitti"
+SMALL_GICP = DATA / "pairs" / "small_gicp"
+
+
+def errors(T: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
+    """(translation error in metres, rotation error in degrees) of ``T`` against ``T_gt``."""
+    E = inverse(T_gt) @ T
+    return float(translation_norm(E)), float(np.degrees(rotation_angle(E)))
+
+
+@pytest.fixture(scope="module")
+def seq00():
+    return KittiOdometry(KITTI)["00"]
+
+
+def real_pair(seq, frame: int):
+    return seq.scan(frame), seq.scan(frame + 1), seq.labels("velodyne")[frame]
+
+
+def read_ply(path: Path) -> np.ndarray:
+    from kittiodom.commands.register import read_points
+
+    return read_points(str(path))
+
+
+CASES = [
+    ("icp", {}),
+    ("icp", {"input": "sampled"}),
+    ("icp", {"method": "point-to-point", "voxel_size": "0.5"}),
+    ("kiss-icp", {}),
+]
+
+
+@pytest.mark.parametrize("frame", [94, 198])
+@pytest.mark.parametrize(("name", "params"), CASES, ids=lambda v: str(v) if isinstance(v, str) else repr(v))
+def test_real_kitti_pair(seq00, name, params, frame):
+    source, target, T_gt = real_pair(seq00, frame)
+    est = create(name, params)
+    T = est.register(est.preprocess(source), est.preprocess(target))
+    t_err, r_err = errors(T, T_gt)
+    assert t_err <= 0.05 and r_err <= 0.2, f"{name} {params} {frame}: {t_err * 100:.2f} cm, {r_err:.3f} deg"
+    # direction: T maps frame i onto frame i+1, the inverse of the ego-motion (the car drives +x)
+    assert errors(T, inverse(T_gt))[0] > 0.5
+    assert T[0, 3] < -0.4
+
+
+@pytest.mark.parametrize("frame", [94, 198])
+def test_kiss_icp_step_matches_pairwise_convention(seq00, frame):
+    """The stateful path (step) returns T_{prev,this} = Q_this⁻¹ Q_prev, the same convention as register."""
+    source, target, T_gt = real_pair(seq00, frame)
+    est = create("kiss-icp")
+    est.reset()
+    assert est.step(Frame(frame, source, 0.0)) is None
+    T = est.step(Frame(frame + 1, target, 0.1))
+    t_err, r_err = errors(T, T_gt)
+    assert t_err <= 0.05 and r_err <= 0.2, f"{t_err * 100:.2f} cm, {r_err:.3f} deg"
+    assert errors(T, inverse(T_gt))[0] > 0.5
+
+
+def test_icp_small_gicp_pair():
+    T_gt = np.loadtxt(SMALL_GICP / "T_target_source.txt")
+    est = create("icp")
+    T = est.register(est.preprocess(read_ply(SMALL_GICP / "source.ply")), est.preprocess(read_ply(SMALL_GICP / "target.ply")))
+    t_err, r_err = errors(T, T_gt)
+    assert t_err <= 0.05 and r_err <= 0.5, f"{t_err * 100:.2f} cm, {r_err:.3f} deg"
+    assert est.last_info["fitness"] > 0.8
+
+
+def test_icp_initial_guess_is_used(seq00):
+    """From a guess 5 m sideways with a tight correspondence distance ICP cannot recover; given the
+    ground truth as a guess, it stays on it."""
+    source, target, T_gt = real_pair(seq00, 94)
+    shift = np.eye(4)
+    shift[1, 3] = 5.0
+    est = create("icp", {"max_correspondence_distance": "0.3"})
+    src, tgt = est.preprocess(source), est.preprocess(target)
+    wrong = est.register(src, tgt, init=shift)
+    right = est.register(src, tgt, init=T_gt)
+    assert errors(wrong, T_gt)[0] > 0.5
+    assert errors(right, T_gt)[0] <= 0.05
+
+
+def test_icp_constant_velocity_init_in_sequence(seq00):
+    est = create("icp")
+    source, target, T_gt = real_pair(seq00, 94)
+    est.step(Frame(94, source))
+    T = est.step(Frame(95, target))
+    assert est.initial_guess() is T
+    assert create("icp", {"init": "identity"}).initial_guess() is None
+
+
+def test_baselines(seq00):
+    ident = create("identity")
+    assert ident.step(Frame(0, np.zeros((1, 4), np.float32))) is None
+    assert np.array_equal(ident.step(Frame(1, np.zeros((1, 4), np.float32))), np.eye(4))
+
+    cv = create("constant-velocity")
+    M = inverse(cv.register(None, None))
+    assert M[0, 3] == pytest.approx(0.958) and abs(M[1, 3]) < 1e-12
+    # the default speed is the ground-truth mean forward motion over sequences 00-08
+    kitti = KittiOdometry(KITTI)
+    fwd = np.concatenate([inverse(kitti[f"{i:02d}"].labels("velodyne"))[:, 0, 3] for i in range(9)]).mean()
+    assert M[0, 3] == pytest.approx(fwd, abs=0.001)
+    turning = create("constant-velocity", {"speed": "1.0", "yaw_rate": "2.0"})
+    M = inverse(turning.register(None, None))
+    assert np.degrees(rotation_angle(M)) == pytest.approx(2.0)
+    assert M[1, 0] > 0  # positive yaw turns left (+y)
+    cv.reset()
+    assert cv.step(Frame(0, np.zeros((1, 4), np.float32))) is None
+
+
+def test_builtin_estimators_are_listed():
+    names = available()
+    for name in ("identity", "constant-velocity", "icp", "kiss-icp", "file"):
+        assert name in names
+
+
+def test_unknown_parameter_lists_valid_ones():
+    with pytest.raises(InputError) as info:
+        create("icp", {"voxel": "0.3"})
+    message = str(info.value)
+    assert "'voxel'" in message and "voxel_size" in message and "max_correspondence_distance" in message
+
+
+def test_bad_parameter_values():
+    with pytest.raises(InputError, match="choose one of"):
+        create("icp", {"method": "point-to-line"})
+    with pytest.raises(InputError, match="expected float"):
+        create("kiss-icp", {"max_range": "far"})
+    with pytest.raises(InputError, match="unknown estimator 'icpp'.*icp"):
+        create("icpp")
+
+
+def test_kiss_parameters_reach_the_pipeline():
+    est = create("kiss-icp", {"max_range": "60", "deskew": "true", "voxel_size": "none"})
+    kc = est.new_pipeline().config
+    assert kc.data.max_range == 60.0 and kc.data.deskew is True
+    assert kc.mapping.voxel_size == pytest.approx(0.6)  # kiss-icp's rule: max_range / 100
+
+
+def test_icp_rejects_empty_overlap():
+    est = create("icp", {"max_correspondence_distance": "0.5"})
+    cloud = np.random.default_rng(0).uniform(-10, 10, size=(2000, 4)).astype(np.float32)
+    far = cloud.copy()
+    far[:, 0] += 1000.0
+    with pytest.raises(ValueError, match="no correspondence"):
+        est.register(est.preprocess(cloud), est.preprocess(far))

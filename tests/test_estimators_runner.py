@@ -1,0 +1,147 @@
+"""Bad input and broken estimators: the error names the frame; ``--keep-going`` records and goes on."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from estimators import registry
+from estimators.base import Estimator, Frame
+from estimators.runner import EstimatorFailure, run_sequence
+from kittiodom import kitti
+from kittiodom.cli import main
+from kittiodom.dataset import KittiOdometry
+from kittiodom.errors import InputError
+
+DATA = Path(__file__).parent / "data" / "kitti"
+BAD_FRAME = 3
+N_FRAMES = 6
+
+
+class RaisingEstimator(Estimator):
+    name = "test-raising"
+    description = "raises on frame 3"
+
+    def step(self, frame: Frame):
+        if frame.index == BAD_FRAME:
+            raise RuntimeError("numerical trouble")
+        return None if frame.index == 0 else np.eye(4)
+
+
+class NonRigidEstimator(Estimator):
+    name = "test-nonrigid"
+    description = "returns a scaled matrix on frame 3"
+
+    def step(self, frame: Frame):
+        return None if frame.index == 0 else np.diag([2.0, 2.0, 2.0, 1.0]) if frame.index == BAD_FRAME else np.eye(4)
+
+
+class NaNEstimator(Estimator):
+    name = "test-nan"
+    description = "returns NaN on frame 3"
+
+    def step(self, frame: Frame):
+        if frame.index == 0:
+            return None
+        T = np.eye(4)
+        if frame.index == BAD_FRAME:
+            T[0, 3] = np.nan
+        return T
+
+
+@pytest.fixture()
+def root(tmp_path) -> Path:
+    """A KITTI root with sequence 00 frames 0..5: real GT poses, small synthetic scans."""
+    root = tmp_path / "kitti"
+    (root / "poses").mkdir(parents=True)
+    seq_dir = root / "sequences" / "00"
+    (seq_dir / "velodyne").mkdir(parents=True)
+    shutil.copy(DATA / "sequences" / "00" / "calib.txt", seq_dir / "calib.txt")
+    gt = KittiOdometry(DATA)["00"].poses[:N_FRAMES]
+    kitti.write_poses(root / "poses" / "00.txt", gt)
+    rng = np.random.default_rng(0)
+    for i in range(N_FRAMES):
+        kitti.write_scan(seq_dir / "velodyne" / f"{i:06d}.bin", rng.uniform(-20, 20, (500, 4)).astype(np.float32))
+    return root
+
+
+def corrupt(root: Path, frame: int = BAD_FRAME) -> Path:
+    path = root / "sequences" / "00" / "velodyne" / f"{frame:06d}.bin"
+    path.write_bytes(path.read_bytes()[:-5])  # not a multiple of 16 bytes
+    return path
+
+
+@pytest.mark.parametrize(
+    ("cls", "message"),
+    [(RaisingEstimator, "numerical trouble"), (NonRigidEstimator, "non-rigid"), (NaNEstimator, "non-finite")],
+)
+def test_broken_estimator_names_the_frame(root, cls, message):
+    seq = KittiOdometry(root)["00"]
+    with pytest.raises(EstimatorFailure, match=rf"frame {BAD_FRAME}: .*{message}"):
+        run_sequence(cls(), seq, show_progress=False)
+    result = run_sequence(cls(), seq, keep_going=True, show_progress=False)
+    assert [f["frame"] for f in result.failures] == [BAD_FRAME]
+    assert result.failures[0]["stage"] == "estimate" and message in result.failures[0]["error"]
+    assert len(result.trajectory) == N_FRAMES
+    assert np.isfinite(result.trajectory.poses).all()
+
+
+def test_scan_failing_to_load_mid_sequence(root):
+    path = corrupt(root)
+    seq = KittiOdometry(root)["00"]
+    with pytest.raises(InputError) as info:
+        run_sequence(registry.create("icp"), seq, show_progress=False)
+    assert str(path) in str(info.value) or path.name in str(info.value)
+    result = run_sequence(registry.create("icp"), seq, keep_going=True, show_progress=False)
+    assert [(f["frame"], f["stage"]) for f in result.failures] == [(BAD_FRAME, "load"), (BAD_FRAME + 1, "estimate")]
+    assert len(result.trajectory) == N_FRAMES  # the lost frame and the one after it are filled by constant velocity
+    assert np.isfinite(result.trajectory.poses).all()
+
+
+def test_kiss_icp_restarts_after_a_lost_scan(root):
+    corrupt(root)
+    seq = KittiOdometry(root)["00"]
+    result = run_sequence(registry.create("kiss-icp"), seq, keep_going=True, show_progress=False)
+    assert {f["frame"] for f in result.failures} == {BAD_FRAME, BAD_FRAME + 1}  # lost scan, then restart
+    assert np.isfinite(result.trajectory.poses).all()
+
+
+@pytest.fixture()
+def broken_builtin(monkeypatch):
+    monkeypatch.setitem(registry.BUILTIN, "test-raising", f"{__name__}:RaisingEstimator")
+    return "test-raising"
+
+
+def test_evaluate_cli_stops_and_names_the_frame(root, tmp_path, broken_builtin, capsys):
+    out = tmp_path / "out"
+    code = main(["evaluate", "--estimator", broken_builtin, "--dataset", str(root), "--sequences", "00",
+                 "--out", str(out), "--no-plots", "--quiet"])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert f"frame {BAD_FRAME}" in err and "numerical trouble" in err
+    assert not out.exists()
+
+
+def test_evaluate_cli_keep_going_counts_failed_frames(root, tmp_path, broken_builtin):
+    out = tmp_path / "out"
+    code = main(["evaluate", "--estimator", broken_builtin, "--dataset", str(root), "--sequences", "00",
+                 "--out", str(out), "--no-plots", "--quiet", "--keep-going"])
+    assert code == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["sequences"]["00"]["failed_frames"] == 1
+    failures = json.loads((out / "failures.json").read_text())
+    assert [(f["sequence"], f["frame"], f["stage"]) for f in failures] == [("00", BAD_FRAME, "estimate")]
+
+
+def test_evaluate_cli_unknown_estimator_and_parameter(root, tmp_path, capsys):
+    args = ["--dataset", str(root), "--sequences", "00", "--out", str(tmp_path / "o"), "--no-plots", "--quiet"]
+    assert main(["evaluate", "--estimator", "kiss", *args]) == 2
+    err = capsys.readouterr().err
+    assert "unknown estimator 'kiss'" in err and "kiss-icp" in err and "constant-velocity" in err
+    assert main(["evaluate", "--estimator", "icp", "--param", "iterations=5", *args]) == 2
+    err = capsys.readouterr().err
+    assert "unknown parameter 'iterations'" in err and "max_iterations" in err
