@@ -35,30 +35,43 @@ from estimators.runner import run_sequence  # noqa: E402
 from kittiodom.dataset import KittiOdometry  # noqa: E402
 
 
-def bare_kiss(scans: list[np.ndarray]) -> tuple[float, np.ndarray]:
-    """Seconds and final pose of the bare kiss-icp pipeline over ``scans``."""
+def lockstep(scans: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, float]:
+    """Per-frame seconds of the bare kiss-icp pipeline and of kittiodom's estimator, run side by side.
+
+    Both consume the same frame one after the other (order alternating per frame), so a load spike of
+    the machine hits both; returns the two (n,) time arrays and the largest pose difference.
+    """
     from kiss_icp.config import load_config
     from kiss_icp.kiss_icp import KissICP
 
-    pipeline = KissICP(config=load_config(None))
-    t0 = time.perf_counter()
-    for scan in scans:
-        xyz = correct_kitti_scan(scan[:, :3].astype(np.float64))
-        pipeline.register_frame(xyz, np.array([]))
-    return time.perf_counter() - t0, pipeline.last_pose.copy()
-
-
-def wrapped_kiss(scans: list[np.ndarray]) -> tuple[float, np.ndarray]:
-    """Seconds and final pose (integrated from the returned T) of kittiodom's kiss-icp estimator."""
+    pipeline = KissICP(config=load_config(None))  # kiss-icp's defaults, as its own KITTI pipeline
     est = KissICPEstimator()
     est.reset()
     Q = np.eye(4)
-    t0 = time.perf_counter()
-    for i, scan in enumerate(scans):
+    bare, wrapped = np.zeros(len(scans)), np.zeros(len(scans))
+
+    def run_bare(scan: np.ndarray) -> float:
+        t0 = time.perf_counter()
+        pipeline.register_frame(correct_kitti_scan(scan[:, :3].astype(np.float64)), np.array([]))
+        return time.perf_counter() - t0
+
+    def run_wrapped(i: int, scan: np.ndarray) -> float:
+        nonlocal Q
+        t0 = time.perf_counter()
         T = est.step(Frame(i, scan, 0.1 * i))
+        seconds = time.perf_counter() - t0
         if T is not None:
             Q = Q @ np.linalg.inv(T)
-    return time.perf_counter() - t0, Q
+        return seconds
+
+    for i, scan in enumerate(scans):
+        if i % 2:
+            bare[i] = run_bare(scan)
+            wrapped[i] = run_wrapped(i, scan)
+        else:
+            wrapped[i] = run_wrapped(i, scan)
+            bare[i] = run_bare(scan)
+    return bare, wrapped, float(np.abs(pipeline.last_pose - Q).max())
 
 
 def simulate_sequence(root: Path, frames: int) -> None:
@@ -90,21 +103,20 @@ def main() -> int:
         scans = [seq.scan(int(f)) for f in frames]
         print(f"sequence {seq.id}: {len(scans)} scans, {np.mean([len(s) for s in scans]):.0f} points each\n")
 
-        print("1. kiss-icp: bare pipeline vs kittiodom estimator (same scans, in memory; best of "
-              f"{args.repeat}, alternating)")
-        bare, wrapped = [], []
+        print("1. kiss-icp: bare kiss_icp.KissICP vs kittiodom's estimator, side by side on the same in-memory scans")
+        best_bare = best_wrapped = np.inf
+        ratios = []
         for _ in range(args.repeat):
-            s, Q_bare = bare_kiss(scans)
-            bare.append(s)
-            s, Q_wrapped = wrapped_kiss(scans)
-            wrapped.append(s)
-        fps_bare, fps_wrapped = len(scans) / min(bare), len(scans) / min(wrapped)
-        drift = np.abs(Q_bare - Q_wrapped).max()
-        print(f"   bare kiss_icp.KissICP     {fps_bare:8.1f} frames/s")
+            bare, wrapped, diff = lockstep(scans)
+            best_bare, best_wrapped = min(best_bare, bare.sum()), min(best_wrapped, wrapped.sum())
+            ratios.append(float(np.median(wrapped / bare)))
+        fps_bare, fps_wrapped = len(scans) / best_bare, len(scans) / best_wrapped
+        print(f"   bare kiss_icp.KissICP     {fps_bare:8.1f} frames/s   (best of {args.repeat})")
         print(f"   kittiodom kiss-icp        {fps_wrapped:8.1f} frames/s")
-        print(f"   ratio bare/kittiodom      {fps_bare / fps_wrapped:8.3f}  (overhead {100 * (fps_bare / fps_wrapped - 1):+.1f} %, "
-              "target <= +10 %)")
-        print(f"   same poses: max |Q_bare - Q_kittiodom| = {drift:.2e}\n")
+        print(f"   ratio bare/kittiodom      {fps_bare / fps_wrapped:8.3f}   overhead {100 * (fps_bare / fps_wrapped - 1):+.1f} %"
+              " (target <= +10 %)")
+        print(f"   per-frame median time ratio kittiodom/bare: {', '.join(f'{r:.3f}' for r in ratios)}")
+        print(f"   same poses: max |Q_bare - Q_kittiodom| = {diff:.2e}\n")
 
         print("2. every scan estimator through the runner (defaults; scans read from disk)")
         print(f"   {'estimator':<20} {'frames/s':>10} {'with load':>10}  note")

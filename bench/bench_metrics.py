@@ -4,7 +4,7 @@ Both score the ORB-SLAM2 estimate of KITTI sequence 00 (4541 poses) in the same 
 is the figure to look at (target ≥ 20×). Then ``kittiodom evaluate`` of that sequence is timed
 as a whole process, start to exit (target: a couple of seconds), next to a bare interpreter.
 
-    python bench/bench_metrics.py [--repeat 10] [--runs 3]
+    python bench/bench_metrics.py [--repeat 5] [--runs 3]
 
 Timings are the best of the repeats (wall clock, seconds); on a shared machine they are noisy.
 """
@@ -35,35 +35,39 @@ GT = ROOT / "tests" / "data" / "kitti" / "poses" / "00.txt"
 EST = ROOT / "tests" / "data" / "trajectories" / "kitti00_orb_slam2.txt"
 
 
-def best(fn, repeat: int) -> float:
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+def _once(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def race(ours, port, rounds: int) -> tuple[float, float]:
+    """Best times of ``ours`` and ``port``, interleaved so that both see the same machine load."""
+    t_ours, t_port = [], []
+    for _ in range(rounds):
+        t_ours += [_once(ours) for _ in range(4)]
+        t_port.append(_once(port))
+    return min(t_ours), min(t_port)
 
 
 def bench_metrics(repeat: int) -> None:
     gt, est = read_poses(GT), read_poses(EST)
     gt_d, est_d = dp.load_poses(GT), dp.load_poses(EST)
-    print(f"sequence 00: {len(gt)} poses, ORB-SLAM2 estimate; best of {repeat} (port: best of {max(2, repeat // 4)})")
+    print(f"sequence 00: {len(gt)} poses, ORB-SLAM2 estimate; {repeat} interleaved rounds, best times")
     print(f"{'what':<34}{'eval/ s':>11}{'port s':>11}{'ratio':>9}")
     for align in ("none", "sim3"):
         ours = evaluate_sequence(gt, est, align).values
         port = dp.evaluate(gt_d, est_d, align)
         worst = max(abs(ours[k] - port[k]) / abs(port[k]) for k in ("t_rel_pct", "r_rel_deg_per_100m", "ate_m", "rte_m"))
         assert worst < 1e-9, f"results differ from the port ({worst:.2e} relative)"
-        t_ours = best(lambda a=align: evaluate_sequence(gt, est, a), repeat)
-        t_port = best(lambda a=align: dp.evaluate(gt_d, est_d, a), max(2, repeat // 4))
+        t_ours, t_port = race(lambda a=align: evaluate_sequence(gt, est, a), lambda a=align: dp.evaluate(gt_d, est_d, a), repeat)
         label = f"all metrics, align {align}"
         print(f"{label:<34}{t_ours:>11.4f}{t_port:>11.4f}{t_port / t_ours:>8.1f}×")
     # the devkit's own part: segment errors only (both on re-anchored poses)
     g, e, _ = dp.align(gt_d, est_d, "none")
     g_arr = np.stack([g[i] for i in range(len(g))])
     e_arr = np.stack([e[i] for i in range(len(e))])
-    t_ours = best(lambda: segment_errors(g_arr, e_arr), repeat)
-    t_port = best(lambda: dp.calc_sequence_errors(g, e), max(2, repeat // 4))
+    t_ours, t_port = race(lambda: segment_errors(g_arr, e_arr), lambda: dp.calc_sequence_errors(g, e), repeat)
     print(f"{'drift only (calcSequenceErrors)':<34}{t_ours:>11.4f}{t_port:>11.4f}{t_port / t_ours:>8.1f}×")
 
 
@@ -93,7 +97,7 @@ def bench_command(runs: int) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeat", type=int, default=10, help="repeats of the in-process timings")
+    parser.add_argument("--repeat", type=int, default=5, help="rounds of the in-process timings (4 + 1 runs each)")
     parser.add_argument("--runs", type=int, default=3, help="runs of each subprocess timing")
     args = parser.parse_args()
     print(f"python {sys.version.split()[0]}, numpy {np.__version__}, {os.cpu_count()} CPUs (shared: noisy)")

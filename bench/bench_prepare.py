@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from kittiodom import kitti  # noqa: E402
-from kittiodom.sampling import SamplingConfig, crop, fps_indices, ground_mask, sample_frame  # noqa: E402
+from kittiodom.sampling import SamplingConfig, crop, fps_indices, sample_frame, split_ground  # noqa: E402
 from kittiodom.trajectory import Trajectory  # noqa: E402
 
 DATA = ROOT / "tests" / "data" / "kitti"
@@ -39,29 +39,36 @@ SCANS = [DATA / "sequences" / "00" / "velodyne" / f"{f:06d}.bin" for f in (94, 9
 KITTI_FRAMES = 23201
 
 
-def per_frame(config: SamplingConfig, repeat: int) -> tuple[float, float]:
-    """Best time per frame (s) of the whole pipeline and of the FPS calls alone."""
+def per_frame(config: SamplingConfig, repeat: int) -> dict[str, float]:
+    """Per-frame seconds (mean over the scans of each scan's best over ``repeat`` interleaved runs).
+
+    ``pipeline``: read + crop + Patchwork++ + FPS + gather (``sample_frame``); ``fps``: the FPS
+    calls alone on the same parts (the anchor); ``ground``: Patchwork++ alone.
+    """
     parts = []
     for path in SCANS:
         pts = crop(kitti.read_scan(path), config.crop)
         if config.split:
-            g = ground_mask(pts, config.ground_params)
-            parts.append([(np.ascontiguousarray(pts[~g, :3]), config.nonground),
-                          (np.ascontiguousarray(pts[g, :3]), config.ground)])
+            g, ng = split_ground(pts, config.ground_params)
+            parts.append((pts, [(np.ascontiguousarray(pts[ng, :3]), config.nonground),
+                                (np.ascontiguousarray(pts[g, :3]), config.ground)]))
         else:
-            parts.append([(np.ascontiguousarray(pts[:, :3]), config.nonground)])
-    pipeline, fps = [], []
+            parts.append((pts, [(np.ascontiguousarray(pts[:, :3]), config.nonground)]))
+    best = {key: np.full(len(SCANS), np.inf) for key in ("pipeline", "fps", "ground")}
     for r in range(repeat):
-        t = time.perf_counter()
         for k, path in enumerate(SCANS):
+            t = time.perf_counter()
             sample_frame(kitti.read_scan(path), config, [r, k])
-        pipeline.append((time.perf_counter() - t) / len(SCANS))
-        t = time.perf_counter()
-        for frame_parts in parts:
-            for xyz, n in frame_parts:
-                fps_indices(xyz, n, r % len(xyz), config.fps_height)
-        fps.append((time.perf_counter() - t) / len(SCANS))
-    return min(pipeline), min(fps)
+            best["pipeline"][k] = min(best["pipeline"][k], time.perf_counter() - t)
+            t = time.perf_counter()
+            for xyz, n in parts[k][1]:
+                fps_indices(xyz, n, (r * 7919) % len(xyz), config.fps_height)
+            best["fps"][k] = min(best["fps"][k], time.perf_counter() - t)
+            if config.split:
+                t = time.perf_counter()
+                split_ground(parts[k][0], config.ground_params)
+                best["ground"][k] = min(best["ground"][k], time.perf_counter() - t)
+    return {key: float(v.mean()) for key, v in best.items()}
 
 
 def make_root(root: Path, frames: int) -> None:
@@ -131,18 +138,22 @@ def storage_bench(config: SamplingConfig, tmp: Path, frames: int = 64, reads: in
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sampling", default="8k4k")
-    parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--repeat", type=int, default=10)
     parser.add_argument("--frames", type=int, default=48, help="frames of the end-to-end runs")
     parser.add_argument("--storage", action="store_true", help="also compare HDF5 layouts")
     parser.add_argument("--no-end-to-end", action="store_true")
     args = parser.parse_args()
     config = SamplingConfig.parse(args.sampling)
 
-    pipe, fps = per_frame(config, args.repeat)
-    print(f"sampling {config.name}, {len(SCANS)} real scans, best of {args.repeat}")
+    t = per_frame(config, args.repeat)
+    pipe, fps = t["pipeline"], t["fps"]
+    print(f"sampling {config.name}, {len(SCANS)} real scans, each scan's best of {args.repeat} interleaved runs")
     print(f"  FPS alone (anchor)   {1 / fps:7.1f} frames/s  ({fps * 1e3:.1f} ms/frame)")
-    print(f"  per-frame pipeline   {1 / pipe:7.1f} frames/s  ({pipe * 1e3:.1f} ms/frame)")
+    print(f"  per-frame pipeline   {1 / pipe:7.1f} frames/s  ({pipe * 1e3:.1f} ms/frame; Patchwork++ alone "
+          f"{t['ground'] * 1e3:.1f} ms)")
     print(f"  ratio pipeline / FPS {pipe / fps:.2f}  (target <= 1.5)")
+    print(f"  extrapolation: {KITTI_FRAMES} frames x {pipe * 1e3:.1f} ms / 2 workers = "
+          f"{KITTI_FRAMES * pipe / 2 / 60:.1f} min of sampling with --workers 2 on 2 free cores (target < 15 min)")
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

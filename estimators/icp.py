@@ -6,7 +6,7 @@ Two inputs:
   ``voxel_down_sample``, one centroid per voxel);
 - ``input=sampled``: the paper's sampled clouds (``kittiodom.sampling.sample_frame``: ±50 m crop,
   Patchwork++ ground split, farthest point sampling; non-ground and ground points concatenated),
-  as in the paper's "ICP" column.
+  as in the paper's "ICP" column, sampled on the fly from the raw scan (so ``input_kind`` is ``raw``).
 
 Point-to-plane uses normals of the target estimated by Open3D within ``normal_radius``. In a
 sequence the initial guess is the previous pair's estimate (``init=constant-velocity``) or the
@@ -20,7 +20,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from estimators.base import Estimator
+from estimators.base import Estimator, Frame
 
 
 @dataclass
@@ -44,7 +44,7 @@ class ICPConfig:
     sampling: str = "8k4k"
     """Sampling configuration for ``input=sampled`` (see ``kittiodom.sampling.SamplingConfig.parse``)."""
     seed: int = 0
-    """Seed of the farthest-point-sampling start points (``input=sampled``)."""
+    """Seed of the farthest-point-sampling start points (``input=sampled``; ``[seed, frame]`` in a sequence)."""
 
 
 class ICPEstimator(Estimator):
@@ -57,10 +57,9 @@ class ICPEstimator(Estimator):
 
     def __init__(self, config: ICPConfig | None = None):
         super().__init__(config)
-        if self.config.input == "sampled":
-            self.input_kind = "sampled"
         self.last_info: dict[str, Any] = {}
         self._sampling = None
+        self._seed: list[int] | None = None
 
     def _sampling_config(self):
         if self._sampling is None:
@@ -78,7 +77,7 @@ class ICPEstimator(Estimator):
         if c.input == "sampled":
             from kittiodom.sampling import sample_frame
 
-            frame = sample_frame(points, self._sampling_config(), seed=c.seed)
+            frame = sample_frame(points, self._sampling_config(), seed=self._seed if self._seed is not None else c.seed)
             xyz = np.concatenate([frame.nonground, frame.ground]).astype(np.float64)
             cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
         else:
@@ -122,6 +121,14 @@ class ICPEstimator(Estimator):
                 "(raise max_correspondence_distance or give --init)"
             )
         return np.array(result.transformation, dtype=np.float64)
+
+    def step(self, frame: Frame) -> np.ndarray | None:
+        # in a sequence, each frame's FPS start points come from [seed, frame index]
+        self._seed = [self.config.seed, int(frame.index)]
+        try:
+            return super().step(frame)
+        finally:
+            self._seed = None
 
     def initial_guess(self) -> np.ndarray | None:
         return self._last_T if self.config.init == "constant-velocity" else None

@@ -75,6 +75,18 @@ def azimuth_times(xyz: np.ndarray) -> np.ndarray:
     return (np.pi - np.arctan2(xyz[:, 1], xyz[:, 0])) / (2.0 * np.pi)
 
 
+def orthonormalized(T: np.ndarray) -> np.ndarray:
+    """``T`` with its rotation replaced by the nearest rotation matrix (SVD projection)."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        R = U @ np.diag([1.0, 1.0, -1.0]) @ Vt
+    out = T.copy()
+    out[:3, :3] = R
+    out[3] = [0.0, 0.0, 0.0, 1.0]
+    return out
+
+
 class KissICPEstimator(Estimator):
     """Stateful: :meth:`step` feeds the kiss-icp pipeline; :meth:`register` runs a fresh one on two scans."""
 
@@ -133,6 +145,8 @@ class KissICPEstimator(Estimator):
         pipeline = self.new_pipeline()
         pipeline.register_frame(source, self._times(source))
         if init is not None:
-            pipeline.last_delta = inverse(np.asarray(init, dtype=np.float64))
+            # Sophus (inside kiss-icp) aborts the process on a rotation that is not orthonormal to
+            # machine precision, as KITTI's 7-digit poses are not: project onto SO(3) first
+            pipeline.last_delta = inverse(orthonormalized(np.asarray(init, dtype=np.float64)))
         pipeline.register_frame(target, self._times(target))
         return inverse(pipeline.last_pose)

@@ -80,6 +80,8 @@ def segment_errors(
     available: np.ndarray | None = None,
     lengths: tuple[float, ...] = LENGTHS,
     step: int = STEP,
+    inv_gt: np.ndarray | None = None,
+    inv_est: np.ndarray | None = None,
 ) -> Segments:
     """Devkit segment errors of estimated poses ``est`` against ground truth ``gt`` (N, 4, 4).
 
@@ -97,9 +99,12 @@ def segment_errors(
     if available is not None:
         ok &= available[first] & available[np.minimum(last, n - 1)]
     first, last, length = first[ok], last[ok], length[ok]
-    delta_gt = np.linalg.inv(gt[first]) @ gt[last]
-    delta_est = np.linalg.inv(est[first]) @ est[last]
-    E = np.linalg.inv(delta_est) @ delta_gt
+    if inv_gt is None:
+        inv_gt = np.linalg.inv(gt)
+    if inv_est is None:
+        inv_est = np.linalg.inv(est)
+    delta_gt = inv_gt[first] @ gt[last]
+    E = (inv_est[last] @ est[first]) @ delta_gt
     t_err = np.sqrt((E[:, :3, 3] ** 2).sum(axis=1)) / length
     r_err = rotation_angle(E) / length
     speed = length / (0.1 * (last - first + 1))

@@ -65,9 +65,14 @@ def evaluate_sequence(
     est_full[frames] = est_common
     available = np.zeros(n, dtype=bool)
     available[frames] = True
-    segments = segment_errors(gt_full, est_full, None if len(frames) == n else available, lengths)
+    inv_gt_full = np.linalg.inv(gt_full)
+    inv_est_full = inv_gt_full.copy()
+    inv_est_full[frames] = np.linalg.inv(est_common)
+    segments = segment_errors(
+        gt_full, est_full, None if len(frames) == n else available, lengths, inv_gt=inv_gt_full, inv_est=inv_est_full
+    )
     consecutive = np.diff(frames) == 1
-    rte, rre = frame_errors(gt_common, est_common, consecutive)
+    rte, rre = frame_errors(gt_common, est_common, consecutive, inv_gt=inv_gt_full[frames], inv_est=inv_est_full[frames])
     values = {
         "t_rel_pct": segments.t_rel_pct,
         "r_rel_deg_per_100m": segments.r_rel_deg_per_100m,

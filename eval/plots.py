@@ -86,7 +86,10 @@ def plot_drift(path: Path, sequence: str, curves: dict[str, list[tuple]], by: st
     ax_r.set_ylabel("rotation error [deg/100 m]")
     for ax in (ax_t, ax_r):
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="best", fontsize=8)
+        if ax.lines:
+            ax.legend(loc="best", fontsize=8)
+        else:
+            ax.text(0.5, 0.5, "no segment long enough", ha="center", va="center", transform=ax.transAxes)
     fig.suptitle(f"Sequence {sequence}: drift per {'segment length' if by == 'length' else 'speed'}")
     _save(fig, path)
     plt.close(fig)

@@ -100,6 +100,8 @@ def _obtain(estimator, label: str, seq: Sequence, frames, request: EvaluateReque
     """The estimate of ``seq``: from the staging cache, or by running/reading the estimator."""
     from estimators.runner import run_sequence
 
+    if getattr(estimator, "input_kind", "raw") == "none":  # files: read them afresh, exactly
+        return run_sequence(estimator, seq).trajectory, None, []
     traj_file = cache / f"{seq.id}.txt"
     meta_file = cache / f"{seq.id}.json"
     if traj_file.is_file() and meta_file.is_file():
@@ -144,7 +146,7 @@ def evaluate(request: EvaluateRequest) -> dict[str, dict]:
     """Run the request; returns ``{label: metrics document}``. Raises :class:`KittiodomError`."""
     from estimators import registry
 
-    out = Path(request.out)
+    out = Path(request.out).resolve()
     _check_out(out)
     dataset = KittiOdometry(request.dataset)
     seq_ids = parse_sequences(request.sequences)
@@ -184,8 +186,9 @@ def evaluate(request: EvaluateRequest) -> dict[str, dict]:
         _write_comparison(build, docs, sequences, request)
     from eval.results import format_table
 
-    if out.exists():
-        shutil.rmtree(out)
+    if out.exists():  # move the earlier evaluation aside first, so `out` is never half-written
+        aside = staging / "previous"
+        out.rename(aside)
     build.rename(out)
     shutil.rmtree(staging, ignore_errors=True)
     print(format_table(docs))
@@ -226,7 +229,9 @@ def _evaluate_one(est, label, spec, params, sequences, frames, request, cache, f
                 pd.DataFrame(timings, columns=["frame", "step_s", "load_s"]).astype({"frame": int}),
             )
         if not seq.has_poses:
-            per_seq[seq.id] = {"ground_truth": False, "frames": len(traj), **extra}
+            from eval.metrics import METRIC_KEYS
+
+            per_seq[seq.id] = {**dict.fromkeys(METRIC_KEYS), "ground_truth": False, "frames": len(traj), **extra}
             continue
         _check_estimate(traj, seq, source)
         try:

@@ -5,13 +5,15 @@
 - label ``T_{i,i+1} = Q_{i+1}⁻¹ · Q_i``: maps a point in frame i into frame i+1 (the paper's
   Eq. 1); it is the inverse of the ego-motion ``Q_i⁻¹ · Q_{i+1}``;
 - integration ``Q_{i+1} = Q_i · T_{i,i+1}⁻¹`` from ``Q_0 = I``.
+
+Inverses are general matrix inverses: KITTI's rotations are orthonormal only to ~1e-7, and Rᵀ
+would make ``integrate(frame_to_frame(Q))`` drift by centimetres over a long sequence.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from kittiodom.transforms import inverse
 
 
 def camera_to_lidar(P: np.ndarray, Tr: np.ndarray) -> np.ndarray:
@@ -31,19 +33,19 @@ def frame_to_frame(Q: np.ndarray) -> np.ndarray:
     in that frame.
     """
     Q = np.asarray(Q, dtype=np.float64)
-    return inverse(Q[1:]) @ Q[:-1]
+    return np.linalg.inv(Q[1:]) @ Q[:-1]
 
 
 def ego_motion(Q: np.ndarray) -> np.ndarray:
     """Ego-motion ``M_{i,i+1} = Q_i⁻¹ · Q_{i+1}`` (pose of frame i+1 seen from frame i)."""
     Q = np.asarray(Q, dtype=np.float64)
-    return inverse(Q[:-1]) @ Q[1:]
+    return np.linalg.inv(Q[:-1]) @ Q[1:]
 
 
 def integrate(T: np.ndarray, Q0: np.ndarray | None = None) -> np.ndarray:
     """Poses from frame-to-frame labels: ``Q_{i+1} = Q_i · T_{i,i+1}⁻¹``; (N-1,4,4) → (N,4,4)."""
     T = np.asarray(T, dtype=np.float64)
-    steps = inverse(T)
+    steps = np.linalg.inv(T)
     Q = np.empty((len(T) + 1, 4, 4))
     Q[0] = np.eye(4) if Q0 is None else Q0
     for i, step in enumerate(steps):
@@ -58,5 +60,5 @@ def residual(T_gt: np.ndarray, predictions: list[np.ndarray]) -> np.ndarray:
     """
     R = np.asarray(T_gt, dtype=np.float64)
     for T_hat in predictions:
-        R = R @ inverse(T_hat)
+        R = R @ np.linalg.inv(T_hat)
     return R

@@ -105,8 +105,11 @@ class SamplingConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> SamplingConfig:
-        data = dict(data)
-        data["ground_params"] = GroundConfig(**data.get("ground_params", {}))
+        """Inverse of :meth:`to_dict`; extra keys (e.g. those of a shards manifest) are ignored."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        data = {k: v for k, v in data.items() if k in names}
+        ground = {f.name for f in dataclasses.fields(GroundConfig)}
+        data["ground_params"] = GroundConfig(**{k: v for k, v in (data.get("ground_params") or {}).items() if k in ground})
         return cls(**data)
 
 
@@ -259,8 +262,9 @@ def sample_frame(
         ng, ng_unique = _sample_part(xyz, config.nonground, rng, config.fps_height)
         return SampledFrame(ng, np.zeros((0, 3), np.float32), ng_unique, 0, len(points), len(cropped), 0)
     ground_idx, nonground_idx = split_ground(cropped, config.ground_params)
-    ground = np.ascontiguousarray(np.take(cropped, ground_idx, axis=0)[:, :3], dtype=np.float32)
-    nonground = np.ascontiguousarray(np.take(cropped, nonground_idx, axis=0)[:, :3], dtype=np.float32)
+    xyz = np.ascontiguousarray(cropped[:, :3], dtype=np.float32)
+    ground = np.take(xyz, ground_idx, axis=0)
+    nonground = np.take(xyz, nonground_idx, axis=0)
     parts = []
     for part, n, other in ((nonground, config.nonground, ground), (ground, config.ground, nonground)):
         if len(part):

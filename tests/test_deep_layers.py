@@ -49,13 +49,20 @@ def _ball_reference(pts: np.ndarray, centre: np.ndarray, r: float, k: int) -> li
     return found + [found[0]] * (k - len(found))
 
 
-def test_fps_equals_brute_force():
+@pytest.mark.parametrize("backend", ["torch", "fpsample"])
+def test_fps_equals_brute_force(backend):
     xyz = _cloud(2, 150, 0)
-    idx = layers.farthest_point_sample(xyz, 40)
-    assert idx.shape == (2, 40)
+    idx = layers.farthest_point_sample(xyz, 40, backend=backend)
+    assert idx.shape == (2, 40) and idx.dtype == torch.long
     for b in range(2):
         assert idx[b].tolist() == _fps_reference(xyz[b].double().numpy(), 40)
     assert len(set(idx[0].tolist())) == 40
+
+
+def test_fps_backends_agree_on_a_large_cloud():
+    xyz = _cloud(1, 3000, 12, scale=80.0)
+    a = layers.farthest_point_sample(xyz, 500, backend="torch")
+    assert torch.equal(a, layers.farthest_point_sample(xyz, 500, backend="fpsample"))
 
 
 def test_fps_rejects_too_many_points():

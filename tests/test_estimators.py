@@ -161,3 +161,25 @@ def test_icp_rejects_empty_overlap():
     far[:, 0] += 1000.0
     with pytest.raises(ValueError, match="no correspondence"):
         est.register(est.preprocess(cloud), est.preprocess(far))
+
+
+def test_kiss_icp_register_uses_init_as_prediction(seq00):
+    """kiss-icp's first-pair threshold is wide; a guess of the motion must still be honoured, and a
+    wrong guess (a 90° turn) must change the result, proving it reaches the pipeline."""
+    source, target, T_gt = real_pair(seq00, 198)
+    est = create("kiss-icp")
+    src, tgt = est.preprocess(source), est.preprocess(target)
+    good = est.register(src, tgt, init=T_gt)
+    assert errors(good, T_gt)[0] <= 0.05
+    turn = np.eye(4)
+    turn[:2, :2] = [[0.0, -1.0], [1.0, 0.0]]
+    assert errors(est.register(src, tgt, init=turn), T_gt)[0] > 0.5
+
+
+def test_icp_sampled_input_is_the_papers_sampling(seq00):
+    est = create("icp", {"input": "sampled", "sampling": "4k2k"})
+    cloud = est.preprocess(seq00.scan(94))
+    xyz = np.asarray(cloud.points)
+    assert len(xyz) == 6000  # 4000 non-ground + 2000 ground
+    assert np.abs(xyz[:, :2]).max() <= 50.0  # the ±50 m crop
+    assert np.array_equal(xyz, np.asarray(est.preprocess(seq00.scan(94)).points))  # reproducible

@@ -297,6 +297,25 @@ def test_failed_run_keeps_earlier_results(tmp_path, capsys):
     assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
 
 
+def test_rerun_replaces_earlier_results(tmp_path):
+    out = tmp_path / "out"
+    assert _evaluate(TRAJECTORIES / "example_0", out, "--no-plots", sequences=("10",), align="sim3") == 0
+    assert _evaluate(TRAJECTORIES / "example_1", out, "--no-plots", sequences=("09",)) == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["estimator"] == "file-example_1" and list(doc["sequences"]) == ["09"]
+    assert not (out / "10.txt").exists()  # nothing left over from the first run
+
+
+def test_one_bad_estimator_among_several_leaves_nothing(tmp_path, capsys):
+    results = _results_with(tmp_path, _replace(3, lambda v: " ".join([*v[:3], "nan", *v[4:]])))
+    out = tmp_path / "out"
+    argv = ["evaluate", "--estimator", f"file:{TRAJECTORIES / 'example_1'}", "--estimator", f"file:{results}"]
+    argv += ["--dataset", str(KITTI), "--sequences", "09", "--out", str(out), "--no-plots", "--quiet"]
+    assert main(argv) == 2
+    assert f"{results / '09.txt'}:3:" in capsys.readouterr().err
+    assert _empty_or_absent(out)
+
+
 def test_refuses_to_replace_a_foreign_folder(tmp_path, capsys):
     out = tmp_path / "out"
     out.mkdir()

@@ -117,3 +117,14 @@ def test_register_bad_init_and_params(tmp_path, capsys):
     assert code == 2 and "cannot register" in err
     code, _, err = run_cli(["--estimator", "ndt", src, tgt], capsys)
     assert code == 2 and "unknown estimator 'ndt'" in err and "kiss-icp" in err
+
+
+def test_register_kiss_icp_with_kitti_precision_init(tmp_path, T_94_95, capsys):
+    """A guess written with KITTI's 9 decimals is not orthonormal to machine precision; kiss-icp (Sophus)
+    would abort the process on it, so the estimator must project it onto a rotation first."""
+    init = tmp_path / "gt.txt"
+    init.write_text(" ".join(f"{v:.6e}" for v in T_94_95[:3].ravel()) + "\n")
+    code, out, _ = run_cli(["--estimator", "kiss-icp", "--init", str(init), "--json",
+                            str(VELO / "000094.bin"), str(VELO / "000095.bin")], capsys)
+    assert code == 0
+    assert errors(np.array(json.loads(out)["T"]), T_94_95)[0] <= 0.05

@@ -48,6 +48,9 @@ def shards(root, tmp_path_factory) -> Path:
 def test_schema(shards):
     m = json.loads((shards / "manifest.json").read_text())
     assert m["format"] == "kittiodom-shards/1"
+    from kittiodom.sampling import SamplingConfig
+
+    assert SamplingConfig.from_dict(m["sampling"]) == SamplingConfig.parse("4k2k")
     for key in ("sampling", "seed", "rebalancing", "augmentation", "label_stats", "counts", "sequences", "storage",
                 "shards", "skipped"):
         assert key in m, key

@@ -59,11 +59,21 @@ def load(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> d
     return payload
 
 
-def build_model(payload: dict[str, Any], device: str | torch.device = "cpu") -> tuple[OdometryNet, LabelCodec]:
+def build_model(
+    payload: dict[str, Any], device: str | torch.device = "cpu", where: object = None
+) -> tuple[OdometryNet, LabelCodec]:
     """The network (eval mode, weights loaded) and label codec of a checkpoint."""
     codec = LabelCodec(payload["labels"], LabelStats.from_dict(payload["stats"]))
     net = OdometryNet(ModelConfig.from_dict(payload["model_config"]), codec.rotation_outputs)
-    net.load_state_dict(payload["model"])
+    try:
+        net.load_state_dict(payload["model"])
+    except RuntimeError as exc:
+        first = str(exc).splitlines()[1].strip() if len(str(exc).splitlines()) > 1 else str(exc)
+        raise InputError(
+            f"the checkpoint's weights do not fit this version's network (saved by kittiodom "
+            f"{payload.get('version', '?')}): {first[:200]}",
+            where,
+        ) from None
     return net.to(device).eval(), codec
 
 
@@ -103,7 +113,8 @@ def load_chain(
         raise InputError(f"iterations={k} asked, but the run has {available} finished iteration(s)", Path(run_dir))
     chain, payloads = [], []
     for i in range(1, k + 1):
-        payload = load(iteration_dir(run_dir, i) / "best.pt")
-        chain.append(build_model(payload, device))
+        path = iteration_dir(run_dir, i) / "best.pt"
+        payload = load(path)
+        chain.append(build_model(payload, device, path))
         payloads.append(payload)
     return chain, payloads

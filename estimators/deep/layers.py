@@ -9,6 +9,7 @@ in float32 with autocast disabled, so mixed precision never changes which points
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -37,15 +38,26 @@ def index_points(points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def farthest_point_sample(xyz: torch.Tensor, npoint: int, start: int = 0) -> torch.Tensor:
+def farthest_point_sample(xyz: torch.Tensor, npoint: int, start: int = 0, backend: str = "auto") -> torch.Tensor:
     """Indices (B, npoint) of iterative farthest point sampling, starting at point ``start``.
 
     Each next point is the one whose squared distance to the already chosen set is largest
-    (the first such point on ties). Raises ``ValueError`` if ``npoint`` exceeds the points.
+    (the first such point on ties). ``backend``: ``torch`` (the tensor loop, any device),
+    ``fpsample`` (``fpsample.fps_sampling``, the same vanilla FPS in C++, CPU tensors only) or
+    ``auto`` (fpsample for CPU tensors, torch otherwise). Raises ``ValueError`` if ``npoint``
+    exceeds the points.
     """
     B, N, _ = xyz.shape
     if npoint > N:
         raise ValueError(f"cannot sample {npoint} points from a cloud of {N}")
+    if backend == "auto":
+        backend = "fpsample" if xyz.device.type == "cpu" else "torch"
+    if backend == "fpsample":
+        import fpsample
+
+        pts = xyz.detach().float().numpy()
+        rows = [fpsample.fps_sampling(pts[b], npoint, start_idx=start).astype(np.int64) for b in range(B)]
+        return torch.from_numpy(np.stack(rows))
     with torch.autocast(device_type=xyz.device.type, enabled=False):
         xyz = xyz.float()
         out = torch.empty(B, npoint, dtype=torch.long, device=xyz.device)
@@ -82,8 +94,10 @@ def ball_query(xyz: torch.Tensor, centres: torch.Tensor, radius: float, nsample:
         d2 = square_distance(centres[:, s0 : s0 + step], xyz)
         key = torch.where(d2 < radius * radius, order, torch.tensor(N, dtype=torch.int32, device=xyz.device))
         first = key.topk(k, dim=-1, largest=False, sorted=True).values.long()
-        nearest = d2.argmin(-1, keepdim=True)
-        head = torch.where(first[..., :1] == N, nearest, first[..., :1])
+        head = first[..., :1]
+        empty = head == N
+        if bool(empty.any()):  # never for set abstraction, whose centres are points of the cloud
+            head = torch.where(empty, d2.argmin(-1, keepdim=True), head)
         first = torch.where(first == N, head, first)
         if k < nsample:
             first = torch.cat([first, head.expand(-1, -1, nsample - k)], dim=-1)
@@ -110,14 +124,31 @@ def knn(xyz: torch.Tensor, queries: torch.Tensor, k: int) -> tuple[torch.Tensor,
     return torch.cat(dists, 1), torch.cat(idxs, 1)
 
 
-def shared_mlp(in_channels: int, widths: tuple[int, ...] | list[int]) -> nn.Sequential:
-    """PointNet shared MLP on (B, C, S, K) maps: 1x1 Conv2d → BatchNorm2d → ReLU per width."""
-    layers: list[nn.Module] = []
-    c = in_channels
-    for w in widths:
-        layers += [nn.Conv2d(c, w, kernel_size=1, bias=False), nn.BatchNorm2d(w), nn.ReLU(inplace=True)]
-        c = w
-    return nn.Sequential(*layers)
+class SharedMLP(nn.Module):
+    """PointNet shared MLP on channels-last maps (..., C): per width a 1x1 convolution (a
+    ``Linear`` on the last axis, the same operation without im2col), ``BatchNorm`` over every
+    position and ``ReLU``."""
+
+    def __init__(self, in_channels: int, widths: tuple[int, ...] | list[int]):
+        super().__init__()
+        layers: list[nn.Module] = []
+        c = in_channels
+        for w in widths:
+            layers += [nn.Linear(c, w, bias=False), nn.BatchNorm1d(w), nn.ReLU(inplace=True)]
+            c = w
+        self.layers = nn.ModuleList(layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        shape = x.shape[:-1]
+        x = x.reshape(-1, x.shape[-1])
+        for layer in self.layers:
+            x = layer(x)
+        return x.view(*shape, x.shape[-1])
+
+
+def shared_mlp(in_channels: int, widths: tuple[int, ...] | list[int]) -> SharedMLP:
+    """A :class:`SharedMLP` of the given widths."""
+    return SharedMLP(in_channels, widths)
 
 
 class SetAbstraction(nn.Module):
@@ -141,8 +172,7 @@ class SetAbstraction(nn.Module):
         grouped = index_points(xyz, group) - centres.unsqueeze(2)
         if features is not None:
             grouped = torch.cat([grouped.to(features.dtype), index_points(features, group)], dim=-1)
-        x = self.mlp(grouped.permute(0, 3, 1, 2))
-        return centres, x.amax(dim=-1).transpose(1, 2)
+        return centres, self.mlp(grouped).amax(dim=2)
 
 
 class FlowEmbedding(nn.Module):
@@ -175,5 +205,4 @@ class FlowEmbedding(nn.Module):
         parts = [offsets, distance.to(f1.dtype)]
         if self.corr == "cosine_concat":
             parts += [f1e, g2]
-        x = self.mlp(torch.cat(parts, dim=-1).permute(0, 3, 1, 2))
-        return x.amax(dim=-1).transpose(1, 2)
+        return self.mlp(torch.cat(parts, dim=-1)).amax(dim=2)

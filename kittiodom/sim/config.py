@@ -29,7 +29,7 @@ class SensorConfig:
     """Gaussian range noise (m); 0 gives exact points on the surfaces hit."""
     dropout: float = 0.02
     """Probability that a return is lost at random."""
-    weak_return_range: float = 70.0
+    weak_return_range: float = 55.0
     """Range (m) at which a return of reflectance 0.1 is lost half of the time (1/r² law)."""
     reflectance_noise_std: float = 0.04
     occlusion_rear_deg: float = -16.0

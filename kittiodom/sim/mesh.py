@@ -81,18 +81,17 @@ def unit_sphere(subdivisions: int = 2) -> tuple[np.ndarray, np.ndarray]:
     faces = f
     for _ in range(subdivisions):
         cache: dict[tuple[int, int], int] = {}
-
-        def mid(a: int, b: int) -> int:
-            key = (min(a, b), max(a, b))
-            if key not in cache:
-                m = verts[a] + verts[b]
-                verts.append(m / np.linalg.norm(m))
-                cache[key] = len(verts) - 1
-            return cache[key]
-
         new = []
         for a, b, c in faces:
-            ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
+            mids = []
+            for u, w in ((a, b), (b, c), (c, a)):
+                key = (min(u, w), max(u, w))
+                if key not in cache:
+                    m = verts[u] + verts[w]
+                    verts.append(m / np.linalg.norm(m))
+                    cache[key] = len(verts) - 1
+                mids.append(cache[key])
+            ab, bc, ca = mids
             new += [[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]
         faces = new
     return np.array(verts), np.array(faces)

@@ -48,8 +48,9 @@ class Scanner:
     def cast(self, pose: np.ndarray, t: float) -> dict[str, np.ndarray]:
         """Cast every ray from sensor pose ``pose`` (4x4, velodyne → world) at time ``t`` (s).
 
-        Returns per ray: ``range`` (m, inf for no hit), ``label`` (uint32), ``albedo``, ``cos``
-        (cosine of the incidence angle).
+        Returns, for the rays that hit within ``max_range``: ``ray`` (index into
+        :attr:`directions`), ``range`` (m), ``label`` (uint32), ``albedo`` and ``cos`` (cosine of
+        the incidence angle).
         """
         R, origin = pose[:3, :3], pose[:3, 3]
         d = self.directions
@@ -57,17 +58,12 @@ class Scanner:
         rays[:, :3] = origin
         for i in range(3):  # R · d without BLAS, whose threads contend with the other workers
             rays[:, 3 + i] = d[:, 0] * R[i, 0] + d[:, 1] * R[i, 1] + d[:, 2] * R[i, 2]
-        dirs = rays[:, 3:]
-        rays_t = o3d.core.Tensor(rays)
-        hit = self.scene.cast_rays(rays_t, nthreads=self.nthreads)
+        hit = self.scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.nthreads)
         rng_ = hit["t_hit"].numpy()
         prim = hit["primitive_ids"].numpy()
         normals = hit["primitive_normals"].numpy()
         mesh = self.world.static
-        ok = prim != INVALID
-        pid = np.where(ok, prim, 0)
-        label = np.where(ok, mesh.label[pid], 0).astype(np.uint32)
-        albedo = np.where(ok, mesh.albedo[pid], 0).astype(np.float32)
+        label_table, albedo_table = mesh.label, mesh.albedo
         dyn, centres = self.world.vehicles_at(t, origin, self.sensor.max_range + 10)
         if len(dyn):
             sub = self._rays_towards(centres, origin, R)
@@ -76,13 +72,16 @@ class Scanner:
             closer = t2 < rng_[sub]
             if closer.any():
                 idx = sub[closer]
-                p2 = hit2["primitive_ids"].numpy()[closer]
                 rng_[idx] = t2[closer]
-                label[idx] = dyn.label[p2]
-                albedo[idx] = dyn.albedo[p2]
+                prim[idx] = hit2["primitive_ids"].numpy()[closer] + len(mesh)
                 normals[idx] = hit2["primitive_normals"].numpy()[closer]
-        cos = np.abs(normals[:, 0] * dirs[:, 0] + normals[:, 1] * dirs[:, 1] + normals[:, 2] * dirs[:, 2])
-        return {"range": rng_, "label": label, "albedo": albedo, "cos": cos}
+                label_table = np.concatenate([label_table, dyn.label])
+                albedo_table = np.concatenate([albedo_table, dyn.albedo])
+        ray = np.flatnonzero(rng_ <= self.sensor.max_range)
+        p = prim[ray]
+        n, dirs = normals[ray], rays[ray, 3:]
+        cos = np.abs(n[:, 0] * dirs[:, 0] + n[:, 1] * dirs[:, 1] + n[:, 2] * dirs[:, 2])
+        return {"ray": ray, "range": rng_[ray], "label": label_table[p], "albedo": albedo_table[p], "cos": cos}
 
     def _rays_towards(self, centres: np.ndarray, origin: np.ndarray, R: np.ndarray) -> np.ndarray:
         """Indices of the rays whose azimuth column can meet a vehicle at ``centres`` (K, 3).
@@ -110,14 +109,13 @@ class Scanner:
         cfg = self.sensor
         rng = np.random.default_rng([self.seed, 11, int(frame)])
         c = self.cast(pose, t)
-        idx = np.flatnonzero(c["range"] <= cfg.max_range)
-        r = c["range"][idx]
-        refl = reflectance(c["albedo"][idx], c["cos"][idx], rng, cfg.reflectance_noise_std)
+        r = c["range"]
+        refl = reflectance(c["albedo"], c["cos"], rng, cfg.reflectance_noise_std)
         keep = keep_mask(r, refl, cfg, rng)
-        idx, r, refl = idx[keep], r[keep], refl[keep]
+        idx, r, refl = c["ray"][keep], r[keep], refl[keep]
         if cfg.range_noise_std > 0:
             r = r + np.float32(cfg.range_noise_std) * rng.standard_normal(len(r), dtype=np.float32)
         points = np.empty((len(r), 4), np.float32)
         points[:, :3] = self.directions[idx] * r[:, None]
         points[:, 3] = refl
-        return points, c["label"][idx]
+        return points, c["label"][keep]

@@ -126,6 +126,16 @@ def _check_out(out_root: Path, seq: str, config: SimConfig) -> bool:
     return False
 
 
+def _write_if_changed(path: Path, text: str) -> None:
+    """Write ``text`` atomically unless ``path`` already holds it (a resumed run keeps its files)."""
+    try:
+        if path.read_text() == text:
+            return
+    except (FileNotFoundError, UnicodeDecodeError):
+        pass
+    write_text(path, text)
+
+
 def _done(seq_dir: Path, k: int) -> bool:
     bin_, lab = seq_dir / "velodyne" / f"{k:06d}.bin", seq_dir / "labels" / f"{k:06d}.label"
     try:
@@ -177,10 +187,11 @@ def simulate(out_root: str | Path, config: SimConfig, workers: int = 1, progress
             return seq_dir
     manifest = _manifest(config)
     seq_dir.mkdir(parents=True, exist_ok=True)
-    write_text(seq_dir / MANIFEST, json.dumps({**manifest, "complete": False}, indent=1) + "\n")
-    kitti.write_calib(seq_dir / "calib.txt", Tr)
-    kitti.write_times(seq_dir / "times.txt", np.arange(len(Q)) / config.sensor.rate_hz)
-    kitti.write_poses(out_root / "poses" / f"{seq}.txt", lidar_to_camera(Q, Tr))
+    _write_if_changed(seq_dir / MANIFEST, json.dumps({**manifest, "complete": False}, indent=1) + "\n")
+    _write_if_changed(seq_dir / "calib.txt", kitti.format_calib(Tr))
+    times = np.arange(len(Q)) / config.sensor.rate_hz
+    _write_if_changed(seq_dir / "times.txt", "".join(f"{t:e}\n" for t in times))
+    _write_if_changed(out_root / "poses" / f"{seq}.txt", kitti.format_poses(lidar_to_camera(Q, Tr)))
     (seq_dir / "velodyne").mkdir(exist_ok=True)
     (seq_dir / "labels").mkdir(exist_ok=True)
     todo = [k for k in range(len(Q)) if not _done(seq_dir, k)]
@@ -209,6 +220,5 @@ def _run(todo: list[int], world: World, config: SimConfig, seq_dir: Path, Q: np.
     ctx = mp.get_context("fork" if "fork" in methods else "spawn")
     with cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
                                 initargs=(world, config, seq_dir, Q)) as pool:
-        chunk = max(1, min(8, len(todo) // (4 * workers)))
-        for _ in wrap(pool.map(_write_frame, todo, chunksize=chunk)):
+        for _ in wrap(pool.map(_write_frame, todo)):
             pass
