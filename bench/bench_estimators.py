@@ -2,8 +2,9 @@
 
 1. Wrapper overhead. The same scans (held in memory) go through ``KissICP.register_frame`` directly
    (kiss-icp's default config, its KITTI scan correction, as its own KITTI pipeline does) and through
-   ``estimators.kiss.KissICPEstimator.step``; runs alternate, best of ``--repeat``. The ratio of
-   frames/s is the figure to look at (target: overhead ≤ 10 %). The two must give the same poses.
+   ``estimators.kiss.KissICPEstimator.step``, side by side frame by frame (order alternating), so
+   that the machine's load hits both alike. The figure to look at is the median per-frame time
+   ratio kittiodom/bare (target: overhead ≤ 10 %). The two must give the same poses.
 2. Every installed scan estimator (defaults) through ``estimators.runner.run_sequence``: frames/s
    of the estimator alone (``step_s``) and with scan loading.
 
@@ -109,13 +110,12 @@ def main() -> int:
         for _ in range(args.repeat):
             bare, wrapped, diff = lockstep(scans)
             best_bare, best_wrapped = min(best_bare, bare.sum()), min(best_wrapped, wrapped.sum())
-            ratios.append(float(np.median(wrapped / bare)))
-        fps_bare, fps_wrapped = len(scans) / best_bare, len(scans) / best_wrapped
-        print(f"   bare kiss_icp.KissICP     {fps_bare:8.1f} frames/s   (best of {args.repeat})")
-        print(f"   kittiodom kiss-icp        {fps_wrapped:8.1f} frames/s")
-        print(f"   ratio bare/kittiodom      {fps_bare / fps_wrapped:8.3f}   overhead {100 * (fps_bare / fps_wrapped - 1):+.1f} %"
-              " (target <= +10 %)")
-        print(f"   per-frame median time ratio kittiodom/bare: {', '.join(f'{r:.3f}' for r in ratios)}")
+            ratios.append(wrapped / bare)
+        ratio = float(np.median(np.concatenate(ratios)))
+        print(f"   bare kiss_icp.KissICP     {len(scans) / best_bare:8.1f} frames/s   (best of {args.repeat} runs)")
+        print(f"   kittiodom kiss-icp        {len(scans) / best_wrapped:8.1f} frames/s")
+        print(f"   time per frame kittiodom/bare, median over {sum(len(r) for r in ratios)} frames: {ratio:.3f}"
+              f"   overhead {100 * (ratio - 1):+.1f} % (target <= +10 %)")
         print(f"   same poses: max |Q_bare - Q_kittiodom| = {diff:.2e}\n")
 
         print("2. every scan estimator through the runner (defaults; scans read from disk)")

@@ -21,6 +21,7 @@ from typing import Any, Literal
 import numpy as np
 
 from estimators.base import Estimator, Frame
+from kittiodom.errors import InputError
 
 
 @dataclass
@@ -45,6 +46,17 @@ class ICPConfig:
     """Sampling configuration for ``input=sampled`` (see ``kittiodom.sampling.SamplingConfig.parse``)."""
     seed: int = 0
     """Seed of the farthest-point-sampling start points (``input=sampled``; ``[seed, frame]`` in a sequence)."""
+
+    def __post_init__(self) -> None:
+        for key in ("max_correspondence_distance", "normal_radius", "tolerance"):
+            if not getattr(self, key) > 0:
+                raise InputError(f"icp: {key} must be positive, got {getattr(self, key)}")
+        if self.voxel_size < 0 or self.max_iterations < 1:
+            raise InputError("icp: voxel_size must be >= 0 and max_iterations >= 1")
+        if self.input == "sampled":
+            from kittiodom.sampling import SamplingConfig
+
+            SamplingConfig.parse(self.sampling)  # an unknown configuration fails here, not at the first frame
 
 
 class ICPEstimator(Estimator):

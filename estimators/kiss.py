@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from estimators.base import Estimator, Frame
+from kittiodom.errors import InputError
 from kittiodom.transforms import inverse
 
 
@@ -43,6 +44,14 @@ class KissConfig:
     convergence_criterion: float = 0.0001
     max_num_threads: int = 0
     """0: kiss-icp picks the number of threads."""
+
+    def __post_init__(self) -> None:
+        if not (0 <= self.min_range < self.max_range):
+            raise InputError(f"kiss-icp: need 0 <= min_range < max_range, got {self.min_range}, {self.max_range}")
+        if self.voxel_size is not None and not self.voxel_size > 0:
+            raise InputError(f"kiss-icp: voxel_size must be positive, got {self.voxel_size}")
+        if self.max_points_per_voxel < 1 or self.max_num_iterations < 1 or self.max_num_threads < 0:
+            raise InputError("kiss-icp: max_points_per_voxel and max_num_iterations must be >= 1, max_num_threads >= 0")
 
 
 def kiss_config(config: KissConfig) -> Any:

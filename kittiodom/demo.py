@@ -26,11 +26,12 @@ STATE = "demo.json"
 TRAIN_SEQUENCE, TEST_SEQUENCE = "00", "09"
 BASELINES = ("identity", "constant-velocity", "icp", "kiss-icp")
 DEEP = ("deep", "deep+icp")
-SAMPLING = "1024+512"
-"""Clouds for the ``tiny`` preset: 1024 non-ground + 512 ground points (its layers sample 96 + 32)."""
-TRAIN_OFFSET, TEST_OFFSET = 100, 400
+SAMPLING = "256+128"
+"""Clouds for the ``tiny`` preset: 256 non-ground + 128 ground points (its layers sample 96 + 32)."""
+TRAIN_OFFSET, TEST_OFFSET = 100, 440
 """Where the two drives start in the procedural drive: different pieces (each with a 90° turn),
-both already moving; the test drive also gets another world (seed + 1)."""
+both already moving; the test drive also gets another world (seed + 1). 180 frames of the test
+drive are about 180 m: enough 100 m segments for the devkit's drift curves."""
 
 
 @dataclass
@@ -40,13 +41,17 @@ class DemoConfig:
     work: Path = Path("runs/demo")
     """Simulated data, shards, model and evaluate outputs."""
     report: Path = Path("reports/demo")
-    frames: int = 150
+    frames: int = 180
     """Frames of each simulated drive (training and test)."""
     deep: bool = True
     """Train and evaluate the deep model (needs PyTorch)."""
     fresh: bool = False
     seed: int = 0
     workers: int = 2
+    iterations: int = 2
+    """Hierarchical iterations of the tiny model."""
+    epochs: int = 3
+    """Epochs per iteration."""
 
 
 @dataclass
@@ -86,20 +91,23 @@ def plan(config: DemoConfig) -> list[Step]:
     ]
     inputs = [str(results / "baselines")]
     if config.deep:
-        shards, run = w / "shards", w / "train"
+        shards, run = w / "shards", w / "tiny"  # labels: deep-tiny, deep+icp-tiny
         steps += [
             Step("simulate-train", ["simulate", "--out", str(kitti), "--sequence-id", TRAIN_SEQUENCE,
                                     "--frames", f"{TRAIN_OFFSET}:{TRAIN_OFFSET + n}", "--seed", str(config.seed), "--workers",
                                     str(config.workers)]),
             Step("prepare-train", ["prepare", "--dataset", str(kitti), "--sequences", TRAIN_SEQUENCE,
-                                   "--sampling", SAMPLING, "--augment", "--train-sequences", TRAIN_SEQUENCE,
+                                   "--sampling", SAMPLING, "--train-sequences", TRAIN_SEQUENCE,
                                    "--out", str(shards / "train"), "--workers", str(config.workers)]),
             Step("prepare-val", ["prepare", "--dataset", str(kitti), "--sequences", TEST_SEQUENCE,
                                  "--sampling", SAMPLING, "--out", str(shards / "val"),
                                  "--workers", str(config.workers)]),
             Step("train", ["train", "--shards", str(shards / "train"), "--val-shards", str(shards / "val"),
-                           "--out", str(run), "--preset", "tiny"]),
-            Step("evaluate-deep", ["evaluate", *[a for e in DEEP for a in ("--estimator", f"{e}:{run}")],
+                           "--out", str(run), "--preset", "tiny", "--iterations", str(config.iterations),
+                           "--epochs", str(config.epochs)]),
+            Step("evaluate-deep", ["evaluate", "--estimator", f"deep:{run}", "--estimator", f"deep+icp:{run}",
+                                   # ICP on 384 sampled points is weak; refine on the voxelized full scan
+                                   "--param", "icp_input=voxel",
                                    "--dataset", str(kitti), "--sequences", TEST_SEQUENCE,
                                    "--out", str(results / "deep")], needs=DEEP),
         ]

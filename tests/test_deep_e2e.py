@@ -32,7 +32,7 @@ def test_prepare_train_evaluate(tmp_path):
         rows = list(csv.DictReader(open(run / f"iter_{k}" / "metrics.csv")))
         assert len(rows) == 2 and all(math.isfinite(float(r["val_rte_mean"])) for r in rows)
     assert main(["evaluate", "--estimator", f"deep:{run}", "--estimator", f"deep+icp:{run}", "--param",
-                 "icp_max_correspondence_distance=2.0", "--dataset", str(sim), "--sequences", "00", "--out", str(out),
+                 "icp_input=voxel", "--dataset", str(sim), "--sequences", "00", "--out", str(out),
                  "--no-plots", "--quiet"]) == 0
     rows = {(r["estimator"], r["sequence"]): r for r in csv.DictReader(open(out / "comparison.csv"))}
     for name in ("deep-run", "deep+icp-run"):

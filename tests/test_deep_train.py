@@ -107,6 +107,9 @@ def test_cli_train_and_bad_input(shards, tmp_path, capsys):
     assert main(args[:-4] + ["--loss", "comp", "--labels", "tmat", "--resume"]) == 2
     assert "cannot resume: loss is 'indiv' in the run but 'comp' was asked" in capsys.readouterr().err
     assert main(args + ["--resume"]) == 0  # the same configuration: nothing left to do
+    before = (out / "iter_1" / "best.pt").read_bytes()
+    assert main(args + ["--resume", "--iterations", "2"]) == 0  # one more iteration on top of the first
+    assert ckpt.trained_iterations(out) == 2 and (out / "iter_1" / "best.pt").read_bytes() == before
     # the model does not fit the shards' sampling
     assert main(["train", "--shards", str(shards), "--out", str(tmp_path / "p"), "--preset", "paper"]) == 2
     assert "expects 8000 nonground" in capsys.readouterr().err
@@ -120,3 +123,15 @@ def test_cli_train_and_bad_input(shards, tmp_path, capsys):
         assert main(["train", "--shards", str(shards), "--out", str(tmp_path / "c"), "--preset", "tiny",
                      "--device", "cuda"]) == 2
         assert "CUDA is not available" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_mixed_precision_training_and_resume(shards, tmp_path):
+    cfg = default_config("tiny", epochs=2, iterations=2, batch_size=2, device="cuda")
+    full = train(shards, tmp_path / "full", cfg, val_shards=shards, show_progress=False)
+    assert full["complete"] and ckpt.load(tmp_path / "full" / "iter_1" / "last.pt")["train_config"]["amp"]
+    train(shards, tmp_path / "part", cfg, val_shards=shards, show_progress=False, stop_after=3)
+    resumed = train(shards, tmp_path / "part", cfg, val_shards=shards, resume=True, show_progress=False)
+    assert resumed["complete"]
+    for it in resumed["iterations"]:
+        assert np.isfinite(it["best_val_rte_mean"])

@@ -145,6 +145,12 @@ def test_bad_parameter_values():
         create("kiss-icp", {"max_range": "far"})
     with pytest.raises(InputError, match="unknown estimator 'icpp'.*icp"):
         create("icpp")
+    with pytest.raises(InputError, match="max_correspondence_distance must be positive"):
+        create("icp", {"max_correspondence_distance": "0"})
+    with pytest.raises(InputError, match="unknown sampling"):
+        create("icp", {"input": "sampled", "sampling": "lots"})
+    with pytest.raises(InputError, match="min_range < max_range"):
+        create("kiss-icp", {"min_range": "50", "max_range": "20"})
 
 
 def test_kiss_parameters_reach_the_pipeline():

@@ -145,3 +145,17 @@ def test_evaluate_cli_unknown_estimator_and_parameter(root, tmp_path, capsys):
     assert main(["evaluate", "--estimator", "icp", "--param", "iterations=5", *args]) == 2
     err = capsys.readouterr().err
     assert "unknown parameter 'iterations'" in err and "max_iterations" in err
+
+
+def test_evaluate_cli_corrupt_scan(root, tmp_path, capsys):
+    path = corrupt(root)
+    args = ["evaluate", "--estimator", "icp", "--dataset", str(root), "--sequences", "00", "--no-plots", "--quiet"]
+    assert main([*args, "--out", str(tmp_path / "stop")]) == 2
+    err = capsys.readouterr().err
+    assert str(path) in err and "16" in err
+    assert not (tmp_path / "stop").exists()
+    assert main([*args, "--out", str(tmp_path / "go"), "--keep-going"]) == 0
+    metrics = json.loads((tmp_path / "go" / "metrics.json").read_text())["sequences"]["00"]
+    assert metrics["failed_frames"] == 2 and metrics["frames"] == N_FRAMES  # the lost scan and the pair after it
+    failures = json.loads((tmp_path / "go" / "failures.json").read_text())
+    assert [(f["frame"], f["stage"]) for f in failures] == [(BAD_FRAME, "load"), (BAD_FRAME + 1, "estimate")]

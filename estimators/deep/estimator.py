@@ -9,7 +9,9 @@ recorded from the shards' manifest); :meth:`register` also accepts already sampl
 
 ``deep+icp`` (the paper's "Ours+ICP") refines the network's estimate with the ``icp`` estimator
 (``estimators.icp``), started from it, on the same sampled clouds (``icp_input=sampled``) or on
-the voxel-downsampled full scan (``icp_input=voxel``).
+the voxel-downsampled full scan (``icp_input=voxel``, more robust when the sampled clouds are
+small). Where ICP finds no correspondence the network's estimate is returned
+(``icp_failures`` counts them).
 
 Torch is imported only when an estimator is built.
 """
@@ -170,6 +172,9 @@ class DeepICPEstimator(DeepEstimator):
             "init": "identity",
         })
         self.last_deep: np.ndarray | None = None
+        self.last_info: dict[str, Any] = {}
+        self.icp_failures = 0
+        """Pairs where ICP failed (no correspondence) and the network's estimate was returned."""
 
     def preprocess(self, points: np.ndarray) -> DeepInput:
         frame = super().preprocess(points)
@@ -187,4 +192,11 @@ class DeepICPEstimator(DeepEstimator):
                 if self.config.icp_input == "voxel":
                     raise ValueError("icp_input=voxel needs raw scans (use step / preprocess)")
                 item.icp = self.icp.preprocess(np.concatenate([item.nonground, item.ground]))
-        return self.icp.register(src.icp, tgt.icp, init=self.last_deep)
+        try:
+            T = self.icp.register(src.icp, tgt.icp, init=self.last_deep)
+        except ValueError as exc:  # ICP found no correspondence: keep the network's estimate
+            self.icp_failures += 1
+            self.last_info = {"icp_failed": str(exc)}
+            return self.last_deep
+        self.last_info = dict(getattr(self.icp, "last_info", {}))
+        return T

@@ -26,8 +26,8 @@ def square_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     with torch.autocast(device_type=a.device.type, enabled=False):
         a = a.float()
         b = b.float()
-        d = (a * a).sum(-1, keepdim=True) + (b * b).sum(-1).unsqueeze(1) - 2.0 * torch.bmm(a, b.transpose(1, 2))
-        return d.clamp_min_(0.0)
+        d = (a * a).sum(-1, keepdim=True) + (b * b).sum(-1).unsqueeze(1)
+        return torch.baddbmm(d, a, b.transpose(1, 2), alpha=-2.0).clamp_min_(0.0)
 
 
 def index_points(points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -172,7 +172,7 @@ class SetAbstraction(nn.Module):
         grouped = index_points(xyz, group) - centres.unsqueeze(2)
         if features is not None:
             grouped = torch.cat([grouped.to(features.dtype), index_points(features, group)], dim=-1)
-        return centres, self.mlp(grouped).amax(dim=2)
+        return centres, self.mlp(grouped).max(dim=2).values
 
 
 class FlowEmbedding(nn.Module):
@@ -205,4 +205,4 @@ class FlowEmbedding(nn.Module):
         parts = [offsets, distance.to(f1.dtype)]
         if self.corr == "cosine_concat":
             parts += [f1e, g2]
-        return self.mlp(torch.cat(parts, dim=-1)).amax(dim=2)
+        return self.mlp(torch.cat(parts, dim=-1)).max(dim=2).values

@@ -149,9 +149,9 @@ def _rng_state(device: torch.device) -> dict:
 
 
 def _set_rng_state(state: dict, device: torch.device) -> None:
-    torch.set_rng_state(state["torch"])
+    torch.set_rng_state(state["torch"].cpu())  # map_location may have moved it
     if device.type == "cuda" and "cuda" in state:
-        torch.cuda.set_rng_state_all(state["cuda"])
+        torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda"]])
 
 
 def _write_metrics(path: Path, history: list[dict]) -> None:
@@ -172,7 +172,7 @@ def _tensorboard(log_dir: Path):
 
 
 def _compare_configs(saved: dict, wanted: dict, where: Path) -> None:
-    ignore = {"device", "num_workers"}
+    ignore = {"device", "num_workers", "iterations"}  # more (or fewer) iterations may be asked on resume
     for key in sorted(set(saved) | set(wanted)):
         if key in ignore:
             continue
@@ -249,6 +249,9 @@ class Trainer:
                     f"sampled as {self.sampling.get('name')!r}",
                     run_file,
                 )
+            if run["train_config"]["iterations"] != self.config.iterations:
+                run["train_config"]["iterations"] = self.config.iterations
+                run["complete"] = False
             self.summary = run
         else:
             if self.out.exists() and any(self.out.iterdir()):

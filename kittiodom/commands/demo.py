@@ -12,7 +12,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs/demo", metavar="DIR",
                    help="working folder for simulated data, shards, model and results (default runs/demo)")
     p.add_argument("--report", default="reports/demo", metavar="DIR", help="report folder (default reports/demo)")
-    p.add_argument("--frames", type=int, default=150, metavar="N", help="frames per simulated drive (default 150)")
+    p.add_argument("--frames", type=int, default=180, metavar="N", help="frames per simulated drive (default 180)")
     p.add_argument("--skip-deep", action="store_true", help="leave out training and evaluating the deep model")
     p.add_argument("--fresh", action="store_true", help="start over: delete the working folder first")
     p.add_argument("--workers", type=int, default=2, help="worker processes for simulate and prepare (default 2)")

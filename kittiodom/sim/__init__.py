@@ -10,7 +10,7 @@ with SemanticKITTI labels (see :mod:`kittiodom.sim.classes`).
 from kittiodom.sim.classes import GROUND_CLASSES
 from kittiodom.sim.config import SensorConfig, SimConfig, WorldConfig
 from kittiodom.sim.drive import procedural_drive
-from kittiodom.sim.simulate import load_poses, prepare_world, simulate
+from kittiodom.sim.writer import load_poses, prepare_world, simulate
 
 __all__ = [
     "GROUND_CLASSES",

@@ -9,10 +9,11 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
+from kittiodom.sim import classes as C
 from kittiodom.sim.config import SensorConfig
 from kittiodom.sim.mesh import Mesh
-from kittiodom.sim.sensor import ego_occlusion, keep_mask, ray_directions, reflectance
-from kittiodom.sim.world import World
+from kittiodom.sim.sensor import beam_gains, ego_occlusion, keep_mask, ray_directions, reflectance
+from kittiodom.sim.world import GLASS_ALBEDO, World, window_mask
 
 INVALID = o3d.t.geometry.RaycastingScene.INVALID_ID
 VEHICLE_RADIUS = 3.0
@@ -39,11 +40,15 @@ class Scanner:
         self.seed = seed
         self.nthreads = nthreads
         self.scene = make_scene(world.static)
+        self.base_z = world.static.vertices[world.static.triangles, 2].min(axis=1) if len(world.static) else np.zeros(0)
+        """Lowest vertex height of each static triangle (the foot of a façade)."""
         directions = ray_directions(sensor.azimuth_steps)
         visible = ~ego_occlusion(sensor.azimuth_steps, sensor)
         self.directions = directions[visible].astype(np.float32)
         self.columns = np.tile(np.arange(sensor.azimuth_steps), 64)[visible]
         """Azimuth column of each ray."""
+        self.gain = np.repeat(beam_gains(), sensor.azimuth_steps)[visible].astype(np.float32)
+        """Intensity gain of each ray's beam."""
 
     def cast(self, pose: np.ndarray, t: float) -> dict[str, np.ndarray]:
         """Cast every ray from sensor pose ``pose`` (4x4, velodyne → world) at time ``t`` (s).
@@ -81,7 +86,13 @@ class Scanner:
         p = prim[ray]
         n, dirs = normals[ray], rays[ray, 3:]
         cos = np.abs(n[:, 0] * dirs[:, 0] + n[:, 1] * dirs[:, 1] + n[:, 2] * dirs[:, 2])
-        return {"ray": ray, "range": rng_[ray], "label": label_table[p], "albedo": albedo_table[p], "cos": cos}
+        label, albedo = label_table[p], albedo_table[p]
+        facade = np.flatnonzero((label == C.BUILDING) & (p < len(mesh)))
+        if len(facade):
+            hit_points = origin + dirs[facade] * rng_[ray[facade], None]
+            glass = window_mask(hit_points, n[facade], self.base_z[p[facade]])
+            albedo[facade[glass]] = GLASS_ALBEDO
+        return {"ray": ray, "range": rng_[ray], "label": label, "albedo": albedo, "cos": cos}
 
     def _rays_towards(self, centres: np.ndarray, origin: np.ndarray, R: np.ndarray) -> np.ndarray:
         """Indices of the rays whose azimuth column can meet a vehicle at ``centres`` (K, 3).
@@ -110,7 +121,7 @@ class Scanner:
         rng = np.random.default_rng([self.seed, 11, int(frame)])
         c = self.cast(pose, t)
         r = c["range"]
-        refl = reflectance(c["albedo"], c["cos"], rng, cfg.reflectance_noise_std)
+        refl = reflectance(c["albedo"], c["cos"], rng, cfg.reflectance_noise_std, self.gain[c["ray"]])
         keep = keep_mask(r, refl, cfg, rng)
         idx, r, refl = c["ray"][keep], r[keep], refl[keep]
         if cfg.range_noise_std > 0:

@@ -27,6 +27,17 @@ def beam_elevations() -> np.ndarray:
     return np.concatenate([upper, lower])
 
 
+def beam_gains() -> np.ndarray:
+    """Per-beam intensity gain (64,), mean 1: HDL-64E lasers differ in brightness, a few are dim.
+
+    Fixed for the sensor (not drawn from the world seed), like a real unit's calibration.
+    """
+    rng = np.random.default_rng(64)
+    gains = np.clip(rng.normal(1.0, 0.12, 64), 0.7, 1.3)
+    gains[rng.choice(64, 4, replace=False)] = 0.45
+    return gains / gains.mean()
+
+
 def ray_directions(azimuth_steps: int) -> np.ndarray:
     """Unit ray directions (64 * azimuth_steps, 3) float64, ring-major, top ring first."""
     el = np.radians(beam_elevations())[:, None]
@@ -48,18 +59,20 @@ def ego_occlusion(azimuth_steps: int, config: SensorConfig) -> np.ndarray:
 
 
 def reflectance(
-    albedo: np.ndarray, cos_incidence: np.ndarray, rng: np.random.Generator, noise_std: float
+    albedo: np.ndarray, cos_incidence: np.ndarray, rng: np.random.Generator, noise_std: float,
+    gain: np.ndarray | float = 1.0,
 ) -> np.ndarray:
-    """Reflectance in [0, 1] from surface albedo and the cosine of the incidence angle.
+    """Reflectance in [0, 1] from surface albedo, the cosine of the incidence angle and the beam gain.
 
     A Lambertian-like fall-off softened towards grazing angles (real remission does not vanish
     there), plus speckle noise.
     """
     cos_i = np.minimum(np.abs(cos_incidence), 1.0)
-    value = albedo * (0.53 + 0.35 * cos_i)
+    value = albedo * gain * (0.56 + 0.37 * cos_i)
     if noise_std > 0:
         value += np.float32(noise_std) * rng.standard_normal(len(value), dtype=np.float32)
-    return np.clip(value, 0.0, 1.0).astype(np.float32, copy=False)
+    # KITTI stores remission in steps of 0.01
+    return (np.floor(np.clip(value, 0.0, 1.0) * 100.0) / 100.0).astype(np.float32, copy=False)
 
 
 def keep_mask(ranges: np.ndarray, refl: np.ndarray, config: SensorConfig, rng: np.random.Generator) -> np.ndarray:

@@ -30,11 +30,32 @@ PATH_STEP = 0.5
 GROUND_STEP = 1.0
 MARK_HALF = 0.07
 LANE_LINE = 1.6
+GLASS_ALBEDO = 0.03
+"""Car windows and building windows return almost nothing (KITTI's many zero reflectances)."""
+WINDOW_PITCH = (3.0, 3.2)
+"""Horizontal and vertical spacing (m) of façade windows; each window fills about half of its cell."""
 PARK_MIN = 3.9
 """Smallest lateral offset (m) of a parked car's centre from the ego path."""
 CROWN_CLEARANCE = 3.0
 """Lowest height (m) of a tree crown, above the roofs of cars."""
 """Offset (m) of the dashed centre line, left of the ego lane's centre."""
+
+
+def window_mask(points: np.ndarray, normals: np.ndarray, base_z: np.ndarray) -> np.ndarray:
+    """Which hits (K,) on vertical façade faces fall on a window.
+
+    ``points`` (K, 3) world hit points, ``normals`` (K, 3) face normals, ``base_z`` (K,) the lowest
+    vertex height of the face. Windows form a grid: along the façade every ``WINDOW_PITCH[0]``
+    metres, one a storey of ``WINDOW_PITCH[1]`` metres from 1 m above the foot of the wall.
+    """
+    n = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-9)
+    vertical = np.abs(n[:, 2]) < 0.3
+    along_dir = np.stack([-n[:, 1], n[:, 0]], axis=1)
+    along_dir /= np.maximum(np.linalg.norm(along_dir, axis=1, keepdims=True), 1e-9)
+    u = (points[:, 0] * along_dir[:, 0] + points[:, 1] * along_dir[:, 1]) / WINDOW_PITCH[0]
+    v = (points[:, 2] - base_z - 1.5) / WINDOW_PITCH[1]
+    fu, fv = u - np.floor(u), v - np.floor(v)
+    return vertical & (v > 0) & (fu > 0.25) & (fu < 0.75) & (fv > 0.3) & (fv < 0.8)
 
 
 @dataclass
@@ -167,7 +188,7 @@ def car_meshes(dims: np.ndarray, R: np.ndarray, pos: np.ndarray, label: np.ndarr
     body_h = 0.5 * H
     parts = [
         place(unit_box(), np.c_[L, W, body_h], R, pos, label, albedo, np.c_[np.zeros(k), np.zeros(k), 0.28 * H]),
-        place(unit_box(), np.c_[0.52 * L, 0.9 * W, 0.3 * H], R, pos, label, albedo * 0.6,
+        place(unit_box(), np.c_[0.52 * L, 0.9 * W, 0.3 * H], R, pos, label, GLASS_ALBEDO,
               np.c_[-0.06 * L, np.zeros(k), 0.78 * H]),
     ]
     wv, wf = unit_cylinder(8)
@@ -175,7 +196,7 @@ def car_meshes(dims: np.ndarray, R: np.ndarray, pos: np.ndarray, label: np.ndarr
     for fx in (-0.34, 0.34):
         for fy in (-1, 1):
             off = np.c_[fx * L, fy * (W / 2 - 0.1), np.full(k, 0.31)]
-            parts.append(place(wheel, np.tile([0.31, 0.2, 0.31], (k, 1)), R, pos, label, 0.05, off))
+            parts.append(place(wheel, np.tile([0.31, 0.2, 0.31], (k, 1)), R, pos, label, 0.04, off))
     return Mesh.concat(parts)
 
 
