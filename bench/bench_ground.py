@@ -4,7 +4,7 @@ Precision and recall of the ground class over the cropped points (|x|, |y| ≤ 5
 SemanticKITTI labels: road 40, parking 44, sidewalk 48, other-ground 49, lane-marking 60 and
 terrain 72 are ground. By default a short sequence is simulated (``kittiodom simulate``, which
 writes these labels) into a temporary folder; ``--dataset ROOT --sequence NN`` uses labelled scans
-already on disk (e.g. SemanticKITTI). Also compares Patchwork++ variants (RNR off) and time.
+already on disk (e.g. SemanticKITTI). Also compares Patchwork++ variants (RNR off, fewer plane-fit iterations) and time.
 
     python bench/bench_ground.py [--frames 20] [--dataset ROOT --sequence NN]
 """
@@ -95,6 +95,7 @@ def main() -> None:
         rows = [
             ("Patchwork++ (used by prepare)", evaluate(seq, frames, config)),
             ("Patchwork++ without RNR", evaluate(seq, frames, config, enable_RNR=False)),
+            ("Patchwork++ num_iter 2 (default 3)", evaluate(seq, frames, config, num_iter=2)),
             ("Patchwork++ without RNR/RVPF/TGR", evaluate(seq, frames, config, enable_RNR=False,
                                                          enable_RVPF=False, enable_TGR=False)),
         ]

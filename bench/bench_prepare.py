@@ -13,7 +13,8 @@ Measures in one run:
 
     python bench/bench_prepare.py [--sampling 8k4k] [--repeat 5] [--frames 48] [--storage]
 
-Timings on a shared machine are noisy: the minimum over repeats is reported.
+Timings on a shared machine are noisy: the minimum over repeats is reported, by the wall clock and
+by the process CPU clock (less sensitive to other processes; the libraries run single-threaded).
 """
 
 from __future__ import annotations
@@ -54,21 +55,23 @@ def per_frame(config: SamplingConfig, repeat: int) -> dict[str, float]:
                                 (np.ascontiguousarray(pts[g, :3]), config.ground)]))
         else:
             parts.append((pts, [(np.ascontiguousarray(pts[:, :3]), config.nonground)]))
-    best = {key: np.full(len(SCANS), np.inf) for key in ("pipeline", "fps", "ground")}
+    keys = ("pipeline", "fps", "ground")
+    best = {(key, clock): np.full(len(SCANS), np.inf) for key in keys for clock in ("wall", "cpu")}
+
+    def timed(key: str, k: int, fn) -> None:
+        w, c = time.perf_counter(), time.process_time()
+        fn()
+        best[key, "wall"][k] = min(best[key, "wall"][k], time.perf_counter() - w)
+        best[key, "cpu"][k] = min(best[key, "cpu"][k], time.process_time() - c)
+
     for r in range(repeat):
         for k, path in enumerate(SCANS):
-            t = time.perf_counter()
-            sample_frame(kitti.read_scan(path), config, [r, k])
-            best["pipeline"][k] = min(best["pipeline"][k], time.perf_counter() - t)
-            t = time.perf_counter()
-            for xyz, n in parts[k][1]:
-                fps_indices(xyz, n, (r * 7919) % len(xyz), config.fps_height)
-            best["fps"][k] = min(best["fps"][k], time.perf_counter() - t)
+            timed("pipeline", k, lambda: sample_frame(kitti.read_scan(path), config, [r, k]))  # noqa: B023
+            timed("fps", k, lambda: [fps_indices(xyz, n, (r * 7919) % len(xyz), config.fps_height)  # noqa: B023
+                                     for xyz, n in parts[k][1]])  # noqa: B023
             if config.split:
-                t = time.perf_counter()
-                split_ground(parts[k][0], config.ground_params)
-                best["ground"][k] = min(best["ground"][k], time.perf_counter() - t)
-    return {key: float(v.mean()) for key, v in best.items()}
+                timed("ground", k, lambda: split_ground(parts[k][0], config.ground_params))  # noqa: B023
+    return {f"{key}_{clock}": float(v.mean()) for (key, clock), v in best.items()}
 
 
 def make_root(root: Path, frames: int) -> None:
@@ -146,14 +149,16 @@ def main() -> None:
     config = SamplingConfig.parse(args.sampling)
 
     t = per_frame(config, args.repeat)
-    pipe, fps = t["pipeline"], t["fps"]
     print(f"sampling {config.name}, {len(SCANS)} real scans, each scan's best of {args.repeat} interleaved runs")
-    print(f"  FPS alone (anchor)   {1 / fps:7.1f} frames/s  ({fps * 1e3:.1f} ms/frame)")
-    print(f"  per-frame pipeline   {1 / pipe:7.1f} frames/s  ({pipe * 1e3:.1f} ms/frame; Patchwork++ alone "
-          f"{t['ground'] * 1e3:.1f} ms)")
-    print(f"  ratio pipeline / FPS {pipe / fps:.2f}  (target <= 1.5)")
-    print(f"  extrapolation: {KITTI_FRAMES} frames x {pipe * 1e3:.1f} ms / 2 workers = "
-          f"{KITTI_FRAMES * pipe / 2 / 60:.1f} min of sampling with --workers 2 on 2 free cores (target < 15 min)")
+    for clock in ("wall", "cpu"):
+        pipe, fps = t[f"pipeline_{clock}"], t[f"fps_{clock}"]
+        print(f" {clock} clock:")
+        print(f"  FPS alone (anchor)   {1 / fps:7.1f} frames/s  ({fps * 1e3:.1f} ms/frame)")
+        print(f"  per-frame pipeline   {1 / pipe:7.1f} frames/s  ({pipe * 1e3:.1f} ms/frame; Patchwork++ alone "
+              f"{t[f'ground_{clock}'] * 1e3:.1f} ms)")
+        print(f"  ratio pipeline / FPS {pipe / fps:.2f}  (target <= 1.5)")
+        print(f"  extrapolation: {KITTI_FRAMES} frames x {pipe * 1e3:.1f} ms / 2 workers = "
+              f"{KITTI_FRAMES * pipe / 2 / 60:.1f} min of sampling with --workers 2 on 2 free cores (target < 15 min)")
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

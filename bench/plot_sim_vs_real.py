@@ -1,6 +1,6 @@
 """Render a top view of one simulated scan beside a real KITTI scan: ``reports/sim_vs_real.png``.
 
-    PYTHONPATH=. python bench/plot_sim_vs_real.py [--frame 95] [--seed 0] [--out reports/sim_vs_real.png]
+    PYTHONPATH=. python bench/plot_sim_vs_real.py [--frame 70] [--seed 0] [--out reports/sim_vs_real.png]
 
 Top row: bird's-eye views (velodyne frame, x forward = up, ±40 m) coloured by reflectance, the
 real scan (tests/data, KITTI 00 frame 94) and a simulated one of the default procedural drive;
@@ -49,7 +49,7 @@ def top_view(ax, points: np.ndarray, colour, title: str, extent: float, cmap: st
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frame", type=int, default=95, help="frame of the procedural drive (default 95)")
+    parser.add_argument("--frame", type=int, default=70, help="frame of the procedural drive (default 70)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--real", type=Path, default=ROOT / "tests/data/kitti/sequences/00/velodyne/000094.bin")
     parser.add_argument("--out", type=Path, default=ROOT / "reports/sim_vs_real.png")

@@ -50,7 +50,7 @@ class DemoConfig:
     workers: int = 2
     iterations: int = 2
     """Hierarchical iterations of the tiny model."""
-    epochs: int = 3
+    epochs: int = 2
     """Epochs per iteration."""
 
 
@@ -153,7 +153,8 @@ def _prepare_work(config: DemoConfig) -> None:
     work = config.work
     if config.fresh and work.exists():
         if not (work / STATE).is_file() and any(work.iterdir()):
-            raise KittiodomError(f"{work}: --fresh would delete a folder the demo did not make; choose another --out")
+            raise KittiodomError(f"{work}: --fresh would delete it, but it was not made by `kittiodom demo`; "
+                                 "choose another --out")
         shutil.rmtree(work)
     if work.exists() and any(work.iterdir()) and not (work / STATE).is_file():
         raise KittiodomError(f"{work}: exists and was not made by `kittiodom demo`; choose another --out")
@@ -163,10 +164,22 @@ def _prepare_work(config: DemoConfig) -> None:
         write_text(state, json.dumps({"kind": "kittiodom-demo", "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}))
 
 
-def run_demo(config: DemoConfig, out=sys.stdout) -> DemoResult:
+def _run_as_typed(main, argv: list[str]) -> int:
+    """``main(argv)`` with ``sys.argv`` set as if the user had typed the command, so that the
+    provenance the commands record (run.json, manifest.json) names the step, not ``demo``."""
+    saved = sys.argv
+    sys.argv = ["kittiodom", *argv]
+    try:
+        return main(argv)
+    finally:
+        sys.argv = saved
+
+
+def run_demo(config: DemoConfig, out=None) -> DemoResult:
     """Run (or resume) the demo; returns where the report is and how long each step took."""
     from kittiodom.cli import main
 
+    out = out or sys.stdout
     if config.frames < 20:
         raise KittiodomError(f"--frames must be at least 20 (got {config.frames})")
     if config.deep and not torch_available():
@@ -188,7 +201,7 @@ def run_demo(config: DemoConfig, out=sys.stdout) -> DemoResult:
             line = _display(step.argv)
         print(f"[{i}/{len(steps)}] {step.name}\n$ {line}", file=out, flush=True)
         t0 = time.perf_counter()
-        code = main(step.argv)
+        code = _run_as_typed(main, step.argv)
         if code != 0:
             raise KittiodomError(f"demo step {step.name!r} failed (exit {code}): {line}; rerun `kittiodom demo` "
                                  "to resume once fixed")

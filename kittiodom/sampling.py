@@ -204,6 +204,20 @@ def split_ground(points: np.ndarray, config: GroundConfig | None = None) -> tupl
     return estimator.getGroundIndices(), estimator.getNongroundIndices()
 
 
+def _split_points(points: np.ndarray, config: GroundConfig) -> tuple[np.ndarray, np.ndarray]:
+    """``(ground, nonground)`` xyz (K, 3) float32 C-ordered, in the order of :func:`split_ground`'s indices.
+
+    Patchwork++ hands back its own copies of the input coordinates (float32, bit-identical);
+    taking them is cheaper than indexing the input.
+    """
+    points = np.ascontiguousarray(points, dtype=np.float32)
+    estimator = _patchwork(config)
+    estimator.estimateGround(points)
+    ground = np.ascontiguousarray(estimator.getGround(), dtype=np.float32).reshape(-1, 3)
+    nonground = np.ascontiguousarray(estimator.getNonground(), dtype=np.float32).reshape(-1, 3)
+    return ground, nonground
+
+
 def ground_mask(points: np.ndarray, config: GroundConfig | None = None) -> np.ndarray:
     """Boolean mask of the ground points of (N, 4) ``x y z reflectance`` points, by Patchwork++."""
     mask = np.zeros(len(points), dtype=bool)
@@ -261,10 +275,7 @@ def sample_frame(
         xyz = np.ascontiguousarray(cropped[:, :3], dtype=np.float32)
         ng, ng_unique = _sample_part(xyz, config.nonground, rng, config.fps_height)
         return SampledFrame(ng, np.zeros((0, 3), np.float32), ng_unique, 0, len(points), len(cropped), 0)
-    ground_idx, nonground_idx = split_ground(cropped, config.ground_params)
-    xyz = np.ascontiguousarray(cropped[:, :3], dtype=np.float32)
-    ground = np.take(xyz, ground_idx, axis=0)
-    nonground = np.take(xyz, nonground_idx, axis=0)
+    ground, nonground = _split_points(cropped, config.ground_params)
     parts = []
     for part, n, other in ((nonground, config.nonground, ground), (ground, config.ground, nonground)):
         if len(part):

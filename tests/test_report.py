@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
 from pathlib import Path
 
@@ -120,7 +121,12 @@ def test_drift_table_equals_metrics_and_quoted_columns_stay_quoted(tmp_path, eva
 
 
 def test_csv_tables_keep_full_precision(tmp_path, evaluated):
-    out, _ = report(tmp_path, evaluated, literature=True)
+    out, md = report(tmp_path, evaluated, literature=True)
+    # the LaTeX table holds the same cells as the Markdown one
+    tex = (out / "tables" / "drift.tex").read_text()
+    for row in md_table(md, "Drift per sequence")[1]:
+        cells = [re.sub(r"\*\*(.+?)\*\*", r"\\textbf{\1}", c).replace("–", "--") for c in row]
+        assert " & ".join(cells) + r" \\" in tex
     drift = pd.read_csv(out / "tables" / "drift.csv", dtype={"sequence": str})
     for label in LABELS:
         m = metrics_of(evaluated, label)
@@ -174,6 +180,31 @@ def test_single_estimator_folders_with_the_same_label_are_told_apart(tmp_path):
     _, md = report(tmp_path, a, b)
     header, _ = md_table(md, "Drift per sequence")
     assert header[1:] == ["file-example_1 (run_a)", "file-example_1 (run_b)"]
+
+
+def test_sequence_without_ground_truth(tmp_path):
+    """A sequence evaluate scored without ground truth shows no figures and stays out of the mean."""
+    root = tmp_path / "kitti"
+    for seq in ("09", "11"):
+        (root / "sequences" / seq).mkdir(parents=True)
+        shutil.copy(DATA / "kitti" / "sequences" / "09" / "calib.txt", root / "sequences" / seq / "calib.txt")
+    (root / "poses").mkdir()
+    shutil.copy(DATA / "kitti" / "poses" / "09.txt", root / "poses" / "09.txt")
+    traj = tmp_path / "traj"
+    traj.mkdir()
+    shutil.copy(DATA / "trajectories" / "example_1" / "09.txt", traj / "09.txt")
+    shutil.copy(DATA / "trajectories" / "example_1" / "10.txt", traj / "11.txt")
+    argv = ["evaluate", "--estimator", f"file:{traj}", "--dataset", str(root), "--sequences", "09", "11",
+            "--out", str(tmp_path / "eval"), "--quiet", "--no-plots"]
+    assert main(argv) == 0
+    out, md = report(tmp_path, tmp_path / "eval")
+    m = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    _, body = md_table(md, "Drift per sequence")
+    rows = {r[0]: r[1] for r in body}
+    assert rows["11"] == "— / —" and "11 has no ground truth" in md
+    assert pair(rows["mean 09"]) == pair(rows["09"])
+    assert close(pair(rows["09"])[0], m["sequences"]["09"]["t_rel_pct"], 2)
+    assert (out / "plots" / "11_trajectory.png").is_file()  # the estimate alone
 
 
 def test_mean_row_prefers_test_sequences():

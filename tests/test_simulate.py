@@ -106,6 +106,7 @@ def test_other_config_or_foreign_folder_is_an_error(small, tmp_path):
         ("2 0 0 0 0 1 0 0 0 0 1 0\n", (0, 1), "not rigid"),
         ("1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0 0 1 0 0 0 0 1 30\n", (0, 2), "jumps 30.0 m"),
         ("1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0 0 1 0 0 0 0 1 0.5\n", (0, 5), "outside the trajectory"),
+        ("1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0 0 0 -1 0 0 1 0 0.5\n", (0, 2), "tilts more than 60"),
     ],
 )
 def test_bad_trajectory_is_a_clear_error_and_writes_nothing(tmp_path, capsys, content, frames, message):
@@ -246,7 +247,7 @@ def test_clean_pair_registers_to_ground_truth_with_icp(seed, i):
     est = o3d.pipelines.registration.TransformationEstimationPointToPlane()
     crit = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=60, relative_fitness=1e-9, relative_rmse=1e-9)
     T = np.eye(4)
-    for max_distance in (1.0, 0.15, 0.05):
+    for max_distance in (1.0, 0.15, 0.05, 0.02):
         T = o3d.pipelines.registration.registration_icp(src, tgt, max_distance, T, est, crit).transformation
     E = inverse(T_gt) @ T
     assert np.linalg.norm(E[:3, 3]) <= 0.01
@@ -258,3 +259,14 @@ def test_lidar_poses_from_written_camera_poses(small):
     P = kitti.read_poses(out / "poses/00.txt").poses
     np.testing.assert_allclose(camera_to_lidar(P, DEFAULT_TR)[0], np.eye(4), atol=1e-9)
     assert os.path.getsize(out / "sequences/00/calib.txt") > 0
+
+
+def test_two_sequences_share_one_root(tmp_path):
+    root = tmp_path / "root"
+    simulate(root, SimConfig(sequence_id="00", frames=(0, 2), sensor=FAST), progress=False)
+    simulate(root, SimConfig(sequence_id="01", frames=(0, 3), seed=5, sensor=FAST), progress=False)
+    data = KittiOdometry(root)
+    assert data.sequence_ids() == ["00", "01"]
+    assert len(data["00"]) == 2 and len(data["01"]) == 3
+    with pytest.raises(InputError, match="invalid sequence id"):
+        simulate(root, SimConfig(sequence_id="123", frames=(0, 2), sensor=FAST), progress=False)

@@ -42,6 +42,9 @@ class ModelConfig:
     flow_mlp: tuple[int, ...] = (128, 128, 128)
     flow_corr: str = "cosine_concat"
     """``cosine`` ([offset, 1 − cos]) or ``cosine_concat`` ([offset, 1 − cos, f1, f2]); see layers."""
+    flow_position: bool = True
+    """Append the source point's coordinates to the embedding's input (not in the paper; without
+    them rotation is not observable by the later layers, see ``docs/deep.md``)."""
     post: SAConfig = field(default_factory=lambda: SAConfig(300, 1.0, GROUP_SIZE, (128, 96, 64)))
     fc: int = 128
     keep_prob: float = 0.6

@@ -183,16 +183,23 @@ class FlowEmbedding(nn.Module):
     FlowNet3D's ``cosine_dist``) or additionally by both feature vectors
     ``[x2_j − x1_i, 1 − cos(f1_i, f2_j), f1_i, f2_j]`` (``corr="cosine_concat"``, the default),
     passed through a shared MLP and max-pooled over the ``k`` neighbours: (B, S1, mlp[-1]).
+
+    With ``position`` the source point's own coordinates ``x1_i`` (metres) are appended to every
+    pair. Set-abstraction features hold only offsets relative to their centres, so without them no
+    later layer knows *where* a displacement happens, and a rotation (displacement ∝ position)
+    cannot be told apart from its mirror image.
     """
 
     CORRELATIONS = ("cosine", "cosine_concat")
 
-    def __init__(self, k: int, in_channels: int, mlp: tuple[int, ...], corr: str = "cosine_concat"):
+    def __init__(
+        self, k: int, in_channels: int, mlp: tuple[int, ...], corr: str = "cosine_concat", position: bool = True
+    ):
         super().__init__()
         if corr not in self.CORRELATIONS:
             raise ValueError(f"flow embedding correlation must be one of {self.CORRELATIONS}, not {corr!r}")
-        self.k, self.corr = k, corr
-        c_in = 3 + 1 + (2 * in_channels if corr == "cosine_concat" else 0)
+        self.k, self.corr, self.position = k, corr, position
+        c_in = 3 + 1 + (2 * in_channels if corr == "cosine_concat" else 0) + (3 if position else 0)
         self.mlp = shared_mlp(c_in, mlp)
         self.out_channels = mlp[-1]
 
@@ -205,4 +212,6 @@ class FlowEmbedding(nn.Module):
         parts = [offsets, distance.to(f1.dtype)]
         if self.corr == "cosine_concat":
             parts += [f1e, g2]
+        if self.position:
+            parts.append(xyz1.unsqueeze(2).expand(-1, -1, self.k, -1).to(f1.dtype))
         return self.mlp(torch.cat(parts, dim=-1)).max(dim=2).values

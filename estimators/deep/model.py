@@ -52,7 +52,7 @@ class OdometryNet(nn.Module):
             c.nonground2.npoint, c.nonground2.radius, c.nonground2.nsample, self.sa1.out_channels, c.nonground2.mlp
         )
         width = self.sa2.out_channels
-        self.flow = FlowEmbedding(c.flow_k, width, c.flow_mlp, c.flow_corr)
+        self.flow = FlowEmbedding(c.flow_k, width, c.flow_mlp, c.flow_corr, c.flow_position)
         self.post = SetAbstraction(c.post.npoint, c.post.radius, c.post.nsample, self.flow.out_channels, c.post.mlp)
         self.dropout = nn.Dropout(p=1.0 - c.keep_prob)
         self.rotation_head = _head(c.flat_features, c.fc, rotation_outputs)

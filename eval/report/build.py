@@ -20,7 +20,17 @@ import matplotlib.colors
 
 from eval.report import plots
 from eval.report.ablation import find_ablations
-from eval.report.document import Bullets, Document, Heading, Image, Paragraph, Table, to_html, to_markdown
+from eval.report.document import (
+    Bullets,
+    Document,
+    Heading,
+    Image,
+    Paragraph,
+    Table,
+    table_to_latex,
+    to_html,
+    to_markdown,
+)
 from eval.report.literature import Literature, load_literature
 from eval.report.provenance import command_line, provenance_blocks
 from eval.report.runs import EstimatorResult, load_results, mean_sequences, summary_value
@@ -86,6 +96,9 @@ def _csv(folder: Path, name: str, frame) -> str:
 def _drift_section(doc, root, results, sequences, literature: Literature | None) -> None:
     table, frame = drift_table(results, sequences, literature)
     csv = _csv(root, "drift.csv", frame)
+    write_text(root / "tables" / "drift.tex", table_to_latex(
+        table, "KITTI drift t_rel (%) / r_rel (deg/100 m) over segments of 100--800 m; best measured value in bold"
+        + ("; columns marked [quoted] are quoted from the literature, not measured." if literature else ".")))
     doc.add(Heading("Drift per sequence (KITTI devkit, segments of 100–800 m)"))
     over, title = mean_sequences(sequences)
     notes = (
@@ -94,6 +107,10 @@ def _drift_section(doc, root, results, sequences, literature: Literature | None)
     )
     if len(sequences) > 1:
         notes += f" Row *{title}* is the unweighted mean over sequences {', '.join(over)}."
+    no_gt = [s for s in sequences if not all(r.has_ground_truth(s) for r in results)]
+    if no_gt:
+        notes += f" Sequence{'s' if len(no_gt) > 1 else ''} {', '.join(no_gt)} ha{'ve' if len(no_gt) > 1 else 's'} " \
+                 "no ground truth: trajectories only, no figures."
     doc.add(Paragraph(notes))
     doc.add(table)
     if len(sequences) > 1:
@@ -107,7 +124,7 @@ def _drift_section(doc, root, results, sequences, literature: Literature | None)
             "beside results on other data (e.g. simulated drives) they are context only."
         ))
         doc.add(Bullets([f"{m.label}: {m.source}" for m in literature.methods]))
-    doc.add(Paragraph(f"Table: `{csv}`."))
+    doc.add(Paragraph(f"Table: `{csv}`; LaTeX (booktabs): `tables/drift.tex`."))
 
 
 def _errors_section(doc, root, results, sequences) -> None:

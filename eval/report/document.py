@@ -115,6 +115,37 @@ def to_markdown(doc: Document) -> str:
     return "\n".join(lines).rstrip("\n") + "\n"
 
 
+_LATEX_SPECIAL = {"&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_", "{": r"\{", "}": r"\}",
+                  "~": r"\textasciitilde{}", "^": r"\textasciicircum{}", "\\": r"\textbackslash{}",
+                  "°": r"\textdegree{}", "–": "--", "—": "--"}
+
+
+def _latex_inline(text: str) -> str:
+    def esc(t: str) -> str:
+        return "".join(_LATEX_SPECIAL.get(ch, ch) for ch in t)
+
+    out, pos = [], 0
+    for m in _INLINE.finditer(text):
+        out.append(esc(text[pos:m.start()]))
+        out.append(r"\textbf{" + esc(m.group(1)) + "}" if m.group(1) is not None else r"\texttt{" + esc(m.group(2)) + "}")
+        pos = m.end()
+    out.append(esc(text[pos:]))
+    return "".join(out)
+
+
+def table_to_latex(table: Table, caption: str = "") -> str:
+    """A booktabs ``tabular`` of ``table`` (bold kept), ready to paste into a paper."""
+    spec = "".join("r" if a == "r" else "l" for a in _aligns(table))
+    lines = [r"\begin{table}[t]", r"\centering", r"\begin{tabular}{" + spec + "}", r"\toprule",
+             " & ".join(_latex_inline(h) for h in table.header) + r" \\", r"\midrule"]
+    lines += [" & ".join(_latex_inline(c) for c in row) + r" \\" for row in table.rows]
+    lines += [r"\bottomrule", r"\end{tabular}"]
+    if caption:
+        lines.append(r"\caption{" + _latex_inline(caption) + "}")
+    lines.append(r"\end{table}")
+    return "\n".join(lines) + "\n"
+
+
 _CSS = """
 body{font-family:-apple-system,"Segoe UI",Helvetica,Arial,sans-serif;max-width:1100px;margin:2em auto;
 padding:0 1em;color:#1f2328;line-height:1.45}

@@ -18,6 +18,7 @@ import pandas as pd  # noqa: E402
 from matplotlib import colormaps  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
+from eval.align import align  # noqa: E402
 from eval.report.runs import EstimatorResult  # noqa: E402
 from kittiodom.errors import InputError  # noqa: E402
 from kittiodom.kitti import read_poses  # noqa: E402
@@ -48,20 +49,45 @@ def _read_csv(path: Path | None) -> pd.DataFrame | None:
     return df if len(df) else None
 
 
+def _aligned_positions(gt: np.ndarray, result: EstimatorResult, est_file: Path) -> np.ndarray:
+    """Estimated positions as scored: aligned to the ground truth the way ``evaluate`` did it
+    (re-anchored at the first common frame, then ``--align``), in the frame of ``gt[0]``."""
+    est = read_poses(est_file)
+    frames = np.asarray(est.frames, dtype=int)
+    if len(frames) == 0 or frames[-1] >= len(gt):
+        raise InputError(f"estimate has frames beyond the ground truth ({len(gt)} poses)", est_file)
+    method = str(result.run.get("align") or result.metrics.get("align") or "none")
+    _, aligned, _ = align(gt[frames], est.poses, method)
+    anchor = np.linalg.inv(gt[0]) @ gt[frames[0]]
+    return (anchor @ aligned)[:, :3, 3]
+
+
 def trajectory_plot(results: list[EstimatorResult], sequence: str, colours: dict, path: Path) -> bool:
-    """Top view (camera-0 x right, z forward) of every estimate against the ground truth."""
+    """Top view (camera-0 x right, z forward) of every estimate against the ground truth.
+
+    Both start at the origin (the ground truth re-anchored at its first pose, ``P_0⁻¹ P_i``), as
+    they were scored.
+    """
     gt_file = next((f for r in results if (f := r.file(f"gt/{sequence}.txt"))), None)
     estimates = [(r, f) for r in results if (f := r.file(f"{sequence}.txt"))]
     if not estimates:
         return False
     fig = Figure(figsize=(6.4, 5.6))
     ax = fig.add_subplot()
-    if gt_file is not None:
-        p = read_poses(gt_file).positions
+    gt = read_poses(gt_file).poses if gt_file is not None else None
+    if gt is not None:
+        p = (np.linalg.inv(gt[0]) @ gt)[:, :3, 3]
         ax.plot(p[:, 0], p[:, 2], color=GT_COLOUR, lw=2.0, label="ground truth")
-        ax.plot(p[0, 0], p[0, 2], "o", color=GT_COLOUR, ms=6, label="start")
+    else:
+        p = np.zeros((1, 3))
+        ax.text(0.02, 0.02, "no ground truth", transform=ax.transAxes)
+    ax.plot(p[0, 0], p[0, 2], "o", color=GT_COLOUR, ms=6, label="start")
     for r, f in estimates:
-        p = read_poses(f).positions
+        if gt is not None:
+            p = _aligned_positions(gt, r, f)
+        else:
+            poses = read_poses(f).poses
+            p = (np.linalg.inv(poses[0]) @ poses)[:, :3, 3]
         ax.plot(p[:, 0], p[:, 2], color=colours[r.label], lw=1.3, label=r.label)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("z (m)")

@@ -27,14 +27,16 @@ class SensorConfig:
     mount_height: float = 1.73
     range_noise_std: float = 0.02
     """Gaussian range noise (m); 0 gives exact points on the surfaces hit."""
-    dropout: float = 0.02
+    dropout: float = 0.01
     """Probability that a return is lost at random."""
     weak_return_range: float = 55.0
     """Range (m) at which a return of reflectance 0.1 is lost half of the time (1/r² law)."""
     reflectance_noise_std: float = 0.04
     occlusion_rear_deg: float = -16.0
-    """Beams below this elevation see the car's own roof within ±30° of straight back (None: off)."""
-    occlusion_front_deg: float = -21.5
+    """Beams below this elevation see the car's own roof within ±30° of straight back (-90: off)."""
+    occlusion_rear_wide_deg: float = -21.0
+    """Beams below this elevation see the roof within ±60° of straight back."""
+    occlusion_front_deg: float = -20.5
     """Beams below this elevation see the bonnet within ±30° of straight ahead."""
 
 
@@ -55,16 +57,18 @@ class WorldConfig:
     segment_length: tuple[float, float] = (60.0, 160.0)
     building_length: tuple[float, float] = (8.0, 30.0)
     building_gap: tuple[float, float] = (1.0, 12.0)
-    building_gap_probability: float = 0.35
+    building_gap_probability: float = 0.3
     building_setback: tuple[float, float] = (0.5, 5.0)
     building_depth: tuple[float, float] = (8.0, 16.0)
     building_height: tuple[float, float] = (5.0, 18.0)
     background_building_probability: float = 0.35
     parked_car_spacing: tuple[float, float] = (0.6, 6.0)
-    parked_car_probability: float = 0.5
+    parked_car_probability: float = 0.6
     tree_spacing: tuple[float, float] = (6.0, 15.0)
     pole_spacing: tuple[float, float] = (15.0, 40.0)
     hedge_probability: float = 0.9
+    junction_spacing: tuple[float, float] = (70.0, 200.0)
+    """Path length between side streets (on straight stretches; one or both sides)."""
     moving_vehicles_per_100m: float = 1.2
     moving_speed: tuple[float, float] = (6.0, 13.0)
     lane_offset: float = 3.2

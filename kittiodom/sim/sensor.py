@@ -47,14 +47,15 @@ def ray_directions(azimuth_steps: int) -> np.ndarray:
 
 
 def ego_occlusion(azimuth_steps: int, config: SensorConfig) -> np.ndarray:
-    """Rays (ring-major mask) blocked by the KITTI car itself: the rear for beams below
-    ``occlusion_rear_deg`` within ±30° of straight back, the bonnet below ``occlusion_front_deg``
-    within ±30° of straight ahead (as the azimuth gaps of the lowest rings of real scans show)."""
+    """Rays (ring-major mask) blocked by the KITTI car itself, as the azimuth gaps of the lowest
+    rings of real scans show: its roof behind the sensor (beams below ``occlusion_rear_deg``
+    within ±30° of straight back, below ``occlusion_rear_wide_deg`` within ±60°) and the bonnet
+    (below ``occlusion_front_deg`` within ±30° of straight ahead)."""
     el = beam_elevations()[:, None]
     az = np.degrees(2.0 * np.pi / azimuth_steps * np.arange(azimuth_steps))[None, :]
-    az = (az + 180.0) % 360.0 - 180.0
-    rear = (np.abs(az) > 150.0) & (el < config.occlusion_rear_deg)
-    front = (np.abs(az) < 30.0) & (el < config.occlusion_front_deg)
+    az = np.abs((az + 180.0) % 360.0 - 180.0)
+    rear = ((az > 150.0) & (el < config.occlusion_rear_deg)) | ((az > 120.0) & (el < config.occlusion_rear_wide_deg))
+    front = (az < 30.0) & (el < config.occlusion_front_deg)
     return (rear | front).reshape(-1)
 
 

@@ -30,6 +30,7 @@ PATH_STEP = 0.5
 GROUND_STEP = 1.0
 MARK_HALF = 0.07
 LANE_LINE = 1.6
+SIDE_STREET_LENGTH = 40.0
 GLASS_ALBEDO = 0.03
 """Car windows and building windows return almost nothing (KITTI's many zero reflectances)."""
 WINDOW_PITCH = (3.0, 3.2)
@@ -219,10 +220,35 @@ class _Builder:
         n = len(knots)
         self.w_knots = np.stack([rng.uniform(*cfg.road_left, size=n), rng.uniform(*cfg.road_right, size=n)])
         self.ws_knots = rng.uniform(*cfg.sidewalk_width, size=(2, n))
-        zones = rng.choice(["urban", "residential", "open"], p=[0.35, 0.45, 0.2], size=(2, n - 1))
+        zones = rng.choice(["urban", "residential", "open"], p=[0.4, 0.5, 0.1], size=(2, n - 1))
         self.segments = [[_Segment(knots[i], knots[i + 1], zones[side, i]) for i in range(n - 1)] for side in (0, 1)]
         self.instance = 1
         self.objects: dict[str, list] = {k: [] for k in ("box", "tree", "pole", "car", "bush")}
+        self.junctions = self._place_junctions()
+
+    def _place_junctions(self) -> np.ndarray:
+        """Side streets (K, 3): path length, side (0 left, 1 right), half width; on straight road only."""
+        rng, rows = self.rng, []
+        s = self.s_lo + rng.uniform(20, 100)
+        while s < self.s_hi:
+            if float(self.path.curvature(np.array([s]), 25.0)[0]) < 1.0 / 100.0:
+                u = rng.random()
+                sides = (0, 1) if u < 0.35 else (0,) if u < 0.65 else (1,)
+                half = rng.uniform(3.5, 6.0)
+                rows += [(s, side, half) for side in sides]
+            s += rng.uniform(*self.cfg.junction_spacing)
+        return np.array(rows, dtype=float).reshape(-1, 3)
+
+    def in_junction(self, s: np.ndarray, half_len: np.ndarray | float, side: np.ndarray | int,
+                    extra: float = 0.0) -> np.ndarray:
+        """Whether the stretch ``s ± half_len`` on ``side`` reaches into a side street's mouth."""
+        s = np.atleast_1d(np.asarray(s, float))
+        out = np.zeros(len(s), bool)
+        side = np.broadcast_to(side, s.shape)
+        for sj, jside, half in self.junctions:
+            reach = half + float(self.ws(sj, int(jside))) + extra
+            out |= (side == jside) & (np.abs(s - sj) < reach + half_len)
+        return out
 
     def w(self, s: np.ndarray, side: int) -> np.ndarray:
         """Road edge distance (m) from the ego path on ``side`` (0 left, 1 right)."""
@@ -253,8 +279,10 @@ class _Builder:
             # a road crown falling to the kerbs, and terrain sloping up or down from the pavement
             H[:, :7] -= 0.02 * D[:, :7]
             H[:, 6:] -= 0.02 * w[:, None]
+            H[:, 7] += 0.02 * ws  # pavements drain towards the road
             slope = np.interp(s, self.knots, self.rng.uniform(-0.06, 0.1, len(self.knots)))
-            H[:, 8:] += slope[:, None] * (D[:, 8:] - D[:, 7:8])
+            step = np.interp(s, self.knots, self.rng.uniform(-0.1, 0.4, len(self.knots)))  # gardens, verges
+            H[:, 8:] += (0.02 * ws + step)[:, None] + slope[:, None] * (D[:, 8:] - D[:, 7:8])
             H[:, 8:] += self.rng.normal(0.0, 0.08, size=(m, D.shape[1] - 8))
             nb = D.shape[1] - 1
             lab = np.full((m - 1, nb), C.TERRAIN, np.uint32)
@@ -270,6 +298,9 @@ class _Builder:
             alb[:, 6] = 0.38
             terrain_alb = np.interp(s[:-1], self.knots, self.rng.uniform(0.4, 0.55, len(self.knots)))
             alb[:, 7:] = terrain_alb[:, None]
+            mouth = self.in_junction(0.5 * (s[:-1] + s[1:]), 0.0, side)
+            lab[mouth, 3] = C.ROAD
+            alb[mouth, 3] = road_alb[:-1][mouth]
             V = o[:, None, :] + sign * D[..., None] * R[:, None, :, 1] + H[..., None] * R[:, None, :, 2]
             clear = path.clearance(V[..., :2])
             valid = clear >= D - (0.75 + 0.08 * D)
@@ -277,26 +308,72 @@ class _Builder:
             a, b, c, e = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
             ok = valid[:-1, :-1] & valid[1:, :-1] & valid[1:, 1:] & valid[:-1, 1:]
             ok &= self._in_range(s[:-1])[:, None]
+            ok[mouth, 5:] = False
             tris = np.concatenate([np.stack([a[ok], b[ok], c[ok]], 1), np.stack([a[ok], c[ok], e[ok]], 1)])
             meshes.append(Mesh(V.reshape(-1, 3), tris, np.tile(lab[ok], 2), np.tile(alb[ok], 2)))
+        for sj, side, half in self.junctions:
+            if self._in_range(np.array([sj]))[0]:
+                meshes.append(self._side_street(float(sj), int(side), float(half)))
         return Mesh.concat(meshes)
+
+    def _side_street(self, sj: float, side: int, half: float) -> Mesh:
+        """A road leaving the main road at ``sj`` on ``side``: carriageway, kerbs, pavements, 40 m long."""
+        cfg, path = self.cfg, self.path
+        sign = 1.0 if side == 0 else -1.0
+        o, R = path.frame(np.array([sj]))
+        o, x, y, z = o[0], R[0, :, 0], R[0, :, 1], R[0, :, 2]
+        w, ws = float(self.w(sj, side)), float(self.ws(sj, side))
+        h_road = -0.02 * w
+        h_side = h_road + cfg.kerb_height
+        a = np.array([-(half + ws + 1.0), -half, -half, half, half, half + ws + 1.0])
+        h = np.array([h_side, h_side, h_road, h_road, h_side, h_side])
+        d = w + np.arange(0.0, SIDE_STREET_LENGTH + 0.1, 2.5)
+        V = o + a[None, :, None] * x + sign * d[:, None, None] * y + h[None, :, None] * z
+        clear = path.clearance(V[..., :2])
+        valid = clear >= d[:, None] - (0.75 + 0.08 * d[:, None])
+        nr, nc = V.shape[:2]
+        idx = np.arange(nr * nc).reshape(nr, nc)
+        q0, q1, q2, q3 = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
+        ok = valid[:-1, :-1] & valid[1:, :-1] & valid[1:, 1:] & valid[:-1, 1:]
+        lab = np.tile(np.array([C.SIDEWALK, C.SIDEWALK, C.ROAD, C.SIDEWALK, C.SIDEWALK], np.uint32), (nr - 1, 1))
+        alb = np.tile(np.array([0.38, 0.42, 0.34, 0.42, 0.38], np.float32), (nr - 1, 1))
+        tris = np.concatenate([np.stack([q0[ok], q1[ok], q2[ok]], 1), np.stack([q0[ok], q2[ok], q3[ok]], 1)])
+        return Mesh(V.reshape(-1, 3), tris, np.tile(lab[ok], 2), np.tile(alb[ok], 2))
 
     def _in_range(self, s: np.ndarray) -> np.ndarray:
         return (s >= self.s_lo) & (s <= self.s_hi)
 
     # --- objects -------------------------------------------------------------------------
-    def add_box(self, s, d, h0, length, depth, height, yaw, label, albedo, clearance):
-        self.objects["box"].append((s, d, h0, length, depth, height, yaw, label, albedo, clearance))
+    def add_box(self, s, d, h0, length, depth, height, yaw, label, albedo, clearance, in_junction=False):
+        """A box centred at road coordinates (s, d), ``length`` along the road (before ``yaw``)."""
+        self.objects["box"].append((s, d, h0, length, depth, height, yaw, label, albedo, clearance, in_junction))
 
     def populate(self) -> None:
-        cfg, rng = self.cfg, self.rng
         for side, sign in ((0, 1.0), (1, -1.0)):
             for seg in self.segments[side]:
                 if seg.s1 < self.s_lo or seg.s0 > self.s_hi:
                     continue
                 self._buildings(seg, side, sign)
                 self._street_furniture(seg, side, sign)
-        del cfg, rng
+        for sj, side, half in self.junctions:
+            self._side_street_buildings(float(sj), int(side), float(half))
+
+    def _side_street_buildings(self, sj: float, side: int, half: float) -> None:
+        """Buildings flanking a side street, their long sides along it."""
+        rng = self.rng
+        sign = 1.0 if side == 0 else -1.0
+        edge = float(self.w(sj, side) + self.ws(sj, side))
+        for flank in (-1.0, 1.0):
+            start = edge + rng.uniform(0.5, 4.0)
+            while start < edge + SIDE_STREET_LENGTH - 8:
+                if rng.random() < 0.75:
+                    ln, depth = rng.uniform(8, 25), rng.uniform(8, 14)
+                    back = half + float(self.ws(sj, side)) + rng.uniform(0.5, 4.0)
+                    self.add_box(sj + flank * (back + depth / 2), sign * (start + ln / 2), -0.5, ln, depth,
+                                 rng.uniform(5, 16), np.pi / 2, C.BUILDING, rng.uniform(0.28, 0.55), edge,
+                                 in_junction=True)
+                    start += ln
+                start += rng.uniform(2, 10)
 
     def _buildings(self, seg: _Segment, side: int, sign: float) -> None:
         cfg, rng = self.cfg, self.rng
@@ -361,14 +438,16 @@ class _Builder:
         fill = rng.uniform(0.5, 1.0) * cfg.parked_car_probability if seg.zone != "open" else 0.1
         s = seg.s0 + rng.uniform(0, 5)
         while s < seg.s1:
-            length = rng.uniform(3.8, 4.9)
+            van = rng.random() < 0.15
+            length = rng.uniform(4.9, 6.0) if van else rng.uniform(3.8, 4.9)
+            width = rng.uniform(1.9, 2.05) if van else rng.uniform(1.65, 1.9)
+            height = rng.uniform(1.9, 2.4) if van else rng.uniform(1.4, 1.7)
             # parked along the kerb, half on the pavement where the road is narrow; not at junctions
             d_min = PARK_MIN if side == 1 else cfg.lane_offset + 2.05
             room = float(self.path.curvature(np.array([s]))[0]) < 1.0 / 60.0
             if room and rng.random() < fill:
                 d = max(float(self.w(s, side)) - 1.05, d_min)
-                self.objects["car"].append((s, sign * d, length, rng.uniform(1.65, 1.9),
-                                            rng.uniform(1.4, 1.7), rng.normal(0, 0.03), self.instance))
+                self.objects["car"].append((s, sign * d, length, width, height, rng.normal(0, 0.03), self.instance))
                 self.instance += 1
             s += length + rng.uniform(*cfg.parked_car_spacing)
         if seg.zone != "urban":
@@ -398,21 +477,25 @@ class _Builder:
         xy = pos[:, None, :2] + np.einsum("kij,kpj->kpi", R[:, :2, :2], local)
         return self.path.clearance(xy).min(axis=1) >= np.asarray(need) - 0.35
 
+    def _clear_of_junctions(self, s: np.ndarray, d: np.ndarray, half_len: np.ndarray | float) -> np.ndarray:
+        return ~self.in_junction(s, half_len, np.where(np.asarray(d) >= 0, 0, 1), extra=0.5)
+
     def meshes(self) -> Mesh:
         rng = self.rng
         out = [self.ground()]
         if self.objects["box"]:
             b = np.array(self.objects["box"], dtype=float)
-            s, d, h0, ln, dep, hgt, yaw, lab, alb, need = b.T
+            s, d, h0, ln, dep, hgt, yaw, lab, alb, need, jok = b.T
             R, pos = self._frames(s, d, h0, yaw)
             ok = self._clear(R, pos, ln / 2, dep / 2, need) & self._in_range(s)
+            ok &= (jok > 0) | self._clear_of_junctions(s, d, ln / 2)
             out.append(place(unit_box(), np.c_[ln, dep, hgt][ok], R[ok], pos[ok], lab[ok].astype(np.uint32), alb[ok]))
         if self.objects["pole"]:
             p = np.array(self.objects["pole"], dtype=float)
             s, d, hgt, sign = p.T
             R, pos = self._frames(s, d, np.zeros(len(s)), np.zeros(len(s)))
             r = rng.uniform(0.07, 0.12, len(s))
-            ok = self._clear(R, pos, r, r, np.abs(d) - 0.1) & self._in_range(s)
+            ok = self._clear(R, pos, r, r, np.abs(d) - 0.1) & self._in_range(s) & self._clear_of_junctions(s, d, r)
             out.append(place(unit_cylinder(8), np.c_[r, r, hgt][ok], R[ok], pos[ok], C.POLE, 0.42))
             sg = ok & (sign > 0)
             off = np.c_[np.zeros(len(s)), np.zeros(len(s)), rng.uniform(2.0, 2.8, len(s))]
@@ -424,11 +507,12 @@ class _Builder:
             k = len(s)
             R, pos = self._frames(s, d, np.zeros(k), rng.uniform(0, 2 * np.pi, k))
             trunk_r, trunk_h = rng.uniform(0.12, 0.25, k), rng.uniform(1.8, 3.2, k)
+            rxy, rz = rng.uniform(1.8, 3.8, k), rng.uniform(1.5, 3.2, k)
             ok = self._clear(R, pos, trunk_r, trunk_r, need - 0.2) & self._in_range(s)
+            ok &= self._clear_of_junctions(s, d, rxy)
             out.append(place(unit_cylinder(8), np.c_[trunk_r, trunk_r, trunk_h + 0.5][ok], R[ok], pos[ok],
                              C.TRUNK, 0.38))
             sv, sf = unit_sphere(2)
-            rxy, rz = rng.uniform(1.8, 3.8, k), rng.uniform(1.5, 3.2, k)
             crowns = []
             for i in np.flatnonzero(ok):
                 bumpy = sv * rng.uniform(0.82, 1.15, (len(sv), 1))
@@ -441,7 +525,8 @@ class _Builder:
             parts = []
             for s, d, ln, hg, edge in self.objects["bush"]:
                 R, pos = self._frames(np.array([s]), np.array([d]), np.array([-0.3]), np.zeros(1))
-                if not (self._clear(R, pos, np.array([ln / 2]), np.array([0.8]), [edge])[0] and self._in_range(s)):
+                if not (self._clear(R, pos, np.array([ln / 2]), np.array([0.8]), [edge])[0] and self._in_range(s)
+                        and self._clear_of_junctions(np.array([s]), np.array([d]), ln / 2)[0]):
                     continue
                 bumpy = sv * rng.uniform(0.8, 1.2, (len(sv), 1))
                 parts.append(place((bumpy, sf), np.array([[ln / 2, 0.9, hg]]), R, pos, C.VEGETATION,
@@ -452,6 +537,7 @@ class _Builder:
             s, d, ln, wd, hg, yaw, inst = c.T
             R, pos = self._frames(s, d, np.zeros(len(s)), yaw)
             ok = self._clear(R, pos, ln / 2, wd / 2, np.abs(d) - wd / 2 - 0.1) & self._in_range(s)
+            ok &= self._clear_of_junctions(s, d, ln / 2)
             label = C.CAR | (inst[ok].astype(np.uint32) << 16)
             alb = rng.choice([0.12, 0.2, 0.35, 0.55, 0.75], size=int(ok.sum()))
             out.append(car_meshes(np.c_[ln, wd, hg][ok], R[ok], pos[ok], label, alb))

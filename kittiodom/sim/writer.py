@@ -16,6 +16,7 @@ same number of points, so an interrupted run resumes where it stopped.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import dataclasses
 import json
 import multiprocessing as mp
 import re
@@ -79,13 +80,11 @@ def load_poses(config: SimConfig) -> tuple[np.ndarray, np.ndarray]:
             f"not a valid trajectory: the sensor jumps {step[i]:.1f} m between frames (more than {MAX_STEP} m)",
             path, int(lines[i + 1]),
         )
-    up = Q[:, 2, 2] if len(Q) else np.ones(1)
     Q = inverse(Q[0]) @ Q
     if np.any(Q[:, 2, 2] < 0.5):
         i = int(np.argmax(Q[:, 2, 2] < 0.5))
         raise InputError("not a valid trajectory: the sensor tilts more than 60° from its first pose "
                          "(wrong calib or not a KITTI pose file?)", path, int(lines[i]))
-    del up
     return Q, Tr
 
 
@@ -178,7 +177,7 @@ def simulate(out_root: str | Path, config: SimConfig, workers: int = 1, progress
     """
     out_root = Path(out_root)
     seq = sequence_id(config.sequence_id)
-    config = SimConfig(**{**config.__dict__, "sequence_id": seq})
+    config = dataclasses.replace(config, sequence_id=seq, frames=tuple(int(f) for f in config.frames))
     seq_dir = out_root / "sequences" / seq
     Q, Tr = load_poses(config)
     if _check_out(out_root, seq, config):
@@ -216,8 +215,13 @@ def _run(todo: list[int], world: World, config: SimConfig, seq_dir: Path, Q: np.
         finally:
             _WORKER.clear()
         return
-    methods = mp.get_all_start_methods()
-    ctx = mp.get_context("fork" if "fork" in methods else "spawn")
+    # forkserver: workers fork from a clean server process (forking a process whose Embree/TBB
+    # threads already run is unsafe); the server imports the scanner once.
+    if "forkserver" in mp.get_all_start_methods():
+        ctx = mp.get_context("forkserver")
+        ctx.set_forkserver_preload(["kittiodom.sim.scanner"])
+    else:
+        ctx = mp.get_context("spawn")
     with cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
                                 initargs=(world, config, seq_dir, Q)) as pool:
         for _ in wrap(pool.map(_write_frame, todo)):
