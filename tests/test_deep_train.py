@@ -110,6 +110,10 @@ def test_cli_train_and_bad_input(shards, tmp_path, capsys):
     before = (out / "iter_1" / "best.pt").read_bytes()
     assert main(args + ["--resume", "--iterations", "2"]) == 0  # one more iteration on top of the first
     assert ckpt.trained_iterations(out) == 2 and (out / "iter_1" / "best.pt").read_bytes() == before
+    # resuming on shards sampled differently from the run's
+    other = make_shards(tmp_path / "other", frames=3, nonground=512, ground=128)
+    assert main(["train", "--shards", str(other)] + args[3:] + ["--resume"]) == 2
+    assert "trained on sampling '384+128', the shards are sampled as '512+128'" in capsys.readouterr().err
     # the model does not fit the shards' sampling
     assert main(["train", "--shards", str(shards), "--out", str(tmp_path / "p"), "--preset", "paper"]) == 2
     assert "expects 8000 nonground" in capsys.readouterr().err

@@ -354,6 +354,21 @@ def test_mixed_alignment_is_refused(tmp_path, evaluated, capsys):
     _fails(["report", str(evaluated), str(other), "--out", str(tmp_path / "out")], capsys, "aligned differently")
 
 
+def test_own_literature_file_and_unknown_set(tmp_path, evaluated, capsys):
+    mine = tmp_path / "mine.json"
+    mine.write_text(json.dumps({"title": "my lab's numbers", "source": {"citation": "lab notes"},
+                                "methods": [{"label": "LabNet", "source": "us", "values": {"09": [1.5, 0.5]}}]}))
+    out = tmp_path / "own"
+    assert main(["report", str(evaluated), "--out", str(out), "--literature", str(mine)]) == 0
+    header, body = md_table((out / "report.md").read_text(), "Drift per sequence")
+    assert header[-1] == "LabNet [quoted]" and [r[-1] for r in body] == ["1.50 / 0.50", "— / —", "— / —"]
+    _fails(["report", str(evaluated), "--out", str(tmp_path / "x"), "--literature", "nope"], capsys,
+           "unknown literature set")
+    mine.write_text('{"methods": [{"label": "x"}]}')
+    _fails(["report", str(evaluated), "--out", str(tmp_path / "x"), "--literature", str(mine)], capsys,
+           "malformed literature file")
+
+
 def test_empty_set(tmp_path, capsys):
     from eval.report import ReportRequest, build_report
 

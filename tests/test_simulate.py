@@ -192,7 +192,7 @@ def test_clean_points_lie_on_the_surfaces_they_hit():
         t = k * 0.1
         pts, labels = scanner.scan(k, Q[k], t)
         xyz = _world_points(pts, Q[k])
-        moving = (labels & 0xFFFF) == C.MOVING_CAR
+        moving = np.isin(labels & 0xFFFF, [C.MOVING_CAR, C.MOVING_PERSON])
         d_static = static_scene.compute_distance(o3d.core.Tensor(xyz[~moving].astype(np.float32))).numpy()
         assert np.percentile(d_static, 99.9) < 2e-3 and d_static.max() < 1e-2
         if moving.any():
@@ -219,6 +219,12 @@ def test_moving_vehicles_follow_the_road_at_constant_speed():
         np.testing.assert_allclose(pos, expected, atol=1e-9)
         np.testing.assert_allclose(np.linalg.det(R), 1.0)
     assert seen >= 8
+    idx, R, pos = world.pedestrian_poses(5.0)
+    p = world.pedestrians
+    assert len(idx) >= 2 and np.all(np.abs(p.speed) <= 1.6) and np.all(np.abs(p.d) > 4.0)  # on the pavements
+    later = world.pedestrian_poses(6.0)
+    common, i0, i1 = np.intersect1d(idx, later[0], return_indices=True)
+    assert np.all(np.linalg.norm(later[2][i1] - pos[i0], axis=1) < 1.7)
     idx0, _, p0 = world.vehicle_poses(5.0)
     idx1, _, p1 = world.vehicle_poses(5.1)
     common, i0, i1 = np.intersect1d(idx0, idx1, return_indices=True)
@@ -234,7 +240,7 @@ def test_clean_pair_registers_to_ground_truth_with_icp(seed, i):
     from kittiodom.sim.scanner import Scanner
 
     config = SimConfig(frames=(0, 300), seed=seed, sensor=dataclasses.replace(CLEAN, azimuth_steps=1000),
-                       world=WorldConfig(moving_vehicles_per_100m=0.0))
+                       world=WorldConfig(moving_vehicles_per_100m=0.0, pedestrians_per_100m=0.0))
     Q, _, world = prepare_world(config)
     scanner = Scanner(world, config.sensor, config.seed)
     source, _ = scanner.scan(i, Q[i], i * 0.1)

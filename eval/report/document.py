@@ -37,6 +37,10 @@ class Table:
     align: list[str] | None = None
     """Per column ``"l"`` or ``"r"``; default: first column left, the rest right."""
     caption: str | None = None
+    groups: list[tuple[str, int]] | None = None
+    """Optional header row above the columns (HTML only): ``[(label, columns spanned)]``."""
+    muted_from: int | None = None
+    """Columns from this index on are shown muted (HTML only; e.g. quoted figures)."""
 
 
 @dataclass
@@ -62,7 +66,7 @@ class Document:
         self.blocks.extend(blocks)
 
 
-_INLINE = re.compile(r"\*\*(.+?)\*\*|`([^`]+)`")
+_INLINE = re.compile(r"\*\*(.+?)\*\*|`([^`]+)`|\*([^*\s][^*]*)\*")
 
 
 def _inline_html(text: str) -> str:
@@ -71,8 +75,10 @@ def _inline_html(text: str) -> str:
         out.append(html.escape(text[pos:m.start()]))
         if m.group(1) is not None:
             out.append(f"<strong>{html.escape(m.group(1))}</strong>")
-        else:
+        elif m.group(2) is not None:
             out.append(f"<code>{html.escape(m.group(2))}</code>")
+        else:
+            out.append(f"<em>{html.escape(m.group(3))}</em>")
         pos = m.end()
     out.append(html.escape(text[pos:]))
     return "".join(out)
@@ -127,7 +133,12 @@ def _latex_inline(text: str) -> str:
     out, pos = [], 0
     for m in _INLINE.finditer(text):
         out.append(esc(text[pos:m.start()]))
-        out.append(r"\textbf{" + esc(m.group(1)) + "}" if m.group(1) is not None else r"\texttt{" + esc(m.group(2)) + "}")
+        if m.group(1) is not None:
+            out.append(r"\textbf{" + esc(m.group(1)) + "}")
+        elif m.group(2) is not None:
+            out.append(r"\texttt{" + esc(m.group(2)) + "}")
+        else:
+            out.append(r"\emph{" + esc(m.group(3)) + "}")
         pos = m.end()
     out.append(esc(text[pos:]))
     return "".join(out)
@@ -153,7 +164,8 @@ h1{border-bottom:1px solid #d0d7de;padding-bottom:.3em}h2{border-bottom:1px soli
 margin-top:1.6em}
 table{border-collapse:collapse;margin:.6em 0 1.2em;font-size:.92em}
 th,td{border:1px solid #d0d7de;padding:4px 9px}th{background:#f6f8fa}tr:nth-child(even) td{background:#fbfcfd}
-td.r,th.r{text-align:right}td.l,th.l{text-align:left}
+td.r,th.r{text-align:right}td.l,th.l{text-align:left}td:first-child{white-space:nowrap}
+td.q,th.q{color:#57606a;background:#f3f4f6;font-style:italic}th.g{text-align:center;font-weight:600}
 figure{margin:1em 0}figure img{max-width:100%;height:auto;border:1px solid #eee}
 figcaption{font-style:italic;color:#57606a;font-size:.9em}
 code{background:#f6f8fa;padding:.1em .3em;border-radius:4px;font-size:.9em}
@@ -186,9 +198,16 @@ def to_html(doc: Document, root: Path) -> str:
             aligns = _aligns(b)
             if b.caption:
                 parts.append(f'<p class="caption">{_inline_html(b.caption)}</p>')
-            head = "".join(f'<th class="{a}">{_inline_html(h)}</th>' for h, a in zip(b.header, aligns, strict=True))
+            muted = b.muted_from if b.muted_from is not None else len(b.header)
+            classes = [f"{a} q" if i >= muted else a for i, a in enumerate(aligns)]
+            head = "".join(f'<th class="{c}">{_inline_html(h)}</th>' for h, c in zip(b.header, classes, strict=True))
+            if b.groups:
+                head = "</tr><tr>".join([
+                    "".join(f'<th colspan="{n}" class="g">{_inline_html(label)}</th>' for label, n in b.groups),
+                    head,
+                ])
             body = "".join(
-                "<tr>" + "".join(f'<td class="{a}">{_inline_html(c)}</td>' for c, a in zip(row, aligns, strict=True))
+                "<tr>" + "".join(f'<td class="{c}">{_inline_html(v)}</td>' for v, c in zip(row, classes, strict=True))
                 + "</tr>"
                 for row in b.rows
             )

@@ -34,10 +34,14 @@ def data_path(filename: str) -> Path:
 
 
 def load_literature(name: str) -> Literature:
-    """The quoted figures called ``name`` (``paper``: Table 3 of the seed paper)."""
-    if name not in SETS:
-        raise InputError(f"unknown literature set {name!r}; available: {', '.join(sorted(SETS))}")
-    path = data_path(SETS[name])
+    """The quoted figures called ``name`` (``paper``: Table 3 of the seed paper), or read from a
+    JSON file of the same schema (``kittiodom/data/README.md``)."""
+    if name in SETS:
+        path = data_path(SETS[name])
+    elif name.endswith(".json") or Path(name).is_file():
+        path = Path(name)
+    else:
+        raise InputError(f"unknown literature set {name!r}; available: {', '.join(sorted(SETS))}, or a JSON file")
     doc = read_json(path)
     try:
         methods = [

@@ -91,5 +91,41 @@ def provenance_blocks(
         summary = {k: v for k, v in run.summary.items() if k not in ("history",)}
         if summary.get("command"):
             blocks.append(Code("$ " + command_line(summary.get("command")), "console"))
-        blocks.append(Code(json.dumps(summary, indent=2, default=str)[:20000], "json"))
+        compact = {k: summary[k] for k in ("version", "train_config", "sampling", "complete") if k in summary}
+        if isinstance(summary.get("model_config"), dict):
+            compact["model"] = summary["model_config"].get("name")
+        if isinstance(summary.get("iterations"), list):
+            compact["iterations"] = [{k: it.get(k) for k in ("iteration", "best_epoch", "epochs_done")}
+                                     for it in summary["iterations"] if isinstance(it, dict)]
+        blocks.append(Paragraph(f"Full record: `{display_path(run.folder / 'run.json')}`."))
+        blocks.append(Code(json.dumps(compact, indent=2, default=str), "json"))
+        for key in ("shards", "val_shards"):
+            if isinstance(summary.get(key), str):
+                blocks += _manifest_blocks(key, Path(summary[key]))
+    return blocks
+
+
+def _manifest_blocks(role: str, shards: Path) -> list:
+    """What a training run's shards were made from: the prepare command and source checksums."""
+    try:
+        manifest = json.loads((shards / "manifest.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return [Paragraph(f"{role}: `{shards}` (manifest not readable)")]
+    counts = manifest.get("counts") or {}
+    sampling = (manifest.get("sampling") or {}).get("name", "—")
+    items = [
+        f"{role}: `{shards}`, prepared {manifest.get('created', '—')} from `{manifest.get('dataset', '—')}`",
+        f"sampling `{sampling}`, {counts.get('frames', '—')} frames, {counts.get('pairs', '—')} pairs, "
+        f"augmentation {json.dumps(manifest.get('augmentation', {}))}",
+    ]
+    if manifest.get("command"):
+        items.append(f"command: `{command_line(['kittiodom', *manifest['command']])}`")
+    rows = []
+    for seq, info in sorted((manifest.get("sequences") or {}).items()):
+        for kind, src in sorted(((info or {}).get("sources") or {}).items()):
+            if isinstance(src, dict) and src.get("sha256"):
+                rows.append([seq, kind, f"`{src['sha256']}`"])
+    blocks: list = [Bullets(items)]
+    if rows:
+        blocks.append(Table(header=["sequence", "source", "sha256"], rows=rows, align=["l", "l", "l"]))
     return blocks

@@ -83,6 +83,11 @@ def drift_table(
                 records.append({"sequence": title, "kind": "quoted", "method": m.label, T_KEY: qt, R_KEY: qr})
         rows.append([title] + cells)
     table = Table(header=header, rows=rows)
+    if literature:
+        n = len(results)
+        table.groups = [("", 1), ("measured here", n), ("quoted from the literature (not measured)",
+                                                         len(literature.methods))]
+        table.muted_from = 1 + n
     return table, pd.DataFrame.from_records(records, columns=["sequence", "kind", "method", T_KEY, R_KEY])
 
 

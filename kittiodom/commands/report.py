@@ -13,8 +13,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="OUT_DIR(s) of `kittiodom evaluate` (one or several estimators each)")
     p.add_argument("--out", required=True, metavar="DIR", help="report folder, e.g. reports/NAME (replaced as a whole)")
     p.add_argument("--title", help="report title (default: 'Odometry report')")
-    p.add_argument("--literature", choices=("paper",),
-                   help="show quoted figures beside the measured ones: 'paper' = the seed paper's Table 3")
+    p.add_argument("--literature", metavar="paper|FILE.json",
+                   help="show quoted figures beside the measured ones: 'paper' = the seed paper's Table 3, "
+                        "or a JSON file in the schema of kittiodom/data/literature.json")
 
 
 def run(args: argparse.Namespace) -> int:

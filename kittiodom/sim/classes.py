@@ -16,6 +16,7 @@ TERRAIN = 72
 POLE = 80
 TRAFFIC_SIGN = 81
 MOVING_CAR = 252
+MOVING_PERSON = 254
 
 GROUND_CLASSES = frozenset({ROAD, SIDEWALK, LANE_MARKING, TERRAIN})
 """Classes a ground segmentation should call ground (road, sidewalk, lane marking, terrain)."""
@@ -34,4 +35,5 @@ NAMES = {
     POLE: "pole",
     TRAFFIC_SIGN: "traffic-sign",
     MOVING_CAR: "moving-car",
+    MOVING_PERSON: "moving-person",
 }

@@ -63,7 +63,7 @@ class WorldConfig:
     building_height: tuple[float, float] = (5.0, 18.0)
     background_building_probability: float = 0.35
     parked_car_spacing: tuple[float, float] = (0.6, 6.0)
-    parked_car_probability: float = 0.6
+    parked_car_probability: float = 0.8
     tree_spacing: tuple[float, float] = (6.0, 15.0)
     pole_spacing: tuple[float, float] = (15.0, 40.0)
     hedge_probability: float = 0.9
@@ -71,6 +71,8 @@ class WorldConfig:
     """Path length between side streets (on straight stretches; one or both sides)."""
     moving_vehicles_per_100m: float = 1.2
     moving_speed: tuple[float, float] = (6.0, 13.0)
+    pedestrians_per_100m: float = 1.5
+    walking_speed: tuple[float, float] = (0.8, 1.6)
     lane_offset: float = 3.2
     extension: float = 150.0
     """Straight road added before the first and after the last pose."""

@@ -4,13 +4,14 @@ Everything is laid out in road coordinates ``(s, d, h)``: ``s`` the path length 
 trajectory, ``d`` the lateral offset (left > 0), ``h`` the height above the road surface, which
 lies ``mount_height`` below the sensor. The road, lane markings, kerbs, pavements and terrain form
 one ribbon mesh; buildings (with gaps, setbacks and a second row), hedges, fences, poles with
-signs, trees and parked cars stand beside it. Objects that would reach into the road of another
+signs, trees and parked cars stand beside it; side streets break it. Objects that would reach into the road of another
 part of the trajectory (inside of turns, revisited streets) are dropped.
 
 The ego vehicle drives in the right lane: the road reaches ``road_right`` metres to its right
 (a parking strip) and ``road_left`` to its left (the opposing lane and another parking strip).
 Moving vehicles are the opposing traffic, at ``lane_offset`` left of the ego path, with one
-speed for the lane; their poses are a function of time (:meth:`World.vehicles_at`).
+speed for the lane; pedestrians walk the pavements both ways. Their poses are functions of time
+(:meth:`World.vehicle_poses`, :meth:`World.pedestrian_poses`, :meth:`World.vehicles_at`).
 Coordinates are the velodyne frame of the first written frame (x forward, y left, z up).
 """
 
@@ -132,8 +133,9 @@ def build_path(Q: np.ndarray, mount_height: float, extension: float) -> RoadPath
 
 @dataclass
 class Vehicles:
-    """Moving vehicles: start path length ``s0`` (K,) at t = 0, signed speed along s (m/s),
-    lateral offset ``d`` (m), size ``dims`` (K, 3) L W H, ``albedo`` and ``instance`` ids."""
+    """Moving objects (vehicles or pedestrians): start path length ``s0`` (K,) at t = 0, signed
+    speed along s (m/s), lateral offset ``d`` and height ``h`` above the road (m), size ``dims``
+    (K, 3) L W H, ``albedo`` and ``instance`` ids."""
 
     s0: np.ndarray
     speed: np.ndarray
@@ -141,43 +143,75 @@ class Vehicles:
     dims: np.ndarray
     albedo: np.ndarray
     instance: np.ndarray
+    h: np.ndarray
 
+    @classmethod
+    def empty(cls) -> Vehicles:
+        z = np.zeros(0)
+        return cls(z, z, z, np.zeros((0, 3)), z, np.zeros(0, np.int64), z)
 
-@dataclass
-class World:
-    """Static mesh, road path and moving vehicles of one simulated sequence."""
-
-    static: Mesh
-    path: RoadPath
-    vehicles: Vehicles
-
-    def vehicle_poses(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Vehicles present at time ``t`` (s): indices (K,), world rotations (K, 3, 3), positions (K, 3)."""
-        v = self.vehicles
-        s = v.s0 + v.speed * t
-        idx = np.flatnonzero((s > self.path.s[0] + 5) & (s < self.path.s[-1] - 5))
-        o, R = self.path.frame(s[idx])
-        pos = o + R[:, :, 1] * v.d[idx, None]
-        back = v.speed[idx] < 0
+    def poses(self, path: RoadPath, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Those on the road at time ``t`` (s): indices (K,), world rotations (K, 3, 3), positions (K, 3)."""
+        s = self.s0 + self.speed * t
+        idx = np.flatnonzero((s > path.s[0] + 5) & (s < path.s[-1] - 5))
+        o, R = path.frame(s[idx])
+        pos = o + R[:, :, 1] * self.d[idx, None] + R[:, :, 2] * self.h[idx, None]
+        back = self.speed[idx] < 0
         R = R.copy()
         R[back, :, 0] *= -1
         R[back, :, 1] *= -1
         return idx, R, pos
 
-    def vehicles_at(self, t: float, center: np.ndarray | None = None, radius: float = np.inf) -> tuple[Mesh, np.ndarray]:
-        """Mesh and positions (K, 3) of the moving vehicles at time ``t`` (s).
 
-        With ``center``, only those within ``radius`` of it and not closer than 4 m (a vehicle
+@dataclass
+class World:
+    """Static mesh, road path, moving vehicles and pedestrians of one simulated sequence."""
+
+    static: Mesh
+    path: RoadPath
+    vehicles: Vehicles
+    pedestrians: Vehicles
+
+    def vehicle_poses(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Vehicles present at time ``t`` (s): indices (K,), world rotations (K, 3, 3), positions (K, 3)."""
+        return self.vehicles.poses(self.path, t)
+
+    def pedestrian_poses(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pedestrians present at time ``t`` (s), as :meth:`vehicle_poses`."""
+        return self.pedestrians.poses(self.path, t)
+
+    def vehicles_at(self, t: float, center: np.ndarray | None = None, radius: float = np.inf) -> tuple[Mesh, np.ndarray]:
+        """Mesh and positions (K, 3) of everything that moves (vehicles, pedestrians) at time ``t`` (s).
+
+        With ``center``, only those within ``radius`` of it and not closer than 4 m (an object
         of another pass of the trajectory must not sit on the sensor).
         """
-        idx, R, pos = self.vehicle_poses(t)
-        if center is not None:
-            dist = np.linalg.norm(pos[:, :2] - np.asarray(center)[:2], axis=1)
-            near = (dist < radius) & (dist > 4.0)
-            idx, R, pos = idx[near], R[near], pos[near]
-        v = self.vehicles
-        label = C.MOVING_CAR | (v.instance[idx].astype(np.uint32) << 16)
-        return car_meshes(v.dims[idx], R, pos, label, v.albedo[idx]), pos
+        meshes, centres = [], []
+        for movers, make, cls in ((self.vehicles, car_meshes, C.MOVING_CAR),
+                                  (self.pedestrians, person_meshes, C.MOVING_PERSON)):
+            idx, R, pos = movers.poses(self.path, t)
+            if center is not None:
+                dist = np.linalg.norm(pos[:, :2] - np.asarray(center)[:2], axis=1)
+                near = (dist < radius) & (dist > 4.0)
+                idx, R, pos = idx[near], R[near], pos[near]
+            label = cls | (movers.instance[idx].astype(np.uint32) << 16)
+            meshes.append(make(movers.dims[idx], R, pos, label, movers.albedo[idx]))
+            centres.append(pos)
+        return Mesh.concat(meshes), np.concatenate(centres)
+
+
+def person_meshes(dims: np.ndarray, R: np.ndarray, pos: np.ndarray, label: np.ndarray, albedo: np.ndarray) -> Mesh:
+    """Simple walkers (legs, torso, head) of size ``dims`` (K, 3) depth, width, height at poses R, pos."""
+    k = len(pos)
+    if k == 0:
+        return Mesh.empty()
+    D, W, H = dims[:, 0], dims[:, 1], dims[:, 2]
+    z = np.zeros(k)
+    return Mesh.concat([
+        place(unit_box(), np.c_[0.8 * D, 0.75 * W, 0.5 * H], R, pos, label, albedo * 0.7, np.c_[z, z, z]),
+        place(unit_box(), np.c_[D, W, 0.35 * H], R, pos, label, albedo, np.c_[z, z, 0.5 * H]),
+        place(unit_box(), np.c_[0.55 * D, 0.4 * W, 0.15 * H], R, pos, label, albedo * 0.8, np.c_[z, z, 0.85 * H]),
+    ])
 
 
 def car_meshes(dims: np.ndarray, R: np.ndarray, pos: np.ndarray, label: np.ndarray, albedo: np.ndarray) -> Mesh:
@@ -435,7 +469,7 @@ class _Builder:
                 off = ws - 0.9 if seg.zone != "open" else ws + rng.uniform(1, 12)
                 self.objects["tree"].append((s, sign * (self.w(s, side) + off), float(self.w(s, side) + off)))
             s += rng.uniform(*cfg.tree_spacing)
-        fill = rng.uniform(0.5, 1.0) * cfg.parked_car_probability if seg.zone != "open" else 0.1
+        fill = rng.uniform(0.7, 1.0) * cfg.parked_car_probability if seg.zone != "open" else 0.1
         s = seg.s0 + rng.uniform(0, 5)
         while s < seg.s1:
             van = rng.random() < 0.15
@@ -562,10 +596,28 @@ class _Builder:
                              rng.uniform(1.4, 1.8), rng.choice([0.12, 0.2, 0.35, 0.55, 0.75]), self.instance))
                 self.instance += 1
         if not rows:
-            z = np.zeros(0)
-            return Vehicles(z, z, z, np.zeros((0, 3)), z, np.zeros(0, np.int64))
+            return Vehicles.empty()
         r = np.array(rows)
-        return Vehicles(r[:, 0], r[:, 1], r[:, 2], r[:, 3:6], r[:, 6], r[:, 7].astype(np.int64))
+        return Vehicles(r[:, 0], r[:, 1], r[:, 2], r[:, 3:6], r[:, 6], r[:, 7].astype(np.int64), np.zeros(len(r)))
+
+    def pedestrians(self, duration: float) -> Vehicles:
+        """Walkers on the pavements, in both directions at 0.8–1.6 m/s."""
+        cfg, rng = self.cfg, self.rng
+        length = self.s_hi - self.s_lo
+        n = rng.poisson(cfg.pedestrians_per_100m * (length + 2.0 * duration) / 100.0)
+        if n == 0:
+            return Vehicles.empty()
+        side = rng.integers(0, 2, n)
+        speed = rng.uniform(*cfg.walking_speed, n) * rng.choice([-1.0, 1.0], n)
+        s0 = rng.uniform(self.s_lo - 2.0 * duration, self.s_hi + 2.0 * duration, n)
+        w = np.array([float(self.w(s, sd)) for s, sd in zip(s0, side, strict=True)])
+        ws = np.array([float(self.ws(s, sd)) for s, sd in zip(s0, side, strict=True)])
+        d = np.where(side == 0, 1.0, -1.0) * (w + np.maximum(ws * rng.uniform(0.35, 0.7, n), 1.0))
+        h = cfg.kerb_height - 0.02 * w + 0.01 * ws
+        dims = np.c_[rng.uniform(0.3, 0.4, n), rng.uniform(0.45, 0.6, n), rng.uniform(1.55, 1.9, n)]
+        instance = np.arange(self.instance, self.instance + n)
+        self.instance += n
+        return Vehicles(s0, speed, d, dims, rng.uniform(0.2, 0.5, n), instance, h)
 
 
 def build_world(Q: np.ndarray, duration: float, seed: int, cfg: WorldConfig, sensor: SensorConfig) -> World:
@@ -582,4 +634,5 @@ def build_world(Q: np.ndarray, duration: float, seed: int, cfg: WorldConfig, sen
     builder.populate()
     static = builder.meshes()
     vehicles = builder.vehicles(duration)
-    return World(static, path, vehicles)
+    pedestrians = builder.pedestrians(duration)
+    return World(static, path, vehicles, pedestrians)
