@@ -37,6 +37,9 @@ class RunResult:
     load_seconds: np.ndarray | None = None
     failures: list[dict] = field(default_factory=list)
     """``{"frame": i, "stage": "load" | "estimate", "error": "..."}`` per affected frame."""
+    gaps: list[dict] = field(default_factory=list)
+    """``{"after": i, "frame": j}`` where the scans skip frames; the motion across the gap is the
+    last estimated one repeated ``j − i`` times (constant velocity), and the estimator restarts."""
 
 
 def _check_transform(T: object) -> np.ndarray:
@@ -63,6 +66,8 @@ def run_sequence(
     :class:`~kittiodom.errors.InputError`) naming the frame. With it, a failed frame is
     recorded and its motion is taken as the previous one (constant velocity); after a scan that
     cannot be loaded the estimator is reset, so the pair after it is filled the same way.
+    Scans that are not neighbours (a sparse folder) are never registered to each other: see
+    :attr:`RunResult.gaps`.
     """
     if getattr(estimator, "input_kind", "raw") == "none":
         return RunResult(sequence.id, estimator.trajectory(sequence))
@@ -77,8 +82,12 @@ def run_sequence(
     failures: list[dict] = []
     last = np.eye(4)
     bar = progress(frames, desc=f"{estimator.name} {sequence.id}", unit="scan") if show_progress else frames
+    gaps: list[dict] = []
     for k, frame in enumerate(bar):
         frame = int(frame)
+        gap = k > 0 and frame != int(frames[k - 1]) + 1
+        if gap:  # never register scans that are not neighbours (sparse folders)
+            estimator.reset()
         t0 = time.perf_counter()
         try:
             points = sequence.scan(frame)
@@ -106,11 +115,15 @@ def run_sequence(
         load_s[k], step_s[k] = t1 - t0, t2 - t1
         if k == 0:
             continue
-        if T is None:  # first frame after a reset
+        if T is None and gap:
+            skipped = frame - int(frames[k - 1])
+            gaps.append({"after": int(frames[k - 1]), "frame": frame})
+            T = np.linalg.matrix_power(last, skipped)
+        elif T is None:  # first frame after a reset
             failures.append({"frame": frame, "stage": "estimate", "error": "no motion after reset"})
             T = last
         steps.append(T)
         last = T
     Q = integrate(np.array(steps).reshape(-1, 4, 4))
     P = lidar_to_camera(Q, sequence.Tr)
-    return RunResult(sequence.id, Trajectory(P, frames), step_s, load_s, failures)
+    return RunResult(sequence.id, Trajectory(P, frames), step_s, load_s, failures, gaps)

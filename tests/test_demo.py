@@ -56,6 +56,7 @@ def test_demo_without_deep_model_writes_a_report(workspace, capsys):
     assert run["command"][1:] == demo.plan(demo.DemoConfig(work=work, report=report, frames=20, deep=False,
                                                            workers=1))[1].argv
     assert "$ kittiodom evaluate --estimator identity" in md
+    assert "Simulated by `kittiodom simulate`, not recorded: sequence 09 (seed 1, frames 440:460" in md
 
 
 @pytest.mark.slow

@@ -345,6 +345,15 @@ def test_different_ground_truth(tmp_path, evaluated, capsys):
            "sequence 10", "different ground truth")
 
 
+def test_different_frame_ranges(tmp_path, evaluated, capsys):
+    other = tmp_path / "window"
+    shutil.copytree(evaluated / LABELS[0], other)
+    run = json.loads((other / "run.json").read_text())
+    run["frames"] = "0:100"
+    (other / "run.json").write_text(json.dumps(run))
+    _fails(["report", str(evaluated), str(other), "--out", str(tmp_path / "out")], capsys, "different frame ranges")
+
+
 def test_mixed_alignment_is_refused(tmp_path, evaluated, capsys):
     other = tmp_path / "aligned"
     shutil.copytree(evaluated / LABELS[0], other)

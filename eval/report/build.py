@@ -238,6 +238,16 @@ def write_report(
         f"({', '.join(f'`{r.label}`' for r in results)}) on sequence{'s' if len(sequences) != 1 else ''} "
         f"{', '.join(sequences)}; written {created}."
     ))
+    simulated = []
+    for s in sequences:
+        sim = results[0].simulation(s)
+        if sim:
+            frames = sim.get("frames") or ["?", "?"]
+            drive = f"along `{sim['trajectory']}`" if sim.get("trajectory") else "of the built-in procedural drive"
+            simulated.append(f"{s} (seed {sim.get('seed')}, frames {frames[0]}:{frames[1]} {drive})")
+    if simulated:
+        doc.add(Paragraph("Simulated by `kittiodom simulate`, not recorded: sequence " + "; ".join(simulated)
+                          + ". Figures on simulated drives do not compare with KITTI results."))
     _drift_section(doc, root, results, sequences, literature)
     _errors_section(doc, root, results, sequences)
     _plot_sections(doc, root, results, sequences, colours)

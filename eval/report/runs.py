@@ -87,6 +87,19 @@ class EstimatorResult:
             return hashlib.sha256(gt.read_bytes()).hexdigest()
         return None
 
+    def simulation(self, sequence: str) -> dict | None:
+        """The ``kittiodom simulate`` configuration of a simulated sequence (``None`` for real data,
+        or when the dataset is not on this machine)."""
+        root = (self.run.get("dataset") or {}).get("root")
+        path = Path(root) / "sequences" / sequence / "simulation.json" if root else None
+        if path is None or not path.is_file():
+            return None
+        try:
+            doc = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            return None
+        return doc.get("config") if isinstance(doc, dict) and isinstance(doc.get("config"), dict) else None
+
     def file(self, name: str) -> Path | None:
         p = self.folder / name
         return p if p.is_file() else None
@@ -171,6 +184,13 @@ def check_consistent(results: list[EstimatorResult]) -> list[str]:
                 f"results for different sequences: {' '.join(r.sequences)} here, "
                 f"{' '.join(sequences)} in {first.folder}",
                 r.folder / "metrics.json",
+            )
+    for r in results[1:]:
+        if r.run.get("frames") != first.run.get("frames"):
+            raise InputError(
+                f"results for different frame ranges: --frames {r.run.get('frames') or 'all'} here, "
+                f"{first.run.get('frames') or 'all'} in {first.folder}",
+                r.folder / "run.json",
             )
     for seq in sequences:
         ref = first.ground_truth_sha256(seq)

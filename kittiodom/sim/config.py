@@ -63,7 +63,7 @@ class WorldConfig:
     building_height: tuple[float, float] = (5.0, 18.0)
     background_building_probability: float = 0.35
     parked_car_spacing: tuple[float, float] = (0.6, 6.0)
-    parked_car_probability: float = 0.8
+    parked_car_probability: float = 0.7
     tree_spacing: tuple[float, float] = (6.0, 15.0)
     pole_spacing: tuple[float, float] = (15.0, 40.0)
     hedge_probability: float = 0.9

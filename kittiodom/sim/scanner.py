@@ -61,8 +61,11 @@ class Scanner:
         d = self.directions
         rays = np.empty((len(d), 6), np.float32)
         rays[:, :3] = origin
+        Rl = R.tolist()  # Python floats keep the float32 arithmetic in float32
         for i in range(3):  # R · d without BLAS, whose threads contend with the other workers
-            rays[:, 3 + i] = d[:, 0] * R[i, 0] + d[:, 1] * R[i, 1] + d[:, 2] * R[i, 2]
+            np.multiply(d[:, 0], Rl[i][0], out=rays[:, 3 + i])
+            rays[:, 3 + i] += d[:, 1] * Rl[i][1]
+            rays[:, 3 + i] += d[:, 2] * Rl[i][2]
         hit = self.scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.nthreads)
         rng_ = hit["t_hit"].numpy()
         prim = hit["primitive_ids"].numpy()
@@ -82,15 +85,19 @@ class Scanner:
                 normals[idx] = hit2["primitive_normals"].numpy()[closer]
                 label_table = np.concatenate([label_table, dyn.label])
                 albedo_table = np.concatenate([albedo_table, dyn.albedo])
+        # cosines over all rays on strided views, cheaper than gathering (N, 3) rows first
+        cos_all = normals[:, 0] * rays[:, 3]
+        cos_all += normals[:, 1] * rays[:, 4]
+        cos_all += normals[:, 2] * rays[:, 5]
         ray = np.flatnonzero(rng_ <= self.sensor.max_range)
         p = prim[ray]
-        n, dirs = normals[ray], rays[ray, 3:]
-        cos = np.abs(n[:, 0] * dirs[:, 0] + n[:, 1] * dirs[:, 1] + n[:, 2] * dirs[:, 2])
+        cos = np.abs(cos_all[ray])
         label, albedo = label_table[p], albedo_table[p]
         facade = np.flatnonzero((label == C.BUILDING) & (p < len(mesh)))
         if len(facade):
-            hit_points = origin + dirs[facade] * rng_[ray[facade], None]
-            glass = window_mask(hit_points, n[facade], self.base_z[p[facade]])
+            fr = ray[facade]
+            hit_points = origin + np.take(rays, fr, axis=0)[:, 3:] * rng_[fr, None]
+            glass = window_mask(hit_points, np.take(normals, fr, axis=0), self.base_z[p[facade]])
             albedo[facade[glass]] = GLASS_ALBEDO
         return {"ray": ray, "range": rng_[ray], "label": label, "albedo": albedo, "cos": cos}
 
@@ -127,6 +134,6 @@ class Scanner:
         if cfg.range_noise_std > 0:
             r = r + np.float32(cfg.range_noise_std) * rng.standard_normal(len(r), dtype=np.float32)
         points = np.empty((len(r), 4), np.float32)
-        points[:, :3] = self.directions[idx] * r[:, None]
+        np.multiply(np.take(self.directions, idx, axis=0), r[:, None], out=points[:, :3])
         points[:, 3] = refl
         return points, c["label"][keep]

@@ -68,12 +68,18 @@ def reflectance(
     A Lambertian-like fall-off softened towards grazing angles (real remission does not vanish
     there), plus speckle noise.
     """
-    cos_i = np.minimum(np.abs(cos_incidence), 1.0)
-    value = albedo * gain * (0.56 + 0.37 * cos_i)
+    value = np.minimum(np.abs(cos_incidence), 1.0).astype(np.float32)
+    value *= 0.37
+    value += 0.56
+    value *= albedo
+    value *= gain
     if noise_std > 0:
         value += np.float32(noise_std) * rng.standard_normal(len(value), dtype=np.float32)
-    # KITTI stores remission in steps of 0.01
-    return (np.floor(np.clip(value, 0.0, 1.0) * 100.0) / 100.0).astype(np.float32, copy=False)
+    np.clip(value, 0.0, 1.0, out=value)
+    value *= 100.0
+    np.floor(value, out=value)  # KITTI stores remission in steps of 0.01
+    value /= 100.0
+    return value
 
 
 def keep_mask(ranges: np.ndarray, refl: np.ndarray, config: SensorConfig, rng: np.random.Generator) -> np.ndarray:

@@ -28,9 +28,13 @@ from kittiodom.sim.config import SensorConfig, WorldConfig
 from kittiodom.sim.mesh import Mesh, place, unit_box, unit_cylinder, unit_sphere
 
 PATH_STEP = 0.5
+"""Spacing (m) of the road path's stations."""
 GROUND_STEP = 1.0
+"""Length (m) of the ground ribbon's quads along the road."""
 MARK_HALF = 0.07
+"""Half width (m) of lane markings."""
 LANE_LINE = 1.6
+"""Offset (m) of the dashed centre line, left of the ego lane's centre."""
 SIDE_STREET_LENGTH = 40.0
 GLASS_ALBEDO = 0.03
 """Car windows and building windows return almost nothing (KITTI's many zero reflectances)."""
@@ -40,7 +44,6 @@ PARK_MIN = 3.9
 """Smallest lateral offset (m) of a parked car's centre from the ego path."""
 CROWN_CLEARANCE = 3.0
 """Lowest height (m) of a tree crown, above the roofs of cars."""
-"""Offset (m) of the dashed centre line, left of the ego lane's centre."""
 
 
 def window_mask(points: np.ndarray, normals: np.ndarray, base_z: np.ndarray) -> np.ndarray:
@@ -50,11 +53,10 @@ def window_mask(points: np.ndarray, normals: np.ndarray, base_z: np.ndarray) -> 
     vertex height of the face. Windows form a grid: along the façade every ``WINDOW_PITCH[0]``
     metres, one a storey of ``WINDOW_PITCH[1]`` metres from 1 m above the foot of the wall.
     """
-    n = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-9)
-    vertical = np.abs(n[:, 2]) < 0.3
-    along_dir = np.stack([-n[:, 1], n[:, 0]], axis=1)
-    along_dir /= np.maximum(np.linalg.norm(along_dir, axis=1, keepdims=True), 1e-9)
-    u = (points[:, 0] * along_dir[:, 0] + points[:, 1] * along_dir[:, 1]) / WINDOW_PITCH[0]
+    nx, ny, nz = normals[:, 0], normals[:, 1], normals[:, 2]  # unit normals
+    vertical = np.abs(nz) < 0.3
+    horizontal = np.maximum(np.hypot(nx, ny), 1e-6)
+    u = (ny * points[:, 0] - nx * points[:, 1]) / (horizontal * WINDOW_PITCH[0])
     v = (points[:, 2] - base_z - 1.5) / WINDOW_PITCH[1]
     fu, fv = u - np.floor(u), v - np.floor(v)
     return vertical & (v > 0) & (fu > 0.25) & (fu < 0.75) & (fv > 0.3) & (fv < 0.8)
@@ -187,17 +189,28 @@ class World:
         of another pass of the trajectory must not sit on the sensor).
         """
         meshes, centres = [], []
-        for movers, make, cls in ((self.vehicles, car_meshes, C.MOVING_CAR),
-                                  (self.pedestrians, person_meshes, C.MOVING_PERSON)):
+        for kind, movers in (("vehicle", self.vehicles), ("pedestrian", self.pedestrians)):
             idx, R, pos = movers.poses(self.path, t)
             if center is not None:
                 dist = np.linalg.norm(pos[:, :2] - np.asarray(center)[:2], axis=1)
                 near = (dist < radius) & (dist > 4.0)
                 idx, R, pos = idx[near], R[near], pos[near]
-            label = cls | (movers.instance[idx].astype(np.uint32) << 16)
-            meshes.append(make(movers.dims[idx], R, pos, label, movers.albedo[idx]))
+            for i, Ri, pi in zip(idx, R, pos, strict=True):
+                local = self._local_mesh(kind, int(i))
+                meshes.append(Mesh(local.vertices @ Ri.T + pi, local.triangles, local.label, local.albedo))
             centres.append(pos)
         return Mesh.concat(meshes), np.concatenate(centres)
+
+    def _local_mesh(self, kind: str, i: int) -> Mesh:
+        """Mesh of mover ``i`` in its own frame (made once, then only moved)."""
+        cache = self.__dict__.setdefault("_local_meshes", {})
+        if (kind, i) not in cache:
+            movers, make, cls = ((self.vehicles, car_meshes, C.MOVING_CAR) if kind == "vehicle"
+                                 else (self.pedestrians, person_meshes, C.MOVING_PERSON))
+            label = np.array([cls | (int(movers.instance[i]) << 16)], np.uint32)
+            cache[(kind, i)] = make(movers.dims[i : i + 1], np.eye(3)[None], np.zeros((1, 3)), label,
+                                    movers.albedo[i : i + 1])
+        return cache[(kind, i)]
 
 
 def person_meshes(dims: np.ndarray, R: np.ndarray, pos: np.ndarray, label: np.ndarray, albedo: np.ndarray) -> Mesh:
@@ -254,7 +267,7 @@ class _Builder:
         n = len(knots)
         self.w_knots = np.stack([rng.uniform(*cfg.road_left, size=n), rng.uniform(*cfg.road_right, size=n)])
         self.ws_knots = rng.uniform(*cfg.sidewalk_width, size=(2, n))
-        zones = rng.choice(["urban", "residential", "open"], p=[0.4, 0.5, 0.1], size=(2, n - 1))
+        zones = rng.choice(["urban", "residential", "open"], p=[0.3, 0.55, 0.15], size=(2, n - 1))
         self.segments = [[_Segment(knots[i], knots[i + 1], zones[side, i]) for i in range(n - 1)] for side in (0, 1)]
         self.instance = 1
         self.objects: dict[str, list] = {k: [] for k in ("box", "tree", "pole", "car", "bush")}
@@ -425,7 +438,7 @@ class _Builder:
                     self.add_box(s + ln / 2, sign * (edge + 0.3 + dep / 2), -0.2, ln, dep, rng.uniform(1.0, 2.2), 0.0,
                                  C.VEGETATION, rng.uniform(0.45, 0.65), edge + 0.2)
                 s += ln + rng.uniform(0.5, 6.0)
-        else:
+        if seg.zone != "open":
             s = seg.s0
             urban = seg.zone == "urban"
             while s < seg.s1:
