@@ -95,7 +95,11 @@ class DevTools:
         self._writer.write(json.dumps(msg).encode() + b"\0")
         deadline = time.monotonic() + timeout
         while True:
-            reply = self._messages.get(timeout=max(deadline - time.monotonic(), 0.01))
+            try:
+                reply = self._messages.get(timeout=max(deadline - time.monotonic(), 0.01))
+            except queue.Empty:
+                raise AssertionError(f"chromium did not answer {method} within {timeout} s "
+                                     f"(exit code {self.proc.poll()})") from None
             if reply.get("id") == self._next_id:
                 if "error" in reply:
                     raise RuntimeError(f"{method}: {reply['error']}")
