@@ -96,7 +96,7 @@ class Estimator:
 
     def describe_config(self) -> dict[str, Any]:
         """The configuration as a JSON-serializable dict."""
-        return _jsonable(dataclasses.asdict(self.config)) if dataclasses.is_dataclass(self.config) else {}
+        return jsonable(dataclasses.asdict(self.config)) if dataclasses.is_dataclass(self.config) else {}
 
     # --- work ---------------------------------------------------------------------------------
 
@@ -160,11 +160,12 @@ def _convert(raw: str, typ: Any, key: str, estimator: str) -> Any:
     return raw
 
 
-def _jsonable(value: Any) -> Any:
+def jsonable(value: Any) -> Any:
+    """``value`` with numpy arrays and scalars turned into plain Python, other objects into str."""
     if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
+        return {k: jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
+        return [jsonable(v) for v in value]
     if isinstance(value, np.ndarray):
         return value.tolist()
     if isinstance(value, (np.floating, np.integer)):

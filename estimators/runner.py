@@ -42,7 +42,8 @@ class RunResult:
     last estimated one repeated ``j − i`` times (constant velocity), and the estimator restarts."""
 
 
-def _check_transform(T: object) -> np.ndarray:
+def check_transform(T: object) -> np.ndarray:
+    """``T`` as a 4x4 float64 array; ``ValueError`` unless it is finite and rigid."""
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4):
         raise ValueError(f"returned an array of shape {T.shape}, not 4x4")
@@ -104,7 +105,7 @@ def run_sequence(
         try:
             T = estimator.step(Frame(frame, points, stamp))
             if T is not None:
-                T = _check_transform(T)
+                T = check_transform(T)
         except Exception as exc:  # an estimator's bug or numeric failure must name the frame
             message = f"estimator {estimator.name!r} failed on sequence {sequence.id} frame {frame}: {exc}"
             if not keep_going:

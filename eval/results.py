@@ -7,7 +7,6 @@ the functions here only write into the folder they are given.
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 from pathlib import Path
 
@@ -15,7 +14,7 @@ import numpy as np
 import pandas as pd
 
 from eval.metrics import METRIC_KEYS, SequenceMetrics
-from kittiodom.atomic import write_text
+from kittiodom.atomic import write_json, write_text
 
 EXTRA_KEYS = ("runtime_ms_per_frame", "fps", "failed_frames")
 ALL_KEYS = METRIC_KEYS + EXTRA_KEYS
@@ -30,25 +29,22 @@ def sha256_file(path: Path) -> str:
 
 
 def _clean(value):
+    if isinstance(value, (np.floating, np.integer)):
+        value = value.item()
     if isinstance(value, float) and not math.isfinite(value):
         return None
-    if isinstance(value, (np.floating, np.integer)):
-        return _clean(value.item())
     return value
 
 
-def write_json(path: Path, obj) -> None:
-    write_text(path, json.dumps(obj, indent=2, default=_clean) + "\n")
-
-
-def _csv(path: Path, frame: pd.DataFrame) -> None:
+def write_csv(path: Path, frame: pd.DataFrame) -> None:
+    """Write a table as CSV (no index, 10 significant digits) atomically."""
     write_text(path, frame.to_csv(index=False, float_format="%.10g"))
 
 
 def write_sequence_tables(folder: Path, seq: str, m: SequenceMetrics) -> None:
     """NN_drift.csv, NN_drift_length.csv, NN_drift_speed.csv and NN_errors.csv."""
     s = m.segments
-    _csv(
+    write_csv(
         folder / f"{seq}_drift.csv",
         pd.DataFrame(
             {
@@ -61,9 +57,9 @@ def write_sequence_tables(folder: Path, seq: str, m: SequenceMetrics) -> None:
         ),
     )
     cols = ["t_rel_pct", "r_rel_deg_per_100m", "segments"]
-    _csv(folder / f"{seq}_drift_length.csv", pd.DataFrame(s.by_length(), columns=["length_m", *cols]))
-    _csv(folder / f"{seq}_drift_speed.csv", pd.DataFrame(s.by_speed(), columns=["speed_mps", *cols]))
-    _csv(folder / f"{seq}_errors.csv", pd.DataFrame({"frame": m.pair_frames, "rte_m": m.rte_m, "rre_deg": m.rre_deg}))
+    write_csv(folder / f"{seq}_drift_length.csv", pd.DataFrame(s.by_length(), columns=["length_m", *cols]))
+    write_csv(folder / f"{seq}_drift_speed.csv", pd.DataFrame(s.by_speed(), columns=["speed_mps", *cols]))
+    write_csv(folder / f"{seq}_errors.csv", pd.DataFrame({"frame": m.pair_frames, "rte_m": m.rte_m, "rre_deg": m.rre_deg}))
 
 
 def mean_row(per_sequence: dict[str, dict]) -> dict:
@@ -94,7 +90,7 @@ def write_metrics(folder: Path, label: str, align: str, per_sequence: dict[str, 
     write_json(folder / "metrics.json", doc)
     rows = [{"sequence": k, **{key: v.get(key) for key in ALL_KEYS}} for k, v in doc["sequences"].items()]
     rows.append({"sequence": "mean", **doc["mean"]})
-    _csv(folder / "metrics.csv", pd.DataFrame(rows, columns=["sequence", *ALL_KEYS]))
+    write_csv(folder / "metrics.csv", pd.DataFrame(rows, columns=["sequence", *ALL_KEYS]))
     return doc
 
 

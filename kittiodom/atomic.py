@@ -7,6 +7,8 @@ names that the next run ignores or overwrites.
 from __future__ import annotations
 
 import contextlib
+import json
+import math
 import os
 import shutil
 import tempfile
@@ -73,3 +75,48 @@ def atomic_dir(target: str | os.PathLike) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def _json_default(value):
+    import numpy as np
+
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.floating, np.integer, np.bool_)):
+        return value.item()
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    raise TypeError(f"not JSON serializable: {type(value).__name__}")
+
+
+def _finite(value):
+    """NaN and infinities become ``null`` (JSON has no such numbers)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
+
+
+def write_json(target: str | os.PathLike, obj) -> None:
+    """Write ``obj`` as indented JSON atomically; numpy values are converted, NaN → null."""
+    text = json.dumps(_finite(json.loads(json.dumps(obj, default=_json_default))), indent=2, allow_nan=False)
+    write_text(target, text + "\n")
+
+
+def read_json(path: str | os.PathLike, what: str = "JSON") -> dict:
+    """Read a JSON object; a missing or malformed file is an :class:`~kittiodom.errors.InputError`."""
+    from kittiodom.errors import InputError
+
+    path = Path(path)
+    try:
+        value = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{what} file not found", path) from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"cannot read {what} file ({exc})", path) from None
+    if not isinstance(value, dict):
+        raise InputError(f"{what} file does not hold a JSON object", path)
+    return value

@@ -62,6 +62,8 @@ class Step:
     """Estimators the step needs (besides its command)."""
     always: bool = False
     """Run even when an earlier run finished it (the report)."""
+    outputs: tuple[Path, ...] = ()
+    """What the step writes; removed before it reruns on changed inputs (not when it resumes)."""
 
 
 @dataclass
@@ -84,10 +86,11 @@ def plan(config: DemoConfig) -> list[Step]:
     steps = [
         Step("simulate-test", ["simulate", "--out", str(kitti), "--sequence-id", TEST_SEQUENCE,
                                "--frames", f"{TEST_OFFSET}:{TEST_OFFSET + n}", "--seed", str(config.seed + 1),
-                               "--workers", str(config.workers)]),
+                               "--workers", str(config.workers)], outputs=_sequence_files(kitti, TEST_SEQUENCE)),
         Step("evaluate-baselines", ["evaluate", *[a for e in BASELINES for a in ("--estimator", e)],
                                     "--dataset", str(kitti), "--sequences", TEST_SEQUENCE,
-                                    "--out", str(results / "baselines")], needs=BASELINES),
+                                    "--out", str(results / "baselines")], needs=BASELINES,
+             outputs=(results / "baselines",)),
     ]
     inputs = [str(results / "baselines")]
     if config.deep:
@@ -97,24 +100,31 @@ def plan(config: DemoConfig) -> list[Step]:
                                     "--frames", f"{TRAIN_OFFSET}:{TRAIN_OFFSET + n}", "--seed", str(config.seed), "--workers",
                                     str(config.workers)]),
             Step("prepare-train", ["prepare", "--dataset", str(kitti), "--sequences", TRAIN_SEQUENCE,
-                                   "--sampling", SAMPLING, "--train-sequences", TRAIN_SEQUENCE,
-                                   "--out", str(shards / "train"), "--workers", str(config.workers)]),
+                                   "--sampling", SAMPLING, "--augment", "--train-sequences", TRAIN_SEQUENCE,
+                                   "--out", str(shards / "train"), "--workers", str(config.workers)],
+                 outputs=(shards / "train",)),
             Step("prepare-val", ["prepare", "--dataset", str(kitti), "--sequences", TEST_SEQUENCE,
                                  "--sampling", SAMPLING, "--out", str(shards / "val"),
-                                 "--workers", str(config.workers)]),
+                                 "--workers", str(config.workers)], outputs=(shards / "val",)),
             Step("train", ["train", "--shards", str(shards / "train"), "--val-shards", str(shards / "val"),
                            "--out", str(run), "--preset", "tiny", "--iterations", str(config.iterations),
-                           "--epochs", str(config.epochs)]),
-            Step("evaluate-deep", ["evaluate", "--estimator", f"deep:{run}", "--estimator", f"deep+icp:{run}",
+                           # one torch thread: as fast for the tiny model, and no spinning when the CPUs are busy
+                           "--epochs", str(config.epochs), "--threads", "1"], outputs=(run,)),
+            Step("evaluate-deep", ["evaluate", "--estimator", f"deep:{run}", "--param", "threads=1",
+                                   "--estimator", f"deep+icp:{run}", "--param", "threads=1",
                                    # ICP on 384 sampled points is weak; refine on the voxelized full scan
                                    "--param", "icp_input=voxel",
                                    "--dataset", str(kitti), "--sequences", TEST_SEQUENCE,
-                                   "--out", str(results / "deep")], needs=DEEP),
+                                   "--out", str(results / "deep")], needs=DEEP, outputs=(results / "deep",)),
         ]
         inputs.append(str(results / "deep"))
     steps.append(Step("report", ["report", *inputs, "--out", str(config.report), "--title",
                                  "kittiodom demo: odometry on a simulated drive"], always=True))
     return steps
+
+
+def _sequence_files(kitti: Path, seq: str) -> tuple[Path, ...]:
+    return kitti / "sequences" / seq, kitti / "poses" / f"{seq}.txt"
 
 
 def check_available(steps: list[Step]) -> None:
@@ -141,12 +151,22 @@ def _marker(config: DemoConfig, step: Step) -> Path:
     return config.work / MARKERS / f"{step.name}.json"
 
 
-def _done(config: DemoConfig, step: Step) -> bool:
-    path = _marker(config, step)
+def _finished_argv(config: DemoConfig, step: Step) -> list[str] | None:
+    """The command line an earlier run finished this step with (``None``: never finished)."""
     try:
-        return json.loads(path.read_text()).get("argv") == step.argv
-    except (OSError, json.JSONDecodeError):
-        return False
+        return json.loads(_marker(config, step).read_text()).get("argv")
+    except (OSError, json.JSONDecodeError, AttributeError):
+        return None
+
+
+def _clear(step: Step, config: DemoConfig) -> None:
+    """Remove a finished step's outputs and marker before it reruns on changed inputs."""
+    for path in step.outputs:
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
+    _marker(config, step).unlink(missing_ok=True)
 
 
 def _prepare_work(config: DemoConfig) -> None:
@@ -190,24 +210,29 @@ def run_demo(config: DemoConfig, out=None) -> DemoResult:
     _prepare_work(config)
     start = time.perf_counter()
     result = DemoResult(report=config.report / "report.html", seconds=0.0)
+    upstream_ran = False  # once a step runs, every later one depends on fresh data and runs too
     for i, step in enumerate(steps, start=1):
-        line = _display(step.argv)
-        if not step.always and _done(config, step):
-            print(f"[{i}/{len(steps)}] {step.name}: done earlier, skipped ($ {line})", file=out, flush=True)
+        finished = _finished_argv(config, step)
+        if not step.always and not upstream_ran and finished == step.argv:
+            print(f"[{i}/{len(steps)}] {step.name}: done earlier, skipped ($ {_display(step.argv)})", file=out,
+                  flush=True)
             result.skipped.append(step.name)
             continue
-        if step.name == "train" and Path(step.argv[step.argv.index("--out") + 1]).exists():
-            step = Step(step.name, [*step.argv, "--resume"], step.needs)
-            line = _display(step.argv)
+        if finished is not None:
+            _clear(step, config)  # finished with other inputs: start it over
+        argv = step.argv
+        if step.name == "train" and any(p.exists() for p in step.outputs):
+            argv = [*argv, "--resume"]  # interrupted earlier: continue where it stopped
+        line = _display(argv)
         print(f"[{i}/{len(steps)}] {step.name}\n$ {line}", file=out, flush=True)
         t0 = time.perf_counter()
-        code = _run_as_typed(main, step.argv)
+        code = _run_as_typed(main, argv)
         if code != 0:
             raise KittiodomError(f"demo step {step.name!r} failed (exit {code}): {line}; rerun `kittiodom demo` "
                                  "to resume once fixed")
         result.steps[step.name] = time.perf_counter() - t0
-        write_text(_marker(config, steps[i - 1]), json.dumps({"argv": steps[i - 1].argv,
-                                                               "seconds": result.steps[step.name]}))
+        upstream_ran = True
+        write_text(_marker(config, step), json.dumps({"argv": step.argv, "seconds": result.steps[step.name]}))
     result.seconds = time.perf_counter() - start
     state = json.loads((config.work / STATE).read_text())
     state.setdefault("runs", []).append({"seconds": round(result.seconds, 1),

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from kittiodom import __version__, kitti
+from kittiodom.atomic import read_json, write_json
 from kittiodom.dataset import KittiOdometry, Sequence, parse_sequences
 from kittiodom.errors import InputError, KittiodomError
 from kittiodom.trajectory import Trajectory
@@ -105,29 +106,21 @@ def _obtain(estimator, label: str, seq: Sequence, frames, request: EvaluateReque
     traj_file = cache / f"{seq.id}.txt"
     meta_file = cache / f"{seq.id}.json"
     if traj_file.is_file() and meta_file.is_file():
-        meta = json.loads(meta_file.read_text())
+        meta = read_json(meta_file, "cached run")
         traj = kitti.read_poses(traj_file)
         timings = np.array(meta["timings"]) if meta.get("timings") is not None else None
         return traj, timings, meta["failures"]
-    if getattr(estimator, "input_kind", "raw") != "none":
-        if not seq.has_scans:
-            raise InputError(f"sequence {seq.id} has no scans for estimator {label!r}", seq.velodyne_dir)
-        sel = seq.scan_frames
-        if frames is not None:
-            sel = sel[(sel >= frames[0]) & (sel < frames[1])]
-            if len(sel) < 2:
-                raise InputError(
-                    f"sequence {seq.id}: fewer than two scans in frames {request.frames}", seq.velodyne_dir
-                )
-        result = run_sequence(estimator, seq, sel, keep_going=request.keep_going, show_progress=request.progress)
-        timings = np.stack([result.trajectory.frames, result.step_seconds, result.load_seconds], axis=1)
-    else:
-        result = run_sequence(estimator, seq)
-        timings = None
-    from eval.results import write_json
-
+    if not seq.has_scans:
+        raise InputError(f"sequence {seq.id} has no scans for estimator {label!r}", seq.velodyne_dir)
+    sel = seq.scan_frames
+    if frames is not None:
+        sel = sel[(sel >= frames[0]) & (sel < frames[1])]
+        if len(sel) < 2:
+            raise InputError(f"sequence {seq.id}: fewer than two scans in frames {request.frames}", seq.velodyne_dir)
+    result = run_sequence(estimator, seq, sel, keep_going=request.keep_going, show_progress=request.progress)
+    timings = np.stack([result.trajectory.frames, result.step_seconds, result.load_seconds], axis=1)
     kitti.write_poses(traj_file, result.trajectory, with_index=True)
-    write_json(meta_file, {"timings": None if timings is None else timings.tolist(), "failures": result.failures})
+    write_json(meta_file, {"timings": timings.tolist(), "failures": result.failures, "gaps": result.gaps})
     return kitti.read_poses(traj_file), timings, result.failures
 
 
@@ -198,7 +191,7 @@ def evaluate(request: EvaluateRequest) -> dict[str, dict]:
 
 def _evaluate_one(est, label, spec, params, sequences, frames, request, cache, folder) -> dict:
     from eval.metrics import evaluate_sequence
-    from eval.results import write_json, write_metrics, write_sequence_tables
+    from eval.results import write_metrics, write_sequence_tables
 
     cache.mkdir(parents=True, exist_ok=True)
     folder.mkdir(parents=True, exist_ok=True)
@@ -222,9 +215,9 @@ def _evaluate_one(est, label, spec, params, sequences, frames, request, cache, f
             extra["fps"] = float(1.0 / step.mean()) if step.mean() > 0 else None
             import pandas as pd
 
-            from eval.results import _csv
+            from eval.results import write_csv
 
-            _csv(
+            write_csv(
                 folder / f"{seq.id}_timings.csv",
                 pd.DataFrame(timings, columns=["frame", "step_s", "load_s"]).astype({"frame": int}),
             )
@@ -293,13 +286,13 @@ def _evaluate_one(est, label, spec, params, sequences, frames, request, cache, f
 def _write_comparison(build: Path, docs: dict[str, dict], sequences: list[Sequence], request: EvaluateRequest) -> None:
     import pandas as pd
 
-    from eval.results import ALL_KEYS, _csv, write_json
+    from eval.results import ALL_KEYS, write_csv
 
     rows = []
     for label, doc in docs.items():
         for seq, values in [*doc["sequences"].items(), ("mean", doc["mean"])]:
             rows.append({"estimator": label, "sequence": seq, **{k: values.get(k) for k in ALL_KEYS}})
-    _csv(build / "comparison.csv", pd.DataFrame(rows, columns=["estimator", "sequence", *ALL_KEYS]))
+    write_csv(build / "comparison.csv", pd.DataFrame(rows, columns=["estimator", "sequence", *ALL_KEYS]))
     best = {}
     for seq in [s.id for s in sequences] + ["mean"]:
         vals = {

@@ -57,6 +57,29 @@ def _parse_rows(path: Path, text: str, widths: tuple[int, ...], what: str) -> tu
     return rows, width
 
 
+def _read_text(path: Path, what: str) -> str:
+    try:
+        return path.read_text()
+    except FileNotFoundError:
+        raise InputError(f"{what} file not found", path) from None
+    except IsADirectoryError:
+        raise InputError(f"{what} path is a folder, not a file", path) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read {what} file ({exc.__class__.__name__}: {exc})", path) from None
+
+
+def _file_size(path: Path, what: str) -> int:
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise InputError(f"{what} file not found", path) from None
+    except OSError as exc:
+        raise InputError(f"cannot read {what} file ({exc})", path) from None
+    if not path.is_file():
+        raise InputError(f"{what} path is not a regular file", path)
+    return st.st_size
+
+
 def read_poses(path: str | os.PathLike, check_rigid: bool = True) -> Trajectory:
     """Read a KITTI pose file into a :class:`Trajectory` (poses as 4x4 float64).
 
@@ -64,12 +87,7 @@ def read_poses(path: str | os.PathLike, check_rigid: bool = True) -> Trajectory:
     With ``check_rigid`` a rotation block that is not orthonormal (or has det <= 0) is an error.
     """
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise InputError("pose file not found", path) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read pose file ({exc})", path) from None
+    text = _read_text(path, "pose")
     rows, width = _parse_rows(path, text, (12, 13), "pose")
     if width == 13:
         frames_f = rows[:, 0]
@@ -127,10 +145,7 @@ def write_poses(path: str | os.PathLike, poses: np.ndarray | Trajectory, with_in
 def read_calib(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """Read ``calib.txt`` into ``{key: matrix}``; 12-value entries become 4x4 matrices."""
     path = Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except FileNotFoundError:
-        raise InputError("calibration file not found", path) from None
+    lines = _read_text(path, "calibration").splitlines()
     out: dict[str, np.ndarray] = {}
     for number, line in enumerate(lines, start=1):
         if not line.strip():
@@ -184,10 +199,7 @@ def write_calib(path: str | os.PathLike, Tr: np.ndarray, extra: dict | None = No
 def read_times(path: str | os.PathLike) -> np.ndarray:
     """Timestamps in seconds from ``times.txt``."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise InputError("times file not found", path) from None
+    text = _read_text(path, "times")
     rows, _ = _parse_rows(path, text, (1,), "times")
     return rows[:, 0]
 
@@ -204,17 +216,17 @@ def read_scan(path: str | os.PathLike, mmap: bool = False) -> np.ndarray:
     A size that is not a multiple of 16 bytes is an error: the file is corrupt.
     """
     path = Path(path)
-    try:
-        size = path.stat().st_size
-    except FileNotFoundError:
-        raise InputError("scan file not found", path) from None
+    size = _file_size(path, "scan")
     if size % POINT_BYTES:
         raise InputError(f"corrupt scan: {size} bytes is not a multiple of {POINT_BYTES} (x y z r float32)", path)
     if size == 0:
         return np.zeros((0, 4), dtype=np.float32)
-    if mmap:
-        return np.memmap(path, dtype=SCAN_DTYPE, mode="r").reshape(-1, 4)
-    return np.fromfile(path, dtype=SCAN_DTYPE).reshape(-1, 4)
+    try:
+        if mmap:
+            return np.memmap(path, dtype=SCAN_DTYPE, mode="r").reshape(-1, 4)
+        return np.fromfile(path, dtype=SCAN_DTYPE).reshape(-1, 4)
+    except OSError as exc:
+        raise InputError(f"cannot read scan ({exc})", path) from None
 
 
 def write_scan(path: str | os.PathLike, points: np.ndarray) -> None:
@@ -229,13 +241,13 @@ def write_scan(path: str | os.PathLike, points: np.ndarray) -> None:
 def read_label(path: str | os.PathLike) -> np.ndarray:
     """Read a SemanticKITTI ``.label`` file: (N,) uint32, class id in the lower 16 bits."""
     path = Path(path)
-    try:
-        size = path.stat().st_size
-    except FileNotFoundError:
-        raise InputError("label file not found", path) from None
+    size = _file_size(path, "label")
     if size % 4:
         raise InputError(f"corrupt label file: {size} bytes is not a multiple of 4", path)
-    return np.fromfile(path, dtype="<u4")
+    try:
+        return np.fromfile(path, dtype="<u4")
+    except OSError as exc:
+        raise InputError(f"cannot read label file ({exc})", path) from None
 
 
 def write_label(path: str | os.PathLike, labels: np.ndarray) -> None:

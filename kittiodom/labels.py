@@ -15,7 +15,6 @@ from __future__ import annotations
 import numpy as np
 
 
-
 def camera_to_lidar(P: np.ndarray, Tr: np.ndarray) -> np.ndarray:
     """Camera-frame poses or transforms (..., 4, 4) → velodyne frame: ``Tr⁻¹ · P · Tr``."""
     return np.linalg.inv(Tr) @ np.asarray(P, dtype=np.float64) @ Tr

@@ -1,8 +1,8 @@
 """``kittiodom demo``: the whole pipeline on a short simulated drive, resumable, ending with a report.
 
-The tests share one working folder (module scope) and run in order: the baselines alone, then
-the deep model added to the same folder (the finished steps are reused), then a rerun that only
-rewrites the report.
+The tests share one working folder (module scope): the baselines alone, then the deep model
+added to the same folder (the finished steps are reused), then a rerun that only rewrites the
+report. Each test also works on its own (it first makes what it builds on).
 """
 
 from __future__ import annotations
@@ -63,6 +63,8 @@ def test_demo_without_deep_model_writes_a_report(workspace, capsys):
 @pytest.mark.skipif(importlib.util.find_spec("torch") is None, reason="the deep model needs PyTorch")
 def test_demo_adds_the_deep_model_reusing_finished_steps(workspace, capsys):
     work, report = workspace
+    assert _run(workspace, "--skip-deep") == 0  # the baselines (already there when run after the test above)
+    capsys.readouterr()
     metrics = work / "results" / "baselines" / "icp" / "metrics.json"
     before = metrics.stat().st_mtime_ns
     config = demo.DemoConfig(work=work, report=report, frames=int(FRAMES), workers=1, iterations=2, epochs=1)
@@ -84,7 +86,8 @@ def test_demo_adds_the_deep_model_reusing_finished_steps(workspace, capsys):
 
 
 def test_rerun_only_rewrites_the_report(workspace, capsys):
-    work, report = workspace
+    assert _run(workspace, "--skip-deep") == 0  # nothing to redo when run after the tests above
+    capsys.readouterr()
     assert _run(workspace, "--skip-deep") == 0
     out = capsys.readouterr().out
     assert out.count("done earlier, skipped") == 2
@@ -115,3 +118,47 @@ def test_refuses_a_folder_it_did_not_make(tmp_path, capsys):
     assert (foreign / "data.bin").read_bytes() == b"x"
     with pytest.raises(KittiodomError, match="at least 20"):
         demo.run_demo(demo.DemoConfig(work=tmp_path / "w", report=tmp_path / "r", frames=5, deep=False))
+
+
+def test_changed_step_reruns_itself_and_everything_after_it(tmp_path, monkeypatch):
+    """Resume logic alone (commands replaced by a recorder): an unchanged step is skipped, a step
+    whose command changed starts over from clean outputs, and every later step reruns."""
+    import kittiodom.cli
+
+    calls: list[list[str]] = []
+
+    def fake_main(argv):
+        calls.append(argv)
+        step = next((s for s in demo.plan(config) if s.argv == [a for a in argv if a != "--resume"]), None)
+        for p in step.outputs if step else ():
+            if p.suffix == ".txt":
+                p.parent.mkdir(parents=True, exist_ok=True)
+                p.write_text("x")
+            else:
+                (p / "made-by-fake").parent.mkdir(parents=True, exist_ok=True)
+                (p / "made-by-fake").write_text(" ".join(argv))
+        return 0
+
+    monkeypatch.setattr(kittiodom.cli, "main", fake_main)
+    monkeypatch.setattr(demo, "torch_available", lambda: True)
+    monkeypatch.setattr(demo, "check_available", lambda steps: None)
+    config = demo.DemoConfig(work=tmp_path / "w", report=tmp_path / "r", frames=30)
+    demo.run_demo(config)
+    assert [c[0] for c in calls] == ["simulate", "evaluate", "simulate", "prepare", "prepare", "train", "evaluate",
+                                     "report"]
+    calls.clear()
+    demo.run_demo(config)
+    assert [c[0] for c in calls] == ["report"]
+    # change the training: the train step starts over (its old output gone) and the deep evaluation follows
+    calls.clear()
+    run_dir = config.work / "tiny"
+    (run_dir / "stale.pt").write_text("old")
+    config.epochs = 5
+    demo.run_demo(config)
+    assert [c[0] for c in calls] == ["train", "evaluate", "report"]
+    assert "--resume" not in calls[0] and not (run_dir / "stale.pt").exists()
+    # an interrupted step (no marker, output present) resumes instead
+    calls.clear()
+    (config.work / ".demo" / "train.json").unlink()
+    demo.run_demo(config)
+    assert calls[0][0] == "train" and calls[0][-1] == "--resume"

@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import matplotlib.colors
+import pandas as pd
 
 from eval.report import plots
 from eval.report.ablation import find_ablations
@@ -75,16 +75,7 @@ def build_report(request: ReportRequest) -> Path:
     _check_out(out, request.inputs)
     with atomic_dir(out) as tmp:
         write_report(tmp, results, sequences, literature, request.title, command_line(request.command))
-        _readable(tmp)
     return out / "report.html"
-
-
-def _readable(root: Path) -> None:
-    """Temporary files are private (0600); a finished report is as readable as the umask allows."""
-    umask = os.umask(0)
-    os.umask(umask)
-    for path in [root, *root.rglob("*")]:
-        path.chmod((0o777 if path.is_dir() else 0o666) & ~umask)
 
 
 def _csv(folder: Path, name: str, frame) -> str:
@@ -212,8 +203,6 @@ def _ablation_section(doc, root, results, sequences, runs, colours) -> None:
         doc.add(Paragraph(f"`{ab.name}` variants differing in {', '.join(f'`{k}`' for k in ab.headers)}; figures: "
                           f"{title}."))
         doc.add(Table(header=header, rows=rows, align=["l"] * (1 + len(ab.keys)) + ["r"] * 4))
-        import pandas as pd
-
         _csv(root, f"ablation_{i}.csv", pd.DataFrame.from_records(records))
         rel = f"plots/ablation_{i}.png"
         variants = [(r.label, ab.value(v)) for r, v in ab.variants]

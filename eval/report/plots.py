@@ -28,6 +28,18 @@ GT_COLOUR = "black"
 MPS_TO_KMH = 3.6
 
 
+LENGTHS = [100, 200, 300, 400, 500, 600, 700, 800]
+"""The devkit's segment lengths (m)."""
+
+
+def _log_if_spread(ax, ratio: float = 100.0) -> None:
+    """A log y axis when the plotted values span more than ``ratio`` (floors beside good estimators)."""
+    ys = np.concatenate([np.asarray(line.get_ydata(), float) for line in ax.lines] or [np.zeros(0)])
+    ys = ys[np.isfinite(ys) & (ys > 0)]
+    if ys.size and ys.max() / ys.min() > ratio:
+        ax.set_yscale("log")
+
+
 def colour_map(labels: list[str]) -> dict[str, tuple]:
     """A fixed colour per estimator label, in the order given (tab10, tab20 beyond ten)."""
     cmap = colormaps["tab10" if len(labels) <= 10 else "tab20"]
@@ -124,8 +136,12 @@ def drift_plot(results: list[EstimatorResult], sequence: str, colours: dict, pat
                 continue
             df = df.dropna(subset=[ykey])
             ax.plot(df[xkey] * xscale, df[ykey], "o-", ms=4, color=colours[entry[0].label], label=entry[0].label)
+        if xkey == "length_m":
+            ax.set_xticks(LENGTHS)
+            ax.set_xlim(50, 850)
+        _log_if_spread(ax)
         ax.set_xlabel(xlabel)
-        ax.set_ylabel(ylabel)
+        ax.set_ylabel(ylabel + (", log scale" if ax.get_yscale() == "log" else ""))
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize="small")
     fig.suptitle(f"Sequence {sequence}: drift per segment length and per speed (KITTI devkit)")
@@ -148,15 +164,20 @@ def error_histogram(results: list[EstimatorResult], sequence: str, colours: dict
         if finite.size == 0:
             continue
         hi = float(np.percentile(finite, 99.5)) or float(finite.max()) or 1.0
-        bins = np.linspace(0.0, hi, 41)
+        medians = [float(np.median(v[np.isfinite(v)])) for v in values if np.isfinite(v).any()]
+        lo = min((m for m in medians if m > 0), default=0.0) / 20.0
+        logarithmic = lo > 0 and hi / lo > 1000  # estimators orders of magnitude apart
+        bins = np.geomspace(lo, hi, 41) if logarithmic else np.linspace(0.0, hi, 41)
         for (r, _), v in zip(data, values, strict=True):
-            v = np.clip(v[np.isfinite(v)], 0.0, hi)
+            v = np.clip(v[np.isfinite(v)], bins[0], hi)
             ax.hist(v, bins=bins, histtype="step", lw=1.5, color=colours[r.label], label=r.label)
-        ax.set_xlabel(xlabel)
+        if logarithmic:
+            ax.set_xscale("log")
+        ax.set_xlabel(xlabel + (", log scale" if logarithmic else ""))
         ax.set_ylabel("frame pairs (count)")
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize="small")
-    fig.suptitle(f"Sequence {sequence}: frame-to-frame errors (values above the 99.5th percentile in the last bin)")
+    fig.suptitle(f"Sequence {sequence}: frame-to-frame errors (values beyond the range in the end bins)")
     fig.tight_layout()
     _save(fig, path)
     return True

@@ -66,25 +66,32 @@ def provenance_blocks(
         info = seq_info.get(s) or {}
         sha = first.ground_truth_sha256(s)
         rows.append([s, str(info.get("frames", first.value(s, "frames") or "—")), f"`{sha}`" if sha else "—"])
-    blocks.append(Paragraph(f"Dataset `{root}` (every result was checked to use the same ground truth):"))
+    shown = display_path(Path(root)) if root != "—" else root
+    blocks.append(Paragraph(f"Dataset `{shown}` (every result was checked to use the same ground truth):"))
     blocks.append(Table(header=["sequence", "frames", "ground truth sha256"], rows=rows, align=["l", "r", "l"]))
 
+    groups: dict[Path, list[EstimatorResult]] = {}
     for r in results:
-        est = r.run.get("estimator") or {}
-        items = [
-            f"folder: `{display_path(r.folder)}`",
-            f"evaluated: {r.run.get('created', '—')} with kittiodom {r.run.get('version', '—')}",
-            f"estimator: `{est.get('spec', r.name)}`, alignment `{r.run.get('align', r.metrics.get('align', '—'))}`",
-        ]
-        if r.run.get("frames"):
-            items.append(f"frames: `{r.run['frames']}`")
-        blocks.append(Heading(f"{r.label}", 3))
+        groups.setdefault(r.source, []).append(r)
+    for source, members in groups.items():
+        first = members[0]
+        blocks.append(Heading(f"Evaluation `{display_path(source)}`", 3))
+        items = [f"evaluated {first.run.get('created', '—')} with kittiodom {first.run.get('version', '—')}, "
+                 f"alignment `{first.run.get('align', first.metrics.get('align', '—'))}`"
+                 + (f", frames `{first.run['frames']}`" if first.run.get("frames") else "")]
+        if first.run.get("versions"):
+            items.append("versions: " + ", ".join(f"{k} {v}" for k, v in first.run["versions"].items()))
         blocks.append(Bullets(items))
-        blocks.append(Code("$ " + command_line(r.run.get("command")), "console"))
-        config = {"params": est.get("params") or {}, "config": est.get("config") or {}}
-        if r.run.get("versions"):
-            config["versions"] = r.run["versions"]
-        blocks.append(Code(json.dumps(config, indent=2, default=str), "json"))
+        commands = list(dict.fromkeys(command_line(r.run.get("command")) for r in members))
+        blocks.append(Code("\n".join("$ " + c for c in commands), "console"))
+        rows = []
+        for r in members:
+            est = r.run.get("estimator") or {}
+            params = json.dumps(est.get("params") or {}, default=str)
+            config = json.dumps(est.get("config") or {}, default=str)
+            rows.append([r.label, f"`{est.get('spec', r.name)}`", f"`{params}`", f"`{config}`"])
+        blocks.append(Table(header=["estimator", "spec", "--param", "configuration"], rows=rows,
+                            align=["l", "l", "l", "l"]))
 
     for run in training:
         blocks.append(Heading(f"Training run {display_path(run.folder)}", 3))

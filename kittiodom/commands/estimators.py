@@ -49,12 +49,12 @@ def _type_name(typ: object) -> str:
 def run(args: argparse.Namespace) -> int:
     import json
 
-    from estimators.base import _jsonable
+    from estimators.base import jsonable
     from estimators.registry import BUILTIN, available
 
     entries = [describe(name, target, name in BUILTIN) for name, target in available().items()]
     if args.json:
-        print(json.dumps(_jsonable(entries), indent=2))
+        print(json.dumps(jsonable(entries), indent=2))
         return 0
     width = max(len(e["name"]) for e in entries) if entries else 0
     for e in entries:

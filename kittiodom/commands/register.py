@@ -116,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from estimators.registry import create
-    from estimators.runner import _check_transform
+    from estimators.runner import check_transform
     from kittiodom.errors import InputError, KittiodomError
     from kittiodom.transforms import rotation_angle
 
@@ -128,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
     target = read_points(args.target)
     t0 = time.perf_counter()
     try:
-        T = _check_transform(register_pair(estimator, source, target, init))
+        T = check_transform(register_pair(estimator, source, target, init))
     except KittiodomError:
         raise
     except Exception as exc:

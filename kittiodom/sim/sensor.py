@@ -7,6 +7,8 @@ KITTI's scan files.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from kittiodom.sim.config import SensorConfig
@@ -66,20 +68,41 @@ def reflectance(
     """Reflectance in [0, 1] from surface albedo, the cosine of the incidence angle and the beam gain.
 
     A Lambertian-like fall-off softened towards grazing angles (real remission does not vanish
-    there), plus speckle noise.
+    there), plus uniform speckle noise of standard deviation ``noise_std``.
     """
     value = np.minimum(np.abs(cos_incidence), 1.0).astype(np.float32)
     value *= 0.37
     value += 0.56
     value *= albedo
     value *= gain
-    if noise_std > 0:
-        value += np.float32(noise_std) * rng.standard_normal(len(value), dtype=np.float32)
+    if noise_std > 0:  # speckle: uniform with standard deviation noise_std (cheaper than Gaussian)
+        speckle = rng.random(len(value), dtype=np.float32)
+        speckle -= 0.5
+        speckle *= np.float32(noise_std * 12**0.5)
+        value += speckle
     np.clip(value, 0.0, 1.0, out=value)
     value *= 100.0
     np.floor(value, out=value)  # KITTI stores remission in steps of 0.01
     value /= 100.0
     return value
+
+
+NORMAL_TABLE_SIZE = 1 << 21
+
+
+@functools.cache
+def _normal_table() -> np.ndarray:
+    return np.random.default_rng(2012).standard_normal(NORMAL_TABLE_SIZE, dtype=np.float32)
+
+
+def standard_normal(rng: np.random.Generator, n: int) -> np.ndarray:
+    """``n`` standard normal float32 values: a slice of a fixed table of 2²¹ draws at an offset drawn
+    from ``rng`` (reproducible per scan, and ten times cheaper than drawing them afresh)."""
+    table = _normal_table()
+    if n > NORMAL_TABLE_SIZE:
+        return rng.standard_normal(n, dtype=np.float32)
+    start = int(rng.integers(0, NORMAL_TABLE_SIZE - n + 1))
+    return table[start : start + n]
 
 
 def keep_mask(ranges: np.ndarray, refl: np.ndarray, config: SensorConfig, rng: np.random.Generator) -> np.ndarray:
