@@ -87,11 +87,11 @@ def make_root(root: Path, frames: int) -> None:
 
 
 def end_to_end(root: Path, out: Path, sampling: str, workers: int) -> float:
-    from kittiodom.commands.prepare import PrepareOptions, prepare
+    from kittiodom.prepare import PrepareRequest, prepare
 
     shutil.rmtree(out, ignore_errors=True)
     t = time.perf_counter()
-    prepare(PrepareOptions(dataset=str(root), out=str(out), sequences=["00"], sampling=sampling,
+    prepare(PrepareRequest(dataset=str(root), out=str(out), sequences=["00"], sampling=sampling,
                            augment=True, workers=workers, progress=False))
     return time.perf_counter() - t
 

@@ -45,7 +45,8 @@ class ICPConfig:
     sampling: str = "8k4k"
     """Sampling configuration for ``input=sampled`` (see ``kittiodom.sampling.SamplingConfig.parse``)."""
     seed: int = 0
-    """Seed of the farthest-point-sampling start points (``input=sampled``; ``[seed, frame]`` in a sequence)."""
+    """Seed of the farthest-point-sampling start points (``input=sampled``); in a sequence each frame uses
+    ``kittiodom.sampling.frame_seed(seed, frame.index)``, as ``kittiodom prepare`` does."""
 
     def __post_init__(self) -> None:
         for key in ("max_correspondence_distance", "normal_radius", "tolerance"):
@@ -135,8 +136,9 @@ class ICPEstimator(Estimator):
         return np.array(result.transformation, dtype=np.float64)
 
     def step(self, frame: Frame) -> np.ndarray | None:
-        # in a sequence, each frame's FPS start points come from [seed, frame index]
-        self._seed = [self.config.seed, int(frame.index)]
+        from kittiodom.sampling import frame_seed
+
+        self._seed = frame_seed(self.config.seed, frame.index)
         try:
             return super().step(frame)
         finally:

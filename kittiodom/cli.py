@@ -40,6 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    args._argv = ["kittiodom", *(sys.argv[1:] if argv is None else argv)]  # provenance, also in-process
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2

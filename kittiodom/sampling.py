@@ -11,7 +11,8 @@ list is repeated cyclically up to the asked size; ``SampledFrame.*_unique`` say 
 points there are. A part with no point at all is filled from the other part (unique count 0).
 Sampling is deterministic for a given ``seed`` (it picks the FPS start points).
 
-Estimators can call :func:`sample_frame` on the fly.
+Estimators can call :func:`sample_frame` on the fly; seeded with :func:`frame_seed`, as
+``kittiodom prepare`` seeds it, they get exactly the points stored in the shards for that frame.
 """
 
 from __future__ import annotations
@@ -247,6 +248,15 @@ def fps_indices(points: np.ndarray, n: int, start: int, height: int = 6) -> np.n
     return order
 
 
+def frame_seed(seed: int, frame: int) -> list[int]:
+    """The sampling seed of frame ``frame``: ``[seed, frame]``, used by ``prepare`` and the estimators.
+
+    The sequence id is deliberately not part of it (an estimator only sees frame indices), so the
+    same frame index of two sequences starts FPS from the same random draw, which is harmless.
+    """
+    return [int(seed), int(frame)]
+
+
 def _sample_part(points: np.ndarray, n: int, rng: np.random.Generator, height: int) -> tuple[np.ndarray, int]:
     start = int(rng.integers(0, max(len(points), 1)))
     idx = fps_indices(points, n, start, height)
@@ -258,8 +268,8 @@ def sample_frame(
 ) -> SampledFrame:
     """Crop, split and FPS-sample one scan: (N, 4) float32 ``x y z r`` (velodyne) → :class:`SampledFrame`.
 
-    ``seed`` (an int, a list of ints such as ``[seed, sequence, frame]``, or a SeedSequence) fixes
-    the FPS start points, so the result is reproducible.
+    ``seed`` (an int, a list of ints such as :func:`frame_seed`'s ``[seed, frame]``, or a
+    SeedSequence) fixes the FPS start points, so the result is reproducible.
     """
     config = config or SamplingConfig()
     points = np.asarray(points)

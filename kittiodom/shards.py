@@ -145,11 +145,11 @@ def write_index(path: str | os.PathLike, shards: list[str], frames: dict, pairs:
 
 
 def write_manifest(out_dir: str | os.PathLike, manifest: dict) -> Path:
-    """Write ``manifest.json`` atomically; returns its path."""
-    from kittiodom.atomic import write_text
+    """Write ``manifest.json`` atomically (NaN as ``null``); returns its path."""
+    from kittiodom.atomic import write_json
 
     path = Path(out_dir) / MANIFEST
-    write_text(path, json.dumps(manifest, indent=1, sort_keys=False) + "\n")
+    write_json(path, manifest)
     return path
 
 

@@ -139,11 +139,10 @@ def test_integrate_inverts_frame_to_frame(seq00):
     Q = seq00.lidar_poses
     rebuilt = integrate(frame_to_frame(Q), Q0=Q[0])
     assert rebuilt.shape == Q.shape
-    # the files' rotations are orthonormal to ~2e-7 only, and the rigid inverse assumes exact
-    # ones: the rebuilt path drifts by a few cm over 3.7 km (2.7 cm measured)
-    np.testing.assert_allclose(rebuilt[:500, :3, :3], Q[:500, :3, :3], atol=1e-4)
-    assert np.abs(rebuilt[:500, :3, 3] - Q[:500, :3, 3]).max() < 5e-3
-    assert np.abs(rebuilt[:, :3, 3] - Q[:, :3, 3]).max() < 0.05
+    # general inverses undo each other to rounding error over the 3.7 km (~5e-12 m measured); the
+    # rigid inverse Rᵀ would drift by centimetres, as the files' rotations are orthonormal to ~2e-7 only
+    np.testing.assert_allclose(rebuilt[:, :3, :3], Q[:, :3, :3], atol=1e-9)
+    assert np.abs(rebuilt[:, :3, 3] - Q[:, :3, 3]).max() < 1e-6
     # exact on rigid transforms
     rng = np.random.default_rng(3)
     T = _random_rigid(rng, 200, 0.05, 1.0)

@@ -97,10 +97,10 @@ def test_prepare_real_scans_and_read_back(root, tmp_path):
     for p in pairs:
         assert p.source_nonground.shape == (8000, 3) and p.target_ground.shape == (4000, 3)
         assert p.source_nonground.dtype == np.float32
-        np.testing.assert_allclose(p.T, expected[p.source_frame], atol=1e-6)
+        np.testing.assert_allclose(p.T, expected[p.source_frame], atol=1e-12)
         # camera-frame label derivable with the stored Tr
         Tr = np.array(ds.manifest["sequences"]["00"]["Tr"])
-        np.testing.assert_allclose(lidar_to_camera(p.T, Tr), frame_to_frame(full.poses)[p.source_frame], atol=1e-6)
+        np.testing.assert_allclose(lidar_to_camera(p.T, Tr), frame_to_frame(full.poses)[p.source_frame], atol=1e-12)
     # T_{94,95} moves source points into the target frame: about 0.47 m backwards along x
     assert pairs[0].T[0, 3] == pytest.approx(-0.474, abs=0.01)
     assert ds.pair(-1).source_frame == 198

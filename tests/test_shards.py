@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from kittiodom import kitti
-from kittiodom.commands.prepare import PrepareOptions, prepare
 from kittiodom.errors import InputError
+from kittiodom.prepare import PrepareRequest, prepare
 from kittiodom.shards import ShardDataset, Storage
 from kittiodom.trajectory import Trajectory
 
@@ -40,7 +40,7 @@ def root(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def shards(root, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("shards")
-    prepare(PrepareOptions(dataset=str(root), out=str(out), sequences=["00"], sampling="4k2k", augment=True,
+    prepare(PrepareRequest(dataset=str(root), out=str(out), sequences=["00"], sampling="4k2k", augment=True,
                            identity_probability=0.5, progress=False))
     return out
 
@@ -93,12 +93,33 @@ def test_reader(shards):
     ds.close()
 
 
+def test_shards_hold_the_sample_an_estimator_draws_on_the_fly(shards):
+    """prepare and the ICP estimator both seed a frame's FPS with ``frame_seed(seed, frame)``."""
+    from estimators.base import Frame
+    from estimators.icp import ICPConfig, ICPEstimator
+    from kittiodom.sampling import SamplingConfig, frame_seed, sample_frame
+
+    ds = ShardDataset(shards)
+    row = int(np.flatnonzero(ds.frame_index == 198)[0])
+    ng, g = ds.frame(row)
+    scan = kitti.read_scan(DATA / "sequences" / "00" / "velodyne" / "000198.bin")
+    direct = sample_frame(scan, SamplingConfig.parse("4k2k"), frame_seed(ds.manifest["seed"], 198))
+    assert np.array_equal(direct.nonground, ng) and np.array_equal(direct.ground, g)
+    icp = ICPEstimator(ICPConfig(input="sampled", sampling="4k2k", method="point-to-point"))
+    assert icp.step(Frame(index=198, points=scan)) is None
+    np.testing.assert_array_equal(np.asarray(icp._previous.points), np.concatenate([ng, g]).astype(np.float64))
+    # another frame index draws other start points: the seed is per frame
+    other = sample_frame(scan, SamplingConfig.parse("4k2k"), frame_seed(ds.manifest["seed"], 199))
+    assert not np.array_equal(other.nonground, ng)
+    ds.close()
+
+
 def test_shard_size_is_bounded(root, tmp_path):
     storage = Storage(max_shard_mb=0.1)
     per_shard = storage.frames_per_shard(6000)
     assert per_shard == 1
     out = tmp_path / "small"
-    prepare(PrepareOptions(dataset=str(root), out=str(out), sequences=["00"], sampling="4k2k", max_shard_mb=0.1,
+    prepare(PrepareRequest(dataset=str(root), out=str(out), sequences=["00"], sampling="4k2k", max_shard_mb=0.1,
                            progress=False))
     files = sorted((out / "frames").glob("*.h5"))
     assert len(files) == 4
@@ -117,7 +138,7 @@ def test_missing_or_corrupt_manifest(tmp_path, shards):
         ShardDataset(tmp_path)
     # a dry-run folder has no frames
     dry = tmp_path / "dry"
-    prepare(PrepareOptions(dataset=str(DATA), out=str(dry), sequences=["04"], dry_run=True, progress=False))
+    prepare(PrepareRequest(dataset=str(DATA), out=str(dry), sequences=["04"], dry_run=True, progress=False))
     with pytest.raises(InputError, match="dry-run"):
         ShardDataset(dry)
     # a missing shard is named

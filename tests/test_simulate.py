@@ -14,8 +14,8 @@ from kittiodom.calibration import DEFAULT_TR
 from kittiodom.cli import main
 from kittiodom.dataset import KittiOdometry
 from kittiodom.errors import InputError
-from kittiodom.labels import camera_to_lidar
-from kittiodom.sim import SensorConfig, SimConfig, WorldConfig, prepare_world, procedural_drive, simulate
+from kittiodom.labels import camera_to_lidar, frame_to_frame
+from kittiodom.sim import SensorConfig, SimConfig, WorldConfig, load_poses, prepare_world, procedural_drive, simulate
 from kittiodom.sim import classes as C
 from kittiodom.transforms import inverse, rotation_angle
 
@@ -128,8 +128,44 @@ def test_cli_writes_a_sequence(tmp_path, capsys):
     assert code == 0 and "wrote" in capsys.readouterr().out
     seq = KittiOdometry(out)["07"]
     assert len(seq) == 3 and seq.has_scans
-    with pytest.raises(SystemExit):
-        main(["simulate", "--out", str(out), "--frames", "5:2"])
+
+
+@pytest.mark.parametrize(("frames", "message"), [("5:2", "empty frame range '5:2'"), ("3", "expected START:STOP")])
+def test_bad_frame_range_is_a_one_line_error(tmp_path, capsys, frames, message):
+    out = tmp_path / "out"
+    assert main(["simulate", "--out", str(out), "--frames", frames, "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --frames: ") and message in err and err.count("\n") == 1
+    assert not out.exists()
+
+
+def test_procedural_drive_from_a_later_frame_starts_at_the_identity(tmp_path):
+    drive = procedural_drive(43, seed=2)
+    Q, _ = load_poses(SimConfig(frames=(40, 43), seed=2, sensor=FAST))
+    np.testing.assert_allclose(Q[0], np.eye(4), atol=1e-12)
+    np.testing.assert_allclose(frame_to_frame(Q), frame_to_frame(drive[40:43]), atol=1e-9)
+    assert np.linalg.norm(drive[40, :3, 3]) > 10  # the un-anchored pose is far from the origin
+    seq_dir = simulate(tmp_path / "out", SimConfig(frames=(40, 43), seed=2, sensor=dataclasses.replace(
+        FAST, azimuth_steps=60)), workers=1, progress=False)
+    seq = KittiOdometry(seq_dir.parents[1])["00"]
+    np.testing.assert_allclose(seq.poses[0], np.eye(4), atol=1e-12)  # KITTI: P_0 = I
+    np.testing.assert_allclose(seq.labels("velodyne"), frame_to_frame(drive[40:43]), atol=1e-8)
+
+
+def test_version_1_folders_are_reused_only_where_they_hold_the_same_poses(tmp_path):
+    config = SimConfig(frames=(0, 2), seed=1, sensor=dataclasses.replace(FAST, azimuth_steps=60))
+    seq_dir = simulate(tmp_path / "a", config, workers=1, progress=False)
+    manifest = seq_dir / "simulation.json"
+    manifest.write_text(manifest.read_text().replace('"kittiodom_simulate": 2', '"kittiodom_simulate": 1'))
+    before = _files(tmp_path / "a")
+    simulate(tmp_path / "a", config, workers=1, progress=False)  # frames 0:N were anchored already
+    assert _files(tmp_path / "a") == before
+    later = dataclasses.replace(config, frames=(5, 7))
+    seq_dir = simulate(tmp_path / "b", later, workers=1, progress=False)
+    manifest = seq_dir / "simulation.json"
+    manifest.write_text(manifest.read_text().replace('"kittiodom_simulate": 2', '"kittiodom_simulate": 1'))
+    with pytest.raises(InputError, match="another configuration.*version"):
+        simulate(tmp_path / "b", later, workers=1, progress=False)
 
 
 def test_real_trajectory_is_rebased_to_first_written_frame(tmp_path):

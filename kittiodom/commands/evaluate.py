@@ -68,6 +68,7 @@ def run(args: argparse.Namespace) -> int:
         keep_going=args.keep_going,
         plots=not args.no_plots,
         progress=not args.quiet,
+        command=list(getattr(args, "_argv", [])),
     )
     evaluate(request)
     return 0

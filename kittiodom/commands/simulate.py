@@ -11,19 +11,22 @@ HELP = "simulate a KITTI-format LiDAR sequence (scans, labels, poses, calib, tim
 
 
 def _frames(text: str) -> tuple[int, int]:
+    """``START:STOP`` → ``(start, stop)``; an :class:`~kittiodom.errors.InputError` if malformed or empty."""
+    from kittiodom.errors import InputError
+
     m = re.fullmatch(r"\s*(\d+)\s*:\s*(\d+)\s*", text)
     if not m:
-        raise argparse.ArgumentTypeError(f"expected START:STOP, e.g. 0:300, not {text!r}")
+        raise InputError(f"--frames: expected START:STOP, e.g. 0:300, not {text!r}")
     start, stop = int(m.group(1)), int(m.group(2))
     if stop <= start:
-        raise argparse.ArgumentTypeError(f"empty frame range {text!r} (STOP must exceed START)")
+        raise InputError(f"--frames: empty frame range {text!r} (STOP must exceed START)")
     return start, stop
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="output root (gets sequences/NN and poses/NN.txt)")
     parser.add_argument("--sequence-id", default="00", help="two-digit id of the written sequence (default 00)")
-    parser.add_argument("--frames", type=_frames, default=(0, 300), metavar="START:STOP",
+    parser.add_argument("--frames", default="0:300", metavar="START:STOP",
                         help="trajectory frames to simulate, written as frames 0.. (default 0:300)")
     parser.add_argument("--trajectory", type=Path, help="KITTI pose file (camera-0) to drive along; "
                         "default: the built-in procedural drive")
@@ -46,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--calib needs --trajectory (the procedural drive has no calibration file)", args.calib)
     if args.workers < 1:
         raise InputError(f"--workers must be at least 1, not {args.workers}")
+    frames = _frames(args.frames)
     sensor = SensorConfig()
     if args.azimuth_steps is not None:
         if args.azimuth_steps < 16:
@@ -53,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
         sensor = dataclasses.replace(sensor, azimuth_steps=args.azimuth_steps)
     if args.no_noise:
         sensor = dataclasses.replace(sensor, range_noise_std=0.0, dropout=0.0, weak_return_range=0.0)
-    config = SimConfig(sequence_id=args.sequence_id, frames=args.frames, seed=args.seed,
+    config = SimConfig(sequence_id=args.sequence_id, frames=frames, seed=args.seed,
                        trajectory=args.trajectory, calib=args.calib, sensor=sensor)
     seq_dir = simulate(args.out, config, workers=args.workers, progress=not args.no_progress)
     print(f"wrote {seq_dir} ({config.frames[1] - config.frames[0]} scans)")

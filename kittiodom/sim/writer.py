@@ -25,17 +25,18 @@ from pathlib import Path
 import numpy as np
 
 from kittiodom import kitti
-from kittiodom.atomic import write_text
+from kittiodom.atomic import write_json, write_text
 from kittiodom.calibration import DEFAULT_TR
 from kittiodom.errors import InputError
-from kittiodom.labels import lidar_to_camera
+from kittiodom.labels import camera_to_lidar, lidar_to_camera
 from kittiodom.sim.config import SimConfig
 from kittiodom.sim.drive import procedural_drive
 from kittiodom.sim.world import World, build_world
-from kittiodom.transforms import inverse
 
 MANIFEST = "simulation.json"
-MANIFEST_VERSION = 1
+MANIFEST_VERSION = 2
+"""Version 2 re-anchors the procedural drive at the first written frame (version 1 did not for
+``--frames A:B`` with A > 0); a version-1 folder is accepted only where the two agree."""
 MAX_STEP = 8.0
 """Largest sensor displacement (m) between consecutive frames of a valid trajectory (290 km/h at 10 Hz)."""
 
@@ -49,10 +50,10 @@ def sequence_id(value: str | int) -> str:
 
 
 def load_poses(config: SimConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Velodyne poses ``Q`` (n, 4, 4) of the written frames, relative to the first, and ``Tr``.
+    """Velodyne poses ``Q`` (n, 4, 4) of the written frames, relative to the first (``Q_0 = I``), and ``Tr``.
 
-    Raises :class:`InputError` for an unreadable or implausible pose file, or a frame range
-    outside it.
+    Poses read from a file are inverted with general inverses (``kittiodom.labels``). Raises
+    :class:`InputError` for an unreadable or implausible pose file, or a frame range outside it.
     """
     start, stop = (int(v) for v in config.frames)
     if start < 0 or stop <= start:
@@ -60,8 +61,12 @@ def load_poses(config: SimConfig) -> tuple[np.ndarray, np.ndarray]:
     Tr = DEFAULT_TR if config.calib is None else kitti.read_tr(config.calib)
     if config.trajectory is None:
         Q = procedural_drive(stop, config.seed, config.sensor.rate_hz)[start:stop]
-        return Q, Tr
-    path = Path(config.trajectory)
+        return np.linalg.inv(Q[0]) @ Q, Tr
+    return _trajectory_poses(Path(config.trajectory), start, stop, Tr), Tr
+
+
+def _trajectory_poses(path: Path, start: int, stop: int, Tr: np.ndarray) -> np.ndarray:
+    """Velodyne poses of frames ``start:stop`` of a camera pose file, checked, with ``Q_0 = I``."""
     traj = kitti.read_poses(path)
     frames = traj.frames
     if stop > frames[-1] + 1 or start < frames[0]:
@@ -71,8 +76,7 @@ def load_poses(config: SimConfig) -> tuple[np.ndarray, np.ndarray]:
     if sel.sum() != stop - start:
         raise InputError(f"the trajectory lacks some of the frames {start}:{stop}", path)
     lines = np.flatnonzero(sel) + 1
-    P = traj.poses[sel]
-    Q = np.linalg.inv(Tr) @ P @ Tr
+    Q = camera_to_lidar(traj.poses[sel], Tr)
     step = np.linalg.norm(np.diff(Q[:, :3, 3], axis=0), axis=1)
     if len(step) and step.max() > MAX_STEP:
         i = int(np.argmax(step))
@@ -80,16 +84,24 @@ def load_poses(config: SimConfig) -> tuple[np.ndarray, np.ndarray]:
             f"not a valid trajectory: the sensor jumps {step[i]:.1f} m between frames (more than {MAX_STEP} m)",
             path, int(lines[i + 1]),
         )
-    Q = inverse(Q[0]) @ Q
+    Q = np.linalg.inv(Q[0]) @ Q
     if np.any(Q[:, 2, 2] < 0.5):
         i = int(np.argmax(Q[:, 2, 2] < 0.5))
         raise InputError("not a valid trajectory: the sensor tilts more than 60° from its first pose "
                          "(wrong calib or not a KITTI pose file?)", path, int(lines[i]))
-    return Q, Tr
+    return Q
 
 
 def _manifest(config: SimConfig) -> dict:
     return {"kittiodom_simulate": MANIFEST_VERSION, "config": config.to_dict()}
+
+
+def _same_output(recorded: dict, config: SimConfig) -> bool:
+    """True if a recorded manifest describes the files ``config`` writes now."""
+    expected = _manifest(config)
+    if recorded.get("kittiodom_simulate") == 1 and (config.frames[0] == 0 or config.trajectory is not None):
+        recorded = {**recorded, "kittiodom_simulate": MANIFEST_VERSION}  # version 1 wrote the same files
+    return {k: recorded.get(k) for k in expected} == expected
 
 
 def _check_out(out_root: Path, seq: str, config: SimConfig) -> bool:
@@ -110,7 +122,7 @@ def _check_out(out_root: Path, seq: str, config: SimConfig) -> bool:
         except (OSError, ValueError) as exc:
             raise InputError(f"unreadable simulation manifest ({exc})", manifest) from None
         expected = _manifest(config)
-        if {k: recorded.get(k) for k in expected} != expected:
+        if not _same_output(recorded, config):
             diff = [k for k, v in expected["config"].items() if recorded.get("config", {}).get(k) != v]
             raise InputError(
                 f"folder holds a simulation with another configuration (differs in: {', '.join(diff) or 'version'}); "
@@ -186,7 +198,7 @@ def simulate(out_root: str | Path, config: SimConfig, workers: int = 1, progress
             return seq_dir
     manifest = _manifest(config)
     seq_dir.mkdir(parents=True, exist_ok=True)
-    _write_if_changed(seq_dir / MANIFEST, json.dumps({**manifest, "complete": False}, indent=1) + "\n")
+    write_json(seq_dir / MANIFEST, {**manifest, "complete": False})
     _write_if_changed(seq_dir / "calib.txt", kitti.format_calib(Tr))
     times = np.arange(len(Q)) / config.sensor.rate_hz
     _write_if_changed(seq_dir / "times.txt", "".join(f"{t:e}\n" for t in times))
@@ -197,7 +209,7 @@ def simulate(out_root: str | Path, config: SimConfig, workers: int = 1, progress
     if todo:
         world = build_world(Q, len(Q) / config.sensor.rate_hz, config.seed, config.world, config.sensor)
         _run(todo, world, config, seq_dir, Q, workers, progress)
-    write_text(seq_dir / MANIFEST, json.dumps({**manifest, "complete": True}, indent=1) + "\n")
+    write_json(seq_dir / MANIFEST, {**manifest, "complete": True})
     return seq_dir
 
 
