@@ -219,6 +219,7 @@ class _Unit:
 def _results(tasks: list[tuple[str, list[int]]], config: SamplingConfig, request: PrepareRequest):
     """Iterator of :func:`_process_frame` results in task order, and the pool to close (or None)."""
     import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
 
     from kittiodom.progress import progress
 
@@ -226,9 +227,11 @@ def _results(tasks: list[tuple[str, list[int]]], config: SamplingConfig, request
         return iter(()), None
     pool = None
     if request.workers > 1:
-        pool = multiprocessing.get_context("spawn").Pool(request.workers, initializer=_init_worker,
-                                                         initargs=(config.to_dict(),))
-        results = pool.imap(_process_frame, tasks, chunksize=4)
+        # an executor, not multiprocessing.Pool: a worker that dies raises BrokenProcessPool
+        # instead of being respawned forever
+        pool = ProcessPoolExecutor(request.workers, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_init_worker, initargs=(config.to_dict(),))
+        results = pool.map(_process_frame, tasks, chunksize=4)
     else:
         _init_worker(config.to_dict())
         results = map(_process_frame, tasks)
@@ -302,8 +305,7 @@ def sample_frames(plans: list[SequencePlan], config: SamplingConfig, request: Pr
             unit.header = {"frame": np.array(kept), "counts": counts[:k], "skipped": unit_skipped}
     finally:
         if pool is not None:
-            pool.terminate()
-            pool.join()
+            pool.shutdown(wait=True, cancel_futures=True)
 
     names = [u.name for u in units]
     for old in frames_dir.glob("*.h5"):
