@@ -1,4 +1,4 @@
-"""Progress bars for long work (tqdm, on stderr; quiet when ``KITTIODOM_NO_PROGRESS`` is set)."""
+"""Progress bars for long work (tqdm, on stderr, on a terminal only; never when ``KITTIODOM_NO_PROGRESS`` is set)."""
 
 from __future__ import annotations
 
@@ -13,5 +13,6 @@ def progress(iterable: Iterable[T], desc: str, total: int | None = None, unit: s
     """Wrap ``iterable`` in a tqdm bar labelled ``desc``."""
     from tqdm import tqdm
 
-    disable = bool(os.environ.get("KITTIODOM_NO_PROGRESS"))
+    # None: tqdm shows the bar only on a terminal, so logs and CI stay readable
+    disable = True if os.environ.get("KITTIODOM_NO_PROGRESS") else None
     return tqdm(iterable, desc=desc, total=total, unit=unit, disable=disable, dynamic_ncols=True, leave=False)
