@@ -64,6 +64,8 @@ class Estimator:
         self.config = config if config is not None else self.Config()
         self._previous: Any = None
         self._last_T: np.ndarray | None = None
+        self.current_frame: int | None = None
+        """Index of the frame :meth:`step` is preprocessing (``None`` outside a sequence)."""
 
     # --- construction -------------------------------------------------------------------------
 
@@ -104,6 +106,15 @@ class Estimator:
         """Turn an (N, 4) float32 velodyne scan into what :meth:`register` consumes."""
         return points
 
+    def sampling_seed(self, seed: int) -> int | list[int]:
+        """The FPS seed for the scan being preprocessed: per frame inside a sequence, exactly as
+        ``kittiodom prepare`` seeds that frame (:func:`kittiodom.sampling.frame_seed`)."""
+        if self.current_frame is None:
+            return seed
+        from kittiodom.sampling import frame_seed
+
+        return frame_seed(seed, self.current_frame)
+
     def register(self, source: Any, target: Any, init: np.ndarray | None = None) -> np.ndarray:
         """4x4 ``T`` mapping ``source`` points onto ``target`` (velodyne frame, metres).
 
@@ -126,7 +137,11 @@ class Estimator:
         Returns ``T_{prev,this}`` (maps the previous frame's points into this frame), or ``None``
         for the first frame. The default registers consecutive preprocessed scans pairwise.
         """
-        current = self.preprocess(frame.points)
+        self.current_frame = frame.index
+        try:
+            current = self.preprocess(frame.points)
+        finally:
+            self.current_frame = None
         previous, self._previous = self._previous, current
         if previous is None:
             return None

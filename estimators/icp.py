@@ -20,7 +20,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from estimators.base import Estimator, Frame
+from estimators.base import Estimator
 from kittiodom.errors import InputError
 
 
@@ -72,7 +72,6 @@ class ICPEstimator(Estimator):
         super().__init__(config)
         self.last_info: dict[str, Any] = {}
         self._sampling = None
-        self._seed: list[int] | None = None
 
     def _sampling_config(self):
         if self._sampling is None:
@@ -90,7 +89,7 @@ class ICPEstimator(Estimator):
         if c.input == "sampled":
             from kittiodom.sampling import sample_frame
 
-            frame = sample_frame(points, self._sampling_config(), seed=self._seed if self._seed is not None else c.seed)
+            frame = sample_frame(points, self._sampling_config(), seed=self.sampling_seed(c.seed))
             xyz = np.concatenate([frame.nonground, frame.ground]).astype(np.float64)
             cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
         else:
@@ -135,14 +134,6 @@ class ICPEstimator(Estimator):
             )
         return np.array(result.transformation, dtype=np.float64)
 
-    def step(self, frame: Frame) -> np.ndarray | None:
-        from kittiodom.sampling import frame_seed
-
-        self._seed = frame_seed(self.config.seed, frame.index)
-        try:
-            return super().step(frame)
-        finally:
-            self._seed = None
 
     def initial_guess(self) -> np.ndarray | None:
         return self._last_T if self.config.init == "constant-velocity" else None

@@ -25,7 +25,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from estimators.base import Estimator, Frame
+from estimators.base import Estimator
 from kittiodom.errors import InputError
 
 
@@ -89,7 +89,6 @@ class DeepEstimator(Estimator):
 
     def __init__(self, config: DeepConfig | None = None):
         super().__init__(config)
-        self._seed: list[int] | None = None
         c = self.config
         if not c.checkpoint:
             raise InputError(f"estimator {self.name!r} needs a run folder: --estimator {self.name}:RUN_DIR")
@@ -125,18 +124,9 @@ class DeepEstimator(Estimator):
         """Sample a raw (N, 4) velodyne scan like the training shards: crop, ground split, FPS."""
         from kittiodom.sampling import sample_frame
 
-        frame = sample_frame(points, self.sampling, seed=self._seed if self._seed is not None else self.config.seed)
+        frame = sample_frame(points, self.sampling, seed=self.sampling_seed(self.config.seed))
         return DeepInput(frame.nonground, frame.ground)
 
-    def step(self, frame: Frame) -> np.ndarray | None:
-        """Like the base, but each scan is sampled with the seed ``prepare`` gave its frame."""
-        from kittiodom.sampling import frame_seed
-
-        self._seed = frame_seed(self.config.seed, frame.index)
-        try:
-            return super().step(frame)
-        finally:
-            self._seed = None
 
     def _clouds(self, source: DeepInput, target: DeepInput):
         import torch
