@@ -147,14 +147,17 @@ class SampledFrame:
 
 def crop(points: np.ndarray, half_width: float = 50.0) -> np.ndarray:
     """Points with ``|x| ≤ half_width`` and ``|y| ≤ half_width`` (velodyne frame, metres)."""
+    return np.compress(_crop_mask(points, half_width), points, axis=0)
+
+
+def _crop_mask(points: np.ndarray, half_width: float) -> np.ndarray:
     w = np.asarray(half_width, dtype=points.dtype) if points.dtype.kind == "f" else half_width
-    x = points[:, 0]
-    y = points[:, 1]
-    keep = (x <= w) & (x >= -w) & (y <= w) & (y >= -w)
-    return np.compress(keep, points, axis=0)
+    keep = np.abs(points[:, 0]) <= w
+    keep &= np.abs(points[:, 1]) <= w
+    return keep
 
 
-def _patchwork(config: GroundConfig):
+def _patchwork(config: GroundConfig, rnr: bool = True):
     """A fresh Patchwork++ estimator.
 
     Patchwork++ adapts its elevation and flatness thresholds from the frames it has seen; a new
@@ -168,6 +171,7 @@ def _patchwork(config: GroundConfig):
     params.sensor_height = config.sensor_height
     params.max_range = config.max_range
     params.min_range = config.min_range
+    params.enable_RNR = rnr
     with _quiet_stdout():
         return pypatchworkpp.patchworkpp(params)
 
@@ -205,18 +209,64 @@ def split_ground(points: np.ndarray, config: GroundConfig | None = None) -> tupl
     return estimator.getGroundIndices(), estimator.getNongroundIndices()
 
 
-def _split_points(points: np.ndarray, config: GroundConfig) -> tuple[np.ndarray, np.ndarray]:
+_RNR_MARGIN = 1e-4
+"""Relative margin around Patchwork++'s RNR angle threshold inside which :func:`_reflection_noise` defers to it."""
+
+
+def _reflection_noise(points: np.ndarray, keep: np.ndarray, config: GroundConfig) -> np.ndarray | None:
+    """Mask of the (N, 4) float32 points that Patchwork++'s reflected noise removal (RNR) takes out, or None.
+
+    RNR (on by default) makes a point non-ground noise when it lies more than 0.8 m below the
+    ground (``z < -sensor_height - 0.8``), under the ``RNR_ver_angle_thr`` vertical angle (degrees)
+    and with a reflectance under ``RNR_intensity_thr``; it leaves the point out of the plane fits and
+    puts it first among the non-ground points, in input order. The same test is done here on the few
+    low points only, instead of Patchwork++'s ``atan2`` of every point; the height and reflectance
+    comparisons are Patchwork++'s exactly (float32 values against double thresholds). The mask is
+    restricted to ``keep`` (the crop). None when a point's angle lies within a rounding margin of
+    the threshold: the caller then lets Patchwork++ decide, so the split is always Patchwork++'s.
+    """
+    import pypatchworkpp
+
+    defaults = pypatchworkpp.Parameters()
+    z_thr = -float(config.sensor_height) - 0.8
+    z = points[:, 2]
+    low = np.flatnonzero((z < np.float32(z_thr + 0.01)) & keep)
+    mask = np.zeros(len(points), dtype=bool)
+    if not len(low):
+        return mask
+    x, y = points[low, 0], points[low, 1]
+    r = np.sqrt(x * x + y * y).astype(np.float64)
+    zl = z[low].astype(np.float64)
+    angle = np.arctan2(zl, r) * 180.0 / np.pi
+    candidate = (zl < z_thr) & (points[low, 3].astype(np.float64) < defaults.RNR_intensity_thr)
+    thr = defaults.RNR_ver_angle_thr
+    if np.any(candidate & (np.abs(angle - thr) <= _RNR_MARGIN * max(1.0, abs(thr)))):
+        return None
+    mask[low[candidate & (angle < thr)]] = True
+    return mask
+
+
+def _split_points(
+    points: np.ndarray, config: GroundConfig, noise: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """``(ground, nonground)`` xyz (K, 3) float32 C-ordered, in the order of :func:`split_ground`'s indices.
 
     Patchwork++ hands back its own copies of the input coordinates (float32, bit-identical);
-    taking them is cheaper than indexing the input.
+    taking them is cheaper than indexing the input. With ``noise`` (the xyz of the RNR noise
+    points, already removed from ``points``) Patchwork++ runs without its RNR step and the noise
+    points are put first among the non-ground points, as RNR does.
     """
     points = np.ascontiguousarray(points, dtype=np.float32)
-    estimator = _patchwork(config)
+    estimator = _patchwork(config, rnr=noise is None)
     estimator.estimateGround(points)
     ground = np.ascontiguousarray(estimator.getGround(), dtype=np.float32).reshape(-1, 3)
-    nonground = np.ascontiguousarray(estimator.getNonground(), dtype=np.float32).reshape(-1, 3)
-    return ground, nonground
+    nonground = np.asarray(estimator.getNonground(), dtype=np.float32).reshape(-1, 3)
+    if noise is None or not len(noise):
+        return ground, np.ascontiguousarray(nonground)
+    both = np.empty((len(noise) + len(nonground), 3), np.float32)
+    both[: len(noise)] = noise
+    both[len(noise):] = nonground
+    return ground, both
 
 
 def ground_mask(points: np.ndarray, config: GroundConfig | None = None) -> np.ndarray:
@@ -276,16 +326,29 @@ def sample_frame(
     if points.ndim != 2 or points.shape[1] < 3:
         raise ValueError(f"points must be (N, 4), got {points.shape}")
     rng = np.random.default_rng(seed)
-    cropped = crop(points, config.crop)
-    if len(cropped) == 0:
+    keep = _crop_mask(points, config.crop)
+    n_cropped = int(np.count_nonzero(keep))
+    if n_cropped == 0:
         raise InputError(f"no point inside the ±{config.crop:g} m crop")
+    noise = None
+    if config.split and points.dtype == np.float32 and points.shape[1] >= 4:
+        noise = _reflection_noise(points, keep, config.ground_params)
+    if noise is not None and noise.any():
+        noise_xyz = np.ascontiguousarray(points[noise, :3])
+        cropped = np.compress(keep & ~noise, points, axis=0)
+    else:
+        noise_xyz = None if noise is None else np.zeros((0, 3), np.float32)
+        cropped = np.compress(keep, points, axis=0)
     if points.shape[1] < 4:
         cropped = np.concatenate([cropped[:, :3], np.zeros((len(cropped), 1), cropped.dtype)], axis=1)
     if not config.split:
         xyz = np.ascontiguousarray(cropped[:, :3], dtype=np.float32)
         ng, ng_unique = _sample_part(xyz, config.nonground, rng, config.fps_height)
-        return SampledFrame(ng, np.zeros((0, 3), np.float32), ng_unique, 0, len(points), len(cropped), 0)
-    ground, nonground = _split_points(cropped, config.ground_params)
+        return SampledFrame(ng, np.zeros((0, 3), np.float32), ng_unique, 0, len(points), n_cropped, 0)
+    if len(cropped):
+        ground, nonground = _split_points(cropped, config.ground_params, noise_xyz)
+    else:
+        ground, nonground = np.zeros((0, 3), np.float32), noise_xyz
     parts = []
     for part, n, other in ((nonground, config.nonground, ground), (ground, config.ground, nonground)):
         if len(part):
@@ -294,4 +357,4 @@ def sample_frame(
             filled, _ = _sample_part(other, n, rng, config.fps_height)
             parts.append((filled, 0))
     (ng, ng_unique), (g, g_unique) = parts
-    return SampledFrame(ng, g, ng_unique, g_unique, len(points), len(cropped), len(ground))
+    return SampledFrame(ng, g, ng_unique, g_unique, len(points), n_cropped, len(ground))

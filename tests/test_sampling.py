@@ -146,3 +146,25 @@ def test_empty_crop_is_an_input_error():
     far = np.array([[100.0, 0.0, 0.0, 0.1], [0.0, -70.0, 1.0, 0.2]], np.float32)
     with pytest.raises(InputError, match="crop"):
         sample_frame(far, SamplingConfig(), 0)
+
+
+def test_numpy_reflection_noise_step_equals_patchwork_own(scans):
+    """The numpy shortcut for Patchwork++'s reflected-noise removal gives Patchwork++'s own split,
+    also on a scan with many noise points (600 pushed 0–4 m down with low reflectance)."""
+    from kittiodom.sampling import GroundConfig, _reflection_noise, _split_points
+
+    cfg = GroundConfig()
+    for seed in range(20):  # a draw with a point right at the angle threshold defers to Patchwork++; take another
+        rng = np.random.default_rng(seed)
+        pts = crop(scans[94]).copy()
+        pick = rng.choice(len(pts), size=600, replace=False)
+        pts[pick, 2] -= rng.uniform(0.0, 4.0, size=len(pick)).astype(np.float32)
+        pts[pick, 3] = rng.uniform(0.0, 0.3, size=len(pick)).astype(np.float32)
+        noise = _reflection_noise(pts, np.ones(len(pts), dtype=bool), cfg)
+        if noise is not None:
+            break
+    assert noise is not None and noise.sum() > 50  # the test exercises the shortcut
+    ground_lib, nonground_lib = _split_points(pts, cfg)
+    ground_np, nonground_np = _split_points(pts[~noise], cfg, noise=pts[noise, :3])
+    np.testing.assert_array_equal(ground_np, ground_lib)
+    np.testing.assert_array_equal(nonground_np, nonground_lib)
