@@ -25,10 +25,8 @@ from kittiodom.sim.sensor import (
 from kittiodom.sim.world import GLASS_ALBEDO, World, window_mask
 
 INVALID = o3d.t.geometry.RaycastingScene.INVALID_ID
-VEHICLE_RADIUS = 3.0
-"""Metres; half the diagonal of the largest moving vehicle's footprint (4.8 x 1.9 m) is 2.6 m."""
-VEHICLE_HEIGHT = 2.6
-"""Metres above its foot point that a moving object may reach (cars up to 1.8 m, walkers 1.9 m)."""
+MARGIN_DEG = 0.5
+"""Degrees of elevation added on either side of a moving object's bounds when choosing its rays."""
 
 
 def make_scene(mesh: Mesh) -> o3d.t.geometry.RaycastingScene:
@@ -53,95 +51,120 @@ class Scanner:
         self.scene = make_scene(world.static)
         self.base_z = world.static.vertices[world.static.triangles, 2].min(axis=1) if len(world.static) else np.zeros(0)
         """Lowest vertex height of each static triangle (the foot of a façade)."""
-        self.is_building = np.append(world.static.label == C.BUILDING, False)
-        """Per static triangle (and one more for the moving objects): may carry windows."""
+        self.tables = _tables(world.static.label, world.static.albedo, world.static.label == C.BUILDING)
+        """Label, albedo and may-carry-windows per static triangle, and one more entry for a ray that misses."""
         directions = ray_directions(sensor.azimuth_steps)
         visible = ~ego_occlusion(sensor.azimuth_steps, sensor)
         self.directions = directions[visible].astype(np.float32)
         """Unit ray directions (N, 3) in the velodyne frame, ring-major."""
         self.components = np.ascontiguousarray(self.directions.T)
         """The same as three contiguous (N,) arrays."""
-        self.flat = np.flatnonzero(visible)
-        """Index of each ray in the full 64 x azimuth_steps grid (beam-major)."""
+        self.cell_ray = np.full(visible.size, -1, np.intp)
+        self.cell_ray[visible] = np.arange(len(self.directions))
+        self.cell_ray = self.cell_ray.reshape(64, sensor.azimuth_steps)
+        """Ray index (into :attr:`directions`) of each beam and azimuth column, −1 where occluded."""
         self.elevations = beam_elevations()
         self.gain = np.repeat(beam_gains(), sensor.azimuth_steps)[visible].astype(np.float32)
         """Intensity gain of each ray's beam."""
+        n = len(self.directions)
+        self._rays = np.empty((n, 6), np.float32)
+        """Ray buffer (origin, world direction) reused by every scan (fresh large arrays cost page faults)."""
+        self._columns = np.empty((6, n), np.float32)
+        """The same as six contiguous rows."""
+        self._tmp = np.empty(n, np.float32)
+        self._cos = np.empty(n, np.float32)
 
     def cast(self, pose: np.ndarray, t: float) -> dict[str, np.ndarray]:
         """Cast every ray from sensor pose ``pose`` (4x4, velodyne → world) at time ``t`` (s).
 
-        Returns, for the rays that hit within ``max_range``: ``ray`` (index into
-        :attr:`directions`), ``range`` (m), ``label`` (uint32), ``albedo`` and ``cos`` (cosine of
-        the incidence angle).
+        Returns per ray (N,), in the order of :attr:`directions`: ``hit`` (a hit within
+        ``max_range``), ``range`` (m, inf for a miss), ``prim`` (index into ``label_table``; its
+        last entry for a miss), ``label_table`` (uint32), ``albedo`` and ``cos`` (absolute cosine
+        of the incidence angle); only the entries of hits are meaningful.
         """
         R, origin = pose[:3, :3], pose[:3, 3]
         dx, dy, dz = self.components
-        world = np.empty((3, len(dx)), np.float32)
+        rays, columns, tmp = self._rays, self._columns, self._tmp
         Rl = R.tolist()  # Python floats keep the arithmetic in float32
         for i in range(3):  # R · d on contiguous components: no BLAS (its threads spin on busy machines)
-            np.multiply(dx, Rl[i][0], out=world[i])
-            world[i] += dy * Rl[i][1]
-            world[i] += dz * Rl[i][2]
-        rays = np.empty((len(dx), 6), np.float32)
-        rays[:, :3] = origin.astype(np.float32)
-        rays[:, 3:] = world.T
+            col = columns[3 + i]
+            np.multiply(dx, Rl[i][0], out=col)
+            col += np.multiply(dy, Rl[i][1], out=tmp)
+            col += np.multiply(dz, Rl[i][2], out=tmp)
+        columns[:3] = origin.astype(np.float32)[:, None]
+        rays[:] = columns.T  # one interleaving copy, cheaper than writing strided columns
         hit = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads)
         rng_ = hit["t_hit"].numpy()
         prim = hit["primitive_ids"].numpy()
         normals = hit["primitive_normals"].numpy()
-        mesh = self.world.static
-        label_table, albedo_table = mesh.label, mesh.albedo
-        dyn, centres = self.world.vehicles_at(t, origin, self.sensor.max_range + 10)
+        label_table, albedo_table, is_building = self.tables
+        n_static = len(self.world.static)
+        dyn, _ = self.world.vehicles_at(t, origin, self.sensor.max_range + 10)
         if len(dyn):
-            sub = self._rays_towards(centres, origin, R)
+            sub = self._rays_towards(dyn, origin, R)
             hit2 = make_scene(dyn).cast_rays(o3d.core.Tensor.from_numpy(rays[sub]), nthreads=self.nthreads)
             t2 = hit2["t_hit"].numpy()
             closer = t2 < rng_[sub]
             if closer.any():
                 idx = sub[closer]
                 rng_[idx] = t2[closer]
-                prim[idx] = hit2["primitive_ids"].numpy()[closer] + len(mesh)
+                prim[idx] = hit2["primitive_ids"].numpy()[closer] + n_static
                 normals[idx] = hit2["primitive_normals"].numpy()[closer]
-                label_table = np.concatenate([label_table, dyn.label])
-                albedo_table = np.concatenate([albedo_table, dyn.albedo])
-        # cosines over all rays on strided views, cheaper than gathering (N, 3) rows first
-        cos_all = normals[:, 0] * rays[:, 3]
-        cos_all += normals[:, 1] * rays[:, 4]
-        cos_all += normals[:, 2] * rays[:, 5]
-        ray = np.flatnonzero(rng_ <= self.sensor.max_range)
-        p = prim[ray]
-        cos = np.abs(cos_all[ray])
-        label, albedo = label_table[p], albedo_table[p]
-        facade = np.flatnonzero(self.is_building[np.minimum(p, len(mesh))])
+                label_table, albedo_table, is_building = _tables(
+                    np.concatenate([label_table[:-1], dyn.label]), np.concatenate([albedo_table[:-1], dyn.albedo]),
+                    np.concatenate([is_building[:-1], np.zeros(len(dyn), bool)]))
+        # cosines over all rays (nearly all hit), cheaper than gathering (N, 3) rows first
+        cos = np.multiply(normals[:, 0], columns[3], out=self._cos)
+        cos += np.multiply(normals[:, 1], columns[4], out=tmp)
+        cos += np.multiply(normals[:, 2], columns[5], out=tmp)
+        np.abs(cos, out=cos)
+        p = np.minimum(prim, np.intp(len(label_table) - 1))  # a miss (INVALID_ID) → the extra entry
+        albedo = albedo_table[p]
+        facade = np.flatnonzero(is_building[p])
         if len(facade):
-            fr = ray[facade]
-            hit_points = origin + np.take(rays, fr, axis=0)[:, 3:] * rng_[fr, None]
-            glass = window_mask(hit_points, np.take(normals, fr, axis=0), self.base_z[p[facade]])
+            hit_points = columns[3:, facade]  # (3, K): contiguous gathers, and contiguous x, y, z rows below
+            hit_points *= rng_[facade]
+            glass = window_mask((hit_points + origin[:, None]).T, np.take(normals, facade, axis=0),
+                                self.base_z[p[facade]])
             albedo[facade[glass]] = GLASS_ALBEDO
-        return {"ray": ray, "range": rng_[ray], "label": label, "albedo": albedo, "cos": cos}
+        return {"hit": rng_ <= self.sensor.max_range, "range": rng_, "prim": p, "label_table": label_table,
+                "albedo": albedo, "cos": cos}
 
-    def _rays_towards(self, centres: np.ndarray, origin: np.ndarray, R: np.ndarray) -> np.ndarray:
-        """Indices of the rays that can meet a moving object standing on the road at ``centres`` (K, 3).
+    def _rays_towards(self, dyn: Mesh, origin: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """Sorted indices of the rays that can meet the moving objects in ``dyn`` (world frame).
 
-        An object fits in a vertical cylinder of radius ``VEHICLE_RADIUS`` and height
-        ``VEHICLE_HEIGHT`` about its foot point; only the beams and azimuth columns that reach
-        that cylinder are cast.
+        Each object (its triangles share one label) lies in a cylinder, vertical in the sensor
+        frame, about its vertices; only the azimuth columns and beams (with ``MARGIN_DEG``) that
+        reach that cylinder are cast.
         """
-        local = (centres - origin) @ R
-        dist = np.hypot(local[:, 0], local[:, 1])
-        centre = np.arctan2(local[:, 1], local[:, 0])
-        half = np.arcsin(np.minimum(VEHICLE_RADIUS / np.maximum(dist, 1e-6), 1.0))
-        near = np.maximum(dist - VEHICLE_RADIUS, 0.3)
-        low = np.degrees(np.arctan2(local[:, 2] - 0.3, near))
-        high = np.degrees(np.arctan2(local[:, 2] + VEHICLE_HEIGHT, near))
+        local = (dyn.vertices - origin) @ R
+        obj = np.empty(len(local), np.intp)
+        obj[dyn.triangles] = np.unique(dyn.label, return_inverse=True)[1][:, None]
+        order = np.argsort(obj, kind="stable")
+        local, obj = local[order], obj[order]
+        start = np.flatnonzero(np.r_[True, obj[1:] != obj[:-1]])
+        lo, hi = np.minimum.reduceat(local, start), np.maximum.reduceat(local, start)
+        mid = (lo[:, :2] + hi[:, :2]) / 2
+        radius = np.sqrt(np.maximum.reduceat(((local[:, :2] - mid[obj]) ** 2).sum(axis=1), start))
+        dist = np.hypot(mid[:, 0], mid[:, 1])
+        near, far = np.maximum(dist - radius, 0.3), dist + radius
+        low = np.degrees(np.arctan2(lo[:, 2], np.where(lo[:, 2] < 0, near, far))) - MARGIN_DEG
+        high = np.degrees(np.arctan2(hi[:, 2], np.where(hi[:, 2] > 0, near, far))) + MARGIN_DEG
+        centre = np.arctan2(mid[:, 1], mid[:, 0])
+        half = np.arcsin(np.minimum(radius / np.maximum(dist, 1e-6), 1.0))
         steps = self.sensor.azimuth_steps
-        col = 2 * np.pi / steps
-        grid = np.zeros((64, steps), bool)
-        for c, h, lo, hi in zip(centre, half, low, high, strict=True):
-            k = np.arange(np.floor((c - h) / col), np.ceil((c + h) / col) + 1).astype(np.int64) % steps
-            beams = np.flatnonzero((self.elevations >= lo - 0.5) & (self.elevations <= hi + 0.5))
-            grid[np.ix_(beams, k)] = True
-        return np.flatnonzero(grid.ravel()[self.flat])
+        first = np.floor((centre - half) * (steps / (2 * np.pi))).astype(np.int64)
+        last = np.ceil((centre + half) * (steps / (2 * np.pi))).astype(np.int64)
+        every = dist - radius < 0.3  # around or over the sensor: every ray
+        parts = []
+        for f, la, lw, hg, ev in zip(first, last, low, high, every, strict=True):
+            if ev:
+                parts.append(self.cell_ray.ravel())
+                continue
+            b0, b1 = np.searchsorted(-self.elevations, [-hg, -lw])  # elevations fall from the top beam
+            parts.append(self.cell_ray[b0:b1, np.arange(f, la + 1) % steps].ravel())
+        sub = np.unique(np.concatenate(parts))
+        return sub[sub >= 0]
 
     def scan(self, frame: int, pose: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """One scan: points (N, 4) float32 ``x y z reflectance`` in the velodyne frame, labels (N,) uint32.
@@ -152,14 +175,21 @@ class Scanner:
         cfg = self.sensor
         rng = np.random.default_rng([self.seed, 11, int(frame)])
         c = self.cast(pose, t)
-        r = c["range"]
-        refl = reflectance(c["albedo"], c["cos"], rng, cfg.reflectance_noise_std, self.gain[c["ray"]])
-        keep = keep_mask(r, refl, cfg, rng)
-        idx, r, refl = c["ray"][keep], r[keep], refl[keep]
+        # every ray goes through reflectance and dropout (cheaper than gathering the hits first)
+        refl = reflectance(c["albedo"], c["cos"], rng, cfg.reflectance_noise_std, self.gain)
+        keep = keep_mask(c["range"], refl, cfg, rng)
+        idx = np.flatnonzero(keep & c["hit"])
+        r = c["range"][idx]
         if cfg.range_noise_std > 0:
             r += np.float32(cfg.range_noise_std) * standard_normal(rng, len(r))
         points = np.empty((len(r), 4), np.float32)
         for i in range(3):
             np.multiply(self.components[i][idx], r, out=points[:, i])
-        points[:, 3] = refl
-        return points, c["label"][keep]
+        points[:, 3] = refl[idx]
+        return points, c["label_table"][c["prim"][idx]]
+
+
+def _tables(label: np.ndarray, albedo: np.ndarray, is_building: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Per-primitive tables with one more entry (label 0, albedo 0, no windows) for rays that miss."""
+    return (np.append(label, np.zeros(1, label.dtype)), np.append(albedo, np.zeros(1, albedo.dtype)),
+            np.append(is_building, False))

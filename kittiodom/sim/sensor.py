@@ -70,7 +70,8 @@ def reflectance(
     A Lambertian-like fall-off softened towards grazing angles (real remission does not vanish
     there), plus uniform speckle noise of standard deviation ``noise_std``.
     """
-    value = np.minimum(np.abs(cos_incidence), 1.0).astype(np.float32)
+    value = np.abs(cos_incidence, dtype=np.float32)
+    np.minimum(value, 1.0, out=value)
     value *= 0.37
     value += 0.56
     value *= albedo
@@ -113,9 +114,14 @@ def keep_mask(ranges: np.ndarray, refl: np.ndarray, config: SensorConfig, rng: n
     """
     keep = ranges >= config.min_range
     p = np.float32(1.0 - config.dropout)
-    if config.weak_return_range > 0:
-        ratio = ranges * ranges / (np.float32(config.weak_return_range**2 / 0.1) * np.maximum(refl, 1e-3))
-        p = p / (1.0 + ratio * ratio)
+    if config.weak_return_range > 0:  # in place on two buffers: p / (1 + ratio²), ratio = r² / (c · refl)
+        scale = np.maximum(refl, 1e-3)
+        scale *= np.float32(config.weak_return_range**2 / 0.1)
+        ratio = ranges * ranges
+        ratio /= scale
+        ratio *= ratio
+        ratio += 1.0
+        p = np.divide(p, ratio, out=ratio)
     if config.dropout > 0 or config.weak_return_range > 0:
         keep &= rng.random(len(ranges), dtype=np.float32) < p
     return keep
