@@ -59,10 +59,12 @@ class Scanner:
         """Unit ray directions (N, 3) in the velodyne frame, ring-major."""
         self.components = np.ascontiguousarray(self.directions.T)
         """The same as three contiguous (N,) arrays."""
-        self.cell_ray = np.full(visible.size, -1, np.intp)
+        self.directions4 = np.pad(self.directions, ((0, 0), (0, 1)))
+        """The same as (N, 4) rows ``x y z 0``: 16-byte rows gather fast into a scan's points."""
+        self.cell_ray = np.full(visible.size, len(self.directions), np.intp)
         self.cell_ray[visible] = np.arange(len(self.directions))
         self.cell_ray = self.cell_ray.reshape(64, sensor.azimuth_steps)
-        """Ray index (into :attr:`directions`) of each beam and azimuth column, −1 where occluded."""
+        """Ray index (into :attr:`directions`) of each beam and azimuth column; N where occluded."""
         self.elevations = beam_elevations()
         self.gain = np.repeat(beam_gains(), sensor.azimuth_steps)[visible].astype(np.float32)
         """Intensity gain of each ray's beam."""
@@ -156,15 +158,15 @@ class Scanner:
         first = np.floor((centre - half) * (steps / (2 * np.pi))).astype(np.int64)
         last = np.ceil((centre + half) * (steps / (2 * np.pi))).astype(np.int64)
         every = dist - radius < 0.3  # around or over the sensor: every ray
-        parts = []
+        chosen = np.zeros(len(self.directions) + 1, bool)  # the last entry collects occluded cells
         for f, la, lw, hg, ev in zip(first, last, low, high, every, strict=True):
             if ev:
-                parts.append(self.cell_ray.ravel())
-                continue
-            b0, b1 = np.searchsorted(-self.elevations, [-hg, -lw])  # elevations fall from the top beam
-            parts.append(self.cell_ray[b0:b1, np.arange(f, la + 1) % steps].ravel())
-        sub = np.unique(np.concatenate(parts))
-        return sub[sub >= 0]
+                chosen[:] = True
+                break
+            # beams with lw <= elevation <= hg (elevations fall from the top beam)
+            b0, b1 = np.searchsorted(-self.elevations, -hg, "left"), np.searchsorted(-self.elevations, -lw, "right")
+            chosen[self.cell_ray[b0:b1, np.arange(f, la + 1) % steps]] = True
+        return np.flatnonzero(chosen[:-1])
 
     def scan(self, frame: int, pose: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """One scan: points (N, 4) float32 ``x y z reflectance`` in the velodyne frame, labels (N,) uint32.
@@ -182,9 +184,9 @@ class Scanner:
         r = c["range"][idx]
         if cfg.range_noise_std > 0:
             r += np.float32(cfg.range_noise_std) * standard_normal(rng, len(r))
-        points = np.empty((len(r), 4), np.float32)
+        points = np.take(self.directions4, idx, axis=0)
         for i in range(3):
-            np.multiply(self.components[i][idx], r, out=points[:, i])
+            points[:, i] *= r
         points[:, 3] = refl[idx]
         return points, c["label_table"][c["prim"][idx]]
 
