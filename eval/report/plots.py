@@ -19,6 +19,7 @@ from matplotlib import colormaps  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from eval.align import align  # noqa: E402
+from eval.drift import LENGTHS  # noqa: E402
 from eval.report.runs import EstimatorResult  # noqa: E402
 from kittiodom.errors import InputError  # noqa: E402
 from kittiodom.kitti import read_poses  # noqa: E402
@@ -28,8 +29,6 @@ GT_COLOUR = "black"
 MPS_TO_KMH = 3.6
 
 
-LENGTHS = [100, 200, 300, 400, 500, 600, 700, 800]
-"""The devkit's segment lengths (m)."""
 
 
 def _log_if_spread(ax, ratio: float = 100.0) -> None:
@@ -137,7 +136,7 @@ def drift_plot(results: list[EstimatorResult], sequence: str, colours: dict, pat
             df = df.dropna(subset=[ykey])
             ax.plot(df[xkey] * xscale, df[ykey], "o-", ms=4, color=colours[entry[0].label], label=entry[0].label)
         if xkey == "length_m":
-            ax.set_xticks(LENGTHS)
+            ax.set_xticks(LENGTHS)  # the devkit's segment lengths (m)
             ax.set_xlim(50, 850)
         _log_if_spread(ax)
         ax.set_xlabel(xlabel)
