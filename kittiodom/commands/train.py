@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-HELP = "Train the hierarchical deep odometry model (PointNet++/FlowNet3D) on prepared shards (needs torch)."
+HELP = "train the hierarchical deep odometry model (PointNet++/FlowNet3D) on prepared shards (needs torch)"
 
 PRESET_NAMES = ("paper", "8k4k", "4k2k", "6k", "small", "tiny")
 
