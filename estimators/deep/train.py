@@ -34,6 +34,7 @@ from estimators.deep.model import OdometryNet
 from kittiodom import __version__
 from kittiodom.atomic import write_text
 from kittiodom.errors import InputError, KittiodomError
+from kittiodom.labels import residual
 from kittiodom.progress import progress
 from kittiodom.transforms import inverse, rotation_angle
 
@@ -304,7 +305,7 @@ class Trainer:
         if k == 1:
             stats = LabelStats.from_dict(self.ds.label_stats)
         else:
-            stats = LabelStats.of(labels @ inverse(train_priors))
+            stats = LabelStats.of(residual(labels, [train_priors]))
         codec = LabelCodec(cfg.labels, stats)
 
         torch.manual_seed(cfg.seed * 1000 + k)
@@ -402,8 +403,8 @@ class Trainer:
         for batch in bar:
             idx = batch["index"].numpy()
             clouds = _batch_clouds(batch, self.device, priors[idx])
-            residual = labels[idx] @ inverse(priors[idx])
-            rot_t, trans_t = (torch.from_numpy(a).float().to(self.device) for a in codec.encode(residual))
+            target = residual(labels[idx], [priors[idx]])
+            rot_t, trans_t = (torch.from_numpy(a).float().to(self.device) for a in codec.encode(target))
             with torch.autocast(device_type=self.device.type, dtype=torch.float16, enabled=use_amp):
                 rot, trans = net(*clouds)
             loss, error = criterion(rot, trans, rot_t, trans_t, keep)
@@ -429,7 +430,7 @@ class Trainer:
             idx = batch["index"].numpy()
             clouds = _batch_clouds(batch, self.device, priors[idx])
             rot, trans = net(*clouds)
-            rot_t, trans_t = (torch.from_numpy(a).float() for a in codec.encode(labels[idx] @ inverse(priors[idx])))
+            rot_t, trans_t = (torch.from_numpy(a).float() for a in codec.encode(residual(labels[idx], [priors[idx]])))
             errors.append(((rot.float().cpu() - rot_t).norm(dim=1) + (trans.float().cpu() - trans_t).norm(dim=1)).numpy())
             estimate = codec.decode(rot.float().cpu().numpy(), trans.float().cpu().numpy()) @ priors[idx]
             t_err, r_err = rte_rre(labels[idx], estimate)
