@@ -76,10 +76,9 @@ def _anchor(device, repeats: int) -> float:
 def measure(preset: str, mode: str, batch: int, device_name: str, repeats: int, amp: bool, threads: int) -> dict:
     """One measurement in this process (see the module docstring)."""
     import torch
-
-    from estimators.deep.config import preset as get_preset
-    from estimators.deep.loss import UncertaintyLoss
-    from estimators.deep.model import OdometryNet
+    from kittiodom.estimators.deep.config import preset as get_preset
+    from kittiodom.estimators.deep.loss import UncertaintyLoss
+    from kittiodom.estimators.deep.model import OdometryNet
 
     if threads:
         torch.set_num_threads(threads)

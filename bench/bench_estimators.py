@@ -2,10 +2,10 @@
 
 1. Wrapper overhead. The same scans (held in memory) go through ``KissICP.register_frame`` directly
    (kiss-icp's default config, its KITTI scan correction, as its own KITTI pipeline does) and through
-   ``estimators.kiss.KissICPEstimator.step``, side by side frame by frame (order alternating), so
+   ``kittiodom.estimators.kiss.KissICPEstimator.step``, side by side frame by frame (order alternating), so
    that the machine's load hits both alike. The figure to look at is the median per-frame time
    ratio kittiodom/bare (target: overhead ≤ 10 %). The two must give the same poses.
-2. Every installed scan estimator (defaults) through ``estimators.runner.run_sequence``: frames/s
+2. Every installed scan estimator (defaults) through ``kittiodom.estimators.runner.run_sequence``: frames/s
    of the estimator alone (``step_s``) and with scan loading.
 
 By default a sequence is simulated along KITTI 00 into a temporary folder; ``--dataset ROOT
@@ -29,10 +29,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from estimators.base import Frame  # noqa: E402
-from estimators.kiss import KissICPEstimator, correct_kitti_scan  # noqa: E402
-from estimators.registry import available, create  # noqa: E402
-from estimators.runner import run_sequence  # noqa: E402
+from kittiodom.estimators.base import Frame  # noqa: E402
+from kittiodom.estimators.kiss import KissICPEstimator, correct_kitti_scan  # noqa: E402
+from kittiodom.estimators.registry import available, create  # noqa: E402
+from kittiodom.estimators.runner import run_sequence  # noqa: E402
+
 from kittiodom.dataset import KittiOdometry  # noqa: E402
 
 

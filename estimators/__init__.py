@@ -1,5 +1,5 @@
-"""Odometry estimators behind one interface (:class:`estimators.base.Estimator`).
+"""Odometry estimators behind one interface (:class:`kittiodom.estimators.base.Estimator`).
 
-Built-in estimators are listed in :mod:`estimators.registry`; third-party packages add theirs
+Built-in estimators are listed in :mod:`kittiodom.estimators.registry`; third-party packages add theirs
 through the ``kittiodom.estimators`` entry-point group.
 """

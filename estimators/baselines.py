@@ -10,8 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from kittiodom.estimators.base import Estimator, Frame
 
-from estimators.base import Estimator, Frame
 from kittiodom.transforms import from_rt, inverse
 
 KITTI_MEAN_FORWARD_M_PER_FRAME = 0.958

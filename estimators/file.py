@@ -5,7 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from estimators.base import Estimator
+from kittiodom.estimators.base import Estimator
+
 from kittiodom import kitti
 from kittiodom.dataset import Sequence
 from kittiodom.errors import InputError

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
+from kittiodom.estimators.base import Estimator
 
-from estimators.base import Estimator
 from kittiodom.errors import InputError
 
 

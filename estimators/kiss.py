@@ -19,8 +19,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from kittiodom.estimators.base import Estimator, Frame
 
-from estimators.base import Estimator, Frame
 from kittiodom.errors import InputError
 from kittiodom.transforms import inverse
 

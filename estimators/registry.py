@@ -9,19 +9,20 @@ from __future__ import annotations
 import importlib
 from importlib.metadata import entry_points
 
-from estimators.base import Estimator
+from kittiodom.estimators.base import Estimator
+
 from kittiodom.errors import InputError
 
 ENTRY_POINT_GROUP = "kittiodom.estimators"
 
 BUILTIN: dict[str, str] = {
-    "file": "estimators.file:FileEstimator",
-    "identity": "estimators.baselines:IdentityEstimator",
-    "constant-velocity": "estimators.baselines:ConstantVelocityEstimator",
-    "icp": "estimators.icp:ICPEstimator",
-    "kiss-icp": "estimators.kiss:KissICPEstimator",
-    "deep": "estimators.deep.estimator:DeepEstimator",
-    "deep+icp": "estimators.deep.estimator:DeepICPEstimator",
+    "file": "kittiodom.estimators.file:FileEstimator",
+    "identity": "kittiodom.estimators.baselines:IdentityEstimator",
+    "constant-velocity": "kittiodom.estimators.baselines:ConstantVelocityEstimator",
+    "icp": "kittiodom.estimators.icp:ICPEstimator",
+    "kiss-icp": "kittiodom.estimators.kiss:KissICPEstimator",
+    "deep": "kittiodom.estimators.deep.estimator:DeepEstimator",
+    "deep+icp": "kittiodom.estimators.deep.estimator:DeepICPEstimator",
 }
 
 

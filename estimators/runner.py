@@ -11,8 +11,8 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from kittiodom.estimators.base import Estimator, Frame
 
-from estimators.base import Estimator, Frame
 from kittiodom.dataset import Sequence
 from kittiodom.errors import KittiodomError
 from kittiodom.labels import integrate, lidar_to_camera

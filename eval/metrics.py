@@ -10,11 +10,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from kittiodom.eval.align import align
+from kittiodom.eval.ate import ate_rmse
+from kittiodom.eval.drift import LENGTHS, Segments, segment_errors
+from kittiodom.eval.rpe import frame_errors
 
-from eval.align import align
-from eval.ate import ate_rmse
-from eval.drift import LENGTHS, Segments, segment_errors
-from eval.rpe import frame_errors
 from kittiodom.trajectory import Trajectory
 
 METRIC_KEYS = (
@@ -49,7 +49,7 @@ class SequenceMetrics:
 def evaluate_sequence(
     gt: Trajectory, est: Trajectory, alignment: str = "none", lengths: tuple[float, ...] = LENGTHS
 ) -> SequenceMetrics:
-    """Score ``est`` against ``gt`` (camera-0 poses) after ``alignment`` (see :mod:`eval.align`)."""
+    """Score ``est`` against ``gt`` (camera-0 poses) after ``alignment`` (see :mod:`kittiodom.eval.align`)."""
     if not gt.is_dense:
         raise ValueError("ground truth must hold frames 0..N-1")
     n = len(gt)

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from kittiodom.eval.metrics import METRIC_KEYS, SequenceMetrics
 
-from eval.metrics import METRIC_KEYS, SequenceMetrics
 from kittiodom.atomic import write_json, write_text
 
 EXTRA_KEYS = ("runtime_ms_per_frame", "fps", "failed_frames")

@@ -1,5 +1,5 @@
 import sys
 
-from kittiodom.cli import main
+from kittiodom.app.cli import main
 
 sys.exit(main())

@@ -5,4 +5,4 @@ cd "$(dirname "$0")/.."
 KITTIODOM_TEST_DEPS=1 bash scripts/setup.sh
 . .venv/bin/activate
 export KITTIODOM_NO_PROGRESS=1 MPLBACKEND=Agg
-python -m pytest -q "$@"
+python -P -m pytest -q "$@"  # -P: the repository root is not on sys.path, only the installed names

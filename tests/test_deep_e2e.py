@@ -7,7 +7,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from kittiodom.cli import main  # noqa: E402
+from kittiodom.app.cli import main  # noqa: E402
 
 
 @pytest.fixture(autouse=True)

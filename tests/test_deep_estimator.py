@@ -7,13 +7,13 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from kittiodom.estimators.base import Frame  # noqa: E402
+from kittiodom.estimators.deep import checkpoint as ckpt  # noqa: E402
+from kittiodom.estimators.deep.estimator import _as_input  # noqa: E402
+from kittiodom.estimators.deep.train import default_config, predict, rte_rre, train  # noqa: E402
+from kittiodom.estimators.registry import create  # noqa: E402
 from test_deep_shards_fixture import make_shards  # noqa: E402
 
-from estimators.base import Frame  # noqa: E402
-from estimators.deep import checkpoint as ckpt  # noqa: E402
-from estimators.deep.estimator import _as_input  # noqa: E402
-from estimators.deep.train import default_config, predict, rte_rre, train  # noqa: E402
-from estimators.registry import create  # noqa: E402
 from kittiodom.errors import InputError  # noqa: E402
 from kittiodom.kitti import read_scan  # noqa: E402
 from kittiodom.shards import ShardDataset  # noqa: E402

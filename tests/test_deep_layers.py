@@ -5,7 +5,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from estimators.deep import layers  # noqa: E402
+from kittiodom.estimators.deep import layers  # noqa: E402
 
 
 @pytest.fixture(autouse=True)

@@ -14,8 +14,8 @@ import pytest
 from test_report import md_table
 from test_report_html import render
 
-import kittiodom.demo as demo
-from kittiodom.cli import main
+import kittiodom.app.demo as demo
+from kittiodom.app.cli import main
 from kittiodom.errors import KittiodomError
 
 FRAMES = "20"
@@ -98,7 +98,7 @@ def test_missing_command_fails_before_starting(tmp_path, monkeypatch, capsys):
     real = importlib.util.find_spec
 
     def find_spec(name, *args):
-        return None if name == "kittiodom.commands.prepare" else real(name, *args)
+        return None if name == "kittiodom.app.commands.prepare" else real(name, *args)
 
     monkeypatch.setattr(demo.importlib.util, "find_spec", find_spec)
     monkeypatch.setattr(demo, "torch_available", lambda: True)
@@ -123,7 +123,7 @@ def test_refuses_a_folder_it_did_not_make(tmp_path, capsys):
 def test_changed_step_reruns_itself_and_everything_after_it(tmp_path, monkeypatch):
     """Resume logic alone (commands replaced by a recorder): an unchanged step is skipped, a step
     whose command changed starts over from clean outputs, and every later step reruns."""
-    import kittiodom.cli
+    import kittiodom.app.cli
 
     calls: list[list[str]] = []
 
@@ -139,7 +139,7 @@ def test_changed_step_reruns_itself_and_everything_after_it(tmp_path, monkeypatc
                 (p / "made-by-fake").write_text(" ".join(argv))
         return 0
 
-    monkeypatch.setattr(kittiodom.cli, "main", fake_main)
+    monkeypatch.setattr(kittiodom.app.cli, "main", fake_main)
     monkeypatch.setattr(demo, "torch_available", lambda: True)
     monkeypatch.setattr(demo, "check_available", lambda steps: None)
     config = demo.DemoConfig(work=tmp_path / "w", report=tmp_path / "r", frames=30)

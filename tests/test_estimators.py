@@ -6,9 +6,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from kittiodom.estimators.base import Frame
+from kittiodom.estimators.registry import available, create
 
-from estimators.base import Frame
-from estimators.registry import available, create
 from kittiodom.dataset import KittiOdometry
 from kittiodom.errors import InputError
 from kittiodom.transforms import inverse, rotation_angle, translation_norm
@@ -34,7 +34,7 @@ def real_pair(seq, frame: int):
 
 
 def read_ply(path: Path) -> np.ndarray:
-    from kittiodom.commands.register import read_points
+    from kittiodom.app.commands.register import read_points
 
     return read_points(str(path))
 

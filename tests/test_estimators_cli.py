@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from kittiodom.cli import main
+from kittiodom.app.cli import main
 
 BUILTINS = ("identity", "constant-velocity", "icp", "kiss-icp", "file")
 

@@ -8,12 +8,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from kittiodom.estimators import registry
+from kittiodom.estimators.base import Estimator, Frame
+from kittiodom.estimators.runner import EstimatorFailure, run_sequence
 
-from estimators import registry
-from estimators.base import Estimator, Frame
-from estimators.runner import EstimatorFailure, run_sequence
 from kittiodom import kitti
-from kittiodom.cli import main
+from kittiodom.app.cli import main
 from kittiodom.dataset import KittiOdometry
 from kittiodom.errors import InputError
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from kittiodom.cli import main
+from kittiodom.app.cli import main
 
 DATA = Path(__file__).parent / "data" / "kitti"
 FRAMES = int(os.environ.get("KITTIODOM_SIM_FRAMES", "200"))

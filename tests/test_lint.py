@@ -17,7 +17,7 @@ def test_ruff_check_is_clean():
 def test_cli_start_up_imports_no_heavy_library():
     code = (
         "import sys\n"
-        "from kittiodom.cli import build_parser\n"
+        "from kittiodom.app.cli import build_parser\n"
         "build_parser()\n"
         "heavy = [m for m in ('open3d', 'torch', 'matplotlib', 'h5py', 'pandas', 'scipy') if m in sys.modules]\n"
         "print(','.join(heavy))\n"

@@ -1,4 +1,4 @@
-"""``eval.metrics`` against the plain devkit / toolbox port (tests/devkit_port.py) on real trajectories.
+"""``kittiodom.eval.metrics`` against the plain devkit / toolbox port (tests/devkit_port.py) on real trajectories.
 
 Every figure must agree to 1e-9 relative: the drift (and its segments, per-length and per-speed
 curves), ATE, RTE/RRE, for every shared trajectory and every alignment. Then a few properties
@@ -13,8 +13,8 @@ import devkit_port as dp
 import numpy as np
 import pytest
 from conftest import KITTI, TRAJECTORIES
+from kittiodom.eval.metrics import evaluate_sequence
 
-from eval.metrics import evaluate_sequence
 from kittiodom.kitti import read_poses
 from kittiodom.trajectory import Trajectory
 

@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from kittiodom.estimators import registry
 
-from estimators import registry
-from kittiodom.cli import main
+from kittiodom.app.cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = Path(__file__).resolve().parent / "plugin_example"

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from kittiodom import kitti
-from kittiodom.cli import main
+from kittiodom.app.cli import main
 from kittiodom.dataset import KittiOdometry
 from kittiodom.labels import frame_to_frame, lidar_to_camera
 from kittiodom.shards import ShardDataset

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kittiodom.cli import main
+from kittiodom.app.cli import main
 from kittiodom.dataset import KittiOdometry
 from kittiodom.transforms import inverse, rotation_angle, translation_norm
 

@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from kittiodom.eval.report.runs import mean_sequences
 
-from eval.report.runs import mean_sequences
-from kittiodom.cli import main
+from kittiodom.app.cli import main
 from kittiodom.errors import InputError
 
 DATA = Path(__file__).resolve().parent / "data"
@@ -379,7 +379,7 @@ def test_own_literature_file_and_unknown_set(tmp_path, evaluated, capsys):
 
 
 def test_empty_set(tmp_path, capsys):
-    from eval.report import ReportRequest, build_report
+    from kittiodom.eval.report import ReportRequest, build_report
 
     with pytest.raises(InputError, match="no result folders"):
         build_report(ReportRequest(inputs=[], out=str(tmp_path / "out")))

@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 from test_report import evaluate_examples
 
-from kittiodom.cli import main
+from kittiodom.app.cli import main
 
 CHROMIUM_FLAGS = [
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",

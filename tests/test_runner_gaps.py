@@ -1,12 +1,12 @@
 """The runner never registers scans that are not neighbours (sparse scan folders)."""
 
 import numpy as np
+from conftest import KITTI
+from kittiodom.estimators.base import Estimator
+from kittiodom.estimators.runner import run_sequence
 
-from estimators.base import Estimator
-from estimators.runner import run_sequence
 from kittiodom.dataset import KittiOdometry
 from kittiodom.transforms import from_rt
-from tests.conftest import KITTI
 
 
 class _Recorder(Estimator):

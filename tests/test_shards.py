@@ -95,8 +95,9 @@ def test_reader(shards):
 
 def test_shards_hold_the_sample_an_estimator_draws_on_the_fly(shards):
     """prepare and the ICP estimator both seed a frame's FPS with ``frame_seed(seed, frame)``."""
-    from estimators.base import Frame
-    from estimators.icp import ICPConfig, ICPEstimator
+    from kittiodom.estimators.base import Frame
+    from kittiodom.estimators.icp import ICPConfig, ICPEstimator
+
     from kittiodom.sampling import SamplingConfig, frame_seed, sample_frame
 
     ds = ShardDataset(shards)

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from kittiodom import kitti
+from kittiodom.app.cli import main
 from kittiodom.calibration import DEFAULT_TR
-from kittiodom.cli import main
 from kittiodom.dataset import KittiOdometry
 from kittiodom.errors import InputError
 from kittiodom.labels import camera_to_lidar, frame_to_frame

@@ -2,13 +2,13 @@
 
 Modules (each imports torch itself; importing this package does not):
 
-- :mod:`estimators.deep.layers`: FPS, ball query, kNN, grouping, set abstraction, flow embedding;
-- :mod:`estimators.deep.config`: model / training configuration dataclasses and presets;
-- :mod:`estimators.deep.model`: the Siamese registration network;
-- :mod:`estimators.deep.loss`: label encoding, uncertainty-weighted loss, adaptive OHEM;
-- :mod:`estimators.deep.train`: hierarchical training (``kittiodom train``);
-- :mod:`estimators.deep.checkpoint`: saving and loading trained runs;
-- :mod:`estimators.deep.estimator`: the ``deep`` and ``deep+icp`` estimators.
+- :mod:`kittiodom.estimators.deep.layers`: FPS, ball query, kNN, grouping, set abstraction, flow embedding;
+- :mod:`kittiodom.estimators.deep.config`: model / training configuration dataclasses and presets;
+- :mod:`kittiodom.estimators.deep.model`: the Siamese registration network;
+- :mod:`kittiodom.estimators.deep.loss`: label encoding, uncertainty-weighted loss, adaptive OHEM;
+- :mod:`kittiodom.estimators.deep.train`: hierarchical training (``kittiodom train``);
+- :mod:`kittiodom.estimators.deep.checkpoint`: saving and loading trained runs;
+- :mod:`kittiodom.estimators.deep.estimator`: the ``deep`` and ``deep+icp`` estimators.
 
 See ``docs/deep.md``.
 """

@@ -23,10 +23,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from kittiodom.estimators.deep.config import ModelConfig
+from kittiodom.estimators.deep.loss import LabelCodec, LabelStats
+from kittiodom.estimators.deep.model import OdometryNet
 
-from estimators.deep.config import ModelConfig
-from estimators.deep.loss import LabelCodec, LabelStats
-from estimators.deep.model import OdometryNet
 from kittiodom.atomic import atomic_path
 from kittiodom.errors import InputError
 

@@ -8,7 +8,7 @@ recorded from the shards' manifest); :meth:`register` also accepts already sampl
 ``(nonground, ground)`` tuples or objects with ``nonground``/``ground`` attributes.
 
 ``deep+icp`` (the paper's "Ours+ICP") refines the network's estimate with the ``icp`` estimator
-(``estimators.icp``), started from it, on the same sampled clouds (``icp_input=sampled``) or on
+(``kittiodom.estimators.icp``), started from it, on the same sampled clouds (``icp_input=sampled``) or on
 the voxel-downsampled full scan (``icp_input=voxel``, more robust when the sampled clouds are
 small). Where ICP finds no correspondence the network's estimate is returned
 (``icp_failures`` counts them).
@@ -24,8 +24,8 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+from kittiodom.estimators.base import Estimator
 
-from estimators.base import Estimator
 from kittiodom.errors import InputError
 
 
@@ -99,8 +99,9 @@ class DeepEstimator(Estimator):
             import torch
         except ImportError:
             raise InputError(f"estimator {self.name!r} needs PyTorch: pip install 'kittiodom[deep]'") from None
-        from estimators.deep import checkpoint as ckpt
-        from estimators.deep.train import resolve_device
+        from kittiodom.estimators.deep import checkpoint as ckpt
+        from kittiodom.estimators.deep.train import resolve_device
+
         from kittiodom.sampling import SamplingConfig
 
         if c.threads:
@@ -142,7 +143,7 @@ class DeepEstimator(Estimator):
 
     def estimate(self, source: Any, target: Any) -> np.ndarray:
         """The network's ``T̂_k ⋯ T̂_1`` (4x4 float64) for sampled clouds."""
-        from estimators.deep.train import predict
+        from kittiodom.estimators.deep.train import predict
 
         return predict(self.chain, self._clouds(_as_input(source), _as_input(target)))[0]
 
@@ -161,7 +162,7 @@ class DeepICPEstimator(DeepEstimator):
 
     def __init__(self, config: DeepICPConfig | None = None):
         super().__init__(config)
-        from estimators.registry import create
+        from kittiodom.estimators.registry import create
 
         c = self.config
         self.icp = create("icp", {

@@ -5,7 +5,7 @@ non-ground branch (two), concatenated along the points (1200 × 128 for the pape
 embedding correlates source features with their k nearest target points; a final set
 abstraction reduces to 300 × 64, which is flattened (19200), dropped out (keep 0.6) and fed to
 two independent heads (FC 128 → 3 rotation, FC 128 → 3 translation). The outputs are
-*normalized* label components (see :mod:`estimators.deep.loss`).
+*normalized* label components (see :mod:`kittiodom.estimators.deep.loss`).
 """
 
 from __future__ import annotations
@@ -13,10 +13,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+from kittiodom.estimators.deep.config import ModelConfig
+from kittiodom.estimators.deep.layers import FlowEmbedding, SetAbstraction
 from torch import nn
-
-from estimators.deep.config import ModelConfig
-from estimators.deep.layers import FlowEmbedding, SetAbstraction
 
 
 @dataclass

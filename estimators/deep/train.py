@@ -25,12 +25,12 @@ from typing import Any
 
 import numpy as np
 import torch
+from kittiodom.estimators.deep import checkpoint as ckpt
+from kittiodom.estimators.deep.config import ModelConfig, TrainConfig, preset
+from kittiodom.estimators.deep.loss import LabelCodec, LabelStats, UncertaintyLoss, ohem_fraction
+from kittiodom.estimators.deep.model import OdometryNet
 from torch.utils.data import DataLoader
 
-from estimators.deep import checkpoint as ckpt
-from estimators.deep.config import ModelConfig, TrainConfig, preset
-from estimators.deep.loss import LabelCodec, LabelStats, UncertaintyLoss, ohem_fraction
-from estimators.deep.model import OdometryNet
 from kittiodom import __version__
 from kittiodom.atomic import write_text
 from kittiodom.errors import InputError, KittiodomError
@@ -464,8 +464,8 @@ def train(
 
 def default_config(preset_name: str, **overrides: Any) -> TrainConfig:
     """A :class:`TrainConfig` with the preset's defaults, then ``overrides`` (None values ignored)."""
-    from estimators.deep.config import TRAIN_DEFAULTS
-    from estimators.deep.config import preset as _preset
+    from kittiodom.estimators.deep.config import TRAIN_DEFAULTS
+    from kittiodom.estimators.deep.config import preset as _preset
 
     _preset(preset_name)  # validates the name
     values = dict(TRAIN_DEFAULTS.get(preset_name, {}))

@@ -6,6 +6,6 @@ Modules: :mod:`runs` (loading and checking result folders), :mod:`tables`, :mod:
 self-contained HTML rendering) and :mod:`build`, which puts them together.
 """
 
-from eval.report.build import ReportRequest, build_report
+from kittiodom.eval.report.build import ReportRequest, build_report
 
 __all__ = ["ReportRequest", "build_report"]

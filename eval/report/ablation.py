@@ -12,8 +12,8 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-from eval.report.runs import EstimatorResult
-from eval.report.training import TrainingRun, checkpoint_of
+from kittiodom.eval.report.runs import EstimatorResult
+from kittiodom.eval.report.training import TrainingRun, checkpoint_of
 
 _IGNORED = ("checkpoint", "dir", "path", "shards", "out", "device", "created", "version", "workers", "resume",
             "best", "history", "command", "format", "complete", "elapsed", "progress", "quiet", "num_workers",

@@ -17,10 +17,9 @@ from pathlib import Path
 
 import matplotlib.colors
 import pandas as pd
-
-from eval.report import plots
-from eval.report.ablation import find_ablations
-from eval.report.document import (
+from kittiodom.eval.report import plots
+from kittiodom.eval.report.ablation import find_ablations
+from kittiodom.eval.report.document import (
     Bullets,
     Document,
     Heading,
@@ -31,11 +30,12 @@ from eval.report.document import (
     to_html,
     to_markdown,
 )
-from eval.report.literature import Literature, load_literature
-from eval.report.provenance import command_line, provenance_blocks
-from eval.report.runs import EstimatorResult, load_results, mean_sequences, summary_value
-from eval.report.tables import QUOTED_SUFFIX, drift_table, errors_table, fmt, pooled_row, runtime_table
-from eval.report.training import TrainingRun, find_training_runs
+from kittiodom.eval.report.literature import Literature, load_literature
+from kittiodom.eval.report.provenance import command_line, provenance_blocks
+from kittiodom.eval.report.runs import EstimatorResult, load_results, mean_sequences, summary_value
+from kittiodom.eval.report.tables import QUOTED_SUFFIX, drift_table, errors_table, fmt, pooled_row, runtime_table
+from kittiodom.eval.report.training import TrainingRun, find_training_runs
+
 from kittiodom.atomic import atomic_dir, write_text
 from kittiodom.errors import InputError
 

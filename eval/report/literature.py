@@ -6,7 +6,8 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-from eval.report.runs import read_json
+from kittiodom.eval.report.runs import read_json
+
 from kittiodom.errors import InputError
 
 SETS = {"paper": "literature.json"}

@@ -15,12 +15,12 @@ matplotlib.use("Agg")
 
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
+from kittiodom.eval.align import align  # noqa: E402
+from kittiodom.eval.drift import LENGTHS  # noqa: E402
+from kittiodom.eval.report.runs import EstimatorResult  # noqa: E402
 from matplotlib import colormaps  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
-from eval.align import align  # noqa: E402
-from eval.drift import LENGTHS  # noqa: E402
-from eval.report.runs import EstimatorResult  # noqa: E402
 from kittiodom.errors import InputError  # noqa: E402
 from kittiodom.kitti import read_poses  # noqa: E402
 

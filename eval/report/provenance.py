@@ -8,9 +8,9 @@ import shlex
 from importlib import metadata
 from pathlib import Path
 
-from eval.report.document import Bullets, Code, Heading, Paragraph, Table
-from eval.report.runs import EstimatorResult
-from eval.report.training import TrainingRun
+from kittiodom.eval.report.document import Bullets, Code, Heading, Paragraph, Table
+from kittiodom.eval.report.runs import EstimatorResult
+from kittiodom.eval.report.training import TrainingRun
 
 PACKAGES = ("kittiodom", "numpy", "scipy", "pandas", "matplotlib", "open3d", "kiss-icp", "torch")
 

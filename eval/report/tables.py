@@ -10,10 +10,9 @@ from __future__ import annotations
 import math
 
 import pandas as pd
-
-from eval.report.document import Table
-from eval.report.literature import Literature
-from eval.report.runs import EstimatorResult, mean_sequences, summary_value
+from kittiodom.eval.report.document import Table
+from kittiodom.eval.report.literature import Literature
+from kittiodom.eval.report.runs import EstimatorResult, mean_sequences, summary_value
 
 T_KEY, R_KEY = "t_rel_pct", "r_rel_deg_per_100m"
 DASH = "—"

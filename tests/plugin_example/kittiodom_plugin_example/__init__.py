@@ -5,8 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from estimators.base import Estimator
+from kittiodom.estimators.base import Estimator
 
 
 @dataclass

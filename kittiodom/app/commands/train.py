@@ -40,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
         from kittiodom.errors import KittiodomError
 
         raise KittiodomError("kittiodom train needs PyTorch: pip install 'kittiodom[deep]'") from None
-    from estimators.deep.train import default_config, train
+    from kittiodom.estimators.deep.train import default_config, train
 
     if args.threads:
         torch.set_num_threads(args.threads)

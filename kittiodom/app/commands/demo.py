@@ -19,7 +19,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from kittiodom.demo import DemoConfig, run_demo
+    from kittiodom.app.demo import DemoConfig, run_demo
 
     config = DemoConfig(work=Path(args.out), report=Path(args.report), frames=args.frames, deep=not args.skip_deep,
                         fresh=args.fresh, workers=args.workers)

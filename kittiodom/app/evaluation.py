@@ -80,7 +80,7 @@ def _check_out(out: Path) -> None:
 def _gt_info(seq: Sequence) -> dict:
     if not seq.has_poses:
         return {"ground_truth_sha256": None, "frames": len(seq)}
-    from eval.results import sha256_file
+    from kittiodom.eval.results import sha256_file
 
     return {"ground_truth_sha256": sha256_file(seq.poses_file), "frames": len(seq.ground_truth)}
 
@@ -99,7 +99,7 @@ def _versions() -> dict[str, str]:
 
 def _obtain(estimator, label: str, seq: Sequence, frames, request: EvaluateRequest, cache: Path):
     """The estimate of ``seq``: from the staging cache, or by running/reading the estimator."""
-    from estimators.runner import run_sequence
+    from kittiodom.estimators.runner import run_sequence
 
     if getattr(estimator, "input_kind", "raw") == "none":  # files: read them afresh, exactly
         return run_sequence(estimator, seq).trajectory, None, []
@@ -137,7 +137,7 @@ def _check_estimate(est: Trajectory, seq: Sequence, source: Path | None) -> None
 
 def evaluate(request: EvaluateRequest) -> dict[str, dict]:
     """Run the request; returns ``{label: metrics document}``. Raises :class:`KittiodomError`."""
-    from estimators import registry
+    from kittiodom.estimators import registry
 
     out = Path(request.out).resolve()
     _check_out(out)
@@ -177,7 +177,7 @@ def evaluate(request: EvaluateRequest) -> dict[str, dict]:
         )
     if multi:
         _write_comparison(build, docs, sequences, request)
-    from eval.results import format_table
+    from kittiodom.eval.results import format_table
 
     if out.exists():  # move the earlier evaluation aside first, so `out` is never half-written
         aside = staging / "previous"
@@ -190,8 +190,8 @@ def evaluate(request: EvaluateRequest) -> dict[str, dict]:
 
 
 def _evaluate_one(est, label, spec, params, sequences, frames, request, cache, folder) -> dict:
-    from eval.metrics import evaluate_sequence
-    from eval.results import write_metrics, write_sequence_tables
+    from kittiodom.eval.metrics import evaluate_sequence
+    from kittiodom.eval.results import write_metrics, write_sequence_tables
 
     cache.mkdir(parents=True, exist_ok=True)
     folder.mkdir(parents=True, exist_ok=True)
@@ -215,14 +215,14 @@ def _evaluate_one(est, label, spec, params, sequences, frames, request, cache, f
             extra["fps"] = float(1.0 / step.mean()) if step.mean() > 0 else None
             import pandas as pd
 
-            from eval.results import write_csv
+            from kittiodom.eval.results import write_csv
 
             write_csv(
                 folder / f"{seq.id}_timings.csv",
                 pd.DataFrame(timings, columns=["frame", "step_s", "load_s"]).astype({"frame": int}),
             )
         if not seq.has_poses:
-            from eval.metrics import METRIC_KEYS
+            from kittiodom.eval.metrics import METRIC_KEYS
 
             per_seq[seq.id] = {**dict.fromkeys(METRIC_KEYS), "ground_truth": False, "frames": len(traj), **extra}
             continue
@@ -239,7 +239,7 @@ def _evaluate_one(est, label, spec, params, sequences, frames, request, cache, f
         write_sequence_tables(folder, seq.id, m)
         scored[seq.id] = (m, traj)
         if request.plots:
-            from eval.plots import plot_drift, plot_trajectories
+            from kittiodom.eval.plots import plot_drift, plot_trajectories
 
             plots = folder / "plots"
             plot_trajectories(
@@ -286,7 +286,7 @@ def _evaluate_one(est, label, spec, params, sequences, frames, request, cache, f
 def _write_comparison(build: Path, docs: dict[str, dict], sequences: list[Sequence], request: EvaluateRequest) -> None:
     import pandas as pd
 
-    from eval.results import ALL_KEYS, write_csv
+    from kittiodom.eval.results import ALL_KEYS, write_csv
 
     rows = []
     for label, doc in docs.items():
@@ -317,7 +317,7 @@ def _write_comparison(build: Path, docs: dict[str, dict], sequences: list[Sequen
         },
     )
     if request.plots:
-        from eval.plots import plot_drift, plot_trajectories
+        from kittiodom.eval.plots import plot_drift, plot_trajectories
 
         for seq in sequences:
             have = {lab: d["_scored"][seq.id] for lab, d in docs.items() if seq.id in d.get("_scored", {})}

@@ -14,8 +14,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def describe(name: str, target: str, builtin: bool) -> dict:
     """Name, origin, description, input kind and parameters of one estimator (or why it cannot load)."""
-    from estimators.registry import load
     from kittiodom.errors import KittiodomError
+    from kittiodom.estimators.registry import load
 
     entry = {"name": name, "target": target, "origin": "built-in" if builtin else "plugin"}
     try:
@@ -49,8 +49,8 @@ def _type_name(typ: object) -> str:
 def run(args: argparse.Namespace) -> int:
     import json
 
-    from estimators.base import jsonable
-    from estimators.registry import BUILTIN, available
+    from kittiodom.estimators.base import jsonable
+    from kittiodom.estimators.registry import BUILTIN, available
 
     entries = [describe(name, target, name in BUILTIN) for name, target in available().items()]
     if args.json:

@@ -1,4 +1,4 @@
-"""The ``kittiodom`` command: a thin dispatcher over ``kittiodom.commands.<name>`` modules.
+"""The ``kittiodom`` command: a thin dispatcher over ``kittiodom.app.commands.<name>`` modules.
 
 Each command module defines ``HELP`` (one line), ``add_arguments(parser)`` and ``run(args)``,
 and imports its heavy dependencies (open3d, torch, matplotlib) inside ``run`` only, so that
@@ -19,7 +19,7 @@ COMMANDS = ("simulate", "prepare", "train", "evaluate", "register", "estimators"
 
 
 def _available_commands() -> list[str]:
-    return [name for name in COMMANDS if importlib.util.find_spec(f"kittiodom.commands.{name}") is not None]
+    return [name for name in COMMANDS if importlib.util.find_spec(f"kittiodom.app.commands.{name}") is not None]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -30,7 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"kittiodom {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in _available_commands():
-        module = importlib.import_module(f"kittiodom.commands.{name}")
+        module = importlib.import_module(f"kittiodom.app.commands.{name}")
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
         module.add_arguments(p)
         p.set_defaults(_run=module.run)

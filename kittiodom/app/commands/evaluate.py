@@ -56,7 +56,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from kittiodom.evaluation import EvaluateRequest, evaluate
+    from kittiodom.app.evaluation import EvaluateRequest, evaluate
 
     request = EvaluateRequest(
         estimators=[(e["spec"], e["params"]) for e in args.estimators],

@@ -99,7 +99,7 @@ def read_matrix(path: str):
 def register_pair(estimator, source, target, init=None):
     """``T`` of ``estimator`` for raw (N, 4) scans: :meth:`register`, or two :meth:`step` calls for
     pipelines without pairwise registration (these ignore ``init``)."""
-    from estimators.base import Frame
+    from kittiodom.estimators.base import Frame
 
     try:
         return estimator.register(estimator.preprocess(source), estimator.preprocess(target), init=init)
@@ -115,9 +115,9 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from estimators.registry import create
-    from estimators.runner import check_transform
     from kittiodom.errors import InputError, KittiodomError
+    from kittiodom.estimators.registry import create
+    from kittiodom.estimators.runner import check_transform
     from kittiodom.transforms import rotation_angle
 
     estimator = create(args.estimator, parse_params(args.param))

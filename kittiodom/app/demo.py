@@ -1,7 +1,7 @@
 """The quick-start pipeline: simulate → evaluate the baselines → prepare → train → evaluate the
 deep model → report, each step exactly the ``kittiodom`` command a user would type.
 
-Every step runs in-process through :func:`kittiodom.cli.main` with its command line printed
+Every step runs in-process through :func:`kittiodom.app.cli.main` with its command line printed
 first. A finished step leaves a marker ``WORK/.demo/<step>.json`` holding its command line; a
 rerun skips steps whose marker matches, so an interrupted demo resumes where it stopped and
 a finished one only rewrites the report.
@@ -131,11 +131,11 @@ def check_available(steps: list[Step]) -> None:
     """Fail before starting when a command or estimator the demo needs is not installed."""
     missing = []
     for cmd in dict.fromkeys(s.argv[0] for s in steps):
-        if importlib.util.find_spec(f"kittiodom.commands.{cmd}") is None:
+        if importlib.util.find_spec(f"kittiodom.app.commands.{cmd}") is None:
             missing.append(f"`kittiodom {cmd}` (module kittiodom/commands/{cmd}.py)")
     needed = [e for s in steps for e in s.needs]
     if needed:
-        from estimators.registry import available
+        from kittiodom.estimators.registry import available
 
         have = available()
         missing += [f"estimator `{e}`" for e in dict.fromkeys(needed) if e not in have]
@@ -197,7 +197,7 @@ def _run_as_typed(main, argv: list[str]) -> int:
 
 def run_demo(config: DemoConfig, out=None) -> DemoResult:
     """Run (or resume) the demo; returns where the report is and how long each step took."""
-    from kittiodom.cli import main
+    from kittiodom.app.cli import main
 
     out = out or sys.stdout
     if config.frames < 20:

@@ -1,0 +1,1 @@
+"""One module per ``kittiodom`` sub-command (see :mod:`kittiodom.app.cli`)."""

@@ -1,1 +1,0 @@
-"""One module per ``kittiodom`` sub-command (see :mod:`kittiodom.cli`)."""

@@ -1,0 +1,96 @@
+"""Provenance: what made a result — the command line, package versions, file checksums — and
+the one conversion of result values to JSON.
+
+Every command records its provenance through these functions, so that run files, manifests,
+checkpoints and reports all describe a run the same way.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import platform
+import shlex
+import sys
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+PACKAGES = ("kittiodom", "numpy", "scipy", "pandas", "matplotlib", "open3d", "kiss-icp", "torch")
+"""The packages whose versions a result depends on."""
+
+_PROGRAM_NAMES = ("__main__.py", "kittiodom", "cli.py")
+
+
+def current_command() -> list[str]:
+    """The running process's command line, its program shown as ``kittiodom``."""
+    return ["kittiodom", *sys.argv[1:]] if sys.argv else ["kittiodom"]
+
+
+def command_line(argv: list[str] | None) -> str:
+    """A recorded argv as one shell command line, the program shown as ``kittiodom`` (``—`` if none)."""
+    if not argv:
+        return "—"
+    args = [str(a) for a in argv]
+    if Path(args[0]).name in _PROGRAM_NAMES or args[0].endswith(("kittiodom", "kittiodom/__main__.py")):
+        args = args[1:]
+    return "kittiodom " + shlex.join(args)
+
+
+def package_versions(packages: tuple[str, ...] = PACKAGES) -> dict[str, str]:
+    """Versions of Python and of ``packages`` (``—`` for one that is not installed)."""
+    out = {"python": platform.python_version()}
+    for name in packages:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            if name == "kittiodom":
+                from kittiodom import __version__
+
+                out[name] = __version__
+            else:
+                out[name] = "—"
+    return out
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """Hex SHA-256 of a file's bytes, read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def sha256_json(value: Any) -> str:
+    """Hex SHA-256 of ``value`` as canonical JSON (sorted keys): a key for a configuration."""
+    return hashlib.sha256(json.dumps(jsonable(value), sort_keys=True).encode()).hexdigest()
+
+
+def jsonable(value: Any) -> Any:
+    """``value`` as plain JSON data.
+
+    numpy arrays and scalars become lists and Python numbers, paths strings, tuples lists,
+    NaN and infinities ``None`` (JSON has no such numbers); dataclasses their fields; any
+    other object its ``str``.
+    """
+    import dataclasses
+
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, bool) or value is None or isinstance(value, (str, int)):
+        return value
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, os.PathLike):
+        return os.fspath(value)
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return jsonable(dataclasses.asdict(value))
+    if type(value).__module__ == "numpy":
+        if hasattr(value, "tolist"):
+            return jsonable(value.tolist())
+    return str(value)
