@@ -76,6 +76,7 @@ def _anchor(device, repeats: int) -> float:
 def measure(preset: str, mode: str, batch: int, device_name: str, repeats: int, amp: bool, threads: int) -> dict:
     """One measurement in this process (see the module docstring)."""
     import torch
+
     from kittiodom.estimators.deep.config import preset as get_preset
     from kittiodom.estimators.deep.loss import UncertaintyLoss
     from kittiodom.estimators.deep.model import OdometryNet

@@ -29,12 +29,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from kittiodom.estimators.base import Frame  # noqa: E402
+from kittiodom.dataset import KittiOdometry  # noqa: E402
+from kittiodom.estimators.base import Frame, TrajectorySource  # noqa: E402
 from kittiodom.estimators.kiss import KissICPEstimator, correct_kitti_scan  # noqa: E402
 from kittiodom.estimators.registry import available, create  # noqa: E402
 from kittiodom.estimators.runner import run_sequence  # noqa: E402
-
-from kittiodom.dataset import KittiOdometry  # noqa: E402
 
 
 def lockstep(scans: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, float]:
@@ -60,10 +59,10 @@ def lockstep(scans: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, float]:
     def run_wrapped(i: int, scan: np.ndarray) -> float:
         nonlocal Q
         t0 = time.perf_counter()
-        T = est.step(Frame(i, scan, 0.1 * i))
+        result = est.step(Frame(i, scan, 0.1 * i))
         seconds = time.perf_counter() - t0
-        if T is not None:
-            Q = Q @ np.linalg.inv(T)
+        if result is not None:
+            Q = Q @ np.linalg.inv(result.transformation)
         return seconds
 
     for i, scan in enumerate(scans):
@@ -129,7 +128,7 @@ def main() -> int:
             except Exception as exc:  # e.g. deep needs a trained model
                 print(f"   {name:<20} {'-':>10} {'-':>10}  skipped: {str(exc).splitlines()[0][:80]}")
                 continue
-            if getattr(est, "input_kind", "raw") == "none":
+            if isinstance(est, TrajectorySource):
                 print(f"   {name:<20} {'-':>10} {'-':>10}  reads no scans")
                 continue
             result = run_sequence(est, seq, frames, show_progress=False)

@@ -26,9 +26,9 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
 import devkit_port as dp  # noqa: E402
 import numpy as np  # noqa: E402
+
 from kittiodom.eval.drift import segment_errors  # noqa: E402
 from kittiodom.eval.metrics import evaluate_sequence  # noqa: E402
-
 from kittiodom.kitti import read_poses  # noqa: E402
 
 GT = ROOT / "tests" / "data" / "kitti" / "poses" / "00.txt"

@@ -7,11 +7,9 @@ the same frames as every other scan estimator) but ignore the points.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
-from kittiodom.estimators.base import Estimator, Frame
 
+from kittiodom.estimators.base import Estimator, Field, Registration, configuration
 from kittiodom.transforms import from_rt, inverse
 
 KITTI_MEAN_FORWARD_M_PER_FRAME = 0.958
@@ -25,21 +23,15 @@ class IdentityEstimator(Estimator):
 
     name = "identity"
     description = "floor: no motion between frames (T = I); reads no geometry"
-    input_kind = "raw"
 
-    def register(self, source: object, target: object, init: np.ndarray | None = None) -> np.ndarray:
-        return np.eye(4)
+    def preprocess(self, points: np.ndarray) -> None:
+        return None  # reads no geometry
 
-    def reset(self) -> None:
-        super().reset()
-        self._started = False
-
-    def step(self, frame: Frame) -> np.ndarray | None:
-        started, self._started = getattr(self, "_started", False), True
-        return np.eye(4) if started else None
+    def register(self, source: object, target: object, init: np.ndarray | None = None) -> Registration:
+        return Registration(np.eye(4))
 
 
-@dataclass
+@configuration
 class ConstantVelocityConfig:
     """A fixed ego-motion per frame in the velodyne frame (x forward, y left, z up)."""
 
@@ -49,7 +41,7 @@ class ConstantVelocityConfig:
     """Motion per frame along +y (left), metres."""
     vertical: float = 0.0
     """Motion per frame along +z (up), metres."""
-    yaw_rate: float = 0.0
+    yaw_rate: float = Field(0.0, ge=-180.0, le=180.0)
     """Rotation per frame about +z, degrees (positive: turning left)."""
 
 
@@ -64,7 +56,6 @@ class ConstantVelocityEstimator(Estimator):
     name = "constant-velocity"
     description = "floor: the same ego-motion every frame (default: straight ahead at KITTI's mean 0.958 m/frame)"
     Config = ConstantVelocityConfig
-    input_kind = "raw"
 
     def motion(self) -> np.ndarray:
         """The ego-motion ``M`` per frame (4x4, velodyne frame)."""
@@ -73,13 +64,8 @@ class ConstantVelocityEstimator(Estimator):
         R = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
         return from_rt(R, [c.speed, c.lateral, c.vertical])
 
-    def register(self, source: object, target: object, init: np.ndarray | None = None) -> np.ndarray:
-        return inverse(self.motion())
+    def preprocess(self, points: np.ndarray) -> None:
+        return None  # reads no geometry
 
-    def reset(self) -> None:
-        super().reset()
-        self._started = False
-
-    def step(self, frame: Frame) -> np.ndarray | None:
-        started, self._started = getattr(self, "_started", False), True
-        return self.register(None, None) if started else None
+    def register(self, source: object, target: object, init: np.ndarray | None = None) -> Registration:
+        return Registration(inverse(self.motion()))

@@ -3,7 +3,14 @@
 KISS-ICP keeps a local voxel map, an adaptive correspondence threshold and a constant-velocity
 prediction; this wrapper only feeds it scans and turns its poses into labels. It returns LiDAR
 poses ``Q_i`` (the first registered frame at the identity), hence
-``T_{i,i+1} = Q_{i+1}⁻¹ · Q_i`` (``docs/conventions.md``).
+``T_{i,i+1} = Q_{i+1}⁻¹ · Q_i`` (``docs/conventions.md``). Inside a sequence
+:meth:`~KissICPEstimator.step` feeds one pipeline, so each estimate depends on the map built from
+the scans before; two independent scans (``kittiodom register``) are registered by a fresh
+pipeline holding only the source scan.
+
+The configuration is kiss-icp's own: the defaults are read from its pydantic models
+(``kiss_icp.config.config``) and :func:`kiss_config` builds its ``KISSConfig`` from them, which
+validates the values again; kittiodom adds the ranges and its two KITTI options.
 
 KITTI specifics, as in kiss-icp's own KITTI loader: ``correct_scan`` applies kiss-icp's KITTI
 scan correction (``_correct_kitti_scan``: the HDL-64E vertical-angle fix of 0.22°) to each scan.
@@ -15,61 +22,72 @@ spinning clockwise seen from above and starting behind it: ``t = (π − atan2(y
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import time
 from typing import Any
 
 import numpy as np
-from kittiodom.estimators.base import Estimator, Frame
+from kiss_icp.config.config import AdaptiveThresholdConfig, DataConfig, MappingConfig, RegistrationConfig
 
-from kittiodom.errors import InputError
+from kittiodom.estimators.base import Estimator, Field, Frame, Registration, configuration
 from kittiodom.transforms import inverse
 
+_DATA, _MAPPING, _REGISTRATION, _THRESHOLD = DataConfig(), MappingConfig(), RegistrationConfig(), AdaptiveThresholdConfig()
 
-@dataclass
+SECTIONS: dict[str, tuple[str, ...]] = {
+    "data": ("max_range", "min_range", "deskew"),
+    "mapping": ("voxel_size", "max_points_per_voxel"),
+    "registration": ("max_num_iterations", "convergence_criterion", "max_num_threads"),
+    "adaptive_threshold": ("initial_threshold", "min_motion_th"),
+}
+"""Where each parameter lives in ``kiss_icp.config.KISSConfig``."""
+
+
+@configuration
 class KissConfig:
-    """kiss-icp settings (its defaults, see ``kiss_icp.config.config``), metres."""
+    """kiss-icp settings (defaults: kiss-icp's own, except ``deskew``, off as in its KITTI loader), metres."""
 
-    max_range: float = 100.0
-    min_range: float = 0.0
+    max_range: float = Field(_DATA.max_range, gt=0)
+    """Points farther than this from the sensor are dropped, metres."""
+    min_range: float = Field(_DATA.min_range, ge=0)
+    """Points nearer than this are dropped, metres (below ``max_range``)."""
     deskew: bool = False
     """Motion-compensate each scan with kiss-icp, per-point times from the azimuth (see module doc)."""
     correct_scan: bool = True
     """Apply kiss-icp's KITTI scan correction (vertical angle) to every scan, as kiss-icp does on KITTI."""
-    voxel_size: float | None = None
-    """Map voxel size; ``None``: kiss-icp's rule ``max_range / 100``."""
-    max_points_per_voxel: int = 20
-    initial_threshold: float = 2.0
-    min_motion_th: float = 0.1
-    max_num_iterations: int = 500
-    convergence_criterion: float = 0.0001
-    max_num_threads: int = 0
+    voxel_size: float | None = Field(_MAPPING.voxel_size, gt=0)
+    """Map voxel size, metres; none: kiss-icp's rule ``max_range / 100``."""
+    max_points_per_voxel: int = Field(_MAPPING.max_points_per_voxel, ge=1)
+    """Points kept per map voxel."""
+    initial_threshold: float = Field(_THRESHOLD.initial_threshold, gt=0)
+    """Correspondence threshold before the adaptive threshold has seen any motion, metres."""
+    min_motion_th: float = Field(_THRESHOLD.min_motion_th, ge=0)
+    """Motions below this (metres) do not update the adaptive threshold."""
+    max_num_iterations: int = Field(_REGISTRATION.max_num_iterations, ge=1)
+    """Most ICP iterations per scan."""
+    convergence_criterion: float = Field(_REGISTRATION.convergence_criterion, gt=0)
+    """ICP stops when the update is smaller than this."""
+    max_num_threads: int = Field(_REGISTRATION.max_num_threads, ge=0)
     """0: kiss-icp picks the number of threads."""
 
     def __post_init__(self) -> None:
-        if not (0 <= self.min_range < self.max_range):
-            raise InputError(f"kiss-icp: need 0 <= min_range < max_range, got {self.min_range}, {self.max_range}")
-        if self.voxel_size is not None and not self.voxel_size > 0:
-            raise InputError(f"kiss-icp: voxel_size must be positive, got {self.voxel_size}")
-        if self.max_points_per_voxel < 1 or self.max_num_iterations < 1 or self.max_num_threads < 0:
-            raise InputError("kiss-icp: max_points_per_voxel and max_num_iterations must be >= 1, max_num_threads >= 0")
+        if not self.min_range < self.max_range:
+            raise ValueError(f"need min_range < max_range, got min_range={self.min_range}, max_range={self.max_range}")
 
 
 def kiss_config(config: KissConfig) -> Any:
-    """The ``kiss_icp.config.KISSConfig`` for our :class:`KissConfig` (voxel size resolved as kiss-icp does)."""
+    """kiss-icp's ``KISSConfig`` for ``config``, built and validated by kiss-icp's pydantic models.
+
+    The one rule repeated here is kiss-icp's default voxel size ``max_range / 100``, which kiss-icp
+    applies only in its YAML-file loader (``kiss_icp.config.load_config``).
+    """
     from kiss_icp.config import KISSConfig
 
-    kc = KISSConfig()
-    kc.data.max_range = float(config.max_range)
-    kc.data.min_range = float(config.min_range)
-    kc.data.deskew = bool(config.deskew)
-    kc.mapping.voxel_size = float(config.voxel_size) if config.voxel_size else float(config.max_range / 100.0)
-    kc.mapping.max_points_per_voxel = int(config.max_points_per_voxel)
-    kc.adaptive_threshold.initial_threshold = float(config.initial_threshold)
-    kc.adaptive_threshold.min_motion_th = float(config.min_motion_th)
-    kc.registration.max_num_iterations = int(config.max_num_iterations)
-    kc.registration.convergence_criterion = float(config.convergence_criterion)
-    kc.registration.max_num_threads = int(config.max_num_threads)
-    return kc
+    values = {name: getattr(config, name) for names in SECTIONS.values() for name in names}
+    if values["voxel_size"] is None:
+        values["voxel_size"] = float(config.max_range / 100.0)
+    models = {"data": DataConfig, "mapping": MappingConfig, "registration": RegistrationConfig,
+              "adaptive_threshold": AdaptiveThresholdConfig}
+    return KISSConfig(**{section: models[section](**{k: values[k] for k in names}) for section, names in SECTIONS.items()})
 
 
 def correct_kitti_scan(xyz: np.ndarray) -> np.ndarray:
@@ -77,11 +95,6 @@ def correct_kitti_scan(xyz: np.ndarray) -> np.ndarray:
     from kiss_icp.pybind import kiss_icp_pybind
 
     return np.asarray(kiss_icp_pybind._correct_kitti_scan(kiss_icp_pybind._Vector3dVector(xyz)))
-
-
-def azimuth_times(xyz: np.ndarray) -> np.ndarray:
-    """Per-point times in [0, 1] of one sweep from the azimuth (clockwise spin starting behind)."""
-    return (np.pi - np.arctan2(xyz[:, 1], xyz[:, 0])) / (2.0 * np.pi)
 
 
 def orthonormalized(T: np.ndarray) -> np.ndarray:
@@ -96,19 +109,22 @@ def orthonormalized(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def azimuth_times(xyz: np.ndarray) -> np.ndarray:
+    """Per-point times in [0, 1] of one sweep from the azimuth (clockwise spin starting behind)."""
+    return (np.pi - np.arctan2(xyz[:, 1], xyz[:, 0])) / (2.0 * np.pi)
+
+
 class KissICPEstimator(Estimator):
     """Stateful: :meth:`step` feeds the kiss-icp pipeline; :meth:`register` runs a fresh one on two scans."""
 
     name = "kiss-icp"
     description = "the kiss-icp pipeline (adaptive threshold, local voxel map, constant-velocity prediction)"
     Config = KissConfig
-    input_kind = "raw"
 
     def __init__(self, config: KissConfig | None = None):
         super().__init__(config)
         self._kiss_config = None
         self.pipeline: Any = None
-        self.last_info: dict[str, Any] = {}
 
     def new_pipeline(self) -> Any:
         """A fresh ``kiss_icp.kiss_icp.KissICP`` with this estimator's settings."""
@@ -130,25 +146,27 @@ class KissICPEstimator(Estimator):
         super().reset()
         self.pipeline = None
 
-    def step(self, frame: Frame) -> np.ndarray | None:
+    def step(self, frame: Frame) -> Registration | None:
         """Register ``frame`` into the map; ``T_{prev,this} = Q_this⁻¹ · Q_prev``, ``None`` first."""
-        xyz = self.preprocess(frame.points)
+        t0 = time.perf_counter()
+        xyz = self._preprocess_frame(frame)
         first = self.pipeline is None
         if first:
             self.pipeline = self.new_pipeline()
         previous = self.pipeline.last_pose.copy()
-        self.pipeline.register_frame(xyz, self._times(xyz))
+        _, source = self.pipeline.register_frame(xyz, self._times(xyz))
         if first:
             return None
         T = inverse(self.pipeline.last_pose) @ previous
-        self._last_T = T
-        return T
+        return Registration(T, seconds=time.perf_counter() - t0, info={"registered_points": len(source)})
 
-    def register(self, source: Any, target: Any, init: np.ndarray | None = None) -> np.ndarray:
+    def register(self, source: Any, target: Any, init: np.ndarray | None = None) -> Registration:
         """``T`` mapping ``source`` onto ``target`` with a fresh pipeline (source first, at the identity).
 
-        ``init`` (a guess of ``T``) becomes kiss-icp's motion prediction for the second scan.
+        ``source`` and ``target`` are outputs of :meth:`preprocess`; ``init`` (a guess of ``T``)
+        becomes kiss-icp's motion prediction for the second scan.
         """
+        t0 = time.perf_counter()
         source = np.ascontiguousarray(np.asarray(source)[:, :3], dtype=np.float64)
         target = np.ascontiguousarray(np.asarray(target)[:, :3], dtype=np.float64)
         pipeline = self.new_pipeline()
@@ -157,5 +175,6 @@ class KissICPEstimator(Estimator):
             # Sophus (inside kiss-icp) aborts the process on a rotation that is not orthonormal to
             # machine precision, as KITTI's 7-digit poses are not: project onto SO(3) first
             pipeline.last_delta = inverse(orthonormalized(np.asarray(init, dtype=np.float64)))
-        pipeline.register_frame(target, self._times(target))
-        return inverse(pipeline.last_pose)
+        _, registered = pipeline.register_frame(target, self._times(target))
+        return Registration(inverse(pipeline.last_pose), seconds=time.perf_counter() - t0,
+                            info={"registered_points": len(registered)})

@@ -1,22 +1,23 @@
-"""Finding estimators by name: the built-ins and the ``kittiodom.estimators`` entry points.
+"""Finding estimators and trajectory sources by name: the built-ins and the ``kittiodom.estimators`` entry points.
 
-A spec on the command line is ``NAME`` or ``NAME:ARG``; ``ARG`` fills the estimator's
+A spec on the command line is ``NAME`` or ``NAME:ARG``; ``ARG`` fills the class's declared
 ``spec_param`` (``file:RESULTS_DIR`` → ``dir``, ``deep:RUN_DIR`` → ``checkpoint``).
 """
 
 from __future__ import annotations
 
 import importlib
+import importlib.util
 from importlib.metadata import entry_points
-
-from kittiodom.estimators.base import Estimator
+from typing import Any
 
 from kittiodom.errors import InputError
+from kittiodom.estimators.base import Estimator, TrajectorySource
 
 ENTRY_POINT_GROUP = "kittiodom.estimators"
 
 BUILTIN: dict[str, str] = {
-    "file": "kittiodom.estimators.file:FileEstimator",
+    "file": "kittiodom.estimators.file:FileTrajectorySource",
     "identity": "kittiodom.estimators.baselines:IdentityEstimator",
     "constant-velocity": "kittiodom.estimators.baselines:ConstantVelocityEstimator",
     "icp": "kittiodom.estimators.icp:ICPEstimator",
@@ -31,15 +32,15 @@ def _plugin_targets() -> dict[str, str]:
 
 
 def available() -> dict[str, str]:
-    """``{name: "module:Class"}`` of every known estimator (built-ins first, then plugins)."""
+    """``{name: "module:Class"}`` of every known estimator and trajectory source (built-ins first, then plugins)."""
     targets = {name: t for name, t in BUILTIN.items() if importlib.util.find_spec(t.split(":")[0]) is not None}
     for name, target in _plugin_targets().items():
         targets.setdefault(name, target)
     return targets
 
 
-def load(name: str) -> type[Estimator]:
-    """The estimator class registered under ``name``."""
+def load(name: str) -> type[Estimator] | type[TrajectorySource]:
+    """The :class:`Estimator` or :class:`TrajectorySource` class registered under ``name``."""
     targets = available()
     if name not in targets:
         raise InputError(f"unknown estimator {name!r}; available: {', '.join(sorted(targets))}")
@@ -48,8 +49,12 @@ def load(name: str) -> type[Estimator]:
         cls = getattr(importlib.import_module(module_name), attr)
     except (ImportError, AttributeError) as exc:
         raise InputError(f"estimator {name!r} cannot be loaded from {targets[name]}: {exc}") from None
-    if not (isinstance(cls, type) and issubclass(cls, Estimator)):
-        raise InputError(f"estimator {name!r} ({targets[name]}) is not an estimators.base.Estimator subclass")
+    if not (isinstance(cls, type) and issubclass(cls, (Estimator, TrajectorySource))):
+        raise InputError(
+            f"estimator {name!r} ({targets[name]}) is not a kittiodom.estimators.base.Estimator or TrajectorySource subclass"
+        )
+    if issubclass(cls, Estimator) and (problem := cls.declaration_problem()):
+        raise InputError(f"estimator {name!r} ({targets[name]}) is inconsistent: {problem}")
     return cls
 
 
@@ -63,14 +68,13 @@ def parse_spec(spec: str) -> tuple[str, str | None]:
     return name, (arg if sep else None)
 
 
-def create(spec: str, params: dict[str, str] | None = None) -> Estimator:
-    """Instantiate the estimator of ``spec`` with ``--param`` strings."""
+def create(spec: str, params: dict[str, Any] | None = None) -> Estimator | TrajectorySource:
+    """Instantiate the estimator or trajectory source of ``spec`` with ``--param`` strings (or file values)."""
     name, arg = parse_spec(spec)
     cls = load(name)
     params = dict(params or {})
     if arg is not None:
-        key = getattr(cls, "spec_param", None)
-        if not key:
-            raise InputError(f"estimator {name!r} takes no argument after ':' (got {spec!r})")
-        params.setdefault(key, arg)
+        if not cls.spec_param:
+            raise InputError(f"{cls.kind} {name!r} takes no argument after ':' (got {spec!r})")
+        params.setdefault(cls.spec_param, arg)
     return cls.from_params(params)

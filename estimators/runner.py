@@ -1,8 +1,9 @@
 """Running an estimator over a sequence's scans.
 
-The runner feeds frames in order to :meth:`Estimator.step`, times each step, checks every
-returned transform, integrates the frame-to-frame transforms ``T_{i,i+1}`` (velodyne frame)
-into LiDAR poses ``Q_i`` and converts them to camera-0 poses ``P_i = Tr · Q_i · Tr⁻¹``.
+The runner feeds frames in order to :meth:`Estimator.step`, times each step, checks the
+``transformation`` of every returned :class:`~kittiodom.estimators.base.Registration`,
+integrates the frame-to-frame transforms ``T_{i,i+1}`` (velodyne frame) into LiDAR poses ``Q_i``
+and converts them to camera-0 poses ``P_i = Tr · Q_i · Tr⁻¹``.
 """
 
 from __future__ import annotations
@@ -11,10 +12,10 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from kittiodom.estimators.base import Estimator, Frame
 
 from kittiodom.dataset import Sequence
 from kittiodom.errors import KittiodomError
+from kittiodom.estimators.base import Estimator, Frame, Registration, TrajectorySource
 from kittiodom.labels import integrate, lidar_to_camera
 from kittiodom.progress import progress
 from kittiodom.trajectory import Trajectory
@@ -63,6 +64,9 @@ def run_sequence(
 ) -> RunResult:
     """Run ``estimator`` over ``frames`` (default: every scan of ``sequence``) in order.
 
+    Only an :class:`~kittiodom.estimators.base.Estimator` runs; a trajectory source gives its
+    trajectory directly (``source.trajectory(sequence)``).
+
     Without ``keep_going`` the first failure raises :class:`EstimatorFailure` (or the scan's
     :class:`~kittiodom.errors.InputError`) naming the frame. With it, a failed frame is
     recorded and its motion is taken as the previous one (constant velocity); after a scan that
@@ -70,8 +74,8 @@ def run_sequence(
     Scans that are not neighbours (a sparse folder) are never registered to each other: see
     :attr:`RunResult.gaps`.
     """
-    if getattr(estimator, "input_kind", "raw") == "none":
-        return RunResult(sequence.id, estimator.trajectory(sequence))
+    if isinstance(estimator, TrajectorySource):
+        raise TypeError(f"{estimator.name!r} is a trajectory source: read it with .trajectory(sequence), not run_sequence")
     frames = sequence.scan_frames if frames is None else np.asarray(frames, dtype=np.int64)
     if len(frames) == 0:
         raise KittiodomError(f"sequence {sequence.id} has no scans in {sequence.velodyne_dir}")
@@ -103,9 +107,12 @@ def run_sequence(
         t1 = time.perf_counter()
         stamp = float(times[frame]) if times is not None and frame < len(times) else 0.1 * frame
         try:
-            T = estimator.step(Frame(frame, points, stamp))
-            if T is not None:
-                T = check_transform(T)
+            registration = estimator.step(Frame(frame, points, stamp))
+            T = None
+            if registration is not None:
+                if not isinstance(registration, Registration):
+                    raise TypeError(f"step() returned {type(registration).__name__}, not a Registration or None")
+                T = check_transform(registration.transformation)
         except Exception as exc:  # an estimator's bug or numeric failure must name the frame
             message = f"estimator {estimator.name!r} failed on sequence {sequence.id} frame {frame}: {exc}"
             if not keep_going:

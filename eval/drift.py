@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kittiodom.transforms import rotation_angle
+from kittiodom.transforms import rotation_angle, translation_norm
 
 LENGTHS: tuple[float, ...] = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
 STEP = 10
@@ -68,6 +68,15 @@ class Segments:
         return out
 
 
+def pool(parts: list[Segments]) -> Segments:
+    """The segments of several sequences as one set; its ``t_rel_pct`` / ``r_rel_deg_per_100m``
+    are the devkit's pooled means over all segments (longer sequences weigh more)."""
+    fields = ("first_frame", "length", "speed", "t_err", "r_err")
+    if not parts:
+        return Segments(*(np.zeros(0) for _ in fields))
+    return Segments(*(np.concatenate([getattr(p, f) for p in parts]) for f in fields))
+
+
 def path_distances(poses: np.ndarray) -> np.ndarray:
     """Cumulative distance in metres along the positions of (N, 4, 4) poses (first is 0)."""
     steps = np.sqrt((np.diff(poses[:, :3, 3], axis=0) ** 2).sum(axis=1))
@@ -105,7 +114,7 @@ def segment_errors(
         inv_est = np.linalg.inv(est)
     delta_gt = inv_gt[first] @ gt[last]
     E = (inv_est[last] @ est[first]) @ delta_gt
-    t_err = np.sqrt((E[:, :3, 3] ** 2).sum(axis=1)) / length
+    t_err = translation_norm(E) / length
     r_err = rotation_angle(E) / length
     speed = length / (0.1 * (last - first + 1))
     return Segments(first, length, speed, t_err, r_err)

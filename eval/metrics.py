@@ -10,11 +10,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from kittiodom.eval.align import align
 from kittiodom.eval.ate import ate_rmse
 from kittiodom.eval.drift import LENGTHS, Segments, segment_errors
 from kittiodom.eval.rpe import frame_errors
-
 from kittiodom.trajectory import Trajectory
 
 METRIC_KEYS = (

@@ -6,34 +6,19 @@ the functions here only write into the folder they are given.
 
 from __future__ import annotations
 
-import hashlib
 import math
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from kittiodom.eval.metrics import METRIC_KEYS, SequenceMetrics
 
 from kittiodom.atomic import write_json, write_text
+from kittiodom.eval.metrics import METRIC_KEYS, SequenceMetrics
+from kittiodom.provenance import jsonable
+from kittiodom.provenance import sha256_file as sha256_file  # re-exported: its home is kittiodom.provenance
 
 EXTRA_KEYS = ("runtime_ms_per_frame", "fps", "failed_frames")
 ALL_KEYS = METRIC_KEYS + EXTRA_KEYS
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def _clean(value):
-    if isinstance(value, (np.floating, np.integer)):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def write_csv(path: Path, frame: pd.DataFrame) -> None:
@@ -83,7 +68,7 @@ def write_metrics(folder: Path, label: str, align: str, per_sequence: dict[str, 
     doc = {
         "estimator": label,
         "align": align,
-        "sequences": {k: {kk: _clean(vv) for kk, vv in v.items()} for k, v in per_sequence.items()},
+        "sequences": jsonable(per_sequence),
         "mean": mean_row(per_sequence),
         "pooled": pooled,
     }

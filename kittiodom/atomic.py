@@ -8,11 +8,10 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 
@@ -77,32 +76,12 @@ def atomic_dir(target: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
-def _json_default(value):
-    import numpy as np
-
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, (np.floating, np.integer, np.bool_)):
-        return value.item()
-    if isinstance(value, os.PathLike):
-        return os.fspath(value)
-    raise TypeError(f"not JSON serializable: {type(value).__name__}")
-
-
-def _finite(value):
-    """NaN and infinities become ``null`` (JSON has no such numbers)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite(v) for v in value]
-    return value
-
-
 def write_json(target: str | os.PathLike, obj) -> None:
-    """Write ``obj`` as indented JSON atomically; numpy values are converted, NaN → null."""
-    text = json.dumps(_finite(json.loads(json.dumps(obj, default=_json_default))), indent=2, allow_nan=False)
+    """Write ``obj`` as indented JSON atomically, converted by :func:`kittiodom.provenance.jsonable`
+    (numpy values → plain Python, NaN and infinities → null)."""
+    from kittiodom.provenance import jsonable
+
+    text = json.dumps(jsonable(obj), indent=2, allow_nan=False)
     write_text(target, text + "\n")
 
 
@@ -120,3 +99,55 @@ def read_json(path: str | os.PathLike, what: str = "JSON") -> dict:
     if not isinstance(value, dict):
         raise InputError(f"{what} file does not hold a JSON object", path)
     return value
+
+
+OUTPUT_MARKER = ".kittiodom-output.json"
+"""The file every command writes into an output folder it owns: ``{"kind": ..., "version": ...}``."""
+
+
+def output_kind(path: str | os.PathLike) -> str | None:
+    """The ``kind`` recorded by the command that owns folder ``path`` (``None``: not marked)."""
+    marker = Path(path) / OUTPUT_MARKER
+    try:
+        value = json.loads(marker.read_text())
+    except (OSError, ValueError):
+        return None
+    return value.get("kind") if isinstance(value, dict) else None
+
+
+def claim_output_dir(
+    path: str | os.PathLike, kind: str, what: str = "--out", legacy: Callable[[Path], bool] | None = None
+) -> bool:
+    """Check that folder ``path`` may be written by the command of ``kind``.
+
+    Returns ``False`` when ``path`` does not exist or is empty (a fresh output), ``True`` when it
+    holds an earlier output of the same kind (to resume or replace): one marked by
+    :func:`mark_output_dir`, or an unmarked folder that ``legacy(path)`` recognises (the
+    signature of an output written before folders were marked). Anything else — a file, a
+    folder with files that no kittiodom command of this kind wrote — is an
+    :class:`~kittiodom.errors.InputError`: kittiodom never replaces what is not its own.
+    """
+    from kittiodom.errors import InputError
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{what}: exists and is not a folder", path)
+    if not path.is_dir() or not any(path.iterdir()):
+        return False
+    found = output_kind(path)
+    if found == kind:
+        return True
+    if found is not None:
+        raise InputError(f"{what}: holds the output of 'kittiodom {found}', not of {kind}; refusing to replace it", path)
+    if legacy is not None and legacy(path):
+        return True
+    names = sorted(p.name for p in path.iterdir())
+    shown = ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
+    raise InputError(f"{what}: not a kittiodom {kind} output (the folder holds {shown}); refusing to replace it", path)
+
+
+def mark_output_dir(path: str | os.PathLike, kind: str) -> None:
+    """Record that folder ``path`` is an output of the command of ``kind`` (see :func:`claim_output_dir`)."""
+    from kittiodom import __version__
+
+    write_json(Path(path) / OUTPUT_MARKER, {"kind": kind, "version": __version__})

@@ -20,15 +20,21 @@ from pathlib import Path
 
 import numpy as np
 
+from kittiodom.atomic import claim_output_dir, mark_output_dir, output_kind
 from kittiodom.dataset import KittiOdometry, Sequence, parse_sequences
 from kittiodom.errors import InputError, KittiodomError
 from kittiodom.labels import camera_to_lidar, frame_to_frame
+from kittiodom.provenance import current_command, invoked_as_kittiodom, sha256_file, sha256_json
 from kittiodom.rebalance import PAPER_COUNTS, RebalanceConfig, Rebalancing, rebalance
 from kittiodom.sampling import SamplingConfig, frame_seed
 from kittiodom.shards import FORMAT, FRAMES_DIR, INDEX, MANIFEST, Storage, write_index, write_manifest
 
 FPS_SEED = "numpy.random.default_rng(kittiodom.sampling.frame_seed(seed, frame)) = ([seed, frame])"
 """How a frame's FPS start points are seeded (recorded in the manifest and in each shard's key)."""
+
+
+OUTPUT_KIND = "prepare"
+"""The ``kind`` of a shards folder (:func:`kittiodom.atomic.claim_output_dir`)."""
 
 
 @dataclass
@@ -95,8 +101,26 @@ def _file_info(path: Path, checksum: bool = True) -> dict | None:
         return None
     info = {"path": str(path), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
     if checksum:
-        info["sha256"] = hashlib.sha256(path.read_bytes()).hexdigest()
+        info["sha256"] = sha256_file(path)
     return info
+
+
+def _earlier_output(out: Path) -> bool:
+    """A shards folder written before output folders were marked: its manifest is a prepare manifest,
+    or (a run interrupted before writing it) it holds only ``frames/`` with frame shards and ``index.h5``."""
+    if (out / MANIFEST).exists():
+        try:
+            manifest = json.loads((out / MANIFEST).read_text())
+        except (OSError, UnicodeDecodeError, ValueError):
+            return False
+        return isinstance(manifest, dict) and manifest.get("format") == FORMAT
+    names = {p.name for p in out.iterdir() if not p.name.startswith(".")}
+    frames = out / FRAMES_DIR
+    if not names <= {FRAMES_DIR, INDEX} or not frames.is_dir():
+        return False
+    from kittiodom.shards import is_frame_shard
+
+    return all(is_frame_shard(p) for p in frames.iterdir() if not p.name.startswith("."))
 
 
 def _bad(skipped: list[dict], skip_bad: bool, seq: str, frame: int, path: Path, reason: str, where=None) -> None:
@@ -202,7 +226,9 @@ def _unit_key(config_dict: dict, request: PrepareRequest, storage: Storage, plan
         "sequence": plan.id,
         "frames": [[f, plan.sizes[f], plan.mtimes[f]] for f in frames],
     }
-    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+    # sha256_json is the digest of json.dumps(payload, sort_keys=True) that earlier versions wrote
+    # into the shards (the same digest: the payload holds strings, ints, bools and finite floats)
+    return sha256_json(payload)
 
 
 @dataclass
@@ -248,7 +274,7 @@ def sample_frames(plans: list[SequencePlan], config: SamplingConfig, request: Pr
     counts``) and the storage settings; frames that fail to sample are added to ``skipped``
     (with ``skip_bad``) or raise :class:`InputError`.
     """
-    from kittiodom.shards import read_shard_header, shard_name, write_frame_shard
+    from kittiodom.shards import is_frame_shard, read_shard_header, shard_name, write_frame_shard
 
     storage = Storage(compression=request.compression, level=4 if request.compression == "gzip" else None,
                       max_shard_mb=request.max_shard_mb)
@@ -309,7 +335,7 @@ def sample_frames(plans: list[SequencePlan], config: SamplingConfig, request: Pr
 
     names = [u.name for u in units]
     for old in frames_dir.glob("*.h5"):
-        if old.name not in names:
+        if old.name not in names and is_frame_shard(old):  # a stale shard; any other file is left alone
             old.unlink()
     table: dict[str, list] = {"sequence": [], "frame": [], "shard": [], "row": [], "repeated": [], "counts": []}
     for i, unit in enumerate(units):
@@ -381,8 +407,10 @@ def _label_stats(vectors: np.ndarray, rows: np.ndarray, seqs: list[str]) -> dict
 def prepare(request: PrepareRequest) -> dict:
     """Run the whole preparation; returns the manifest written (last) to ``OUT/manifest.json``.
 
-    Raises :class:`InputError` for bad input; an interrupted or changed run resumes, reusing
-    every complete frame shard whose inputs are unchanged.
+    Raises :class:`InputError` for bad input, and for an ``OUT`` that is not a shards folder
+    (:func:`kittiodom.atomic.claim_output_dir`: nothing of anyone else's is deleted or replaced);
+    an interrupted or changed run resumes, reusing every complete frame shard whose inputs are
+    unchanged.
     """
     from kittiodom import __version__
     from kittiodom.transforms import to_vector
@@ -395,12 +423,13 @@ def prepare(request: PrepareRequest) -> dict:
     train = set(parse_sequences(request.train_sequences))
     dataset = KittiOdometry(request.dataset)
     out = Path(request.out)
-    if out.exists() and not out.is_dir():
-        raise InputError("output exists and is not a folder", out)
+    claim_output_dir(out, OUTPUT_KIND, legacy=_earlier_output)
 
     skipped: list[dict] = []
     plans = [plan_sequence(dataset.sequence(s), request, skipped) for s in sequences]
     out.mkdir(parents=True, exist_ok=True)
+    if output_kind(out) != OUTPUT_KIND:
+        mark_output_dir(out, OUTPUT_KIND)
     if not request.dry_run:
         # The manifest is the commit point: remove it while shards may change.
         (out / MANIFEST).unlink(missing_ok=True)
@@ -441,7 +470,7 @@ def prepare(request: PrepareRequest) -> dict:
         "format": FORMAT,
         "kittiodom_version": __version__,
         "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "command": sys.argv[1:] if sys.argv and "kittiodom" in sys.argv[0] else None,
+        "command": current_command()[1:] if invoked_as_kittiodom() else None,  # the arguments after "kittiodom"
         "dry_run": request.dry_run,
         "dataset": str(Path(request.dataset).resolve()),
         "label_frame": "velodyne",

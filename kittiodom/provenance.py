@@ -29,6 +29,12 @@ def current_command() -> list[str]:
     return ["kittiodom", *sys.argv[1:]] if sys.argv else ["kittiodom"]
 
 
+def invoked_as_kittiodom() -> bool:
+    """Whether this process runs the ``kittiodom`` program (``kittiodom …``, ``python -m kittiodom …``),
+    not kittiodom's functions called from another program (a script, a test runner)."""
+    return bool(sys.argv) and "kittiodom" in sys.argv[0]
+
+
 def command_line(argv: list[str] | None) -> str:
     """A recorded argv as one shell command line, the program shown as ``kittiodom`` (``—`` if none)."""
     if not argv:
@@ -70,27 +76,45 @@ def sha256_json(value: Any) -> str:
 
 
 def jsonable(value: Any) -> Any:
-    """``value`` as plain JSON data.
+    """``value`` as plain JSON data, the one conversion every JSON file of kittiodom goes through.
 
     numpy arrays and scalars become lists and Python numbers, paths strings, tuples lists,
     NaN and infinities ``None`` (JSON has no such numbers); dataclasses their fields; any
-    other object its ``str``.
+    other object its ``str``. Dict keys become strings the way :func:`json.dumps` writes them
+    (``True`` → ``"true"``, ``1.5`` → ``"1.5"``), so that ``json.dumps(jsonable(v))`` is
+    ``json.dumps(v)`` for any ``v`` that :mod:`json` can write and that holds only finite numbers.
     """
     import dataclasses
 
     if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
+        return {_key(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [jsonable(v) for v in value]
     if isinstance(value, bool) or value is None or isinstance(value, (str, int)):
         return value
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
+    if isinstance(value, float):  # np.float64 too (a float subclass): made a plain float
+        return float(value) if math.isfinite(value) else None
     if isinstance(value, os.PathLike):
         return os.fspath(value)
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return jsonable(dataclasses.asdict(value))
-    if type(value).__module__ == "numpy":
-        if hasattr(value, "tolist"):
-            return jsonable(value.tolist())
+    if type(value).__module__ == "numpy" and hasattr(value, "tolist"):
+        return jsonable(value.tolist())
     return str(value)
+
+
+def _key(key: Any) -> str:
+    """A dict key as :func:`json.dumps` writes it (numpy scalars as their Python values)."""
+    if type(key).__module__ == "numpy" and hasattr(key, "item"):
+        key = key.item()
+    if isinstance(key, str):
+        return key
+    if key is True or key is False or key is None:
+        return json.dumps(key)
+    if isinstance(key, int):
+        return int.__repr__(key)
+    if isinstance(key, float):
+        if math.isnan(key):
+            return "NaN"
+        return float.__repr__(key) if math.isfinite(key) else ("Infinity" if key > 0 else "-Infinity")
+    return str(key)

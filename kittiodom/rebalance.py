@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from kittiodom.errors import InputError
-from kittiodom.transforms import to_vector
+from kittiodom.transforms import to_vector, translation_norm
 
 RULES = ("two-sided", "upper", "printed")
 
@@ -89,8 +89,8 @@ class Rebalancing:
 
 def motion_norms(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rotation norms (radians, norm of the xyz Euler vector) and translation norms (metres) of (P, 4, 4)."""
-    v = to_vector(np.asarray(T, dtype=np.float64).reshape(-1, 4, 4))
-    return np.linalg.norm(v[:, :3], axis=1), np.linalg.norm(v[:, 3:], axis=1)
+    T = np.asarray(T, dtype=np.float64).reshape(-1, 4, 4)
+    return np.linalg.norm(to_vector(T)[:, :3], axis=1), translation_norm(T)
 
 
 def copies(x: np.ndarray, mean: float, std: float, a: float, D: float, rule: str = "two-sided") -> np.ndarray:

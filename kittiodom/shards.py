@@ -131,6 +131,11 @@ def read_shard_header(path: str | os.PathLike) -> dict | None:
         return None
 
 
+def is_frame_shard(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a complete frame shard (one that ``kittiodom prepare`` wrote)."""
+    return read_shard_header(path) is not None
+
+
 def write_index(path: str | os.PathLike, shards: list[str], frames: dict, pairs: dict) -> None:
     """Write ``index.h5`` atomically from column dicts (see the module docstring)."""
     import h5py

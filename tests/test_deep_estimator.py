@@ -1,5 +1,6 @@
 """The ``deep`` and ``deep+icp`` estimators on a trained tiny run."""
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -7,15 +8,16 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from kittiodom.estimators.base import Frame  # noqa: E402
-from kittiodom.estimators.deep import checkpoint as ckpt  # noqa: E402
-from kittiodom.estimators.deep.estimator import _as_input  # noqa: E402
-from kittiodom.estimators.deep.train import default_config, predict, rte_rre, train  # noqa: E402
-from kittiodom.estimators.registry import create  # noqa: E402
 from test_deep_shards_fixture import make_shards  # noqa: E402
 
 from kittiodom.errors import InputError  # noqa: E402
+from kittiodom.estimators.base import Frame  # noqa: E402
+from kittiodom.estimators.deep import checkpoint as ckpt  # noqa: E402
+from kittiodom.estimators.deep.estimator import _as_input  # noqa: E402
+from kittiodom.estimators.deep.train import default_config, predict, train  # noqa: E402
+from kittiodom.estimators.registry import create  # noqa: E402
 from kittiodom.kitti import read_scan  # noqa: E402
+from kittiodom.labels import relative_errors as rte_rre  # noqa: E402
 from kittiodom.shards import ShardDataset  # noqa: E402
 
 SCANS = Path(__file__).resolve().parent / "data" / "kitti" / "sequences" / "00" / "velodyne"
@@ -52,11 +54,13 @@ def test_deep_composes_its_iterations(run):
     one = create(f"deep:{run_dir}", {"iterations": "1"})
     both = create("deep", {"checkpoint": str(run_dir)})
     assert len(one.chain) == 1 and len(both.chain) == 2
-    T1 = one.register(src, tgt)
-    T12 = both.register(src, tgt)
+    T1 = one.register(src, tgt).transformation
+    result = both.register(src, tgt)
+    assert result.info == {"iterations": 2} and result.fitness is None and result.seconds > 0
+    T12 = result.transformation
     # iteration 2 sees the source moved by iteration 1 and its estimate is composed on the left
     clouds = both._clouds(_as_input(src), _as_input(tgt))
-    T2 = predict(both.chain[1:], clouds, prior=T1[None])[0]
+    T2 = predict(both.chain[1:], clouds, prior=np.array(T1[None]))[0]
     np.testing.assert_allclose(T12, T2, atol=1e-12)
     np.testing.assert_allclose(T1, predict(both.chain[:1], clouds)[0], atol=1e-12)
     R = T12[:3, :3]
@@ -75,12 +79,13 @@ def test_deep_icp_refines_the_deep_estimate(run):
         def move(x, T=T_gt):
             return (x @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
 
-        T = est.register((sng, sg), (move(sng), move(sg)))
+        result = est.register((sng, sg), (move(sng), move(sg)))
+        T, network = result.transformation, result.info["network_transformation"]
+        assert result.fitness > 0.5 and result.inlier_rmse is not None and "icp_failed" not in result.info
         refined_err.append(rte_rre(T_gt[None], T[None])[0][0])
-        deep_err.append(rte_rre(T_gt[None], est.last_deep[None])[0][0])
-        icp_alone = est.icp.register(np.concatenate([sng, sg]), np.concatenate([move(sng), move(sg)]),
-                                     init=est.last_deep)
-        np.testing.assert_allclose(T, icp_alone, atol=1e-9)  # ICP started from the network's estimate
+        deep_err.append(rte_rre(T_gt[None], network[None])[0][0])
+        icp_alone = est.icp.register(np.concatenate([sng, sg]), np.concatenate([move(sng), move(sg)]), init=network)
+        np.testing.assert_allclose(T, icp_alone.transformation, atol=1e-9)  # ICP started from the network's estimate
     assert np.mean(refined_err) < 0.5 * np.mean(deep_err), (deep_err, refined_err)
 
 
@@ -90,7 +95,7 @@ def test_deep_samples_raw_scans_like_its_shards(run):
     assert est.sampling.nonground == 1024 and est.sampling.ground == 256
     frames = [Frame(i, read_scan(SCANS / f"{f:06d}.bin"), 0.1 * i) for i, f in enumerate((94, 95))]
     assert est.step(frames[0]) is None
-    T = est.step(frames[1])
+    T = est.step(frames[1]).transformation
     assert T.shape == (4, 4) and np.isfinite(T).all()
     prepared = est.preprocess(frames[0].points)
     assert prepared.nonground.shape == (1024, 3) and prepared.ground.shape == (256, 3)
@@ -117,3 +122,55 @@ def test_deep_bad_input(run, tmp_path):
     est = create(f"deep:{run_dir}")
     with pytest.raises(InputError, match="samples 96 nonground points inside the network, but the data has only 50"):
         est.register((np.zeros((50, 3)), np.zeros((256, 3))), (np.zeros((50, 3)), np.zeros((256, 3))))
+
+
+def test_deep_icp_keeps_the_network_estimate_where_icp_finds_nothing(run):
+    shards, run_dir = run
+    est = create(f"deep+icp:{run_dir}", {"icp_max_correspondence_distance": "0.01"})
+    (sng, sg), _, _ = _pair(shards, 0)
+    far = (sng + 1000.0, sg + 1000.0)
+    result = est.register((sng, sg), far)
+    assert "no correspondence" in result.info["icp_failed"] and est.icp_failures == 1
+    np.testing.assert_array_equal(result.transformation, result.info["network_transformation"])
+
+
+def test_deep_parameters_are_validated_before_loading(tmp_path):
+    """Ranges are checked by the configuration, before any run folder is read."""
+    missing = tmp_path / "nothing"
+    for params, message in [
+        ({"iterations": "0"}, "invalid iterations='0': iterations must be an integer >= 1 or none"),
+        ({"device": "gpu"}, "invalid device='gpu': device must be a string matching"),
+        ({"preset": "huge"}, "invalid preset='huge': choose one of paper, 8k4k, 4k2k, 6k, small, tiny"),
+        ({"icp_voxel_size": "inf"}, "invalid icp_voxel_size='inf': icp_voxel_size must be a finite number > 0"),
+    ]:
+        with pytest.raises(InputError, match=re.escape(message)):
+            create(f"deep+icp:{missing}", params)
+
+
+def test_model_and_train_configurations_are_validated():
+    from kittiodom.estimators.deep.config import ModelConfig, TrainConfig, preset, train_config
+
+    tiny = preset("tiny")
+    d = tiny.to_dict()
+    d["ground"] = {**d["ground"], "mlp": list(d["ground"]["mlp"])}  # as JSON gives it back
+    assert ModelConfig.from_dict(d) == tiny
+    d["ground"]["radius"] = -1.0
+    with pytest.raises(InputError, match=re.escape("invalid ground.radius=-1.0: ground.radius must be a finite number > 0")):
+        ModelConfig.from_dict(d)
+    with pytest.raises(InputError, match="must end with the same width"):
+        ModelConfig.from_dict({**tiny.to_dict(), "flow_k": 4, "ground": {"npoint": 8, "radius": 1.0, "mlp": [7]}})
+    with pytest.raises(InputError, match="flow_corr='dot': choose one of cosine, cosine_concat"):
+        ModelConfig(flow_corr="dot")
+    cfg = train_config("tiny", epochs="3", lr="1e-4", amp="false")
+    assert (cfg.epochs, cfg.lr, cfg.amp, cfg.batch_size) == (3, 1e-4, False, 4)  # batch_size: the preset's default
+    assert TrainConfig.from_dict(cfg.to_dict()) == cfg
+    for values, message in [
+        ({"loss": "l2"}, "invalid loss='l2': choose one of comp, indiv"),
+        ({"ohem_start": "0"}, "invalid ohem_start='0': ohem_start must be a finite number > 0, <= 1"),
+        ({"lr": "nan"}, "invalid lr='nan': lr must be a finite number > 0"),
+        ({"batch_size": "0"}, "invalid batch_size='0': batch_size must be an integer >= 1"),
+    ]:
+        with pytest.raises(InputError, match=re.escape(message)):
+            train_config("tiny", **values)
+    with pytest.raises(InputError, match=re.escape("TrainConfig: invalid epochs=0: epochs must be an integer >= 1")):
+        TrainConfig(epochs=0)

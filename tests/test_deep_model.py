@@ -4,10 +4,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from kittiodom.errors import InputError  # noqa: E402
 from kittiodom.estimators.deep.config import PRESETS, ModelConfig, preset  # noqa: E402
 from kittiodom.estimators.deep.model import OdometryNet  # noqa: E402
-
-from kittiodom.errors import InputError  # noqa: E402
 
 
 @pytest.fixture(autouse=True)

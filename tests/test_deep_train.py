@@ -8,12 +8,12 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from kittiodom.estimators.deep import checkpoint as ckpt  # noqa: E402
-from kittiodom.estimators.deep.train import default_config, train  # noqa: E402
 from test_deep_shards_fixture import make_shards  # noqa: E402
 
 from kittiodom.app.cli import main  # noqa: E402
 from kittiodom.errors import InputError  # noqa: E402
+from kittiodom.estimators.deep import checkpoint as ckpt  # noqa: E402
+from kittiodom.estimators.deep.train import default_config, train  # noqa: E402
 
 
 @pytest.fixture(autouse=True)

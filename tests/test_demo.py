@@ -114,7 +114,7 @@ def test_refuses_a_folder_it_did_not_make(tmp_path, capsys):
     (foreign / "data.bin").write_bytes(b"x")
     for extra in ([], ["--fresh"]):
         assert main(["demo", "--out", str(foreign), "--report", str(tmp_path / "r"), "--skip-deep", *extra]) == 2
-        assert "not made by `kittiodom demo`" in capsys.readouterr().err
+        assert "not a kittiodom demo output" in capsys.readouterr().err
     assert (foreign / "data.bin").read_bytes() == b"x"
     with pytest.raises(KittiodomError, match="at least 20"):
         demo.run_demo(demo.DemoConfig(work=tmp_path / "w", report=tmp_path / "r", frames=5, deep=False))

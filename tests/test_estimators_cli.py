@@ -24,7 +24,12 @@ def test_verbose_lists_parameters_with_defaults(capsys):
     out = capsys.readouterr().out
     assert "max_correspondence_distance" in out and "point-to-plane|point-to-point" in out
     assert "correct_scan" in out and "speed" in out and "0.958" in out
-    assert "spec: file:DIR" in out
+    assert "kind: trajectory source; spec: file:DIR" in out
+    assert "kind: estimator, sequence pipeline (not pairwise)" in out and "kind: estimator, pairwise" in out
+    voxel = next(ln for ln in out.splitlines() if ln.split()[:1] == ["voxel_size"] and "0.3" in ln)
+    assert voxel.split()[1:] == ["float", "default", "0.3", ">", "0"]  # name, type, default, range
+    assert "Voxel edge for ``input=voxel``" in out  # the field's docstring
+    assert "> 0 or none" in out  # kiss-icp's optional voxel_size
 
 
 def test_json(capsys):
@@ -32,6 +37,14 @@ def test_json(capsys):
     entries = {e["name"]: e for e in json.loads(capsys.readouterr().out)}
     assert set(BUILTINS) <= set(entries)
     icp = entries["icp"]
-    assert icp["origin"] == "built-in" and icp["input"] == "raw"
-    assert icp["parameters"]["voxel_size"] == {"type": "float", "default": 0.3}
-    assert entries["kiss-icp"]["parameters"]["voxel_size"]["default"] is None
+    assert icp["origin"] == "built-in" and icp["kind"] == "estimator" and icp["pairwise"] is True
+    voxel = icp["parameters"]["voxel_size"]
+    assert {k: voxel[k] for k in ("type", "default", "range", "optional")} == {
+        "type": "float", "default": 0.3, "range": "> 0", "optional": False}
+    assert icp["parameters"]["max_iterations"]["range"] == ">= 1"
+    assert icp["parameters"]["method"]["type"] == "point-to-plane|point-to-point"
+    kiss = entries["kiss-icp"]
+    assert kiss["pairwise"] is False
+    assert kiss["parameters"]["voxel_size"]["default"] is None and kiss["parameters"]["voxel_size"]["optional"]
+    assert entries["file"]["kind"] == "trajectory source" and "pairwise" not in entries["file"]
+    assert entries["file"]["spec"] == "file:DIR"

@@ -8,14 +8,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from kittiodom.estimators import registry
-from kittiodom.estimators.base import Estimator, Frame
-from kittiodom.estimators.runner import EstimatorFailure, run_sequence
 
 from kittiodom import kitti
 from kittiodom.app.cli import main
 from kittiodom.dataset import KittiOdometry
 from kittiodom.errors import InputError
+from kittiodom.estimators import registry
+from kittiodom.estimators.base import Estimator, Frame, Registration, TrajectorySource
+from kittiodom.estimators.runner import EstimatorFailure, run_sequence
 
 DATA = Path(__file__).parent / "data" / "kitti"
 BAD_FRAME = 3
@@ -25,24 +25,28 @@ N_FRAMES = 6
 class RaisingEstimator(Estimator):
     name = "test-raising"
     description = "raises on frame 3"
+    pairwise = False
 
     def step(self, frame: Frame):
         if frame.index == BAD_FRAME:
             raise RuntimeError("numerical trouble")
-        return None if frame.index == 0 else np.eye(4)
+        return None if frame.index == 0 else Registration(np.eye(4))
 
 
 class NonRigidEstimator(Estimator):
     name = "test-nonrigid"
     description = "returns a scaled matrix on frame 3"
+    pairwise = False
 
     def step(self, frame: Frame):
-        return None if frame.index == 0 else np.diag([2.0, 2.0, 2.0, 1.0]) if frame.index == BAD_FRAME else np.eye(4)
+        scaled = np.diag([2.0, 2.0, 2.0, 1.0])
+        return None if frame.index == 0 else Registration(scaled if frame.index == BAD_FRAME else np.eye(4))
 
 
 class NaNEstimator(Estimator):
     name = "test-nan"
     description = "returns NaN on frame 3"
+    pairwise = False
 
     def step(self, frame: Frame):
         if frame.index == 0:
@@ -50,7 +54,29 @@ class NaNEstimator(Estimator):
         T = np.eye(4)
         if frame.index == BAD_FRAME:
             T[0, 3] = np.nan
-        return T
+        return Registration(T)
+
+
+class BareMatrixEstimator(Estimator):
+    name = "test-bare-matrix"
+    description = "returns a bare matrix instead of a Registration on frame 3"
+
+    def preprocess(self, points):
+        return self.current_frame
+
+    def register(self, source, target, init=None):
+        return np.eye(4) if target == BAD_FRAME else Registration(np.eye(4))
+
+
+class WrongShapeEstimator(Estimator):
+    name = "test-wrong-shape"
+    description = "returns a 3x3 matrix on frame 3"
+
+    def preprocess(self, points):
+        return self.current_frame
+
+    def register(self, source, target, init=None):
+        return Registration(np.eye(3) if target == BAD_FRAME else np.eye(4))
 
 
 @pytest.fixture()
@@ -77,7 +103,8 @@ def corrupt(root: Path, frame: int = BAD_FRAME) -> Path:
 
 @pytest.mark.parametrize(
     ("cls", "message"),
-    [(RaisingEstimator, "numerical trouble"), (NonRigidEstimator, "non-rigid"), (NaNEstimator, "non-finite")],
+    [(RaisingEstimator, "numerical trouble"), (NonRigidEstimator, "non-rigid"), (NaNEstimator, "non-finite"),
+     (WrongShapeEstimator, "not 4x4"), (BareMatrixEstimator, "returned ndarray, not a Registration")],
 )
 def test_broken_estimator_names_the_frame(root, cls, message):
     seq = KittiOdometry(root)["00"]
@@ -88,6 +115,14 @@ def test_broken_estimator_names_the_frame(root, cls, message):
     assert result.failures[0]["stage"] == "estimate" and message in result.failures[0]["error"]
     assert len(result.trajectory) == N_FRAMES
     assert np.isfinite(result.trajectory.poses).all()
+
+
+def test_run_sequence_takes_estimators_only(root):
+    seq = KittiOdometry(root)["00"]
+    source = registry.create(f"file:{root}")
+    assert isinstance(source, TrajectorySource)
+    with pytest.raises(TypeError, match="'file' is a trajectory source"):
+        run_sequence(source, seq, show_progress=False)
 
 
 def test_scan_failing_to_load_mid_sequence(root):

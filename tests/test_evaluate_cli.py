@@ -17,10 +17,10 @@ import numpy as np
 import pandas as pd
 import pytest
 from conftest import KITTI, TRAJECTORIES
-from kittiodom.eval.metrics import evaluate_sequence
 
 from kittiodom import kitti
 from kittiodom.app.cli import main
+from kittiodom.eval.metrics import evaluate_sequence
 
 ROOT = Path(__file__).resolve().parent.parent
 CONTRACT_KEYS = {

@@ -13,7 +13,15 @@ from conftest import KITTI
 
 from kittiodom.calibration import official_tr
 from kittiodom.dataset import KittiOdometry
-from kittiodom.labels import camera_to_lidar, ego_motion, frame_to_frame, integrate, lidar_to_camera, residual
+from kittiodom.labels import (
+    camera_to_lidar,
+    ego_motion,
+    frame_to_frame,
+    integrate,
+    lidar_to_camera,
+    relative_errors,
+    residual,
+)
 from kittiodom.transforms import from_vector, inverse, is_rigid, rotation_angle, to_vector
 
 
@@ -183,3 +191,28 @@ def test_residual_on_real_pair_moves_source_closer(seq00):
     moved[:, :3] = (source[:, :3].astype(np.float64) @ coarse[:3, :3].T + coarse[:3, 3]).astype(np.float32)
     target = _cloud(seq00.scan(95))
     assert _median_nn(moved, target, R) == pytest.approx(_median_nn(source, target, T_gt), abs=1e-4)
+
+
+def test_relative_errors_definition(seq00):
+    """``E = T_gt · T̂⁻¹``: RTE its translation norm (m), RRE its angle (deg); zero for a perfect
+    estimate; ``M_est = T̂⁻¹`` given directly gives the same; batched over leading axes."""
+    labels = frame_to_frame(seq00.lidar_poses[:50])
+    rte, _ = relative_errors(labels, M_est=np.linalg.inv(labels))
+    assert rte.max() < 1e-12
+    T = from_vector(to_vector(labels))  # orthonormal: T_est is inverted with Rᵀ
+    rte, rre = relative_errors(T, T)
+    assert rte.shape == rre.shape == (49,) and rte.max() < 1e-12 and rre.max() < 1e-5
+    # an estimate off by a known rotation about z and a shift, applied on the estimated ego-motion
+    c, s = np.cos(0.01), np.sin(0.01)
+    D = np.array([[c, -s, 0.0, 0.3], [s, c, 0.0, -0.4], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+    T_est = np.linalg.inv(np.linalg.inv(T) @ D)  # M̂ = M · D, so E = M⁻¹ M̂ = D
+    rte, rre = relative_errors(T, T_est)
+    np.testing.assert_allclose(rte, 0.5, rtol=1e-9)
+    np.testing.assert_allclose(rre, np.degrees(0.01), rtol=1e-6)
+    rte_m, rre_m = relative_errors(T, M_est=np.linalg.inv(T_est))
+    np.testing.assert_allclose(rte_m, rte, rtol=1e-9)
+    np.testing.assert_allclose(rre_m, rre, rtol=1e-6)
+    rte2, _ = relative_errors(T.reshape(7, 7, 4, 4), T_est.reshape(7, 7, 4, 4))
+    np.testing.assert_array_equal(rte2.ravel(), rte)
+    with pytest.raises(TypeError):
+        relative_errors(T, T_est, M_est=T_est)

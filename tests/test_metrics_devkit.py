@@ -13,8 +13,8 @@ import devkit_port as dp
 import numpy as np
 import pytest
 from conftest import KITTI, TRAJECTORIES
-from kittiodom.eval.metrics import evaluate_sequence
 
+from kittiodom.eval.metrics import evaluate_sequence
 from kittiodom.kitti import read_poses
 from kittiodom.trajectory import Trajectory
 
@@ -80,6 +80,33 @@ def test_ate_rte_rre_match_port(traj, seq, alignment):
     np.testing.assert_allclose(ours.rte_m, port["rte"], rtol=1e-7, atol=1e-12)
     # single tiny angles are ill-conditioned in acos (about 1e-8 rad of rounding): absolute check
     np.testing.assert_allclose(ours.rre_deg, port["rre"], rtol=1e-7, atol=1e-6)
+
+
+def _frame_errors_before(gt, est, consecutive, inv_gt, inv_est):
+    """``kittiodom.eval.rpe.frame_errors`` as it was written before it called
+    ``kittiodom.labels.relative_errors`` (the reference for bit-identity)."""
+    from kittiodom.transforms import rotation_angle
+
+    d_gt_inv, d_est = inv_gt[1:] @ gt[:-1], inv_est[:-1] @ est[1:]
+    if consecutive is not None:
+        d_gt_inv, d_est = d_gt_inv[consecutive], d_est[consecutive]
+    E = d_gt_inv @ d_est
+    return np.sqrt((E[:, :3, 3] ** 2).sum(axis=1)), np.degrees(rotation_angle(E))
+
+
+@pytest.mark.parametrize("traj, seq", CASES)
+def test_frame_errors_bit_identical_to_the_former_formula(traj, seq):
+    from kittiodom.eval.rpe import frame_errors
+
+    gt, est = read_poses(KITTI / "poses" / f"{seq}.txt"), read_poses(TRAJECTORIES / traj)
+    g, e = gt.poses[est.frames], est.poses
+    inv_g, inv_e = np.linalg.inv(g), np.linalg.inv(e)
+    for consecutive in (None, np.diff(est.frames) == 1):
+        ours = frame_errors(g, e, consecutive)
+        ours_given = frame_errors(g, e, consecutive, inv_gt=inv_g, inv_est=inv_e)
+        before = _frame_errors_before(g, e, consecutive, inv_g, inv_e)
+        for a, b, c in zip(ours, ours_given, before, strict=True):
+            assert a.tobytes() == b.tobytes() == c.tobytes()
 
 
 @pytest.mark.parametrize("traj, seq", CASES)

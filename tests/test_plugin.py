@@ -18,9 +18,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from kittiodom.estimators import registry
 
 from kittiodom.app.cli import main
+from kittiodom.errors import InputError
+from kittiodom.estimators import registry
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = Path(__file__).resolve().parent / "plugin_example"
@@ -60,14 +61,18 @@ def test_plugin_is_listed_and_usable(plugin_on_path, capsys, tmp_path):
     out = capsys.readouterr().out
     line = next(ln for ln in out.splitlines() if ln.startswith("example-centroid"))
     assert "centroids" in line and "plugin" in line
-    assert "radius" in out  # its parameter, with the default
+    assert "radius" in out and "20.0" in out and "> 0" in out  # its parameter, with the default and range
     est = registry.create("example-centroid", {"radius": "30"})
-    assert est.config.radius == 30.0
+    assert est.config.radius == 30.0 and est.pairwise
+    with pytest.raises(InputError, match="invalid radius='-1': radius must be a finite number > 0"):
+        registry.create("example-centroid", {"radius": "-1"})
     # the plugin runs through the same CLI as the built-ins
     assert main(["register", "--estimator", "example-centroid", "--json",
                  str(VELO / "000094.bin"), str(VELO / "000095.bin")]) == 0
-    T = np.array(json.loads(capsys.readouterr().out)["T"])
+    result = json.loads(capsys.readouterr().out)
+    T = np.array(result["T"])
     assert np.allclose(T[:3, :3], np.eye(3)) and np.isfinite(T).all()
+    assert result["info"]["centroid_distance_m"] == pytest.approx(np.linalg.norm(T[:3, 3]))
 
 
 def test_broken_plugin_is_reported_not_fatal(plugin_on_path, capsys):

@@ -279,3 +279,48 @@ def test_frames_skipped_earlier_are_not_silently_reused(root, tmp_path, capsys):
     # without --skip-bad the same input is an error again, not a silent reuse of the skipping shard
     assert prepare(*args) == 2
     assert "000094.bin" in capsys.readouterr().err
+
+
+def test_foreign_folder_is_refused_and_left_as_it_was(root, tmp_path, capsys):
+    """``--out`` holding files prepare did not write: exit 2, nothing deleted or replaced."""
+    args = ["--dataset", str(root), "--sequences", "00", "--sampling", "2k1k"]
+    for name, files in {
+        "other_h5": {"frames/my_other_data.h5": b"not a shard", "notes.txt": b"mine"},
+        "other_manifest": {"manifest.json": b'{"format": "someone-else/1"}'},
+        "only_frames": {"frames/my_other_data.h5": b"not a shard"},
+    }.items():
+        out = tmp_path / name
+        for rel, data in files.items():
+            (out / rel).parent.mkdir(parents=True, exist_ok=True)
+            (out / rel).write_bytes(data)
+        for extra in ([], ["--dry-run"]):
+            assert prepare(*args, "--out", str(out), *extra) == 2
+            err = capsys.readouterr().err
+            assert err.startswith("error: ") and "not a kittiodom prepare output" in err, err
+        assert {str(p.relative_to(out)): p.read_bytes() for p in out.rglob("*") if p.is_file()} == files
+
+
+def test_earlier_outputs_without_marker_still_resume(root, tmp_path, capsys):
+    """Shards folders written before the ownership marker: complete (manifest) and interrupted."""
+    from kittiodom.atomic import OUTPUT_MARKER, output_kind
+
+    out = tmp_path / "shards"
+    args = ["--dataset", str(root), "--sequences", "00", "--out", str(out), "--sampling", "2k1k",
+            "--max-shard-mb", "0.01"]
+    assert prepare(*args) == 0
+    assert output_kind(out) == "prepare"
+    (out / OUTPUT_MARKER).unlink()  # as written before
+    capsys.readouterr()
+    assert prepare(*args) == 0
+    assert "4 frames already prepared, 0 to go" in capsys.readouterr().err
+    assert output_kind(out) == "prepare"
+    (out / OUTPUT_MARKER).unlink()
+    (out / "manifest.json").unlink()  # interrupted before the manifest: frames/ and index.h5 only
+    assert prepare(*args) == 0
+    assert "4 frames already prepared, 0 to go" in capsys.readouterr().err
+    assert len(ShardDataset(out)) == 2
+    # a file of someone else's put into frames/ is never deleted (stale shards are)
+    (out / "frames" / "my_other_data.h5").write_bytes(b"mine")
+    assert prepare(*args[:-2]) == 0  # other shard size: every old shard is stale
+    assert (out / "frames" / "my_other_data.h5").read_bytes() == b"mine"
+    assert sorted(p.name for p in (out / "frames").glob("*.h5")) == ["00_000094.h5", "my_other_data.h5"]  # one shard

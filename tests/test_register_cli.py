@@ -10,6 +10,7 @@ import pytest
 
 from kittiodom.app.cli import main
 from kittiodom.dataset import KittiOdometry
+from kittiodom.estimators.base import Estimator
 from kittiodom.transforms import inverse, rotation_angle, translation_norm
 
 DATA = Path(__file__).parent / "data"
@@ -33,14 +34,17 @@ def run_cli(args, capsys):
     return code, captured.out, captured.err
 
 
-@pytest.mark.parametrize("estimator", ["icp", "kiss-icp"])
+@pytest.mark.parametrize("estimator", ["icp", "constant-velocity"])
 def test_register_kitti_bins_prints_T(estimator, T_94_95, capsys):
     code, out, _ = run_cli(["--estimator", estimator, str(VELO / "000094.bin"), str(VELO / "000095.bin")], capsys)
     assert code == 0
     T = np.array([[float(v) for v in line.split()] for line in out.strip().splitlines()])
     assert T.shape == (4, 4)
     t_err, r_err = errors(T, T_94_95)
-    assert t_err <= 0.05 and r_err <= 0.2
+    if estimator == "icp":
+        assert t_err <= 0.05 and r_err <= 0.2
+    else:  # the floor: about KITTI's mean forward motion
+        assert T[0, 3] == pytest.approx(-0.958) and t_err < 0.6
 
 
 def test_register_json(T_94_95, capsys):
@@ -54,6 +58,32 @@ def test_register_json(T_94_95, capsys):
     assert result["rotation_deg"] == pytest.approx(np.degrees(rotation_angle(T_94_95)), abs=0.2)
     assert result["translation_norm_m"] == pytest.approx(translation_norm(T_94_95), abs=0.05)
     assert 0.9 < result["fitness"] <= 1.0 and result["inlier_rmse"] > 0 and result["seconds"] > 0
+    assert 0 < result["registration_seconds"] <= result["seconds"]
+    assert result["info"]["correspondences"] > 1000
+
+
+def test_register_json_without_fitness(capsys):
+    """A method without fitness or RMSE prints neither key."""
+    code, out, _ = run_cli(["--json", "--estimator", "identity", str(VELO / "000094.bin"), str(VELO / "000095.bin")],
+                           capsys)
+    assert code == 0
+    result = json.loads(out)
+    assert result["T"] == np.eye(4).tolist()
+    assert "fitness" not in result and "inlier_rmse" not in result and "info" not in result
+
+
+def test_register_params_file(tmp_path, capsys):
+    params = tmp_path / "icp.toml"
+    params.write_text('voxel_size = 0.5\nmethod = "point-to-point"\n')
+    args = ["--json", "--params", str(params), str(VELO / "000094.bin"), str(VELO / "000095.bin")]
+    code, out, _ = run_cli(args, capsys)
+    assert code == 0
+    assert json.loads(out)["params"]["voxel_size"] == 0.5 and json.loads(out)["params"]["method"] == "point-to-point"
+    code, out, _ = run_cli(["--param", "voxel_size=0.6", *args], capsys)  # --param overrides the file
+    assert code == 0 and json.loads(out)["params"]["voxel_size"] == 0.6
+    params.write_text("voxel_size = -1\n")
+    code, _, err = run_cli(args, capsys)
+    assert code == 2 and "invalid voxel_size=-1: voxel_size must be a finite number > 0" in err
 
 
 def test_register_ply_and_pcd(tmp_path, capsys):
@@ -114,17 +144,31 @@ def test_register_bad_init_and_params(tmp_path, capsys):
     code, _, err = run_cli(["--param", "voxel_size", src, tgt], capsys)
     assert code == 2 and "KEY=VALUE" in err
     code, _, err = run_cli(["--estimator", "file", src, tgt], capsys)
-    assert code == 2 and "cannot register" in err
+    assert code == 2 and "'file' is a trajectory source" in err and "cannot register" in err
+    for value in ("inf", "nan"):
+        code, out, err = run_cli(["--param", f"voxel_size={value}", src, tgt], capsys)
+        assert code == 2 and out == "" and len(err.strip().splitlines()) == 1
+        assert f"invalid voxel_size='{value}': voxel_size must be a finite number > 0" in err
     code, _, err = run_cli(["--estimator", "ndt", src, tgt], capsys)
     assert code == 2 and "unknown estimator 'ndt'" in err and "kiss-icp" in err
 
 
-def test_register_kiss_icp_with_kitti_precision_init(tmp_path, T_94_95, capsys):
-    """A guess written with KITTI's 9 decimals is not orthonormal to machine precision; kiss-icp (Sophus)
-    would abort the process on it, so the estimator must project it onto a rotation first."""
-    init = tmp_path / "gt.txt"
-    init.write_text(" ".join(f"{v:.6e}" for v in T_94_95[:3].ravel()) + "\n")
-    code, out, _ = run_cli(["--estimator", "kiss-icp", "--init", str(init), "--json",
-                            str(VELO / "000094.bin"), str(VELO / "000095.bin")], capsys)
-    assert code == 0
-    assert errors(np.array(json.loads(out)["T"]), T_94_95)[0] <= 0.05
+def test_register_refuses_a_sequence_pipeline(capsys, monkeypatch):
+    """A class declaring pairwise = False is refused up front with the reason, without touching the scans."""
+    from kittiodom.estimators import registry
+
+    monkeypatch.setitem(registry.BUILTIN, "test-sequence-only", f"{__name__}:_SequenceOnly")
+    code, out, err = run_cli(["--estimator", "test-sequence-only", str(VELO / "000094.bin"),
+                              str(VELO / "000095.bin")], capsys)
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1
+    assert "'test-sequence-only' cannot register two independent scans" in err and "sequence pipeline" in err
+    assert "kittiodom evaluate" in err
+
+
+class _SequenceOnly(Estimator):
+    name = "test-sequence-only"
+    pairwise = False
+
+    def step(self, frame):
+        return None
+

@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from kittiodom.eval.report.runs import mean_sequences
 
 from kittiodom.app.cli import main
 from kittiodom.errors import InputError
+from kittiodom.eval.report.runs import mean_sequences
 
 DATA = Path(__file__).resolve().parent / "data"
 LITERATURE = Path(__file__).resolve().parents[1] / "kittiodom" / "data" / "literature.json"
@@ -232,6 +232,30 @@ def test_plots_use_one_colour_per_estimator(tmp_path, evaluated):
         assert f"(plots/{png.name})" in md
         for label, colour in colours.items():
             assert _colour_pixels(png, colour) > 10, (png.name, label)  # at least its legend entry
+
+
+def test_report_folder_ownership(tmp_path, evaluated, capsys):
+    """The report folder is marked as a report's; one written before the marker (report.md /
+    report.html, no marker) is still replaced; another command's output or a foreign folder is not."""
+    from kittiodom.atomic import OUTPUT_MARKER, mark_output_dir, output_kind
+
+    out, _ = report(tmp_path, evaluated, name="owned")
+    assert output_kind(out) == "report"
+    (out / OUTPUT_MARKER).unlink()  # as written before
+    (out / "stale.txt").write_text("old")
+    report(tmp_path, evaluated, name="owned")
+    assert output_kind(out) == "report" and not (out / "stale.txt").exists()
+    shards = tmp_path / "shards"
+    shards.mkdir()
+    (shards / "index.h5").write_bytes(b"shards")
+    mark_output_dir(shards, "prepare")
+    _fails(["report", str(evaluated), "--out", str(shards)], capsys, "kittiodom prepare")
+    assert (shards / "index.h5").read_bytes() == b"shards"
+    nested = tmp_path / "nested"
+    (nested / "plots").mkdir(parents=True)
+    (nested / "plots" / "mine.png").write_bytes(b"png")
+    _fails(["report", str(evaluated), "--out", str(nested)], capsys, "not a kittiodom report")
+    assert (nested / "plots" / "mine.png").read_bytes() == b"png"
 
 
 def _deep_copy(src: Path, dst: Path, label: str, params: dict, checkpoint: str | None) -> Path:

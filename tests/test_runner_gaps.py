@@ -2,10 +2,10 @@
 
 import numpy as np
 from conftest import KITTI
-from kittiodom.estimators.base import Estimator
-from kittiodom.estimators.runner import run_sequence
 
 from kittiodom.dataset import KittiOdometry
+from kittiodom.estimators.base import Estimator, Registration
+from kittiodom.estimators.runner import run_sequence
 from kittiodom.transforms import from_rt
 
 
@@ -17,15 +17,11 @@ class _Recorder(Estimator):
         self.pairs = []
 
     def preprocess(self, points):
-        return self._frame
-
-    def step(self, frame):
-        self._frame = frame.index
-        return super().step(frame)
+        return self.current_frame  # the base sets it while preprocessing a frame of a sequence
 
     def register(self, source, target, init=None):
         self.pairs.append((source, target))
-        return from_rt(np.eye(3), [-1.0, 0.0, 0.0])  # 1 m forward per frame
+        return Registration(from_rt(np.eye(3), [-1.0, 0.0, 0.0]))  # 1 m forward per frame
 
 
 def test_sparse_scans_are_registered_only_within_runs_of_neighbours():

@@ -97,7 +97,6 @@ def test_shards_hold_the_sample_an_estimator_draws_on_the_fly(shards):
     """prepare and the ICP estimator both seed a frame's FPS with ``frame_seed(seed, frame)``."""
     from kittiodom.estimators.base import Frame
     from kittiodom.estimators.icp import ICPConfig, ICPEstimator
-
     from kittiodom.sampling import SamplingConfig, frame_seed, sample_frame
 
     ds = ShardDataset(shards)
@@ -108,7 +107,7 @@ def test_shards_hold_the_sample_an_estimator_draws_on_the_fly(shards):
     assert np.array_equal(direct.nonground, ng) and np.array_equal(direct.ground, g)
     icp = ICPEstimator(ICPConfig(input="sampled", sampling="4k2k", method="point-to-point"))
     assert icp.step(Frame(index=198, points=scan)) is None
-    np.testing.assert_array_equal(np.asarray(icp._previous.points), np.concatenate([ng, g]).astype(np.float64))
+    np.testing.assert_array_equal(np.asarray(icp.previous_input.points), np.concatenate([ng, g]).astype(np.float64))
     # another frame index draws other start points: the seed is per frame
     other = sample_frame(scan, SamplingConfig.parse("4k2k"), frame_seed(ds.manifest["seed"], 199))
     assert not np.array_equal(other.nonground, ng)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -78,6 +79,27 @@ def test_rerun_is_a_no_op_and_resume_rewrites_only_missing(small, tmp_path):
     unchanged = [k for k in before if "000002" not in k and "000004" not in k and "simulation.json" not in k]
     assert all(after[k] == before[k] for k in unchanged)
     (velo / ".000003.bin.tmp-x").unlink()
+
+
+def test_output_folder_is_marked_and_unmarked_folders_still_resume(small, tmp_path):
+    from kittiodom.atomic import OUTPUT_MARKER, output_kind
+
+    out, config = small
+    assert output_kind(out) == "simulate"
+    copy = tmp_path / "before_marker"
+    shutil.copytree(out, copy)
+    (copy / OUTPUT_MARKER).unlink()  # a folder written before the marker
+    before = _files(copy)
+    simulate(copy, config, workers=1, progress=False)  # complete: nothing to do
+    assert _files(copy) == before
+    (copy / "sequences/00/velodyne/000005.bin").unlink()
+    simulate(copy, config, workers=1, progress=False)  # resumes, and marks the folder
+    assert (copy / "sequences/00/velodyne/000005.bin").is_file() and output_kind(copy) == "simulate"
+    other = tmp_path / "report_like"
+    other.mkdir()
+    (other / OUTPUT_MARKER).write_text('{"kind": "report"}')
+    with pytest.raises(InputError, match="kittiodom report"):
+        simulate(other, config, progress=False)
 
 
 def test_other_config_or_foreign_folder_is_an_error(small, tmp_path):

@@ -23,12 +23,12 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from kittiodom.estimators.deep.config import ModelConfig
-from kittiodom.estimators.deep.loss import LabelCodec, LabelStats
-from kittiodom.estimators.deep.model import OdometryNet
 
 from kittiodom.atomic import atomic_path
 from kittiodom.errors import InputError
+from kittiodom.estimators.deep.config import ModelConfig
+from kittiodom.estimators.deep.loss import LabelCodec, LabelStats
+from kittiodom.estimators.deep.model import OdometryNet
 
 FORMAT = "kittiodom-deep/1"
 RUN_FORMAT = "kittiodom-deep-run/1"

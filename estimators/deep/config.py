@@ -5,31 +5,42 @@ choices the paper leaves open). ``8k4k`` is the same as ``paper``; ``4k2k`` expe
 sampling; ``6k`` has no ground branch (its second non-ground layer keeps 1200 points so the
 layers after it are unchanged). ``small`` trains on a CPU in about half an hour; ``tiny`` in
 seconds (tests, demos). No torch import here: configurations travel as plain dicts.
+
+Both are configurations (:func:`kittiodom.estimators.base.configuration`), validated the same
+way whether built in code, read back from a run's JSON (:meth:`ModelConfig.from_dict`,
+:meth:`TrainConfig.from_dict`) or given as strings (:func:`train_config`, ``kittiodom train``).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import asdict, dataclass, field
-from typing import Any
+from dataclasses import asdict, field
+from typing import Any, Literal, get_args
+
+from pydantic import PositiveInt
 
 from kittiodom.errors import InputError
+from kittiodom.estimators.base import Field, build_config, configuration
 
 GROUP_SIZE = 32
 """Points per ball-query group; the paper does not say, PointNet++ uses 32."""
 
 
-@dataclass
+PresetName = Literal["paper", "8k4k", "4k2k", "6k", "small", "tiny"]
+"""The model presets (:data:`PRESETS`)."""
+
+
+@configuration
 class SAConfig:
     """One set-abstraction layer: ``npoint`` FPS centres, ball ``radius`` (m), group size, MLP widths."""
 
-    npoint: int
-    radius: float
-    nsample: int = GROUP_SIZE
-    mlp: tuple[int, ...] = (64, 64, 64)
+    npoint: int = Field(ge=1)
+    radius: float = Field(gt=0)
+    nsample: int = Field(GROUP_SIZE, ge=1)
+    mlp: tuple[PositiveInt, ...] = Field((64, 64, 64), min_length=1)
 
 
-@dataclass
+@configuration
 class ModelConfig:
     """Sizes of the registration network. Defaults: the paper's ``8k4k`` model."""
 
@@ -38,31 +49,22 @@ class ModelConfig:
     """Ground branch (one SA layer); ``None`` for unsplit sampling (``6k``)."""
     nonground1: SAConfig = field(default_factory=lambda: SAConfig(1500, 0.5, GROUP_SIZE, (64, 80, 96)))
     nonground2: SAConfig = field(default_factory=lambda: SAConfig(800, 1.0, GROUP_SIZE, (112, 128, 128)))
-    flow_k: int = 10
-    flow_mlp: tuple[int, ...] = (128, 128, 128)
-    flow_corr: str = "cosine_concat"
+    flow_k: int = Field(10, ge=1)
+    flow_mlp: tuple[PositiveInt, ...] = Field((128, 128, 128), min_length=1)
+    flow_corr: Literal["cosine", "cosine_concat"] = "cosine_concat"
     """``cosine`` ([offset, 1 − cos]) or ``cosine_concat`` ([offset, 1 − cos, f1, f2]); see layers."""
     flow_position: bool = True
     """Append the source point's coordinates to the embedding's input (not in the paper; without
     them rotation is not observable by the later layers, see ``docs/deep.md``)."""
     post: SAConfig = field(default_factory=lambda: SAConfig(300, 1.0, GROUP_SIZE, (128, 96, 64)))
-    fc: int = 128
-    keep_prob: float = 0.6
+    fc: int = Field(128, ge=1)
+    keep_prob: float = Field(0.6, gt=0, le=1)
     """Dropout keep probability on the flattened features."""
-    input_nonground: int | None = 8000
+    input_nonground: int | None = Field(8000, ge=1)
     """Non-ground points per cloud the model expects (``None``: any number ≥ nonground1.npoint)."""
-    input_ground: int | None = 4000
+    input_ground: int | None = Field(4000, ge=1)
 
     def __post_init__(self) -> None:
-        for name in ("ground", "nonground1", "nonground2", "post"):
-            value = getattr(self, name)
-            if isinstance(value, dict):
-                value = dict(value)
-                value["mlp"] = tuple(value["mlp"])
-                setattr(self, name, SAConfig(**value))
-            elif isinstance(value, SAConfig):
-                value.mlp = tuple(value.mlp)
-        self.flow_mlp = tuple(self.flow_mlp)
         if self.ground is not None and self.ground.mlp[-1] != self.nonground2.mlp[-1]:
             raise ValueError("ground and non-ground branches must end with the same width to be concatenated")
         if self.post.npoint > self.embedded_points:
@@ -88,7 +90,8 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
-        return cls(**d)
+        """The configuration saved by :meth:`to_dict` (a checkpoint, ``run.json``), validated."""
+        return build_config(cls, d, "model configuration")
 
     def check_sampling(self, sampling: dict[str, Any], where: object = None) -> None:
         """Raise :class:`InputError` unless clouds sampled as ``sampling`` (the shards' manifest
@@ -168,6 +171,9 @@ PRESETS = {
 }
 
 
+assert set(PRESETS) == set(get_args(PresetName)), "PresetName must list PRESETS"
+
+
 def preset(name: str) -> ModelConfig:
     """The model configuration called ``name`` (one of :data:`PRESETS`)."""
     if name not in PRESETS:
@@ -175,50 +181,60 @@ def preset(name: str) -> ModelConfig:
     return PRESETS[name]()
 
 
-@dataclass
+DEVICE_PATTERN = r"^(cpu|cuda(:\d+)?)$"
+"""``cpu``, ``cuda`` or ``cuda:N``."""
+
+
+@configuration
 class TrainConfig:
     """Training of the hierarchical model (choices the paper leaves open are documented in docs/deep.md)."""
 
-    preset: str = "paper"
-    iterations: int = 3
-    loss: str = "comp"
+    preset: PresetName = "paper"
+    """Model size (:data:`PRESETS`)."""
+    iterations: int = Field(3, ge=1)
+    """Hierarchical iterations (networks trained one after the other on the residual)."""
+    loss: Literal["comp", "indiv"] = "comp"
     """``comp`` (one learned weight for rotation, one for translation) or ``indiv`` (one per output)."""
-    labels: str = "euler"
+    labels: Literal["euler", "tmat"] = "euler"
     """``euler`` (normalized [α, β, γ, tx, ty, tz]) or ``tmat`` (the 12 numbers of the 3x4 matrix)."""
-    epochs: int = 20
-    batch_size: int = 8
-    lr: float = 1e-3
-    lr_step: int = 8
+    epochs: int = Field(20, ge=1)
+    """Epochs per iteration."""
+    batch_size: int = Field(8, ge=1)
+    """Pairs per batch."""
+    lr: float = Field(1e-3, gt=0)
+    """Adam learning rate."""
+    lr_step: int = Field(8, ge=1)
     """Epochs between learning-rate decays (step schedule)."""
-    lr_gamma: float = 0.5
-    weight_decay: float = 0.0
-    ohem_start: float = 0.5
+    lr_gamma: float = Field(0.5, gt=0, le=1)
+    """Learning-rate decay factor."""
+    weight_decay: float = Field(0.0, ge=0)
+    """Adam weight decay."""
+    ohem_start: float = Field(0.5, gt=0, le=1)
     """Fraction of each batch kept by OHEM in the first epoch (the hardest examples)."""
-    ohem_ramp: float = 0.5
+    ohem_ramp: float = Field(0.5, ge=0, le=1)
     """Fraction of the epochs over which the kept fraction grows linearly to 1 (all examples)."""
-    grad_clip: float = 10.0
-    seed: int = 0
+    grad_clip: float = Field(10.0, ge=0)
+    """Gradient-norm clipping (0: none)."""
+    augment: float = Field(0.0, ge=0)
+    """Scale of the on-the-fly motion augmentation (:mod:`kittiodom.estimators.deep.augment`): each
+    pair's source is moved by a random rigid motion of up to ``√3 · augment · σ`` per component
+    (σ: the labels' spread); 0: none."""
+    seed: int = Field(0, ge=0)
+    """Random seed."""
     amp: bool = True
     """Mixed precision (float16 autocast + gradient scaling); only used on CUDA."""
-    num_workers: int = 0
-    device: str = "cpu"
-
-    def __post_init__(self) -> None:
-        if self.loss not in ("comp", "indiv"):
-            raise InputError(f"--loss must be comp or indiv, not {self.loss!r}")
-        if self.labels not in ("euler", "tmat"):
-            raise InputError(f"--labels must be euler or tmat, not {self.labels!r}")
-        if self.iterations < 1:
-            raise InputError(f"--iterations must be at least 1, not {self.iterations}")
-        if self.epochs < 1:
-            raise InputError(f"--epochs must be at least 1, not {self.epochs}")
-        if self.batch_size < 1:
-            raise InputError(f"--batch-size must be at least 1, not {self.batch_size}")
-        if not 0.0 < self.ohem_start <= 1.0:
-            raise InputError(f"OHEM start fraction must be in (0, 1], not {self.ohem_start}")
+    num_workers: int = Field(0, ge=0)
+    """DataLoader worker processes."""
+    device: str = Field("cpu", pattern=DEVICE_PATTERN)
+    """``cpu``, ``cuda`` or ``cuda:N``."""
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        """The configuration saved by :meth:`to_dict` (``run.json``), validated."""
+        return build_config(cls, d, "training configuration")
 
 
 TRAIN_DEFAULTS: dict[str, dict[str, Any]] = {
@@ -230,3 +246,14 @@ TRAIN_DEFAULTS: dict[str, dict[str, Any]] = {
     "tiny": {"epochs": 4, "batch_size": 4, "lr_step": 3},
 }
 """Per-preset defaults for options the user does not give."""
+
+
+def train_config(preset_name: str = "paper", **values: Any) -> TrainConfig:
+    """The :class:`TrainConfig` of a preset: :data:`TRAIN_DEFAULTS`, then ``values`` (``None`` ignored).
+
+    ``values`` may be strings (``--param``, command-line options), values read from a file, or
+    Python values; an invalid one raises :class:`InputError` naming it and its valid range.
+    """
+    merged = {"preset": preset_name, **TRAIN_DEFAULTS.get(preset_name, {})}
+    merged.update({k: v for k, v in values.items() if v is not None})
+    return build_config(TrainConfig, merged, "train")

@@ -11,7 +11,8 @@ recorded from the shards' manifest); :meth:`register` also accepts already sampl
 (``kittiodom.estimators.icp``), started from it, on the same sampled clouds (``icp_input=sampled``) or on
 the voxel-downsampled full scan (``icp_input=voxel``, more robust when the sampled clouds are
 small). Where ICP finds no correspondence the network's estimate is returned
-(``icp_failures`` counts them).
+(``icp_failures`` counts them, the registration's ``info["icp_failed"]`` says why); the
+network's own estimate is always in ``info["network_transformation"]``.
 
 Torch is imported only when an estimator is built.
 """
@@ -19,43 +20,51 @@ Torch is imported only when an estimator is built.
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from kittiodom.estimators.base import Estimator
 
 from kittiodom.errors import InputError
+from kittiodom.estimators.base import Estimator, Field, Registration, configuration
+from kittiodom.estimators.deep.config import DEVICE_PATTERN, PresetName
+from kittiodom.estimators.icp import ICPConfig, ICPEstimator
 
 
-@dataclass
+@configuration
 class DeepConfig:
     """Parameters of the ``deep`` estimator."""
 
     checkpoint: str = ""
     """Run folder of ``kittiodom train`` (``RUN_DIR``)."""
-    iterations: int | None = None
+    iterations: int | None = Field(None, ge=1)
     """Use iterations 1..k of the hierarchy (default: all finished ones)."""
-    preset: str = ""
+    preset: PresetName | None = None
     """If set, the run's model preset must be this one (a guard against using the wrong run)."""
-    device: str = "cpu"
-    seed: int = 0
+    device: str = Field("cpu", pattern=DEVICE_PATTERN)
+    """``cpu``, ``cuda`` or ``cuda:N``."""
+    seed: int = Field(0, ge=0)
     """Seed of the farthest-point-sampling start points when sampling raw scans."""
-    threads: int = 0
+    threads: int = Field(0, ge=0)
     """CPU threads for torch (0: torch's default)."""
 
 
-@dataclass
+@configuration
 class DeepICPConfig(DeepConfig):
     """``deep`` parameters plus those of the ICP refinement (see the ``icp`` estimator)."""
 
     icp_input: Literal["sampled", "voxel"] = "sampled"
     """``sampled``: ICP on the sampled clouds the network saw (the paper's); ``voxel``: the full scan."""
     icp_method: Literal["point-to-plane", "point-to-point"] = "point-to-plane"
-    icp_voxel_size: float = 0.3
-    icp_max_correspondence_distance: float = 1.0
-    icp_max_iterations: int = 100
+    """ICP error metric (``icp`` ``method``)."""
+    icp_voxel_size: float = Field(0.3, gt=0)
+    """Voxel edge for ``icp_input=voxel``, metres."""
+    icp_max_correspondence_distance: float = Field(1.0, gt=0)
+    """ICP's correspondence distance, metres."""
+    icp_max_iterations: int = Field(100, ge=1)
+    """Most ICP iterations per pair."""
 
 
 @dataclass
@@ -84,7 +93,6 @@ class DeepEstimator(Estimator):
     name = "deep"
     description = "hierarchical PointNet++/FlowNet3D odometry network of the paper; use deep:RUN_DIR"
     Config = DeepConfig
-    input_kind = "raw"
     spec_param = "checkpoint"
 
     def __init__(self, config: DeepConfig | None = None):
@@ -101,7 +109,6 @@ class DeepEstimator(Estimator):
             raise InputError(f"estimator {self.name!r} needs PyTorch: pip install 'kittiodom[deep]'") from None
         from kittiodom.estimators.deep import checkpoint as ckpt
         from kittiodom.estimators.deep.train import resolve_device
-
         from kittiodom.sampling import SamplingConfig
 
         if c.threads:
@@ -147,10 +154,12 @@ class DeepEstimator(Estimator):
 
         return predict(self.chain, self._clouds(_as_input(source), _as_input(target)))[0]
 
-    def register(self, source: Any, target: Any, init: np.ndarray | None = None) -> np.ndarray:
+    def register(self, source: Any, target: Any, init: np.ndarray | None = None) -> Registration:
         """``T`` mapping ``source`` onto ``target`` (velodyne frame). ``init`` is not used: every
         iteration was trained starting from the identity."""
-        return self.estimate(source, target)
+        t0 = time.perf_counter()
+        T = self.estimate(source, target)
+        return Registration(T, seconds=time.perf_counter() - t0, info={"iterations": len(self.chain)})
 
 
 class DeepICPEstimator(DeepEstimator):
@@ -162,19 +171,15 @@ class DeepICPEstimator(DeepEstimator):
 
     def __init__(self, config: DeepICPConfig | None = None):
         super().__init__(config)
-        from kittiodom.estimators.registry import create
-
         c = self.config
-        self.icp = create("icp", {
-            "input": "voxel",
-            "voxel_size": "0" if c.icp_input == "sampled" else str(c.icp_voxel_size),
-            "method": c.icp_method,
-            "max_correspondence_distance": str(c.icp_max_correspondence_distance),
-            "max_iterations": str(c.icp_max_iterations),
-            "init": "identity",
-        })
-        self.last_deep: np.ndarray | None = None
-        self.last_info: dict[str, Any] = {}
+        self.icp = ICPEstimator(ICPConfig(
+            input="points" if c.icp_input == "sampled" else "voxel",
+            voxel_size=c.icp_voxel_size,
+            method=c.icp_method,
+            max_correspondence_distance=c.icp_max_correspondence_distance,
+            max_iterations=c.icp_max_iterations,
+            init="identity",
+        ))
         self.icp_failures = 0
         """Pairs where ICP failed (no correspondence) and the network's estimate was returned."""
 
@@ -186,19 +191,24 @@ class DeepICPEstimator(DeepEstimator):
             frame.icp = self.icp.preprocess(points)
         return frame
 
-    def register(self, source: Any, target: Any, init: np.ndarray | None = None) -> np.ndarray:
+    def register(self, source: Any, target: Any, init: np.ndarray | None = None) -> Registration:
+        """ICP started from the network's estimate; the network's estimate where ICP finds no correspondence."""
+        t0 = time.perf_counter()
         src, tgt = _as_input(source), _as_input(target)
-        self.last_deep = self.estimate(src, tgt)
+        network = self.estimate(src, tgt)
+        clouds = []
         for item in (src, tgt):
-            if item.icp is None:
+            cloud = item.icp
+            if cloud is None:
                 if self.config.icp_input == "voxel":
                     raise ValueError("icp_input=voxel needs raw scans (use step / preprocess)")
-                item.icp = self.icp.preprocess(np.concatenate([item.nonground, item.ground]))
+                cloud = self.icp.preprocess(np.concatenate([item.nonground, item.ground]))
+            clouds.append(cloud)
+        info: dict[str, Any] = {"iterations": len(self.chain), "network_transformation": network}
         try:
-            T = self.icp.register(src.icp, tgt.icp, init=self.last_deep)
+            refined = self.icp.register(clouds[0], clouds[1], init=network)
         except ValueError as exc:  # ICP found no correspondence: keep the network's estimate
             self.icp_failures += 1
-            self.last_info = {"icp_failed": str(exc)}
-            return self.last_deep
-        self.last_info = dict(getattr(self.icp, "last_info", {}))
-        return T
+            return Registration(network, seconds=time.perf_counter() - t0, info={**info, "icp_failed": str(exc)})
+        return Registration(refined.transformation, refined.fitness, refined.inlier_rmse,
+                            seconds=time.perf_counter() - t0, info={**info, **refined.info})

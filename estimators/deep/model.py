@@ -6,6 +6,10 @@ embedding correlates source features with their k nearest target points; a final
 abstraction reduces to 300 × 64, which is flattened (19200), dropped out (keep 0.6) and fed to
 two independent heads (FC 128 → 3 rotation, FC 128 → 3 translation). The outputs are
 *normalized* label components (see :mod:`kittiodom.estimators.deep.loss`).
+
+``backend`` (``auto`` or ``torch``) picks the layers' implementation (see
+:mod:`kittiodom.estimators.deep.layers`); it is not part of the weights. For inference, a loaded
+network is folded with :func:`~kittiodom.estimators.deep.layers.fold_batchnorm`.
 """
 
 from __future__ import annotations
@@ -13,9 +17,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from kittiodom.estimators.deep.config import ModelConfig
-from kittiodom.estimators.deep.layers import FlowEmbedding, SetAbstraction
 from torch import nn
+
+from kittiodom.estimators.deep.config import ModelConfig
+from kittiodom.estimators.deep.layers import FlowEmbedding, SetAbstraction, configure_threads, set_backend
 
 
 @dataclass
@@ -36,11 +41,14 @@ class OdometryNet(nn.Module):
     """Regresses the transform mapping the source cloud onto the target cloud.
 
     ``rotation_outputs`` is 3 for Euler labels, 9 for the ``tmat`` variant (rotation matrix
-    entries); the translation head always has 3.
+    entries); the translation head always has 3. Building one sets torch's CPU threads once per
+    process (:func:`~kittiodom.estimators.deep.layers.configure_threads`, which respects a count
+    the user chose).
     """
 
-    def __init__(self, config: ModelConfig, rotation_outputs: int = 3):
+    def __init__(self, config: ModelConfig, rotation_outputs: int = 3, backend: str = "auto"):
         super().__init__()
+        configure_threads()
         self.config = config
         c = config
         self.ground = (
@@ -56,11 +64,16 @@ class OdometryNet(nn.Module):
         self.dropout = nn.Dropout(p=1.0 - c.keep_prob)
         self.rotation_head = _head(c.flat_features, c.fc, rotation_outputs)
         self.translation_head = _head(c.flat_features, c.fc, 3)
+        set_backend(self, backend)
+
+    def set_backend(self, backend: str) -> OdometryNet:
+        """Switch every layer to ``backend`` (``auto`` or ``torch``); returns the network."""
+        return set_backend(self, backend)
 
     def encode(self, nonground: torch.Tensor, ground: torch.Tensor | None) -> Encoded:
         """Shared feature layers of one frame: (B, N, 3) [+ (B, M, 3)] → PREF."""
         xyz1, f1 = self.sa1(nonground)
-        xyz2, f2 = self.sa2(xyz1, f1)
+        xyz2, f2 = self.sa2(xyz1, f1, fps_ordered=True)  # sa1's centres are an FPS sequence
         if self.ground is None:
             return Encoded(xyz2, f2)
         if ground is None or ground.shape[1] == 0:

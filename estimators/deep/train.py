@@ -25,18 +25,18 @@ from typing import Any
 
 import numpy as np
 import torch
-from kittiodom.estimators.deep import checkpoint as ckpt
-from kittiodom.estimators.deep.config import ModelConfig, TrainConfig, preset
-from kittiodom.estimators.deep.loss import LabelCodec, LabelStats, UncertaintyLoss, ohem_fraction
-from kittiodom.estimators.deep.model import OdometryNet
 from torch.utils.data import DataLoader
 
 from kittiodom import __version__
-from kittiodom.atomic import write_text
+from kittiodom.atomic import claim_output_dir, mark_output_dir, write_json, write_text
 from kittiodom.errors import InputError, KittiodomError
-from kittiodom.labels import residual
+from kittiodom.estimators.deep import checkpoint as ckpt
+from kittiodom.estimators.deep.augment import augmentation_rng, random_motions
+from kittiodom.estimators.deep.config import ModelConfig, TrainConfig, preset
+from kittiodom.estimators.deep.loss import LabelCodec, LabelStats, UncertaintyLoss, ohem_fraction
+from kittiodom.estimators.deep.model import OdometryNet
+from kittiodom.labels import relative_errors, residual
 from kittiodom.progress import progress
-from kittiodom.transforms import inverse, rotation_angle
 
 Chain = list[tuple[OdometryNet, LabelCodec]]
 METRIC_FIELDS = (
@@ -73,6 +73,18 @@ def open_shards(path: str | Path, role: str = "--shards"):
             Path(path) / MANIFEST,
         )
     return ds
+
+
+OUTPUT_KIND = "train"
+"""The output-folder kind of a training run (:func:`kittiodom.atomic.claim_output_dir`)."""
+
+
+def _is_training_run(folder: Path) -> bool:
+    """A run written before output folders were marked: its own ``run.json``."""
+    try:
+        return (folder / ckpt.RUN_FILE).is_file() and bool(ckpt.read_run(folder))
+    except InputError:
+        return False
 
 
 def move_points(P: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
@@ -130,16 +142,6 @@ def chain_priors(
     for batch in progress(loader, desc, unit="batch") if show else loader:
         out[batch["index"].numpy()] = predict(chain, _batch_clouds(batch, device, None))
     return out
-
-
-def rte_rre(T_gt: np.ndarray, T_est: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Frame-to-frame errors of estimates: translation (m) and rotation (deg) of ``T_gt · T̂⁻¹``.
-
-    ``T_gt · T̂⁻¹`` is the error of the ego-motion estimate ``M̂ = T̂⁻¹`` against ``M = T_gt⁻¹``
-    (``E = M⁻¹ M̂``), in the velodyne frame.
-    """
-    E = np.asarray(T_gt) @ inverse(T_est)
-    return np.linalg.norm(E[:, :3, 3], axis=1), np.degrees(rotation_angle(E))
 
 
 def _rng_state(device: torch.device) -> dict:
@@ -233,6 +235,7 @@ class Trainer:
 
     def _prepare_out(self, resume: bool) -> None:
         run_file = self.out / ckpt.RUN_FILE
+        claim_output_dir(self.out, OUTPUT_KIND, "--out", legacy=_is_training_run)
         if run_file.exists():
             if not resume:
                 raise InputError("a training run already exists here; pass --resume to continue it", self.out)
@@ -255,8 +258,8 @@ class Trainer:
                 run["complete"] = False
             self.summary = run
         else:
-            if self.out.exists() and any(self.out.iterdir()):
-                raise InputError("output folder exists and is not a training run; choose an empty --out", self.out)
+            self.out.mkdir(parents=True, exist_ok=True)
+            mark_output_dir(self.out, OUTPUT_KIND)
             self.summary = {
                 "format": ckpt.RUN_FORMAT,
                 "version": __version__,
@@ -271,7 +274,7 @@ class Trainer:
             self._write_summary()
 
     def _write_summary(self) -> None:
-        write_text(self.out / ckpt.RUN_FILE, json.dumps(self.summary, indent=1) + "\n")
+        write_json(self.out / ckpt.RUN_FILE, self.summary)
 
     # --- training -------------------------------------------------------------------------------
 
@@ -348,9 +351,12 @@ class Trainer:
                 t0 = time.perf_counter()
                 keep = ohem_fraction(epoch, cfg.epochs, cfg.ohem_start, cfg.ohem_ramp)
                 loader = _loader(train_set, bs, cfg.seed * 1_000_003 + k * 1009 + epoch, workers)
+                motions = None
+                if cfg.augment > 0.0:
+                    motions = (augmentation_rng(cfg.seed, k, epoch), stats.std, cfg.augment)
                 train_loss, train_error = self._train_epoch(
                     net, criterion, optimizer, scaler, loader, codec, labels, train_priors, keep, use_amp,
-                    f"iter {k} epoch {epoch + 1}/{cfg.epochs}",
+                    f"iter {k} epoch {epoch + 1}/{cfg.epochs}", motions,
                 )
                 row = {
                     "epoch": epoch + 1, "train_loss": train_loss, "train_error": train_error,
@@ -394,16 +400,22 @@ class Trainer:
         self._write_summary()
 
     def _train_epoch(
-        self, net, criterion, optimizer, scaler, loader, codec, labels, priors, keep, use_amp, desc
+        self, net, criterion, optimizer, scaler, loader, codec, labels, priors, keep, use_amp, desc, motions=None
     ) -> tuple[float, float]:
+        """One epoch; ``motions`` = ``(rng, std, scale)`` augments every pair by a random rigid
+        motion of the source (:mod:`kittiodom.estimators.deep.augment`), composed with its prior."""
         net.train()
         total_loss = total_error = 0.0
         count = 0
         bar = progress(loader, desc, unit="batch") if self.show_progress else loader
         for batch in bar:
             idx = batch["index"].numpy()
-            clouds = _batch_clouds(batch, self.device, priors[idx])
-            target = residual(labels[idx], [priors[idx]])
+            prior = priors[idx]
+            if motions is not None:
+                rng, std, scale = motions
+                prior = random_motions(rng, len(idx), std, scale) @ prior
+            clouds = _batch_clouds(batch, self.device, prior)
+            target = residual(labels[idx], [prior])
             rot_t, trans_t = (torch.from_numpy(a).float().to(self.device) for a in codec.encode(target))
             with torch.autocast(device_type=self.device.type, dtype=torch.float16, enabled=use_amp):
                 rot, trans = net(*clouds)
@@ -433,7 +445,7 @@ class Trainer:
             rot_t, trans_t = (torch.from_numpy(a).float() for a in codec.encode(residual(labels[idx], [priors[idx]])))
             errors.append(((rot.float().cpu() - rot_t).norm(dim=1) + (trans.float().cpu() - trans_t).norm(dim=1)).numpy())
             estimate = codec.decode(rot.float().cpu().numpy(), trans.float().cpu().numpy()) @ priors[idx]
-            t_err, r_err = rte_rre(labels[idx], estimate)
+            t_err, r_err = relative_errors(labels[idx], estimate)
             rte.append(t_err)
             rre.append(r_err)
         rte_a, rre_a = np.concatenate(rte), np.concatenate(rre)

@@ -17,6 +17,9 @@ from pathlib import Path
 
 import matplotlib.colors
 import pandas as pd
+
+from kittiodom.atomic import atomic_dir, claim_output_dir, mark_output_dir, write_text
+from kittiodom.errors import InputError
 from kittiodom.eval.report import plots
 from kittiodom.eval.report.ablation import find_ablations
 from kittiodom.eval.report.document import (
@@ -31,15 +34,15 @@ from kittiodom.eval.report.document import (
     to_markdown,
 )
 from kittiodom.eval.report.literature import Literature, load_literature
-from kittiodom.eval.report.provenance import command_line, provenance_blocks
+from kittiodom.eval.report.provenance import provenance_blocks
 from kittiodom.eval.report.runs import EstimatorResult, load_results, mean_sequences, summary_value
 from kittiodom.eval.report.tables import QUOTED_SUFFIX, drift_table, errors_table, fmt, pooled_row, runtime_table
 from kittiodom.eval.report.training import TrainingRun, find_training_runs
-
-from kittiodom.atomic import atomic_dir, write_text
-from kittiodom.errors import InputError
+from kittiodom.provenance import command_line
 
 REPORT_FILES = ("report.md", "report.html")
+OUTPUT_KIND = "report"
+"""The ``kind`` of a report folder (:func:`kittiodom.atomic.claim_output_dir`)."""
 
 
 @dataclass
@@ -51,13 +54,14 @@ class ReportRequest:
     command: list[str] = field(default_factory=list)
 
 
+def _is_report(folder: Path) -> bool:
+    """A report written before output folders were marked: it holds report.md or report.html."""
+    return any((folder / f).is_file() for f in REPORT_FILES)
+
+
 def _check_out(out: Path, inputs: list[str]) -> None:
     """Refuse to replace a folder that is not an earlier report (or one that holds the inputs)."""
-    if out.exists():
-        if not out.is_dir():
-            raise InputError("exists and is not a folder", out)
-        if any(out.iterdir()) and not any((out / f).is_file() for f in REPORT_FILES):
-            raise InputError("exists and is not a kittiodom report; refusing to replace it", out)
+    claim_output_dir(out, OUTPUT_KIND, legacy=_is_report)
     for i in inputs:
         if Path(i).resolve().is_relative_to(out.resolve()):
             raise InputError("the report folder must not contain its inputs", i)
@@ -75,6 +79,7 @@ def build_report(request: ReportRequest) -> Path:
     _check_out(out, request.inputs)
     with atomic_dir(out) as tmp:
         write_report(tmp, results, sequences, literature, request.title, command_line(request.command))
+        mark_output_dir(tmp, OUTPUT_KIND)
     return out / "report.html"
 
 

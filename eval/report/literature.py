@@ -6,9 +6,8 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-from kittiodom.eval.report.runs import read_json
-
 from kittiodom.errors import InputError
+from kittiodom.eval.report.runs import read_json
 
 SETS = {"paper": "literature.json"}
 

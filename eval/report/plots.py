@@ -1,34 +1,30 @@
 """The report's figures (matplotlib, Agg, no pyplot state).
 
-One colour per estimator label for the whole report (:func:`colour_map`), ground truth in black.
-Every axis carries its unit, every figure with more than one line a legend. Each function writes
-one PNG and returns ``False`` (writing nothing) when it has nothing to draw.
+The look is :mod:`kittiodom.eval.style`, shared with ``evaluate``'s plots: one colour per
+estimator label for the whole report (:func:`colour_map`), ground truth in black, every axis
+label with its unit in parentheses, every figure with more than one line a legend. Each
+function writes one PNG and returns ``False`` (writing nothing) when it has nothing to draw.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+import pandas as pd
+from matplotlib import colormaps
 
-matplotlib.use("Agg")
+from kittiodom.errors import InputError
+from kittiodom.eval import style
+from kittiodom.eval.align import align
+from kittiodom.eval.drift import LENGTHS
+from kittiodom.eval.report.runs import EstimatorResult
+from kittiodom.kitti import read_poses
 
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
-from kittiodom.eval.align import align  # noqa: E402
-from kittiodom.eval.drift import LENGTHS  # noqa: E402
-from kittiodom.eval.report.runs import EstimatorResult  # noqa: E402
-from matplotlib import colormaps  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
-
-from kittiodom.errors import InputError  # noqa: E402
-from kittiodom.kitti import read_poses  # noqa: E402
-
-DPI = 100
-GT_COLOUR = "black"
-MPS_TO_KMH = 3.6
-
-
+GT_COLOUR = style.GT_COLOUR
+MPS_TO_KMH = style.MPS_TO_KMH
+colour_map = style.colour_map
+"""A fixed colour per estimator label (:func:`kittiodom.eval.style.colour_map`)."""
 
 
 def _log_if_spread(ax, ratio: float = 100.0) -> None:
@@ -39,15 +35,8 @@ def _log_if_spread(ax, ratio: float = 100.0) -> None:
         ax.set_yscale("log")
 
 
-def colour_map(labels: list[str]) -> dict[str, tuple]:
-    """A fixed colour per estimator label, in the order given (tab10, tab20 beyond ten)."""
-    cmap = colormaps["tab10" if len(labels) <= 10 else "tab20"]
-    return {label: cmap(i % cmap.N) for i, label in enumerate(labels)}
-
-
-def _save(fig: Figure, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=DPI, bbox_inches="tight")
+def _save(fig, path: Path) -> None:
+    style.save_figure(fig, path)
 
 
 def _read_csv(path: Path | None) -> pd.DataFrame | None:
@@ -83,7 +72,7 @@ def trajectory_plot(results: list[EstimatorResult], sequence: str, colours: dict
     estimates = [(r, f) for r in results if (f := r.file(f"{sequence}.txt"))]
     if not estimates:
         return False
-    fig = Figure(figsize=(6.4, 5.6))
+    fig = style.new_figure((6.4, 5.6))
     ax = fig.add_subplot()
     gt = read_poses(gt_file).poses if gt_file is not None else None
     if gt is not None:
@@ -100,12 +89,12 @@ def trajectory_plot(results: list[EstimatorResult], sequence: str, colours: dict
             poses = read_poses(f).poses
             p = (np.linalg.inv(poses[0]) @ poses)[:, :3, 3]
         ax.plot(p[:, 0], p[:, 2], color=colours[r.label], lw=1.3, label=r.label)
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("z (m)")
+    ax.set_xlabel(style.X_M)
+    ax.set_ylabel(style.Z_M)
     ax.set_title(f"Sequence {sequence}: trajectories, top view (camera-0 frame)")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize="small")
+    ax.grid(True, alpha=style.GRID_ALPHA)
+    ax.legend(loc="best", fontsize=style.LEGEND_FONTSIZE)
     _save(fig, path)
     return True
 
@@ -120,13 +109,13 @@ def drift_plot(results: list[EstimatorResult], sequence: str, colours: dict, pat
             curves.append((r, by_len, by_speed))
     if not curves:
         return False
-    fig = Figure(figsize=(11, 7.5))
+    fig = style.new_figure((11, 7.5))
     axes = fig.subplots(2, 2)
     spec = [
-        (axes[0, 0], 1, "length_m", "t_rel_pct", 1.0, "path length (m)", "translation error (%)"),
-        (axes[0, 1], 1, "length_m", "r_rel_deg_per_100m", 1.0, "path length (m)", "rotation error (deg/100 m)"),
-        (axes[1, 0], 2, "speed_mps", "t_rel_pct", MPS_TO_KMH, "speed (km/h)", "translation error (%)"),
-        (axes[1, 1], 2, "speed_mps", "r_rel_deg_per_100m", MPS_TO_KMH, "speed (km/h)", "rotation error (deg/100 m)"),
+        (axes[0, 0], 1, "length_m", "t_rel_pct", 1.0, style.PATH_LENGTH_M, style.T_REL_PCT),
+        (axes[0, 1], 1, "length_m", "r_rel_deg_per_100m", 1.0, style.PATH_LENGTH_M, style.R_REL_DEG),
+        (axes[1, 0], 2, "speed_mps", "t_rel_pct", MPS_TO_KMH, style.SPEED_KMH, style.T_REL_PCT),
+        (axes[1, 1], 2, "speed_mps", "r_rel_deg_per_100m", MPS_TO_KMH, style.SPEED_KMH, style.R_REL_DEG),
     ]
     for ax, which, xkey, ykey, xscale, xlabel, ylabel in spec:
         for entry in curves:
@@ -141,8 +130,8 @@ def drift_plot(results: list[EstimatorResult], sequence: str, colours: dict, pat
         _log_if_spread(ax)
         ax.set_xlabel(xlabel)
         ax.set_ylabel(ylabel + (", log scale" if ax.get_yscale() == "log" else ""))
-        ax.grid(True, alpha=0.3)
-        ax.legend(fontsize="small")
+        ax.grid(True, alpha=style.GRID_ALPHA)
+        ax.legend(fontsize=style.LEGEND_FONTSIZE)
     fig.suptitle(f"Sequence {sequence}: drift per segment length and per speed (KITTI devkit)")
     fig.tight_layout()
     _save(fig, path)
@@ -154,7 +143,7 @@ def error_histogram(results: list[EstimatorResult], sequence: str, colours: dict
     data = [(r, df) for r in results if (df := _read_csv(r.file(f"{sequence}_errors.csv"))) is not None]
     if not data:
         return False
-    fig = Figure(figsize=(11, 4.2))
+    fig = style.new_figure((11, 4.2))
     axes = fig.subplots(1, 2)
     for ax, key, xlabel in ((axes[0], "rte_m", "RTE, frame-to-frame translation error (m)"),
                             (axes[1], "rre_deg", "RRE, frame-to-frame rotation error (deg)")):
@@ -174,8 +163,8 @@ def error_histogram(results: list[EstimatorResult], sequence: str, colours: dict
             ax.set_xscale("log")
         ax.set_xlabel(xlabel + (", log scale" if logarithmic else ""))
         ax.set_ylabel("frame pairs (count)")
-        ax.grid(True, alpha=0.3)
-        ax.legend(fontsize="small")
+        ax.grid(True, alpha=style.GRID_ALPHA)
+        ax.legend(fontsize=style.LEGEND_FONTSIZE)
     fig.suptitle(f"Sequence {sequence}: frame-to-frame errors (values beyond the range in the end bins)")
     fig.tight_layout()
     _save(fig, path)
@@ -186,7 +175,7 @@ def training_plot(logs: dict[int, pd.DataFrame], title: str, path: Path) -> bool
     """Training loss and validation RTE / RRE against epoch, one line per hierarchical iteration."""
     if not logs:
         return False
-    fig = Figure(figsize=(13, 4.2))
+    fig = style.new_figure((13, 4.2))
     axes = fig.subplots(1, 3)
     cmap = colormaps["viridis"]
     n = max(len(logs) - 1, 1)
@@ -199,9 +188,9 @@ def training_plot(logs: dict[int, pd.DataFrame], title: str, path: Path) -> bool
                                  "validation RRE (deg)"), strict=True):
         ax.set_xlabel("epoch")
         ax.set_ylabel(ylabel)
-        ax.grid(True, alpha=0.3)
+        ax.grid(True, alpha=style.GRID_ALPHA)
         if ax.lines:
-            ax.legend(fontsize="small")
+            ax.legend(fontsize=style.LEGEND_FONTSIZE)
     fig.suptitle(title)
     fig.tight_layout()
     _save(fig, path)
@@ -217,7 +206,7 @@ def ablation_plot(variants: list[tuple[str, str]], values: dict[str, dict[str, f
     """
     if len(variants) < 2:
         return False
-    fig = Figure(figsize=(10, 4.0))
+    fig = style.new_figure((10, 4.0))
     axes = fig.subplots(1, 2)
     x = np.arange(len(variants))
     for ax, key, ylabel in ((axes[0], "rte_m", "RTE mean (m)"), (axes[1], "rre_deg", "RRE mean (deg)")):
@@ -228,8 +217,8 @@ def ablation_plot(variants: list[tuple[str, str]], values: dict[str, dict[str, f
         ax.set_xticks(x, [v for _, v in variants])
         ax.set_xlabel(setting)
         ax.set_ylabel(ylabel)
-        ax.grid(True, axis="y", alpha=0.3)
-    axes[0].legend(fontsize="small")
+        ax.grid(True, axis="y", alpha=style.GRID_ALPHA)
+    axes[0].legend(fontsize=style.LEGEND_FONTSIZE)
     fig.suptitle(f"Ablation over {setting}")
     fig.tight_layout()
     _save(fig, path)

@@ -3,43 +3,12 @@
 from __future__ import annotations
 
 import json
-import platform
-import shlex
-from importlib import metadata
 from pathlib import Path
 
 from kittiodom.eval.report.document import Bullets, Code, Heading, Paragraph, Table
 from kittiodom.eval.report.runs import EstimatorResult
 from kittiodom.eval.report.training import TrainingRun
-
-PACKAGES = ("kittiodom", "numpy", "scipy", "pandas", "matplotlib", "open3d", "kiss-icp", "torch")
-
-
-def package_versions() -> dict[str, str]:
-    """Versions of Python and the packages a report's figures depend on (``—`` if not installed)."""
-    out = {"python": platform.python_version()}
-    for name in PACKAGES:
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            if name == "kittiodom":
-                from kittiodom import __version__
-
-                out[name] = __version__
-            else:
-                out[name] = "—"
-    return out
-
-
-def command_line(argv: list[str] | None) -> str:
-    """A run's argv as a shell command, the program shown as ``kittiodom``."""
-    if not argv:
-        return "—"
-    args = [str(a) for a in argv]
-    prog = Path(args[0]).name
-    if prog in ("__main__.py", "kittiodom", "cli.py") or args[0].endswith(("kittiodom", "kittiodom/__main__.py")):
-        args = args[1:]
-    return "kittiodom " + shlex.join(args)
+from kittiodom.provenance import command_line, package_versions
 
 
 def display_path(path: Path) -> str:

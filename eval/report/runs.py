@@ -8,13 +8,13 @@ scored on the same sequences against the same ground truth.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from kittiodom.errors import InputError
+from kittiodom.provenance import sha256_file
 
 RUN_KIND = "kittiodom-evaluate"
 COMPARISON_KIND = "kittiodom-comparison"
@@ -84,7 +84,7 @@ class EstimatorResult:
             return info["ground_truth_sha256"]
         gt = self.folder / "gt" / f"{sequence}.txt"
         if gt.is_file():
-            return hashlib.sha256(gt.read_bytes()).hexdigest()
+            return sha256_file(gt)
         return None
 
     def simulation(self, sequence: str) -> dict | None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 
 import pandas as pd
+
 from kittiodom.eval.report.document import Table
 from kittiodom.eval.report.literature import Literature
 from kittiodom.eval.report.runs import EstimatorResult, mean_sequences, summary_value

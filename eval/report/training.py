@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pandas as pd
+
 from kittiodom.eval.report.runs import EstimatorResult
 
 _CHECKPOINT_KEYS = ("checkpoint", "run_dir", "run")

@@ -15,7 +15,7 @@ import sys
 from kittiodom import __version__
 from kittiodom.errors import KittiodomError
 
-COMMANDS = ("simulate", "prepare", "train", "evaluate", "register", "estimators", "report", "demo")
+COMMANDS = ("simulate", "simkitti", "prepare", "train", "evaluate", "register", "estimators", "report", "demo")
 
 
 def _available_commands() -> list[str]:

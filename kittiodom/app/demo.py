@@ -18,10 +18,12 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from kittiodom.atomic import write_text
+from kittiodom.atomic import claim_output_dir, mark_output_dir, write_text
 from kittiodom.errors import KittiodomError
 
 MARKERS = ".demo"
+OUTPUT_KIND = "demo"
+"""The output-folder kind of the demo's work folder (:func:`kittiodom.atomic.claim_output_dir`)."""
 STATE = "demo.json"
 TRAIN_SEQUENCE, TEST_SEQUENCE = "00", "09"
 BASELINES = ("identity", "constant-velocity", "icp", "kiss-icp")
@@ -169,16 +171,18 @@ def _clear(step: Step, config: DemoConfig) -> None:
     _marker(config, step).unlink(missing_ok=True)
 
 
+def _is_demo_work(work: Path) -> bool:
+    """A work folder written before output folders were marked: its own state file."""
+    return (work / STATE).is_file()
+
+
 def _prepare_work(config: DemoConfig) -> None:
     work = config.work
+    claim_output_dir(work, OUTPUT_KIND, "--out", legacy=_is_demo_work)  # never delete what is not ours
     if config.fresh and work.exists():
-        if not (work / STATE).is_file() and any(work.iterdir()):
-            raise KittiodomError(f"{work}: --fresh would delete it, but it was not made by `kittiodom demo`; "
-                                 "choose another --out")
         shutil.rmtree(work)
-    if work.exists() and any(work.iterdir()) and not (work / STATE).is_file():
-        raise KittiodomError(f"{work}: exists and was not made by `kittiodom demo`; choose another --out")
     work.mkdir(parents=True, exist_ok=True)
+    mark_output_dir(work, OUTPUT_KIND)
     state = work / STATE
     if not state.is_file():
         write_text(state, json.dumps({"kind": "kittiodom-demo", "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}))

@@ -1,30 +1,41 @@
-"""The ``evaluate`` job: run (or read) estimators over sequences, score, and write results.
+"""The ``evaluate`` job: estimate trajectories, score them, write the result files.
 
-Results of each (estimator, sequence) are kept in a staging folder beside ``OUT_DIR`` as they
-complete, so an interrupted run resumes; ``OUT_DIR`` appears only when everything is written.
+A sequence of small steps over plain values:
+
+1. :func:`plan` — read the request: dataset, sequences, estimators / trajectory sources;
+2. :func:`estimate` — one trajectory per (estimator, sequence), cached for resume;
+3. :func:`score` — the metrics of one estimate (:class:`Scored`, plain result objects);
+4. :func:`write_results` / :func:`write_comparison` — metrics, tables, trajectories, plots.
+
+Estimates are cached in ``.OUT_DIR.partial-KEY`` beside ``OUT_DIR`` as they complete, so an
+interrupted run resumes; the results are written into a temporary folder that replaces
+``OUT_DIR`` only when complete (:func:`kittiodom.atomic.atomic_dir`).
 """
 
 from __future__ import annotations
 
 import datetime
-import hashlib
-import json
 import re
 import shutil
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from kittiodom import __version__, kitti
-from kittiodom.atomic import read_json, write_json
+from kittiodom.atomic import atomic_dir, claim_output_dir, mark_output_dir, output_kind, read_json, write_json
 from kittiodom.dataset import KittiOdometry, Sequence, parse_sequences
 from kittiodom.errors import InputError, KittiodomError
+from kittiodom.parsing import parse_frame_range
+from kittiodom.provenance import current_command, package_versions, sha256_file, sha256_json
 from kittiodom.trajectory import Trajectory
 
+KIND = "evaluate"
+"""The output-folder kind of this command (:func:`kittiodom.atomic.claim_output_dir`)."""
 RUN_KIND = "kittiodom-evaluate"
 COMPARISON_KIND = "kittiodom-comparison"
+VERSION_PACKAGES = ("kittiodom", "numpy", "scipy", "open3d", "kiss-icp", "torch")
 
 
 @dataclass
@@ -40,10 +51,76 @@ class EvaluateRequest:
     keep_going: bool = False
     plots: bool = True
     progress: bool = True
-    command: list[str] = field(default_factory=lambda: list(sys.argv))
+    command: list[str] = field(default_factory=current_command)
 
 
-def _labels(specs: list[str]) -> list[str]:
+@dataclass
+class Method:
+    """One ``--estimator``: its label in the results and the object that produces trajectories."""
+
+    label: str
+    spec: str
+    params: dict[str, str]
+    producer: Any
+    """A :class:`~kittiodom.estimators.base.Estimator` or a :class:`~kittiodom.estimators.base.TrajectorySource`."""
+
+    @property
+    def reads_files(self) -> bool:
+        from kittiodom.estimators.base import TrajectorySource
+
+        return isinstance(self.producer, TrajectorySource)
+
+
+@dataclass
+class Plan:
+    """A checked request: everything is readable before any work starts."""
+
+    request: EvaluateRequest
+    out: Path
+    sequences: list[Sequence]
+    methods: list[Method]
+    frames: tuple[int, int] | None
+
+    def state_key(self) -> str:
+        """Identifies the cached estimates: the same estimators, data and frames resume."""
+        state = {
+            "estimators": [[m.spec, m.params] for m in self.methods],
+            "dataset": str(Path(self.request.dataset).resolve()),
+            "frames": self.request.frames,
+            "keep_going": self.request.keep_going,
+        }
+        return sha256_json(state)[:16]
+
+
+@dataclass
+class Estimate:
+    """One trajectory of one method on one sequence."""
+
+    trajectory: Trajectory
+    """Camera-0 poses."""
+    timings: np.ndarray | None = None
+    """(frames, 3): frame, estimator seconds, scan loading seconds (``None`` for trajectory files)."""
+    failures: list[dict] = field(default_factory=list)
+    source_file: Path | None = None
+    """The trajectory file read (trajectory sources only)."""
+
+
+@dataclass
+class Scored:
+    """The scores of one estimate: ``values`` are the ``metrics.json`` entries of its sequence."""
+
+    sequence: str
+    estimate: Estimate
+    values: dict[str, Any]
+    metrics: Any | None = None
+    """The :class:`~kittiodom.eval.metrics.SequenceMetrics` (``None`` without ground truth)."""
+
+
+# --- 1. plan --------------------------------------------------------------------------------
+
+
+def labels_for(specs: list[str]) -> list[str]:
+    """Folder-safe, unique labels of estimator specs (``file:/a/b`` → ``file-b``)."""
     labels: list[str] = []
     for spec in specs:
         name, sep, arg = spec.partition(":")
@@ -56,72 +133,105 @@ def _labels(specs: list[str]) -> list[str]:
     return labels
 
 
-def _parse_frames(spec: str | None) -> tuple[int, int] | None:
-    if spec is None:
-        return None
-    m = re.fullmatch(r"(\d*):(\d*)", spec)
-    if not m:
-        raise InputError(f"--frames expects A:B, got {spec!r}")
-    lo = int(m.group(1) or 0)
-    hi = int(m.group(2)) if m.group(2) else 1 << 62
-    if hi <= lo + 1:
-        raise InputError(f"--frames {spec}: need at least two frames")
-    return lo, hi
+def _legacy_output(out: Path) -> bool:
+    """An evaluation written before output folders were marked: its own run or comparison file."""
+    for name, kind in (("run.json", RUN_KIND), ("comparison.json", COMPARISON_KIND)):
+        if (out / name).is_file():
+            try:
+                if read_json(out / name).get("kind") == kind:
+                    return True
+            except InputError:
+                return False
+    return False
 
 
-def _check_out(out: Path) -> None:
-    if out.exists() and not out.is_dir():
-        raise InputError("output path exists and is not a folder", out)
-    if out.is_dir() and any(out.iterdir()):
-        if not ((out / "run.json").is_file() or (out / "comparison.json").is_file()):
-            raise InputError("output folder is not empty and holds no earlier evaluation; refusing to replace it", out)
+def claim_out(out: Path) -> None:
+    """Refuse an ``OUT_DIR`` that holds anything but an earlier evaluation."""
+    claim_output_dir(out, KIND, "--out", legacy=_legacy_output)
 
 
-def _gt_info(seq: Sequence) -> dict:
-    if not seq.has_poses:
-        return {"ground_truth_sha256": None, "frames": len(seq)}
-    from kittiodom.eval.results import sha256_file
+def plan(request: EvaluateRequest) -> Plan:
+    """Check the request and read what every later step needs (ground truth, calibration)."""
+    from kittiodom.estimators import registry
 
-    return {"ground_truth_sha256": sha256_file(seq.poses_file), "frames": len(seq.ground_truth)}
+    out = Path(request.out).resolve()
+    claim_out(out)
+    dataset = KittiOdometry(request.dataset)
+    sequences = [dataset.sequence(s) for s in parse_sequences(request.sequences)]
+    frames = None
+    if request.frames is not None:
+        frames = parse_frame_range(request.frames, "--frames", open_ended=True, min_frames=2)
+    labels = labels_for([spec for spec, _ in request.estimators])
+    methods = [Method(label, spec, dict(params), registry.create(spec, params))
+               for label, (spec, params) in zip(labels, request.estimators, strict=True)]
+    for seq in sequences:  # every ground truth and calibration up front: a bad file fails before any work
+        if seq.has_poses:
+            _ = seq.ground_truth
+    if any(not m.reads_files for m in methods):
+        for seq in sequences:
+            _ = seq.Tr
+    return Plan(request, out, sequences, methods, frames)
 
 
-def _versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {"python": sys.version.split()[0], "kittiodom": __version__}
-    for pkg in ("numpy", "scipy", "open3d", "kiss-icp", "torch"):
-        try:
-            out[pkg] = version(pkg)
-        except PackageNotFoundError:
-            pass
-    return out
+# --- 2. estimate ----------------------------------------------------------------------------
 
 
-def _obtain(estimator, label: str, seq: Sequence, frames, request: EvaluateRequest, cache: Path):
-    """The estimate of ``seq``: from the staging cache, or by running/reading the estimator."""
+class EstimateCache:
+    """Finished estimates of an interrupted run, in ``.OUT_DIR.partial-KEY`` beside ``OUT_DIR``."""
+
+    def __init__(self, out: Path, key: str):
+        self.folder = out.parent / f".{out.name}.partial-{key}"
+        for old in out.parent.glob(f".{out.name}.partial-*"):
+            if old != self.folder and output_kind(old) == "evaluate-cache":
+                shutil.rmtree(old, ignore_errors=True)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        mark_output_dir(self.folder, "evaluate-cache")
+
+    def _paths(self, label: str, seq: str) -> tuple[Path, Path]:
+        return self.folder / "cache" / label / f"{seq}.txt", self.folder / "cache" / label / f"{seq}.json"
+
+    def get(self, label: str, seq: str) -> Estimate | None:
+        traj_file, meta_file = self._paths(label, seq)
+        if not (traj_file.is_file() and meta_file.is_file()):
+            return None
+        meta = read_json(meta_file, "cached run")
+        timings = np.array(meta["timings"]) if meta.get("timings") is not None else None
+        return Estimate(kitti.read_poses(traj_file), timings, meta["failures"])
+
+    def put(self, label: str, seq: str, estimate: Estimate, gaps: list[dict]) -> Estimate:
+        traj_file, meta_file = self._paths(label, seq)
+        kitti.write_poses(traj_file, estimate.trajectory, with_index=True)
+        timings = None if estimate.timings is None else estimate.timings.tolist()
+        write_json(meta_file, {"timings": timings, "failures": estimate.failures, "gaps": gaps})
+        return self.get(label, seq)  # exactly what a resumed run reads back
+
+    def remove(self) -> None:
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+def estimate(method: Method, seq: Sequence, plan_: Plan, cache: EstimateCache) -> Estimate:
+    """The estimate of ``seq``: read afresh from trajectory files, from the cache, or by running."""
     from kittiodom.estimators.runner import run_sequence
 
-    if getattr(estimator, "input_kind", "raw") == "none":  # files: read them afresh, exactly
-        return run_sequence(estimator, seq).trajectory, None, []
-    traj_file = cache / f"{seq.id}.txt"
-    meta_file = cache / f"{seq.id}.json"
-    if traj_file.is_file() and meta_file.is_file():
-        meta = read_json(meta_file, "cached run")
-        traj = kitti.read_poses(traj_file)
-        timings = np.array(meta["timings"]) if meta.get("timings") is not None else None
-        return traj, timings, meta["failures"]
+    if method.reads_files:
+        return Estimate(method.producer.trajectory(seq), source_file=method.producer.trajectory_file(seq.id))
+    cached = cache.get(method.label, seq.id)
+    if cached is not None:
+        return cached
     if not seq.has_scans:
-        raise InputError(f"sequence {seq.id} has no scans for estimator {label!r}", seq.velodyne_dir)
+        raise InputError(f"sequence {seq.id} has no scans for estimator {method.label!r}", seq.velodyne_dir)
     sel = seq.scan_frames
-    if frames is not None:
-        sel = sel[(sel >= frames[0]) & (sel < frames[1])]
+    if plan_.frames is not None:
+        sel = sel[(sel >= plan_.frames[0]) & (sel < plan_.frames[1])]
         if len(sel) < 2:
-            raise InputError(f"sequence {seq.id}: fewer than two scans in frames {request.frames}", seq.velodyne_dir)
-    result = run_sequence(estimator, seq, sel, keep_going=request.keep_going, show_progress=request.progress)
+            raise InputError(f"sequence {seq.id}: fewer than two scans in frames {plan_.request.frames}", seq.velodyne_dir)
+    result = run_sequence(method.producer, seq, sel, keep_going=plan_.request.keep_going,
+                          show_progress=plan_.request.progress)
     timings = np.stack([result.trajectory.frames, result.step_seconds, result.load_seconds], axis=1)
-    kitti.write_poses(traj_file, result.trajectory, with_index=True)
-    write_json(meta_file, {"timings": timings.tolist(), "failures": result.failures, "gaps": result.gaps})
-    return kitti.read_poses(traj_file), timings, result.failures
+    return cache.put(method.label, seq.id, Estimate(result.trajectory, timings, result.failures), result.gaps)
+
+
+# --- 3. score -------------------------------------------------------------------------------
 
 
 def _check_estimate(est: Trajectory, seq: Sequence, source: Path | None) -> None:
@@ -135,213 +245,152 @@ def _check_estimate(est: Trajectory, seq: Sequence, source: Path | None) -> None
         raise InputError("estimate needs at least two poses", where)
 
 
-def evaluate(request: EvaluateRequest) -> dict[str, dict]:
-    """Run the request; returns ``{label: metrics document}``. Raises :class:`KittiodomError`."""
-    from kittiodom.estimators import registry
-
-    out = Path(request.out).resolve()
-    _check_out(out)
-    dataset = KittiOdometry(request.dataset)
-    seq_ids = parse_sequences(request.sequences)
-    sequences = [dataset.sequence(s) for s in seq_ids]
-    frames = _parse_frames(request.frames)
-    estimators = [registry.create(spec, params) for spec, params in request.estimators]
-    labels = _labels([spec for spec, _ in request.estimators])
-    for seq in sequences:  # read every ground truth up front: a bad file fails before any work
-        if seq.has_poses:
-            _ = seq.ground_truth
-    for est in estimators:
-        if est.input_kind != "none":
-            for seq in sequences:
-                _ = seq.Tr
-    state = {
-        "estimators": [[spec, params] for spec, params in request.estimators],
-        "dataset": str(Path(request.dataset).resolve()),
-        "frames": request.frames,
-        "keep_going": request.keep_going,
-    }
-    key = hashlib.sha256(json.dumps(state, sort_keys=True).encode()).hexdigest()[:16]
-    staging = out.parent / f".{out.name}.partial-{key}"
-    for old in out.parent.glob(f".{out.name}.partial-*"):
-        if old != staging:
-            shutil.rmtree(old, ignore_errors=True)
-    staging.mkdir(parents=True, exist_ok=True)
-    build = staging / "build"
-    shutil.rmtree(build, ignore_errors=True)
-    docs: dict[str, dict] = {}
-    multi = len(estimators) > 1
-    for est, label, (spec, params) in zip(estimators, labels, request.estimators, strict=True):
-        folder = build / label if multi else build
-        docs[label] = _evaluate_one(
-            est, label, spec, params, sequences, frames, request, staging / "cache" / label, folder
-        )
-    if multi:
-        _write_comparison(build, docs, sequences, request)
-    from kittiodom.eval.results import format_table
-
-    if out.exists():  # move the earlier evaluation aside first, so `out` is never half-written
-        aside = staging / "previous"
-        out.rename(aside)
-    build.rename(out)
-    shutil.rmtree(staging, ignore_errors=True)
-    print(format_table(docs))
-    print(f"results written to {out}")
-    return docs
+def runtime_values(estimate_: Estimate) -> dict[str, Any]:
+    """``runtime_ms_per_frame``, ``fps`` (the first frame only initializes) and ``failed_frames``."""
+    out: dict[str, Any] = {"runtime_ms_per_frame": None, "fps": None,
+                           "failed_frames": len({f["frame"] for f in estimate_.failures})}
+    t = estimate_.timings
+    if t is not None and len(t) > 1:
+        step = t[1:, 1]
+        out["runtime_ms_per_frame"] = float(step.mean() * 1000.0)
+        out["fps"] = float(1.0 / step.mean()) if step.mean() > 0 else None
+    return out
 
 
-def _evaluate_one(est, label, spec, params, sequences, frames, request, cache, folder) -> dict:
-    from kittiodom.eval.metrics import evaluate_sequence
-    from kittiodom.eval.results import write_metrics, write_sequence_tables
+def score(estimate_: Estimate, seq: Sequence, align: str) -> Scored:
+    """The metrics of one estimate against the sequence's ground truth (if it has one)."""
+    from kittiodom.eval.metrics import METRIC_KEYS, evaluate_sequence
 
-    cache.mkdir(parents=True, exist_ok=True)
+    extra = runtime_values(estimate_)
+    if not seq.has_poses:
+        values = {**dict.fromkeys(METRIC_KEYS), "ground_truth": False, "frames": len(estimate_.trajectory), **extra}
+        return Scored(seq.id, estimate_, values)
+    _check_estimate(estimate_.trajectory, seq, estimate_.source_file)
+    try:
+        m = evaluate_sequence(seq.ground_truth, estimate_.trajectory, align)
+    except ValueError as exc:
+        raise InputError(str(exc), estimate_.source_file or seq.poses_file) from None
+    return Scored(seq.id, estimate_, {**m.values, **extra, "ground_truth": True}, m)
+
+
+# --- 4. write -------------------------------------------------------------------------------
+
+
+def _created() -> str:
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+
+
+def _gt_info(seq: Sequence) -> dict:
+    if not seq.has_poses:
+        return {"ground_truth_sha256": None, "frames": len(seq)}
+    return {"ground_truth_sha256": sha256_file(seq.poses_file), "frames": len(seq.ground_truth)}
+
+
+def _plot_sequence(folder: Path, seq: str, scored: dict[str, Scored]) -> None:
+    """Trajectories and the two drift curves of one sequence, one line per method."""
+    from kittiodom.eval.plots import plot_drift, plot_trajectories
+
+    have = {label: s.metrics for label, s in scored.items() if s.metrics is not None}
+    if not have:
+        return
+    gt = next(iter(have.values())).gt_aligned.poses
+    plot_trajectories(folder / f"{seq}_trajectory.png", seq, gt, {lab: m.est_aligned.poses for lab, m in have.items()})
+    for by in ("length", "speed"):
+        curves = {lab: (m.segments.by_length() if by == "length" else m.segments.by_speed()) for lab, m in have.items()}
+        plot_drift(folder / f"{seq}_drift_{by}.png", seq, curves, by)
+
+
+def write_results(folder: Path, method: Method, scored: list[Scored], plan_: Plan) -> dict:
+    """Every file of one method's results (README, "Evaluate"); returns its metrics document."""
+    import pandas as pd
+
+    from kittiodom.eval.drift import pool
+    from kittiodom.eval.results import write_csv, write_metrics, write_sequence_tables
+
     folder.mkdir(parents=True, exist_ok=True)
-    per_seq: dict[str, dict] = {}
-    pooled_t, pooled_r = [], []
-    all_failures = []
-    scored: dict[str, tuple] = {}
-    for seq in sequences:
-        traj, timings, failures = _obtain(est, label, seq, frames, request, cache)
-        source = est.trajectory_file(seq.id) if est.input_kind == "none" else None
-        all_failures += [{"sequence": seq.id, **f} for f in failures]
-        kitti.write_poses(folder / f"{seq.id}.txt", traj)
-        extra = {
-            "runtime_ms_per_frame": None,
-            "fps": None,
-            "failed_frames": len({f["frame"] for f in failures}),
-        }
-        if timings is not None and len(timings) > 1:
-            step = timings[1:, 1]  # the first frame only initializes
-            extra["runtime_ms_per_frame"] = float(step.mean() * 1000.0)
-            extra["fps"] = float(1.0 / step.mean()) if step.mean() > 0 else None
-            import pandas as pd
-
-            from kittiodom.eval.results import write_csv
-
-            write_csv(
-                folder / f"{seq.id}_timings.csv",
-                pd.DataFrame(timings, columns=["frame", "step_s", "load_s"]).astype({"frame": int}),
-            )
-        if not seq.has_poses:
-            from kittiodom.eval.metrics import METRIC_KEYS
-
-            per_seq[seq.id] = {**dict.fromkeys(METRIC_KEYS), "ground_truth": False, "frames": len(traj), **extra}
+    failures = []
+    for s in scored:
+        failures += [{"sequence": s.sequence, **f} for f in s.estimate.failures]
+        kitti.write_poses(folder / f"{s.sequence}.txt", s.estimate.trajectory)
+        t = s.estimate.timings
+        if t is not None and len(t) > 1:
+            write_csv(folder / f"{s.sequence}_timings.csv",
+                      pd.DataFrame(t, columns=["frame", "step_s", "load_s"]).astype({"frame": int}))
+        if s.metrics is None:
             continue
-        _check_estimate(traj, seq, source)
-        try:
-            m = evaluate_sequence(seq.ground_truth, traj, request.align)
-        except ValueError as exc:
-            raise InputError(str(exc), source or seq.poses_file) from None
-        per_seq[seq.id] = {**m.values, **extra, "ground_truth": True}
-        pooled_t.append(m.segments.t_err)
-        pooled_r.append(m.segments.r_err)
-        (folder / "gt").mkdir(exist_ok=True)
-        kitti.write_poses(folder / "gt" / f"{seq.id}.txt", seq.ground_truth)
-        write_sequence_tables(folder, seq.id, m)
-        scored[seq.id] = (m, traj)
-        if request.plots:
-            from kittiodom.eval.plots import plot_drift, plot_trajectories
-
-            plots = folder / "plots"
-            plot_trajectories(
-                plots / f"{seq.id}_trajectory.png", seq.id, m.gt_aligned.poses, {label: m.est_aligned.poses}
-            )
-            plot_drift(plots / f"{seq.id}_drift_length.png", seq.id, {label: m.segments.by_length()}, "length")
-            plot_drift(plots / f"{seq.id}_drift_speed.png", seq.id, {label: m.segments.by_speed()}, "speed")
-    if all_failures:
-        write_json(folder / "failures.json", all_failures)
-    t = np.concatenate(pooled_t) if pooled_t else np.zeros(0)
-    r = np.concatenate(pooled_r) if pooled_r else np.zeros(0)
-    pooled = {
-        "t_rel_pct": float(t.mean() * 100) if len(t) else None,
-        "r_rel_deg_per_100m": float(np.degrees(r.mean()) * 100) if len(r) else None,
-    }
-    doc = write_metrics(folder, label, request.align, per_seq, pooled)
-    write_json(
-        folder / "run.json",
-        {
-            "kind": RUN_KIND,
-            "version": __version__,
-            "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-            "command": request.command,
-            "estimator": {
-                "name": est.name,
-                "label": label,
-                "spec": spec,
-                "params": params,
-                "config": est.describe_config(),
-            },
-            "align": request.align,
-            "frames": request.frames,
-            "dataset": {
-                "root": str(Path(request.dataset).resolve()),
-                "sequences": {s.id: _gt_info(s) for s in sequences},
-            },
-            "versions": _versions(),
-        },
-    )
-    doc["_scored"] = scored
+        seq = next(q for q in plan_.sequences if q.id == s.sequence)
+        kitti.write_poses(folder / "gt" / f"{s.sequence}.txt", seq.ground_truth)
+        write_sequence_tables(folder, s.sequence, s.metrics)
+        if plan_.request.plots:
+            _plot_sequence(folder / "plots", s.sequence, {method.label: s})
+    if failures:
+        write_json(folder / "failures.json", failures)
+    pooled = pool([s.metrics.segments for s in scored if s.metrics is not None])
+    pooled_values = {"t_rel_pct": pooled.t_rel_pct if len(pooled) else None,
+                     "r_rel_deg_per_100m": pooled.r_rel_deg_per_100m if len(pooled) else None}
+    doc = write_metrics(folder, method.label, plan_.request.align, {s.sequence: s.values for s in scored}, pooled_values)
+    write_json(folder / "run.json", {
+        "kind": RUN_KIND, "version": __version__, "created": _created(), "command": plan_.request.command,
+        "estimator": {"name": method.producer.name, "label": method.label, "spec": method.spec,
+                      "params": method.params, "config": method.producer.describe_config()},
+        "align": plan_.request.align, "frames": plan_.request.frames,
+        "dataset": {"root": str(Path(plan_.request.dataset).resolve()),
+                    "sequences": {s.id: _gt_info(s) for s in plan_.sequences}},
+        "versions": package_versions(VERSION_PACKAGES),
+    })
     return doc
 
 
-def _write_comparison(build: Path, docs: dict[str, dict], sequences: list[Sequence], request: EvaluateRequest) -> None:
+def write_comparison(folder: Path, docs: dict[str, dict], scored: dict[str, list[Scored]], plan_: Plan) -> None:
+    """``comparison.json``, ``comparison.csv`` and the overlaid plots of several methods."""
     import pandas as pd
 
     from kittiodom.eval.results import ALL_KEYS, write_csv
 
-    rows = []
-    for label, doc in docs.items():
-        for seq, values in [*doc["sequences"].items(), ("mean", doc["mean"])]:
-            rows.append({"estimator": label, "sequence": seq, **{k: values.get(k) for k in ALL_KEYS}})
-    write_csv(build / "comparison.csv", pd.DataFrame(rows, columns=["estimator", "sequence", *ALL_KEYS]))
+    rows = [{"estimator": label, "sequence": seq, **{k: values.get(k) for k in ALL_KEYS}}
+            for label, doc in docs.items() for seq, values in [*doc["sequences"].items(), ("mean", doc["mean"])]]
+    write_csv(folder / "comparison.csv", pd.DataFrame(rows, columns=["estimator", "sequence", *ALL_KEYS]))
     best = {}
-    for seq in [s.id for s in sequences] + ["mean"]:
-        vals = {
-            lab: (d["mean"] if seq == "mean" else d["sequences"].get(seq, {})).get("t_rel_pct")
-            for lab, d in docs.items()
-        }
+    for seq in [s.id for s in plan_.sequences] + ["mean"]:
+        vals = {lab: (d["mean"] if seq == "mean" else d["sequences"].get(seq, {})).get("t_rel_pct")
+                for lab, d in docs.items()}
         vals = {k: v for k, v in vals.items() if v is not None}
         if vals:
             best[seq] = min(vals, key=vals.get)
-    write_json(
-        build / "comparison.json",
-        {
-            "kind": COMPARISON_KIND,
-            "version": __version__,
-            "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-            "command": request.command,
-            "estimators": list(docs),
-            "sequences": [s.id for s in sequences],
-            "align": request.align,
-            "best_t_rel": best,
-            "mean": {label: d["mean"] for label, d in docs.items()},
-        },
-    )
-    if request.plots:
-        from kittiodom.eval.plots import plot_drift, plot_trajectories
-
-        for seq in sequences:
-            have = {lab: d["_scored"][seq.id] for lab, d in docs.items() if seq.id in d.get("_scored", {})}
-            if not have:
-                continue
-            gt = next(iter(have.values()))[0].gt_aligned.poses
-            plot_trajectories(
-                build / "plots" / f"{seq.id}_trajectory.png",
-                seq.id,
-                gt,
-                {lab: m.est_aligned.poses for lab, (m, _) in have.items()},
-            )
-            plot_drift(
-                build / "plots" / f"{seq.id}_drift_length.png",
-                seq.id,
-                {lab: m.segments.by_length() for lab, (m, _) in have.items()},
-                "length",
-            )
-            plot_drift(
-                build / "plots" / f"{seq.id}_drift_speed.png",
-                seq.id,
-                {lab: m.segments.by_speed() for lab, (m, _) in have.items()},
-                "speed",
-            )
+    write_json(folder / "comparison.json", {
+        "kind": COMPARISON_KIND, "version": __version__, "created": _created(), "command": plan_.request.command,
+        "estimators": list(docs), "sequences": [s.id for s in plan_.sequences], "align": plan_.request.align,
+        "best_t_rel": best, "mean": {label: d["mean"] for label, d in docs.items()},
+    })
+    if plan_.request.plots:
+        for seq in plan_.sequences:
+            _plot_sequence(folder / "plots", seq.id,
+                           {label: s for label, items in scored.items() for s in items if s.sequence == seq.id})
 
 
-__all__ = ["EvaluateRequest", "evaluate", "KittiodomError"]
+# --- the job --------------------------------------------------------------------------------
+
+
+def evaluate(request: EvaluateRequest) -> dict[str, dict]:
+    """Run the request; returns ``{label: metrics document}``. Raises :class:`KittiodomError`."""
+    from kittiodom.eval.results import format_table
+
+    plan_ = plan(request)
+    cache = EstimateCache(plan_.out, plan_.state_key())
+    scored = {m.label: [score(estimate(m, seq, plan_, cache), seq, request.align) for seq in plan_.sequences]
+              for m in plan_.methods}
+    multi = len(plan_.methods) > 1
+    with atomic_dir(plan_.out) as build:
+        docs = {m.label: write_results(build / m.label if multi else build, m, scored[m.label], plan_)
+                for m in plan_.methods}
+        if multi:
+            write_comparison(build, docs, scored, plan_)
+        mark_output_dir(build, KIND)
+    cache.remove()
+    print(format_table(docs))
+    print(f"results written to {plan_.out}")
+    return docs
+
+
+__all__ = ["EvaluateRequest", "Estimate", "Method", "Plan", "Scored", "evaluate", "estimate", "plan", "score",
+           "write_comparison", "write_results", "KittiodomError"]

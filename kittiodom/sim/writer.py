@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from kittiodom import kitti
-from kittiodom.atomic import write_json, write_text
+from kittiodom.atomic import claim_output_dir, mark_output_dir, output_kind, write_json, write_text
 from kittiodom.calibration import DEFAULT_TR
 from kittiodom.errors import InputError
 from kittiodom.labels import camera_to_lidar, lidar_to_camera
@@ -34,6 +34,8 @@ from kittiodom.sim.drive import procedural_drive
 from kittiodom.sim.world import World, build_world
 
 MANIFEST = "simulation.json"
+OUTPUT_KIND = "simulate"
+"""The ``kind`` of a simulated KITTI root (:func:`kittiodom.atomic.claim_output_dir`)."""
 MANIFEST_VERSION = 2
 """Version 2 re-anchors the procedural drive at the first written frame (version 1 did not for
 ``--frames A:B`` with A > 0); a version-1 folder is accepted only where the two agree."""
@@ -104,16 +106,24 @@ def _same_output(recorded: dict, config: SimConfig) -> bool:
     return {k: recorded.get(k) for k in expected} == expected
 
 
+def _foreign_entries(out_root: Path) -> list[str]:
+    """Names in ``out_root`` other than the KITTI layout's ``poses/`` and ``sequences/`` (hidden ones aside)."""
+    return sorted(p.name for p in out_root.iterdir() if p.name not in ("poses", "sequences") and not p.name.startswith("."))
+
+
+def _is_kitti_layout(out_root: Path) -> bool:
+    """What ``simulate`` accepted before output folders were marked: a KITTI root (``poses/``, ``sequences/``)."""
+    return not _foreign_entries(out_root)
+
+
 def _check_out(out_root: Path, seq: str, config: SimConfig) -> bool:
-    """Check that ``out_root`` is empty, or holds this very simulation; True if it is complete."""
-    if out_root.exists() and not out_root.is_dir():
-        raise InputError("output path exists and is not a folder", out_root)
-    if not out_root.exists():
-        return False
-    other = [p.name for p in out_root.iterdir() if p.name not in ("poses", "sequences") and not p.name.startswith(".")]
-    if other:
-        raise InputError(f"output folder holds something else ({', '.join(sorted(other)[:3])}); use an empty folder",
+    """Check that ``out_root`` is empty, or a KITTI root without sequence ``seq`` or holding this very
+    simulation of it; True if that simulation is complete."""
+    if out_root.is_dir() and (other := _foreign_entries(out_root)):
+        raise InputError(f"output folder holds something else ({', '.join(other[:3])}); use an empty folder",
                          out_root)
+    if not claim_output_dir(out_root, OUTPUT_KIND, legacy=_is_kitti_layout):
+        return False
     seq_dir = out_root / "sequences" / seq
     manifest = seq_dir / MANIFEST
     if manifest.is_file():
@@ -198,6 +208,8 @@ def simulate(out_root: str | Path, config: SimConfig, workers: int = 1, progress
             return seq_dir
     manifest = _manifest(config)
     seq_dir.mkdir(parents=True, exist_ok=True)
+    if output_kind(out_root) != OUTPUT_KIND:
+        mark_output_dir(out_root, OUTPUT_KIND)
     write_json(seq_dir / MANIFEST, {**manifest, "complete": False})
     _write_if_changed(seq_dir / "calib.txt", kitti.format_calib(Tr))
     times = np.arange(len(Q)) / config.sensor.rate_hz

@@ -1,4 +1,4 @@
-"""``kittiodom estimators``: list the installed estimators (built-ins and ``kittiodom.estimators`` plugins)."""
+"""``kittiodom estimators``: list the installed estimators and trajectory sources (built-ins and plugins)."""
 
 from __future__ import annotations
 
@@ -8,16 +8,18 @@ HELP = "list installed estimators (built-ins and plugins) with a one-line descri
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--verbose", "-v", action="store_true", help="also list each estimator's parameters and defaults")
+    parser.add_argument("--verbose", "-v", action="store_true",
+                        help="also list each estimator's parameters with their defaults and valid ranges")
     parser.add_argument("--json", action="store_true", help="print a JSON list instead of text")
 
 
 def describe(name: str, target: str, builtin: bool) -> dict:
-    """Name, origin, description, input kind and parameters of one estimator (or why it cannot load)."""
+    """Name, origin, kind, description and parameters of one estimator or trajectory source (or why it cannot load)."""
     from kittiodom.errors import KittiodomError
+    from kittiodom.estimators.base import Estimator
     from kittiodom.estimators.registry import load
 
-    entry = {"name": name, "target": target, "origin": "built-in" if builtin else "plugin"}
+    entry: dict = {"name": name, "target": target, "origin": "built-in" if builtin else "plugin"}
     try:
         cls = load(name)
     except KittiodomError as exc:
@@ -28,29 +30,29 @@ def describe(name: str, target: str, builtin: bool) -> dict:
         return entry
     text = (cls.description or cls.__doc__ or "").strip()
     entry["description"] = text.splitlines()[0] if text else ""
-    entry["input"] = getattr(cls, "input_kind", "raw")
-    if getattr(cls, "spec_param", None):
+    entry["kind"] = cls.kind
+    if issubclass(cls, Estimator):
+        entry["pairwise"] = cls.pairwise
+    if cls.spec_param:
         entry["spec"] = f"{name}:{cls.spec_param.upper()}"
-    params = {}
-    for key, (typ, default) in cls.parameters().items():
-        params[key] = {"type": _type_name(typ), "default": default}
-    entry["parameters"] = params
+    entry["parameters"] = {
+        key: {"type": p.type, "default": p.default, "range": p.range, "optional": p.optional, "doc": p.doc}
+        for key, p in cls.parameters().items()
+    }
     return entry
 
 
-def _type_name(typ: object) -> str:
-    import typing
-
-    if typing.get_origin(typ) is typing.Literal:
-        return "|".join(str(a) for a in typing.get_args(typ))
-    return getattr(typ, "__name__", None) or str(typ).replace("typing.", "")
+def _kind_text(entry: dict) -> str:
+    if entry["kind"] != "estimator":
+        return entry["kind"]
+    return "estimator, pairwise" if entry.get("pairwise") else "estimator, sequence pipeline (not pairwise)"
 
 
 def run(args: argparse.Namespace) -> int:
     import json
 
-    from kittiodom.estimators.base import jsonable
     from kittiodom.estimators.registry import BUILTIN, available
+    from kittiodom.provenance import jsonable
 
     entries = [describe(name, target, name in BUILTIN) for name, target in available().items()]
     if args.json:
@@ -64,7 +66,12 @@ def run(args: argparse.Namespace) -> int:
             continue
         print(f"{e['name']:<{width}}  {e['description']}{origin}")
         if args.verbose:
-            print(f"{'':<{width}}  input: {e['input']}" + (f"; spec: {e['spec']}" if "spec" in e else ""))
+            pad = " " * width
+            print(f"{pad}  kind: {_kind_text(e)}" + (f"; spec: {e['spec']}" if "spec" in e else ""))
             for key, p in e["parameters"].items():
-                print(f"{'':<{width}}    {key:<28} {p['type']:<24} default {p['default']!r}")
+                valid = p["range"] + (" or none" if p["optional"] else "") if p["range"] else ("or none" if p["optional"] else "")
+                line = f"{pad}    {key:<32} {p['type']:<30} default {p['default']!r:<20} {valid}"
+                print(line.rstrip())
+                if p["doc"]:
+                    print(f"{pad}      {p['doc']}")
     return 0

@@ -19,9 +19,13 @@ class _ParamAction(argparse.Action):
         items = getattr(namespace, "estimators", None)
         if not items:
             parser.error("--param must follow the --estimator it belongs to")
-        key, sep, value = values.partition("=")
-        if not sep or not key:
-            parser.error(f"--param expects key=value, got {values!r}")
+        from kittiodom.errors import InputError
+        from kittiodom.parsing import parse_key_value
+
+        try:
+            key, value = parse_key_value(values)
+        except InputError as exc:
+            parser.error(str(exc))
         items[-1]["params"][key] = value
 
 

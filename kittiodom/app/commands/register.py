@@ -1,7 +1,9 @@
-"""``kittiodom register``: register two scans with any estimator and print ``T``.
+"""``kittiodom register``: register two scans with any pairwise estimator and print ``T``.
 
 ``T`` (4x4, in the scans' frame) maps SOURCE points onto TARGET: ``x_target = T · x_source``.
 For KITTI frames i → i+1 that is the label ``T_{i,i+1}`` (the inverse of the ego-motion).
+Sequence pipelines (``pairwise = False``, e.g. ``kiss-icp``) and trajectory sources (``file``)
+are refused with the reason.
 """
 
 from __future__ import annotations
@@ -18,23 +20,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="estimator name (see `kittiodom estimators`; default: icp)")
     parser.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
                         help="estimator parameter, repeatable (see `kittiodom estimators --verbose`)")
+    parser.add_argument("--params", metavar="FILE",
+                        help="estimator parameters from a JSON object or TOML table (--param overrides them)")
     parser.add_argument("--init", metavar="FILE",
                         help="initial guess of T: a 4x4 or 3x4 matrix, or 12 numbers on one line (KITTI)")
     parser.add_argument("--json", action="store_true",
-                        help="print a JSON object (T, translation, rotation_deg, fitness, seconds)")
-
-
-def parse_params(items: list[str]) -> dict[str, str]:
-    """``["k=v", ...]`` → ``{"k": "v"}``."""
-    from kittiodom.errors import InputError
-
-    params: dict[str, str] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key.strip():
-            raise InputError(f"--param {item!r}: expected KEY=VALUE")
-        params[key.strip()] = value.strip()
-    return params
+                        help="print a JSON object (T, translation, rotation_deg, seconds; fitness, inlier_rmse, info "
+                             "where the estimator has them)")
 
 
 def read_points(path: str):
@@ -96,17 +88,21 @@ def read_matrix(path: str):
     return T
 
 
-def register_pair(estimator, source, target, init=None):
-    """``T`` of ``estimator`` for raw (N, 4) scans: :meth:`register`, or two :meth:`step` calls for
-    pipelines without pairwise registration (these ignore ``init``)."""
-    from kittiodom.estimators.base import Frame
+def pairwise_estimator(spec: str, params: dict):
+    """The estimator of ``spec``; :class:`InputError` (one line, with the reason) unless it registers pairs."""
+    from kittiodom.errors import InputError
+    from kittiodom.estimators.base import TrajectorySource
+    from kittiodom.estimators.registry import create
 
-    try:
-        return estimator.register(estimator.preprocess(source), estimator.preprocess(target), init=init)
-    except NotImplementedError:
-        estimator.reset()
-        estimator.step(Frame(0, source, 0.0))
-        return estimator.step(Frame(1, target, 0.1))
+    estimator = create(spec, params)
+    if isinstance(estimator, TrajectorySource):
+        raise InputError(f"{estimator.name!r} is a trajectory source (it reads stored trajectories, no scans): "
+                         "it cannot register scans; choose an estimator (see `kittiodom estimators`)")
+    if not estimator.pairwise:
+        raise InputError(f"estimator {estimator.name!r} cannot register two independent scans: it is a sequence "
+                         "pipeline (pairwise = False) whose estimates depend on the scans before them; run it on a "
+                         "sequence with `kittiodom evaluate`")
+    return estimator
 
 
 def run(args: argparse.Namespace) -> int:
@@ -115,26 +111,27 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from kittiodom.errors import InputError, KittiodomError
-    from kittiodom.estimators.registry import create
+    from kittiodom.errors import KittiodomError
+    from kittiodom.estimators.base import read_params
     from kittiodom.estimators.runner import check_transform
+    from kittiodom.parsing import parse_key_values
+    from kittiodom.provenance import jsonable
     from kittiodom.transforms import rotation_angle
 
-    estimator = create(args.estimator, parse_params(args.param))
-    if getattr(estimator, "input_kind", "raw") == "none":
-        raise InputError(f"estimator {estimator.name!r} reads no scans and cannot register a pair")
+    params = {**(read_params(args.params) if args.params else {}), **parse_key_values(args.param)}
+    estimator = pairwise_estimator(args.estimator, params)
     init = read_matrix(args.init) if args.init else None
     source = read_points(args.source)
     target = read_points(args.target)
     t0 = time.perf_counter()
     try:
-        T = check_transform(register_pair(estimator, source, target, init))
+        result = estimator.register(estimator.preprocess(source), estimator.preprocess(target), init=init)
+        T = check_transform(result.transformation)
     except KittiodomError:
         raise
     except Exception as exc:
         raise KittiodomError(f"estimator {estimator.name!r} failed on {args.source} -> {args.target}: {exc}") from exc
     seconds = time.perf_counter() - t0
-    info = dict(getattr(estimator, "last_info", {}) or {})
     if args.json:
         out = {
             "estimator": estimator.name,
@@ -145,10 +142,16 @@ def run(args: argparse.Namespace) -> int:
             "translation": T[:3, 3].tolist(),
             "translation_norm_m": float(np.linalg.norm(T[:3, 3])),
             "rotation_deg": float(np.degrees(rotation_angle(T))),
-            "fitness": info.get("fitness"),
-            "inlier_rmse": info.get("inlier_rmse"),
             "seconds": seconds,
         }
+        if result.fitness is not None:
+            out["fitness"] = result.fitness
+        if result.inlier_rmse is not None:
+            out["inlier_rmse"] = result.inlier_rmse
+        if result.seconds is not None:
+            out["registration_seconds"] = result.seconds
+        if result.info:
+            out["info"] = jsonable(result.info)
         print(json.dumps(out, indent=2))
     else:
         for row in T:

@@ -4,23 +4,9 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
 from pathlib import Path
 
 HELP = "simulate a KITTI-format LiDAR sequence (scans, labels, poses, calib, times)"
-
-
-def _frames(text: str) -> tuple[int, int]:
-    """``START:STOP`` → ``(start, stop)``; an :class:`~kittiodom.errors.InputError` if malformed or empty."""
-    from kittiodom.errors import InputError
-
-    m = re.fullmatch(r"\s*(\d+)\s*:\s*(\d+)\s*", text)
-    if not m:
-        raise InputError(f"--frames: expected START:STOP, e.g. 0:300, not {text!r}")
-    start, stop = int(m.group(1)), int(m.group(2))
-    if stop <= start:
-        raise InputError(f"--frames: empty frame range {text!r} (STOP must exceed START)")
-    return start, stop
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -43,13 +29,14 @@ def run(args: argparse.Namespace) -> int:
     import dataclasses
 
     from kittiodom.errors import InputError
+    from kittiodom.parsing import parse_frame_range
     from kittiodom.sim import SensorConfig, SimConfig, simulate
 
     if args.calib is not None and args.trajectory is None:
         raise InputError("--calib needs --trajectory (the procedural drive has no calibration file)", args.calib)
     if args.workers < 1:
         raise InputError(f"--workers must be at least 1, not {args.workers}")
-    frames = _frames(args.frames)
+    frames = parse_frame_range(args.frames, "--frames")
     sensor = SensorConfig()
     if args.azimuth_steps is not None:
         if args.azimuth_steps < 16:

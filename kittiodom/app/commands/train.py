@@ -1,4 +1,10 @@
-"""``kittiodom train``: train the paper's hierarchical deep odometry model on prepared shards."""
+"""``kittiodom train``: train the paper's hierarchical deep odometry model on prepared shards.
+
+Every training parameter is a field of :class:`kittiodom.estimators.deep.config.TrainConfig`;
+the options below, ``--param KEY=VALUE`` and ``--params FILE`` all go through its one validation
+(strings are converted and range-checked there, so argparse takes them as given). Precedence:
+the preset's defaults, then ``--params``, then ``--param``, then the dedicated options.
+"""
 
 from __future__ import annotations
 
@@ -7,61 +13,66 @@ import json
 
 HELP = "train the hierarchical deep odometry model (PointNet++/FlowNet3D) on prepared shards (needs torch)"
 
-PRESET_NAMES = ("paper", "8k4k", "4k2k", "6k", "small", "tiny")
+OPTIONS: dict[str, str] = {
+    "preset": "model size: paper, 8k4k, 4k2k, 6k, small or tiny (default paper)",
+    "iterations": "hierarchical iterations (default 3)",
+    "loss": "uncertainty weights: comp or indiv (default comp)",
+    "labels": "label encoding: euler or tmat (default euler)",
+    "epochs": "epochs per iteration (preset default)",
+    "batch_size": "pairs per batch (preset default)",
+    "lr": "Adam learning rate (default 1e-3)",
+    "lr_step": "epochs between learning-rate decays (preset default)",
+    "lr_gamma": "learning-rate decay factor (0.5)",
+    "ohem_start": "batch fraction kept by OHEM at first (0.5)",
+    "ohem_ramp": "share of epochs until all count (0.5)",
+    "device": "cpu, cuda or cuda:N (default cpu)",
+    "seed": "random seed (default 0)",
+}
+"""TrainConfig fields with a dedicated option (``--batch-size`` for ``batch_size``); the others via --param."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shards", required=True, metavar="SHARDS_DIR", help="training shards (kittiodom prepare)")
     parser.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder (checkpoints, metrics, run.json)")
-    parser.add_argument("--preset", default="paper", choices=PRESET_NAMES, help="model size (default paper)")
-    parser.add_argument("--iterations", type=int, default=3, help="hierarchical iterations (default 3)")
-    parser.add_argument("--loss", default="comp", choices=("comp", "indiv"), help="uncertainty weights (comp)")
-    parser.add_argument("--labels", default="euler", choices=("euler", "tmat"), help="label encoding (euler)")
-    parser.add_argument("--epochs", type=int, default=None, help="epochs per iteration (preset default)")
-    parser.add_argument("--batch-size", type=int, default=None, help="pairs per batch (preset default)")
-    parser.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-3)")
-    parser.add_argument("--lr-step", type=int, default=None, help="epochs between learning-rate halvings")
-    parser.add_argument("--lr-gamma", type=float, default=None, help="learning-rate decay factor (0.5)")
-    parser.add_argument("--ohem-start", type=float, default=None, help="batch fraction kept by OHEM at first (0.5)")
-    parser.add_argument("--ohem-ramp", type=float, default=None, help="share of epochs until all count (0.5)")
-    parser.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    for field, help_text in OPTIONS.items():
+        parser.add_argument("--" + field.replace("_", "-"), dest=field, default=None, metavar="VALUE", help=help_text)
+    parser.add_argument("--workers", dest="num_workers", default=None, metavar="N",
+                        help="DataLoader worker processes (default 0)")
     parser.add_argument("--no-amp", action="store_true", help="disable mixed precision on CUDA")
-    parser.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default 0)")
+    parser.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                        help="any training parameter (e.g. weight_decay=1e-4, grad_clip=0), repeatable")
+    parser.add_argument("--params", metavar="FILE", help="training parameters from a JSON object or TOML table")
     parser.add_argument("--val-shards", default=None, metavar="DIR", help="validation shards (RTE/RRE per epoch)")
     parser.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR exactly where it stopped")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--threads", type=int, default=None, help="CPU threads for torch (default: torch's choice)")
 
 
+def config_from_args(args: argparse.Namespace):
+    """The validated :class:`TrainConfig` of the command line (:class:`InputError` naming a bad value)."""
+    from kittiodom.estimators.base import read_params
+    from kittiodom.estimators.deep.config import train_config
+    from kittiodom.parsing import parse_key_values
+
+    values = {**(read_params(args.params) if args.params else {}), **parse_key_values(args.param)}
+    values.update({k: getattr(args, k) for k in (*OPTIONS, "num_workers") if getattr(args, k) is not None})
+    if args.no_amp:
+        values["amp"] = False
+    preset = values.pop("preset", "paper")
+    return train_config(preset, **values)
+
+
 def run(args: argparse.Namespace) -> int:
+    config = config_from_args(args)
     try:
         import torch
     except ImportError:
         from kittiodom.errors import KittiodomError
 
         raise KittiodomError("kittiodom train needs PyTorch: pip install 'kittiodom[deep]'") from None
-    from kittiodom.estimators.deep.train import default_config, train
+    from kittiodom.estimators.deep.train import train
 
     if args.threads:
         torch.set_num_threads(args.threads)
-
-    config = default_config(
-        args.preset,
-        iterations=args.iterations,
-        loss=args.loss,
-        labels=args.labels,
-        epochs=args.epochs,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        lr_step=args.lr_step,
-        lr_gamma=args.lr_gamma,
-        ohem_start=args.ohem_start,
-        ohem_ramp=args.ohem_ramp,
-        seed=args.seed,
-        amp=not args.no_amp,
-        num_workers=args.workers,
-        device=args.device,
-    )
     summary = train(args.shards, args.out, config, val_shards=args.val_shards, resume=args.resume)
     for it in summary["iterations"]:
         figures = ""

@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
-from kittiodom.estimators.base import Estimator
+
+from kittiodom.estimators.base import Estimator, Field, Registration, configuration
 
 
-@dataclass
+@configuration
 class CentroidConfig:
-    radius: float = 20.0
+    radius: float = Field(20.0, gt=0)
     """Only points within this distance of the sensor (metres) enter the centroid."""
 
 
@@ -20,7 +19,7 @@ class CentroidEstimator(Estimator):
     name = "example-centroid"
     description = "example plugin: translation between the scans' centroids within a radius (no rotation)"
     Config = CentroidConfig
-    input_kind = "raw"
+    pairwise = True  # registers two independent scans (the default, stated for the example)
 
     def preprocess(self, points: np.ndarray) -> np.ndarray:
         xyz = np.asarray(points, dtype=np.float64)[:, :3]
@@ -29,7 +28,7 @@ class CentroidEstimator(Estimator):
             raise ValueError(f"no point within {self.config.radius} m")
         return near.mean(axis=0)
 
-    def register(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None = None) -> np.ndarray:
+    def register(self, source: np.ndarray, target: np.ndarray, init: np.ndarray | None = None) -> Registration:
         T = np.eye(4)
         T[:3, 3] = np.asarray(target) - np.asarray(source)
-        return T
+        return Registration(T, info={"centroid_distance_m": float(np.linalg.norm(T[:3, 3]))})
