@@ -1,14 +1,25 @@
-"""Speed and memory of the deep odometry model: forward and training step per pair, peak memory.
+"""Speed and memory of the deep odometry model: forward and training step per pair, old and new layers.
 
-    python bench/bench_deep.py                          # paper preset, CPU, batch 1 and 4
+    python bench/bench_deep.py                     # paper and small presets, CPU, batch 4, 2 threads
     python bench/bench_deep.py --device cuda --batch 1 8 16 --amp   # see bench/bench_deep_cuda.sh
 
-Inputs are the real KITTI scans of ``tests/data`` (sequence 00, frames 94/95), sampled 8k4k like
-``kittiodom prepare`` (or 4k2k / 6k to match the preset). Each measurement runs in its own
-process so that peak memory (CPU: the process's peak RSS minus its RSS before the model ran;
-CUDA: ``torch.cuda.max_memory_allocated``) belongs to it alone. Times are medians over
-``--repeats`` after one warm-up; ``anchor`` is a 2048³ float32 matrix product timed in the same
-process, and ``/anchor`` ratios let runs on different (or busy) machines be compared.
+For every preset, mode (``forward``, ``step`` = one training step) and batch it times two
+implementations of the same network (``kittiodom.estimators.deep.layers``):
+
+- ``torch`` (old): the previous tensor path, ``backend="torch"`` (ball query and kNN by float32
+  distance matrices, concatenated group features; FPS by fpsample on CPU as before) with batch
+  norm as trained;
+- ``auto`` (new): the CPU index selection (KD-tree ball query / kNN, bucket FPS), first MLP
+  layer per point, both frames in one pass; for ``forward`` the network as a loaded checkpoint
+  is used for inference (batch norm folded, ``fold_batchnorm``).
+
+Inputs are the real KITTI scans of ``tests/data`` (sequence 00, frames 94/95), sampled like
+``kittiodom prepare`` (8k4k for paper, 2k+1k for small). Each measurement runs in its own process
+so that peak memory (CPU: the process's peak RSS minus its RSS before the model ran; CUDA:
+``torch.cuda.max_memory_allocated``) belongs to it alone. Times are medians over ``--repeats``
+after one warm-up; ``anchor`` is a 2048³ float32 matrix product timed in the same process right
+before each of them (median of as many), and ``/anchor`` divides the time per pair by it, so runs
+on different or busy machines compare. ``old/new`` is the old ``/anchor`` over the new one.
 """
 
 from __future__ import annotations
@@ -26,6 +37,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 SCANS = ROOT / "tests" / "data" / "kitti" / "sequences" / "00" / "velodyne"
 SAMPLING_OF = {"paper": "8k4k", "8k4k": "8k4k", "4k2k": "4k2k", "6k": "6k", "small": "2k+1k", "tiny": "400+200"}
+BACKENDS = {"torch": "old", "auto": "new"}
 
 
 def _rss_mb() -> float:
@@ -58,36 +70,44 @@ def _sync(device):
         torch.cuda.synchronize()
 
 
-def _anchor(device, repeats: int) -> float:
-    import torch
-
-    a = torch.randn(2048, 2048, device=device)
-    b = torch.randn(2048, 2048, device=device)
-    times = []
-    for _ in range(repeats + 1):
-        _sync(device)
-        t = time.perf_counter()
-        a @ b
-        _sync(device)
-        times.append(time.perf_counter() - t)
-    return statistics.median(times[1:])
+def _once(fn, device) -> float:
+    _sync(device)
+    t = time.perf_counter()
+    fn()
+    _sync(device)
+    return time.perf_counter() - t
 
 
-def measure(preset: str, mode: str, batch: int, device_name: str, repeats: int, amp: bool, threads: int) -> dict:
+def _timed(fn, device, repeats: int, a, b) -> tuple[float, float]:
+    """Median seconds of ``fn`` and of the anchor ``a @ b`` over ``repeats`` rounds after a warm-up,
+    each round timing the anchor right before ``fn`` (both see the same machine load)."""
+    anchor, times = [], []
+    for i in range(repeats + 1):
+        anchor.append(_once(lambda: a @ b, device))
+        times.append(_once(fn, device))
+        if i == 0:
+            anchor, times = [], []
+    return statistics.median(times), statistics.median(anchor)
+
+
+def measure(
+    preset: str, mode: str, batch: int, device_name: str, repeats: int, amp: bool, threads: int, backend: str = "auto"
+) -> dict:
     """One measurement in this process (see the module docstring)."""
     import torch
 
+    if threads:
+        torch.set_num_threads(threads)
     from kittiodom.estimators.deep.config import preset as get_preset
+    from kittiodom.estimators.deep.layers import fold_batchnorm
     from kittiodom.estimators.deep.loss import UncertaintyLoss
     from kittiodom.estimators.deep.model import OdometryNet
 
-    if threads:
-        torch.set_num_threads(threads)
     device = torch.device(device_name)
     clouds = [c.to(device) for c in _clouds(preset, batch)]
-    anchor = _anchor(device, repeats)
+    a, b = torch.randn(2048, 2048, device=device), torch.randn(2048, 2048, device=device)
     torch.manual_seed(0)
-    net = OdometryNet(get_preset(preset)).to(device)
+    net = OdometryNet(get_preset(preset), backend=backend).to(device)
     crit = UncertaintyLoss("comp").to(device)
     opt = torch.optim.Adam(list(net.parameters()) + list(crit.parameters()), lr=1e-3)
     use_amp = amp and device.type == "cuda"
@@ -97,11 +117,11 @@ def measure(preset: str, mode: str, batch: int, device_name: str, repeats: int, 
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
         base_gpu = torch.cuda.memory_allocated()
+    inference = fold_batchnorm(net) if backend == "auto" else net.eval()
 
     def forward():
-        net.eval()
         with torch.no_grad(), torch.autocast(device.type, dtype=torch.float16, enabled=use_amp):
-            net(*clouds)
+            inference(*clouds)
 
     def step():
         net.train()
@@ -113,20 +133,12 @@ def measure(preset: str, mode: str, batch: int, device_name: str, repeats: int, 
         scaler.step(opt)
         scaler.update()
 
-    fn = forward if mode == "forward" else step
-    times = []
-    for _ in range(repeats + 1):
-        _sync(device)
-        t = time.perf_counter()
-        fn()
-        _sync(device)
-        times.append(time.perf_counter() - t)
-    seconds = statistics.median(times[1:])
+    seconds, anchor = _timed(forward if mode == "forward" else step, device, repeats, a, b)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - base_rss
     result = {
-        "preset": preset, "mode": mode, "batch": batch, "device": device_name, "amp": use_amp,
-        "threads": torch.get_num_threads(), "seconds_per_batch": seconds, "seconds_per_pair": seconds / batch,
-        "anchor_seconds": anchor, "per_pair_over_anchor": seconds / batch / anchor,
+        "preset": preset, "mode": mode, "backend": backend, "batch": batch, "device": device_name, "amp": use_amp,
+        "threads": torch.get_num_threads(), "repeats": repeats, "seconds_per_batch": seconds,
+        "seconds_per_pair": seconds / batch, "anchor_seconds": anchor, "per_pair_over_anchor": seconds / batch / anchor,
         "peak_cpu_mb": round(max(peak, 0.0), 1),
     }
     if device.type == "cuda":
@@ -137,39 +149,50 @@ def measure(preset: str, mode: str, batch: int, device_name: str, repeats: int, 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--preset", default="paper")
+    p.add_argument("--preset", nargs="+", default=["paper", "small"])
     p.add_argument("--device", default="cpu")
-    p.add_argument("--batch", type=int, nargs="+", default=[1, 4])
+    p.add_argument("--batch", type=int, nargs="+", default=[4])
     p.add_argument("--modes", nargs="+", default=["forward", "step"], choices=("forward", "step"))
+    p.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=list(BACKENDS),
+                   help="torch: the previous layers (old); auto: the current ones (new)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--amp", action="store_true", help="float16 autocast on CUDA")
-    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (0: torch's default)")
     p.add_argument("--json", default=None, help="also write the results here")
-    p.add_argument("--one", nargs=2, metavar=("MODE", "BATCH"), help=argparse.SUPPRESS)
+    p.add_argument("--one", nargs=3, metavar=("MODE", "BATCH", "BACKEND"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.one:
-        print(json.dumps(measure(args.preset, args.one[0], int(args.one[1]), args.device, args.repeats, args.amp,
-                                 args.threads)))
+        print(json.dumps(measure(args.preset[0], args.one[0], int(args.one[1]), args.device, args.repeats, args.amp,
+                                 args.threads, args.one[2])))
         return 0
     results = []
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    for batch in args.batch:
-        for mode in args.modes:
-            cmd = [sys.executable, __file__, "--preset", args.preset, "--device", args.device, "--repeats",
-                   str(args.repeats), "--threads", str(args.threads), "--one", mode, str(batch)]
-            if args.amp:
-                cmd.append("--amp")
-            out = subprocess.run(cmd, capture_output=True, text=True, env=env)
-            if out.returncode != 0:
-                print(out.stderr, file=sys.stderr)
-                return out.returncode
-            results.append(json.loads(out.stdout.strip().splitlines()[-1]))
-    print(f"{'preset':<7} {'device':<6} {'mode':<8} {'batch':>5} {'s/pair':>9} {'/anchor':>8} {'peak CPU MB':>12} "
-          f"{'peak GPU MB':>12}")
+    for preset in args.preset:
+        for batch in args.batch:
+            for mode in args.modes:
+                for backend in args.backends:
+                    cmd = [sys.executable, __file__, "--preset", preset, "--device", args.device, "--repeats",
+                           str(args.repeats), "--threads", str(args.threads), "--one", mode, str(batch), backend]
+                    if args.amp:
+                        cmd.append("--amp")
+                    out = subprocess.run(cmd, capture_output=True, text=True, env=env)
+                    if out.returncode != 0:
+                        print(out.stderr, file=sys.stderr)
+                        return out.returncode
+                    results.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    ratio = {(r["preset"], r["mode"], r["batch"], r["backend"]): r["per_pair_over_anchor"] for r in results}
+    print(f"{'preset':<7} {'device':<6} {'mode':<8} {'layers':<10} {'batch':>5} {'s/pair':>8} {'/anchor':>8} "
+          f"{'old/new':>8} {'peak CPU MB':>12} {'peak GPU MB':>12}")
     for r in results:
-        print(f"{r['preset']:<7} {r['device']:<6} {r['mode']:<8} {r['batch']:>5} {r['seconds_per_pair']:>9.4f} "
-              f"{r['per_pair_over_anchor']:>8.1f} {r['peak_cpu_mb']:>12.1f} {r.get('peak_gpu_mb', float('nan')):>12.1f}")
-    print(f"anchor: 2048^3 float32 matmul {results[0]['anchor_seconds'] * 1e3:.1f} ms; threads {results[0]['threads']}")
+        old = ratio.get((r["preset"], r["mode"], r["batch"], "torch"))
+        speedup = f"{old / r['per_pair_over_anchor']:.1f}x" if r["backend"] == "auto" and old else ""
+        print(f"{r['preset']:<7} {r['device']:<6} {r['mode']:<8} {BACKENDS[r['backend']] + ' ' + r['backend']:<10} "
+              f"{r['batch']:>5} {r['seconds_per_pair']:>8.3f} {r['per_pair_over_anchor']:>8.2f} {speedup:>8} "
+              f"{r['peak_cpu_mb']:>12.1f} {r.get('peak_gpu_mb', float('nan')):>12.1f}")
+    anchors = [r["anchor_seconds"] for r in results]
+    print(f"anchor: 2048^3 float32 matmul {statistics.median(anchors) * 1e3:.1f} ms (median over processes, range "
+          f"{min(anchors) * 1e3:.1f}-{max(anchors) * 1e3:.1f}); threads {results[0]['threads']}; each time is the "
+          f"median of only {args.repeats} runs after a warm-up (few, as the machine may be shared: figures are noisy)")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1) + "\n")
     return 0

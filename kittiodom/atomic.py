@@ -151,3 +151,32 @@ def mark_output_dir(path: str | os.PathLike, kind: str) -> None:
     from kittiodom import __version__
 
     write_json(Path(path) / OUTPUT_MARKER, {"kind": kind, "version": __version__})
+
+
+@contextlib.contextmanager
+def output_lock(path: str | os.PathLike, what: str = "--out") -> Iterator[None]:
+    """Hold the one writer's lock of output folder ``path`` while the block runs.
+
+    The lock is an ``flock`` on ``.NAME.lock`` beside the folder, released when the block ends or
+    the process dies. A second kittiodom run writing the same folder meanwhile is refused with an
+    :class:`~kittiodom.errors.InputError` instead of interleaving its files with the first's.
+    """
+    import fcntl
+
+    from kittiodom.errors import InputError
+
+    path = Path(path).resolve()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lock = path.parent / f".{path.name}.lock"
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise InputError(f"{what}: another kittiodom run is writing this folder now; wait for it to finish "
+                         "or choose another folder", path) from None
+    try:
+        yield
+    finally:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)

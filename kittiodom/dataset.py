@@ -133,8 +133,13 @@ class Sequence:
         return self.velodyne_dir / f"{int(frame):06d}.bin"
 
     def scan(self, frame: int, mmap: bool = False) -> np.ndarray:
-        """Scan of ``frame`` as (N, 4) float32 ``x y z reflectance`` (velodyne frame)."""
-        return kitti.read_scan(self.scan_file(frame), mmap=mmap)
+        """Scan of ``frame`` as (N, 4) float32 ``x y z reflectance`` (velodyne frame).
+
+        An empty scan or one with non-finite coordinates is an :class:`InputError`
+        (:func:`kittiodom.kitti.check_scan`): a bad frame for every command alike.
+        """
+        path = self.scan_file(frame)
+        return kitti.check_scan(kitti.read_scan(path, mmap=mmap), path)
 
     def label_file(self, frame: int) -> Path:
         return self.labels_dir / f"{int(frame):06d}.label"

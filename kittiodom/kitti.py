@@ -229,6 +229,19 @@ def read_scan(path: str | os.PathLike, mmap: bool = False) -> np.ndarray:
         raise InputError(f"cannot read scan ({exc})", path) from None
 
 
+def check_scan(points: np.ndarray, path: str | os.PathLike) -> np.ndarray:
+    """``points`` if they are a usable scan; an :class:`InputError` naming ``path`` if the scan is
+    empty or has a point with a non-finite coordinate (NaN, ±inf), which no estimator or sampler
+    may silently pass on."""
+    if len(points) == 0:
+        raise InputError("empty scan: it holds no point", path)
+    finite = np.isfinite(points[:, :3]).all(axis=1)
+    if not finite.all():
+        bad = int(len(finite) - finite.sum())
+        raise InputError(f"scan has {bad} of {len(points)} points with non-finite coordinates (NaN or inf)", path)
+    return points
+
+
 def write_scan(path: str | os.PathLike, points: np.ndarray) -> None:
     """Write (N, 4) points as a velodyne ``.bin`` (float32 little-endian), atomically."""
     points = np.ascontiguousarray(points, dtype=SCAN_DTYPE)

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kittiodom.atomic import claim_output_dir, mark_output_dir, output_kind
+from kittiodom.atomic import claim_output_dir, mark_output_dir, output_kind, output_lock
 from kittiodom.dataset import KittiOdometry, Sequence, parse_sequences
 from kittiodom.errors import InputError, KittiodomError
 from kittiodom.labels import camera_to_lidar, frame_to_frame
@@ -204,12 +204,12 @@ def _init_worker(config_dict: dict) -> None:
 
 def _process_frame(task: tuple[str, list[int]]):
     """Read and sample one scan; returns ``("ok", nonground, ground, counts)`` or ``("error", message)``."""
-    from kittiodom.kitti import read_scan
+    from kittiodom.kitti import check_scan, read_scan
     from kittiodom.sampling import sample_frame
 
     path, seed = task
     try:
-        sampled = sample_frame(read_scan(path), _WORKER_CONFIG, seed)
+        sampled = sample_frame(check_scan(read_scan(path), path), _WORKER_CONFIG, seed)
     except KittiodomError as exc:
         return ("error", str(exc))
     return ("ok", sampled.nonground, sampled.ground, sampled.counts)
@@ -405,6 +405,12 @@ def _label_stats(vectors: np.ndarray, rows: np.ndarray, seqs: list[str]) -> dict
 
 
 def prepare(request: PrepareRequest) -> dict:
+    """Prepare shards as ``request`` says (see :func:`_prepare`), one run at a time per ``--out``."""
+    with output_lock(Path(request.out), "--out"):
+        return _prepare(request)
+
+
+def _prepare(request: PrepareRequest) -> dict:
     """Run the whole preparation; returns the manifest written (last) to ``OUT/manifest.json``.
 
     Raises :class:`InputError` for bad input, and for an ``OUT`` that is not a shards folder

@@ -49,7 +49,7 @@ def _ball_reference(pts: np.ndarray, centre: np.ndarray, r: float, k: int) -> li
     return found + [found[0]] * (k - len(found))
 
 
-@pytest.mark.parametrize("backend", ["torch", "fpsample"])
+@pytest.mark.parametrize("backend", ["torch", "fpsample", "bucket"])
 def test_fps_equals_brute_force(backend):
     xyz = _cloud(2, 150, 0)
     idx = layers.farthest_point_sample(xyz, 40, backend=backend)
@@ -63,6 +63,7 @@ def test_fps_backends_agree_on_a_large_cloud():
     xyz = _cloud(1, 3000, 12, scale=80.0)
     a = layers.farthest_point_sample(xyz, 500, backend="torch")
     assert torch.equal(a, layers.farthest_point_sample(xyz, 500, backend="fpsample"))
+    assert torch.equal(a, layers.farthest_point_sample(xyz, 500, backend="bucket"))
 
 
 def test_fps_rejects_too_many_points():
@@ -70,10 +71,11 @@ def test_fps_rejects_too_many_points():
         layers.farthest_point_sample(_cloud(1, 5, 0), 6)
 
 
-def test_ball_query_equals_brute_force():
+@pytest.mark.parametrize("backend", ["torch", "kdtree"])
+def test_ball_query_equals_brute_force(backend):
     xyz = _cloud(2, 200, 1)
     centres = torch.cat([xyz[:, :30], _cloud(2, 10, 2, scale=6.0) + 3.0], dim=1)  # the last ones are empty balls
-    idx = layers.ball_query(xyz, centres, radius=0.4, nsample=8)
+    idx = layers.ball_query(xyz, centres, radius=0.4, nsample=8, backend=backend)
     assert idx.shape == (2, 40, 8)
     for b in range(2):
         pts = xyz[b].double().numpy()
@@ -83,14 +85,16 @@ def test_ball_query_equals_brute_force():
 
 def test_ball_query_chunked_equals_unchunked(monkeypatch):
     xyz, centres = _cloud(2, 300, 3), _cloud(2, 64, 4)
-    whole = layers.ball_query(xyz, centres, 0.5, 16)
+    whole = layers.ball_query(xyz, centres, 0.5, 16, backend="torch")
     monkeypatch.setattr(layers, "_CHUNK_ELEMENTS", 2 * 300 * 5)  # 5 centres per chunk
+    assert torch.equal(layers.ball_query(xyz, centres, 0.5, 16, backend="torch"), whole)
     assert torch.equal(layers.ball_query(xyz, centres, 0.5, 16), whole)
 
 
-def test_knn_equals_brute_force():
+@pytest.mark.parametrize("backend", ["torch", "kdtree"])
+def test_knn_equals_brute_force(backend):
     xyz, queries = _cloud(2, 120, 5), _cloud(2, 25, 6)
-    d2, idx = layers.knn(xyz, queries, 10)
+    d2, idx = layers.knn(xyz, queries, 10, backend=backend)
     assert idx.shape == d2.shape == (2, 25, 10)
     for b in range(2):
         pts = xyz[b].double().numpy()
@@ -130,8 +134,18 @@ def test_flow_embedding_shapes_and_neighbour_use():
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_matches_cpu():
+    """CUDA runs the tensor path; on these clouds (no float32 border case) it matches both CPU paths."""
     xyz, centres = _cloud(2, 500, 10), _cloud(2, 50, 11)
     cuda = torch.device("cuda")
     assert torch.equal(layers.farthest_point_sample(xyz, 64), layers.farthest_point_sample(xyz.to(cuda), 64).cpu())
-    assert torch.equal(layers.ball_query(xyz, centres, 0.3, 16), layers.ball_query(xyz.to(cuda), centres.to(cuda), 0.3, 16).cpu())
-    assert torch.equal(layers.knn(xyz, centres, 10)[1], layers.knn(xyz.to(cuda), centres.to(cuda), 10)[1].cpu())
+    gpu = layers.ball_query(xyz.to(cuda), centres.to(cuda), 0.3, 16).cpu()
+    assert torch.equal(layers.ball_query(xyz, centres, 0.3, 16, backend="torch"), gpu)
+    assert torch.equal(layers.ball_query(xyz, centres, 0.3, 16), gpu)
+    gpu_knn = layers.knn(xyz.to(cuda), centres.to(cuda), 10)[1].cpu()
+    assert torch.equal(layers.knn(xyz, centres, 10, backend="torch")[1], gpu_knn)
+    assert torch.equal(layers.knn(xyz, centres, 10)[1], gpu_knn)
+    net = layers.SetAbstraction(32, 0.4, 8, 0, (8,)).eval()
+    with torch.no_grad():
+        cpu_out = net(xyz)[1]
+        gpu_out = net.to(cuda)(xyz.to(cuda))[1].cpu()
+    torch.testing.assert_close(cpu_out, gpu_out, rtol=1e-4, atol=1e-5)

@@ -52,8 +52,12 @@ def _tensors(state):
 
 
 def test_resume_is_exact_and_checkpoints_round_trip(shards, tmp_path):
-    cfg = default_config("tiny", epochs=3, iterations=2, batch_size=2)
+    """With motion augmentation on: a resumed run draws exactly the motions of an uninterrupted one."""
+    cfg = default_config("tiny", epochs=3, iterations=2, batch_size=2, augment=1.0)
     full = train(shards, tmp_path / "full", cfg, val_shards=shards, show_progress=False)
+    train(shards, tmp_path / "plain", default_config("tiny", epochs=3, iterations=2, batch_size=2), show_progress=False,
+          stop_after=1)
+    assert _metrics(tmp_path / "plain", 1)[0]["train_loss"] != _metrics(tmp_path / "full", 1)[0]["train_loss"]
     part = train(shards, tmp_path / "part", cfg, val_shards=shards, show_progress=False, stop_after=4)
     assert not part["complete"] and ckpt.trained_iterations(tmp_path / "part") == 1
     with pytest.raises(InputError, match="--resume"):

@@ -73,10 +73,11 @@ def test_demo_adds_the_deep_model_reusing_finished_steps(workspace, capsys):
     assert "simulate-test: done earlier, skipped" in out and "evaluate-baselines: done earlier, skipped" in out
     assert metrics.stat().st_mtime_ns == before
     assert "$ kittiodom train --shards" in out and "--preset tiny" in out
-    assert set(result.steps) == {"simulate-train", "prepare-train", "prepare-val", "train", "evaluate-deep", "report"}
+    assert set(result.steps) == {"evaluate-pretrained", "simulate-train", "prepare-train", "prepare-val", "train",
+                                 "evaluate-deep", "report"}
     md = (report / "report.md").read_text()
     header, _ = md_table(md, "Drift per sequence")
-    assert header == ["Sequence", *BASELINES, "deep-tiny", "deep+icp-tiny"]
+    assert header == ["Sequence", *BASELINES, "deep-pretrained", "deep+icp-pretrained", "deep-tiny", "deep+icp-tiny"]
     header, body = md_table(md, "Training")
     assert [r[0] for r in body] == ["1", "2"]  # one row per hierarchical iteration
     assert (report / "plots" / "training_1.png").is_file()

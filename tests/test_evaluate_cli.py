@@ -201,6 +201,24 @@ def test_several_estimators_compare(tmp_path):
     assert (out / "comparison.csv").is_file()
 
 
+def test_labels_name_estimators(tmp_path, capsys):
+    """--label names the --estimator before it: the same spec twice with other parameters, side by side."""
+    out = tmp_path / "out"
+    spec = f"file:{TRAJECTORIES / 'example_1'}"
+    argv = ["evaluate", "--estimator", spec, "--label", "ex1-none", "--estimator", spec, "--label", "ex1.b",
+            "--dataset", str(KITTI), "--sequences", "09", "--no-plots", "--quiet"]
+    assert main([*argv, "--out", str(out)]) == 0
+    assert json.loads((out / "comparison.json").read_text())["estimators"] == ["ex1-none", "ex1.b"]
+    assert json.loads((out / "ex1.b" / "metrics.json").read_text())["estimator"] == "ex1.b"
+    bad = ["evaluate", "--estimator", spec, "--label", "a/b", "--dataset", str(KITTI), "--sequences", "09"]
+    assert main([*bad, "--out", str(tmp_path / "o2")]) == 2
+    assert "--label 'a/b'" in capsys.readouterr().err
+    same = ["evaluate", "--estimator", spec, "--label", "x", "--estimator", spec, "--label", "x"]
+    assert main([*same, "--dataset", str(KITTI), "--sequences", "09", "--out", str(tmp_path / "o3")]) == 2
+    assert "two estimators are called the same" in capsys.readouterr().err
+    assert not (tmp_path / "o2").exists() and not (tmp_path / "o3").exists()
+
+
 # ----------------------------------------------------------------------------------------------
 # bad input
 

@@ -11,22 +11,32 @@ A checkpoint is a ``torch.save`` dict: ``format``, ``version`` (``kittiodom.__ve
 ``iteration``, ``model_config``, ``train_config``, ``sampling`` (the shards' manifest sampling),
 ``labels`` (``euler``/``tmat``), ``stats`` (normalization of this iteration's labels), ``model``,
 ``loss``, ``optimizer``, ``scheduler``, ``scaler`` state dicts, ``epoch`` (epochs done),
-``complete``, ``best``, ``history`` and ``rng`` (torch CPU / CUDA generator states). It holds
-only tensors and plain Python values, so it loads with ``weights_only=True``.
+``complete``, ``best``, ``history`` and ``rng`` (torch CPU / CUDA generator states, uint8
+tensors). It holds only tensors and plain Python values (dicts, lists, tuples, str, int, float,
+bool, None): :func:`save` converts NumPy scalars and arrays to those and refuses anything else, and
+:func:`load` reads with ``torch.load(weights_only=True)``, which never unpickles other objects (a
+file that holds one is refused with a one-line :class:`InputError`).
+
+For inference, :func:`build_model` returns the network with batch norm folded into its weights
+(:func:`~kittiodom.estimators.deep.layers.fold_batchnorm`).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from kittiodom.atomic import atomic_path
 from kittiodom.errors import InputError
 from kittiodom.estimators.deep.config import ModelConfig
+from kittiodom.estimators.deep.layers import fold_batchnorm
 from kittiodom.estimators.deep.loss import LabelCodec, LabelStats
 from kittiodom.estimators.deep.model import OdometryNet
 
@@ -39,30 +49,80 @@ def iteration_dir(run_dir: str | os.PathLike, k: int) -> Path:
     return Path(run_dir) / f"iter_{k}"
 
 
+_PLAIN = (str, int, float, bool, type(None))
+
+
+def plain(value: Any, where: str = "payload") -> Any:
+    """``value`` as what ``torch.load(weights_only=True)`` accepts: tensors, dicts, lists, tuples and
+    plain scalars; NumPy scalars become Python scalars, NumPy arrays tensors. ``TypeError`` for
+    anything else (it could not be loaded back)."""
+    if isinstance(value, torch.Tensor) or type(value) in _PLAIN:
+        return value
+    if isinstance(value, np.generic):
+        return plain(value.item(), where)
+    if isinstance(value, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(value))
+    if isinstance(value, dict):
+        out = OrderedDict() if isinstance(value, OrderedDict) else {}  # state dicts stay OrderedDicts
+        for k, v in value.items():
+            if type(k) not in _PLAIN:
+                raise TypeError(f"checkpoint {where}: key {k!r} of type {type(k).__name__} is not a plain value")
+            out[k] = plain(v, f"{where}[{k!r}]")
+        if hasattr(value, "_metadata"):  # a module state dict's version information
+            out._metadata = plain(value._metadata, f"{where}._metadata")
+        return out
+    if isinstance(value, (list, tuple)):
+        items = [plain(v, f"{where}[{i}]") for i, v in enumerate(value)]
+        return items if isinstance(value, list) else tuple(items)
+    if isinstance(value, _PLAIN):  # subclasses of plain types (e.g. an IntEnum): their plain value
+        for t in (bool, int, float, str):
+            if isinstance(value, t):
+                return t(value)
+    raise TypeError(f"checkpoint {where}: a {type(value).__module__}.{type(value).__name__} is not loadable "
+                    "with weights_only=True; store tensors and plain values")
+
+
 def save(path: str | os.PathLike, payload: dict[str, Any]) -> None:
-    """Write a checkpoint atomically (temporary name, then rename)."""
+    """Write a checkpoint atomically (temporary name, then rename), as plain data (:func:`plain`)."""
+    payload = plain(payload)
     with atomic_path(path) as tmp:
         torch.save(payload, tmp)
 
 
+def _refusal(exc: Exception) -> str:
+    """One line for a failed ``torch.load``."""
+    text = str(exc)
+    unsafe = re.search(r"Unsupported global: GLOBAL (\S+)", text)
+    if unsafe:
+        return (f"refused: the checkpoint holds a pickled {unsafe.group(1)} object, not only tensors and plain "
+                "values (it is read with weights_only=True and is not from kittiodom, or was tampered with)")
+    first = next((line.strip() for line in text.splitlines() if line.strip()), "")
+    return f"unreadable checkpoint ({type(exc).__name__}: {first[:300]})"
+
+
 def load(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Read a checkpoint; :class:`InputError` if it is missing, unreadable or not ours."""
+    """Read a checkpoint; :class:`InputError` (one line, naming the file) if it is missing, unreadable,
+    holds anything but tensors and plain values, or is not ours."""
     path = Path(path)
     if not path.is_file():
         raise InputError("checkpoint not found", path)
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:  # torch raises assorted errors for truncated or foreign files
-        raise InputError(f"unreadable checkpoint ({type(exc).__name__}: {exc})", path) from None
+    except Exception as exc:  # torch raises assorted errors for truncated, foreign or unsafe files
+        raise InputError(_refusal(exc), path) from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise InputError(f"not a {FORMAT} checkpoint", path)
     return payload
 
 
 def build_model(
-    payload: dict[str, Any], device: str | torch.device = "cpu", where: object = None
+    payload: dict[str, Any], device: str | torch.device = "cpu", where: object = None, fold: bool = True
 ) -> tuple[OdometryNet, LabelCodec]:
-    """The network (eval mode, weights loaded) and label codec of a checkpoint."""
+    """The network (eval mode, weights loaded) and label codec of a checkpoint, for inference.
+
+    With ``fold`` (the default) batch norm is merged into the weights (:func:`fold_batchnorm`):
+    the same outputs, faster, but the copy cannot be trained and its state dict differs; pass
+    ``fold=False`` for the network as trained."""
     codec = LabelCodec(payload["labels"], LabelStats.from_dict(payload["stats"]))
     net = OdometryNet(ModelConfig.from_dict(payload["model_config"]), codec.rotation_outputs)
     try:
@@ -74,7 +134,10 @@ def build_model(
             f"{payload.get('version', '?')}): {first[:200]}",
             where,
         ) from None
-    return net.to(device).eval(), codec
+    net = net.eval()
+    if fold:
+        net = fold_batchnorm(net)
+    return net.to(device), codec
 
 
 def read_run(run_dir: str | os.PathLike) -> dict[str, Any]:

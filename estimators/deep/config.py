@@ -26,7 +26,7 @@ GROUP_SIZE = 32
 """Points per ball-query group; the paper does not say, PointNet++ uses 32."""
 
 
-PresetName = Literal["paper", "8k4k", "4k2k", "6k", "small", "tiny"]
+PresetName = Literal["paper", "8k4k", "4k2k", "6k", "small", "small-pool", "tiny"]
 """The model presets (:data:`PRESETS`)."""
 
 
@@ -57,6 +57,10 @@ class ModelConfig:
     """Append the source point's coordinates to the embedding's input (not in the paper; without
     them rotation is not observable by the later layers, see ``docs/deep.md``)."""
     post: SAConfig = field(default_factory=lambda: SAConfig(300, 1.0, GROUP_SIZE, (128, 96, 64)))
+    head: Literal["flatten", "pool"] = "flatten"
+    """What the heads see: ``flatten`` (the paper: the post-SA features of all its points in FPS
+    order, ``npoint × C``) or ``pool`` (their max and mean over the points, ``2C``: independent of
+    the order, far fewer weights; not in the paper)."""
     fc: int = Field(128, ge=1)
     keep_prob: float = Field(0.6, gt=0, le=1)
     """Dropout keep probability on the flattened features."""
@@ -82,7 +86,9 @@ class ModelConfig:
 
     @property
     def flat_features(self) -> int:
-        """Length of the flattened feature vector (19200 for the paper)."""
+        """Length of the feature vector the heads see (19200 for the paper)."""
+        if self.head == "pool":
+            return 2 * self.post.mlp[-1]
         return self.post.npoint * self.post.mlp[-1]
 
     def to_dict(self) -> dict[str, Any]:
@@ -167,6 +173,7 @@ PRESETS = {
         input_ground=None,
     ),
     "small": _small,
+    "small-pool": lambda: dataclasses.replace(_small(), name="small-pool", head="pool"),
     "tiny": _tiny,
 }
 
@@ -243,6 +250,7 @@ TRAIN_DEFAULTS: dict[str, dict[str, Any]] = {
     "4k2k": {"epochs": 40, "batch_size": 8, "lr_step": 10},
     "6k": {"epochs": 40, "batch_size": 8, "lr_step": 10},
     "small": {"epochs": 12, "batch_size": 8, "lr_step": 5},
+    "small-pool": {"epochs": 12, "batch_size": 8, "lr_step": 5},
     "tiny": {"epochs": 4, "batch_size": 4, "lr_step": 3},
 }
 """Per-preset defaults for options the user does not give."""

@@ -38,7 +38,8 @@ class DeepConfig:
     """Parameters of the ``deep`` estimator."""
 
     checkpoint: str = ""
-    """Run folder of ``kittiodom train`` (``RUN_DIR``)."""
+    """Run folder of ``kittiodom train`` (``RUN_DIR``), or ``pretrained`` / ``pretrained:NAME``: a
+    model shipped with kittiodom (``kittiodom estimators --verbose`` lists them)."""
     iterations: int | None = Field(None, ge=1)
     """Use iterations 1..k of the hierarchy (default: all finished ones)."""
     preset: PresetName | None = None
@@ -91,7 +92,7 @@ class DeepEstimator(Estimator):
     """The paper's hierarchical registration network (``kittiodom train`` run folder)."""
 
     name = "deep"
-    description = "hierarchical PointNet++/FlowNet3D odometry network of the paper; use deep:RUN_DIR"
+    description = "hierarchical PointNet++/FlowNet3D odometry network of the paper; use deep:RUN_DIR or deep:pretrained"
     Config = DeepConfig
     spec_param = "checkpoint"
 
@@ -99,8 +100,11 @@ class DeepEstimator(Estimator):
         super().__init__(config)
         c = self.config
         if not c.checkpoint:
-            raise InputError(f"estimator {self.name!r} needs a run folder: --estimator {self.name}:RUN_DIR")
-        run_dir = Path(c.checkpoint)
+            raise InputError(f"estimator {self.name!r} needs a run folder: --estimator {self.name}:RUN_DIR "
+                             f"or the shipped model --estimator {self.name}:pretrained")
+        from kittiodom.estimators.deep import pretrained
+
+        run_dir = pretrained.resolve(c.checkpoint) if pretrained.is_pretrained(c.checkpoint) else Path(c.checkpoint)
         if not run_dir.is_dir():
             raise InputError("run folder not found", run_dir)
         try:

@@ -31,6 +31,7 @@ import itertools
 import math
 import os
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -75,11 +76,13 @@ def available_cpus() -> int:
 
 
 def configure_threads() -> int:
-    """Set torch's CPU threads once per process: intra-op = :func:`available_cpus`, inter-op = 1.
+    """Set torch's CPU threads once per process: intra-op at most :func:`available_cpus`, inter-op 1.
 
-    The intra-op count is left alone when the user chose one: ``OMP_NUM_THREADS`` or
-    ``MKL_NUM_THREADS`` is set, or ``torch.set_num_threads`` changed it after this module was
-    imported. Returns the intra-op thread count in force.
+    torch's default intra-op count is the machine's cores, which in a container limited by a CPU
+    quota or an affinity mask oversubscribes the CPUs it may use; it is lowered to those. It is
+    never raised, and left alone when the user chose it: ``OMP_NUM_THREADS`` or ``MKL_NUM_THREADS``
+    is set, or ``torch.set_num_threads`` changed it after this module was imported. Returns the
+    intra-op thread count in force.
     """
     global _threads_configured
     if not _threads_configured:
@@ -87,7 +90,7 @@ def configure_threads() -> int:
         chosen = any(os.environ.get(v) for v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"))
         if not chosen and torch.get_num_threads() == _THREADS_AT_IMPORT:
             n = available_cpus()
-            if n != torch.get_num_threads():
+            if torch.get_num_threads() > n:
                 torch.set_num_threads(n)
         try:
             torch.set_num_interop_threads(1)
@@ -138,7 +141,8 @@ FPS_BACKENDS = ("auto", "torch", "fpsample", "bucket")
 _BUCKET = 64
 """Points per bucket of the ``bucket`` FPS."""
 _BUCKET_MIN_POINTS = 16384
-"""``auto`` uses the ``bucket`` FPS on CPU when a call has at least this many points (B·N), else fpsample."""
+"""``auto`` uses the ``bucket`` FPS on CPU when a call has at least this many points (B·N), else fpsample
+(its time grows with B·N, the bucket loop's mostly with the number of steps)."""
 
 
 def _morton(q: np.ndarray) -> np.ndarray:
@@ -170,32 +174,42 @@ def _fps_bucket(pts: np.ndarray, npoint: int, start: int) -> np.ndarray:
     order.sort(axis=2)  # each bucket in index order (padding, index N, last)
     padded = order == N
     take = np.where(padded, 0, order).reshape(C, -1)
-    planes = [np.take_along_axis(pts[..., a], take, 1).reshape(C, nb, _BUCKET) for a in range(3)]
-    lo = np.stack([np.where(padded, np.inf, x).min(2) for x in planes], -1).astype(np.float32)
-    hi = np.stack([np.where(padded, -np.inf, x).max(2) for x in planes], -1).astype(np.float32)
-    near = np.where(padded, np.float32(-1.0), np.float32(np.inf)).astype(np.float32)
-    bmax = np.full((C, nb), np.inf, np.float32)
-    bfirst = order[:, :, 0].copy()
+    # the buckets of all clouds along one axis: coordinates (C·nb, 3, bucket); boxes as (3, C, nb)
+    coords = np.stack([np.take_along_axis(pts[..., a], take, 1).reshape(C * nb, _BUCKET) for a in range(3)], 1)
+    inside = ~padded.reshape(C * nb, 1, _BUCKET)
+    lo = np.where(inside, coords, np.inf).min(2).astype(np.float32).reshape(C, nb, 3).transpose(2, 0, 1).copy()
+    hi = np.where(inside, coords, -np.inf).max(2).astype(np.float32).reshape(C, nb, 3).transpose(2, 0, 1).copy()
+    near = np.where(padded, np.float32(-1.0), np.float32(np.inf)).astype(np.float32).reshape(C * nb, _BUCKET)
+    order = order.reshape(C * nb, _BUCKET)
+    bmax = np.full(C * nb, np.inf, np.float32)  # per bucket: largest distance, and the lowest index with it
+    bfirst = order[:, 0].copy()
+    bmax_c, bfirst_c = bmax.reshape(C, nb), bfirst.reshape(C, nb)
+    cloud_of = np.arange(C * nb) // nb
+    flat_pts, base = pts.reshape(-1, 3), np.arange(C) * N
     out = np.empty((C, npoint), np.int64)
     cur = np.full(C, start, np.int64)
-    clouds = np.arange(C)
     shrink = np.float32(1.0 - 1e-5)
     never = np.iinfo(np.int64).max
+    gap, other = np.empty((3, C, nb), np.float32), np.empty((3, C, nb), np.float32)
     for i in range(npoint):
         out[:, i] = cur
-        p = pts[clouds, cur]
-        gap = np.maximum(np.maximum(lo - p[:, None], p[:, None] - hi), np.float32(0.0))
-        bound = np.einsum("cbk,cbk->cb", gap, gap)
-        ci, bi = np.nonzero(bound * shrink <= bmax)
-        dx = planes[0][ci, bi] - p[ci, 0, None]
-        dy = planes[1][ci, bi] - p[ci, 1, None]
-        dz = planes[2][ci, bi] - p[ci, 2, None]
-        d = np.minimum(near[ci, bi], (dx * dx + dy * dy) + dz * dz)
-        near[ci, bi] = d
+        p = flat_pts[base + cur]  # (C, 3)
+        pc = p.T[:, :, None]
+        np.subtract(lo, pc, out=gap)
+        np.subtract(pc, hi, out=other)
+        np.maximum(gap, other, out=gap)
+        np.maximum(gap, 0, out=gap)
+        np.multiply(gap, gap, out=gap)
+        bound = (gap[0] + gap[1]) + gap[2]  # squared distance from p to each box
+        act = np.flatnonzero(bound.reshape(-1) * shrink <= bmax)
+        diff = coords[act] - p[cloud_of[act], :, None]
+        diff *= diff
+        d = np.minimum(near[act], (diff[:, 0] + diff[:, 1]) + diff[:, 2])
+        near[act] = d
         arg = d.argmax(1)
-        bmax[ci, bi] = d[np.arange(len(ci)), arg]
-        bfirst[ci, bi] = order[ci, bi, arg]
-        cur = np.where(bmax == bmax.max(1, keepdims=True), bfirst, never).min(1)
+        bmax[act] = d[np.arange(len(act)), arg]
+        bfirst[act] = order[act, arg]
+        cur = np.where(bmax_c == bmax_c.max(1, keepdims=True), bfirst_c, never).min(1)
     return out
 
 
@@ -205,11 +219,12 @@ def farthest_point_sample(xyz: torch.Tensor, npoint: int, start: int = 0, backen
 
     Each next point is the one whose squared distance (float32) to the already chosen set is
     largest (the first such point on ties). ``backend``: ``torch`` (the tensor loop, any device),
-    ``fpsample`` (``fpsample.fps_sampling``, the same vanilla FPS in C++, one cloud at a time),
-    ``bucket`` (the same in NumPy, all clouds at once, skipping the buckets of points a step
-    cannot change, see :func:`_fps_bucket`) or ``auto`` (for CPU tensors bucket when the call has
-    at least 16384 points, else fpsample; torch otherwise). All give the same indices. Raises
-    ``ValueError`` if ``npoint`` exceeds the points.
+    ``fpsample`` (``fpsample.fps_sampling``, the same vanilla FPS in C++, one cloud at a time; it
+    keeps the last point on ties, so it runs on the reversed cloud), ``bucket`` (the same in NumPy,
+    all clouds at once, skipping the buckets of points a step cannot change, see
+    :func:`_fps_bucket`) or ``auto`` (for CPU tensors bucket when the call has at least 16384
+    points, else fpsample; torch otherwise). All give the same indices. Raises ``ValueError`` if
+    ``npoint`` exceeds the points.
     """
     B, N, _ = xyz.shape
     if npoint > N:
@@ -227,7 +242,9 @@ def farthest_point_sample(xyz: torch.Tensor, npoint: int, start: int = 0, backen
             return torch.from_numpy(_fps_bucket(pts, npoint, start)).to(xyz.device)
         import fpsample
 
-        rows = [fpsample.fps_sampling(pts[b], npoint, start_idx=start).astype(np.int64) for b in range(B)]
+        # fpsample takes the *last* point on ties: run it on the reversed cloud for the first
+        rev = np.ascontiguousarray(pts[:, ::-1])
+        rows = [N - 1 - fpsample.fps_sampling(rev[b], npoint, start_idx=N - 1 - start).astype(np.int64) for b in range(B)]
         return torch.from_numpy(np.stack(rows)).to(xyz.device)
     with torch.autocast(device_type=xyz.device.type, enabled=False):
         xyz = xyz.float()
@@ -275,68 +292,73 @@ def _exact_d2(pts: np.ndarray, queries: np.ndarray, rows: np.ndarray, cols: np.n
     return (diff * diff).sum(-1)
 
 
+_PARALLEL_QUERIES = 20000
+"""kNN queries per cloud from which the KD-tree search uses torch's intra-op thread count as workers."""
+
 _SLACK = 1e-9
 """Relative widening of KD-tree search radii; candidates are then decided by exact float64 distances."""
 
 
-def _nearest_of(tree, flat_pts: np.ndarray, flat_queries: np.ndarray, moved: np.ndarray, which: np.ndarray) -> np.ndarray:
-    """Tree index of the nearest point to queries ``which`` (exact float64 distances, the lowest index on ties)."""
-    near, _ = tree.query(moved[which], k=1)
-    lists = tree.query_ball_point(moved[which], near * (1 + _SLACK) + _SLACK, return_sorted=True)
+def _tree(pts: np.ndarray):
+    from scipy.spatial import cKDTree
+
+    return cKDTree(pts, leafsize=16, balanced_tree=False, compact_nodes=False)
+
+
+def _nearest_exact(tree, pts: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    """Index of the point of ``pts`` (the tree's) nearest to each query, by exact float64 distances,
+    the lowest index on ties."""
+    near, _ = tree.query(queries, k=1)
+    lists = tree.query_ball_point(queries, near * (1 + _SLACK) + _SLACK, return_sorted=True)
     rows, cols = _flatten_lists(lists)
-    d2 = _exact_d2(flat_pts, flat_queries[which], rows, cols)
-    best = np.full(len(which), np.inf)
+    d2 = _exact_d2(pts, queries, rows, cols)
+    best = np.full(len(queries), np.inf)
     np.minimum.at(best, rows, d2)
     hit = d2 == best[rows]
-    first = np.full(len(which), np.iinfo(np.int64).max, np.int64)
+    first = np.full(len(queries), len(pts), np.int64)
     np.minimum.at(first, rows[hit], cols[hit])
     return first
 
 
-def _one_tree(pts: np.ndarray, queries: np.ndarray, reach: float):
-    """One KD-tree for a batch of clouds: cloud b is moved by b·D along x, with D large enough that
-    every query of cloud b is nearer to all of its own cloud's points than to any other cloud's and
-    no search within ``reach`` crosses clouds. Returns the tree and the moved queries (B·S, 3); tree
-    indices are ``b·N + i``. Distances are then recomputed from the unmoved coordinates."""
-    from scipy.spatial import cKDTree
+def _ball_pairs(pts: np.ndarray, cen: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray, object]:
+    """All (centre, point) index pairs with exact float64 squared distance ``< radius²``, sorted by
+    centre then point index, and the points' KD-tree.
 
-    B = pts.shape[0]
-    both = np.concatenate([pts.reshape(-1, 3), queries.reshape(-1, 3)])
-    span = float((both.max(0) - both.min(0)).max()) if len(both) else 0.0
-    step = 3.0 * span + 2.0 * reach + 1.0
-    shift = np.zeros((B, 1, 3))
-    shift[:, 0, 0] = np.arange(B) * step
-    tree = cKDTree((pts + shift).reshape(-1, 3), balanced_tree=False, compact_nodes=False)
-    return tree, (queries + shift).reshape(-1, 3)
+    The pairs come from a dual-tree search (``sparse_distance_matrix``, no Python objects) with a
+    slightly wider radius; its own float64 distance decides each pair except those within a
+    relative 1e-9 of the border, whose distances are recomputed with the reference arithmetic.
+    """
+    tree = _tree(pts)
+    found = _tree(cen).sparse_distance_matrix(tree, radius * (1 + _SLACK) + _SLACK, output_type="ndarray")
+    i, j, v = found["i"].astype(np.int64), found["j"].astype(np.int64), found["v"]
+    inside = v < radius
+    border = np.flatnonzero(np.abs(v - radius) <= _SLACK * radius + _SLACK)
+    if len(border):
+        inside[border] = _exact_d2(pts, cen, i[border], j[border]) < radius * radius
+    key = i[inside] * len(pts) + j[inside]
+    key.sort()
+    return key // len(pts), key % len(pts), tree
 
 
 def _ball_query_kdtree(xyz: torch.Tensor, centres: torch.Tensor, radius: float, nsample: int) -> torch.Tensor:
     pts, cen = _as_float64(xyz), _as_float64(centres)
-    B, N = pts.shape[:2]
-    S = cen.shape[1]
-    G = B * S
-    r2 = float(radius) * float(radius)
-    reach = float(radius) * (1 + _SLACK) + _SLACK
-    tree, moved = _one_tree(pts, cen, reach)
-    flat_pts, flat_cen = pts.reshape(-1, 3), cen.reshape(-1, 3)
-    lists = tree.query_ball_point(moved, reach, workers=max(1, torch.get_num_threads()), return_sorted=True)
-    rows, cols = _flatten_lists(lists)  # cols: b·N + i, in index order within each row
-    keep = _exact_d2(flat_pts, flat_cen, rows, cols) < r2
-    rows, cols = rows[keep], cols[keep]
-    counts = np.bincount(rows, minlength=G)
-    starts = np.cumsum(counts) - counts
-    head = np.empty(G, np.int64)
-    filled = counts > 0
-    head[filled] = cols[starts[filled]]
-    if not filled.all():  # never for set abstraction, whose centres are points of the cloud
-        empty = ~filled
-        head[empty] = _nearest_of(tree, flat_pts, flat_cen, moved, np.flatnonzero(empty))
-    rank = np.arange(len(rows)) - starts[rows]
-    first = rank < nsample
-    out = np.repeat(head[:, None], nsample, axis=1)
-    out[rows[first], rank[first]] = cols[first]
-    out -= (np.arange(G) // S * N)[:, None]  # back to indices within each cloud
-    return torch.from_numpy(out.reshape(B, S, nsample)).to(xyz.device)
+    B, S = cen.shape[:2]
+    out = np.empty((B, S, nsample), np.int64)
+    for b in range(B):
+        rows, cols, tree = _ball_pairs(pts[b], cen[b], float(radius))
+        counts = np.bincount(rows, minlength=S)
+        starts = np.cumsum(counts) - counts
+        head = np.empty(S, np.int64)
+        filled = counts > 0
+        head[filled] = cols[starts[filled]]
+        if not filled.all():  # never for set abstraction, whose centres are points of the cloud
+            head[~filled] = _nearest_exact(tree, pts[b], cen[b][~filled])
+        rank = np.arange(len(rows)) - starts[rows]
+        first = rank < nsample
+        res = np.repeat(head[:, None], nsample, axis=1)
+        res[rows[first], rank[first]] = cols[first]
+        out[b] = res
+    return torch.from_numpy(out).to(xyz.device)
 
 
 def _ball_query_torch(xyz: torch.Tensor, centres: torch.Tensor, radius: float, nsample: int) -> torch.Tensor:
@@ -379,19 +401,21 @@ def ball_query(
 
 
 def _knn_kdtree(xyz: torch.Tensor, queries: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    pts, q = _as_float64(xyz), _as_float64(queries)
-    B, N = pts.shape[:2]
-    S = q.shape[1]
-    tree, moved = _one_tree(pts, q, 0.0)
-    _, idx = tree.query(moved, k=k, workers=max(1, torch.get_num_threads()))
-    idx = np.asarray(idx, np.int64).reshape(B * S, k)
-    rows = np.repeat(np.arange(B * S), k)
-    d2 = _exact_d2(pts.reshape(-1, 3), q.reshape(-1, 3), rows, idx.reshape(-1)).reshape(B * S, k)
-    order = np.lexsort((idx, d2), axis=-1)  # nearest first, the lower index on exact ties
-    idx = np.take_along_axis(idx, order, -1) - (np.arange(B * S) // S * N)[:, None]
-    d2 = np.take_along_axis(d2, order, -1)
-    return (torch.from_numpy(d2.reshape(B, S, k)).float().to(xyz.device),
-            torch.from_numpy(idx.reshape(B, S, k)).to(xyz.device))
+    pts_all, q_all = _as_float64(xyz), _as_float64(queries)
+    B, S = q_all.shape[:2]
+    # scipy starts its worker threads on every call: worth it only for many queries
+    workers = max(1, torch.get_num_threads()) if S >= _PARALLEL_QUERIES else 1
+    idx = np.empty((B, S, k), np.int64)
+    d2 = np.empty((B, S, k), np.float64)
+    rows = np.repeat(np.arange(S), k)
+    for b in range(B):
+        _, i = _tree(pts_all[b]).query(q_all[b], k=k, workers=workers)
+        i = np.asarray(i, np.int64).reshape(S, k)
+        d = _exact_d2(pts_all[b], q_all[b], rows, i.reshape(-1)).reshape(S, k)
+        order = np.lexsort((i, d), axis=-1)  # nearest first, the lower index on exact ties
+        idx[b] = np.take_along_axis(i, order, -1)
+        d2[b] = np.take_along_axis(d, order, -1)
+    return torch.from_numpy(d2).float().to(xyz.device), torch.from_numpy(idx).to(xyz.device)
 
 
 @torch.no_grad()
@@ -418,6 +442,20 @@ def knn(xyz: torch.Tensor, queries: torch.Tensor, k: int, backend: str = "auto")
 
 # --- shared MLP ---------------------------------------------------------------------------------
 
+_workers: tuple[int, int, ThreadPoolExecutor] | None = None
+
+
+def _block_workers(n: int) -> ThreadPoolExecutor:
+    """``n`` threads (kept for the process, remade after a fork) in which torch runs single-threaded."""
+    global _workers
+    if _workers is None or _workers[:2] != (os.getpid(), n):
+        if _workers is not None and _workers[0] == os.getpid():
+            _workers[2].shutdown(wait=False)
+        pool = ThreadPoolExecutor(n, thread_name_prefix="kittiodom-mlp", initializer=torch.set_num_threads, initargs=(1,))
+        _workers = (os.getpid(), n, pool)
+    return _workers[2]
+
+
 
 class SharedMLP(nn.Module):
     """PointNet shared MLP on channels-last maps (..., C): per width a 1x1 convolution (a
@@ -435,7 +473,7 @@ class SharedMLP(nn.Module):
         self.layers = nn.ModuleList(layers)
         self.folded = False
 
-    POOL_ROWS = 8192
+    POOL_ROWS = 16384
     """Rows (group members) per block of :meth:`pool_groups` at inference."""
 
     @property
@@ -470,7 +508,9 @@ class SharedMLP(nn.Module):
         last_relu = bool(rest) and isinstance(rest[-1], nn.ReLU)
         for layer in rest[:-1] if last_relu else rest:
             h = layer(h)
-        h = h.view(-1, k, h.shape[-1]).amax(dim=1)
+        h = h.view(-1, k, h.shape[-1])
+        # amax needs no argmax indices, but its backward is several passes over h; max's is one scatter
+        h = h.max(dim=1).values if torch.is_grad_enabled() and h.requires_grad else h.amax(dim=1)
         return torch.relu(h) if last_relu else h
 
     def pool_groups(self, first: Callable[[int, int], torch.Tensor], groups: int, k: int) -> torch.Tensor:
@@ -478,12 +518,26 @@ class SharedMLP(nn.Module):
 
         Without batch statistics (eval mode, or folded) the groups go through in blocks of about
         ``POOL_ROWS`` rows: every intermediate stays small (in cache, and its memory is reused
-        instead of freshly mapped). Batch norm in training mode needs all rows at once.
+        instead of freshly mapped). Batch norm in training mode needs all rows at once. At
+        inference on CPU the blocks are shared out to ``torch.get_num_threads()`` worker threads
+        running torch single-threaded (:func:`_block_workers`): no thread waits for the others
+        after every operation, which on a busy machine costs a scheduling delay each time.
         """
         step = groups if self._batch_statistics() else max(1, self.POOL_ROWS // k)
         if step >= groups:
             return self.pool(first(0, groups), k)
-        return torch.cat([self.pool(first(g0, min(groups, g0 + step)), k) for g0 in range(0, groups, step)])
+        blocks = [(g0, min(groups, g0 + step)) for g0 in range(0, groups, step)]
+        threads = torch.get_num_threads()
+        if threads > 1 and not torch.is_grad_enabled() and self.first.weight.device.type == "cpu":
+
+            inference = torch.is_inference_mode_enabled()
+
+            def block(bounds: tuple[int, int]) -> torch.Tensor:
+                with torch.inference_mode(inference), torch.no_grad():  # grad modes are per thread
+                    return self.pool(first(*bounds), k)
+
+            return torch.cat(list(_block_workers(threads).map(block, blocks)))
+        return torch.cat([self.pool(first(g0, g1), k) for g0, g1 in blocks])
 
 
 def shared_mlp(in_channels: int, widths: tuple[int, ...] | list[int]) -> SharedMLP:
@@ -523,20 +577,32 @@ class SetAbstraction(nn.Module):
         self.out_channels = mlp[-1]
         self.backend = _check_module_backend(backend)
 
-    def forward(
-        self, xyz: torch.Tensor, features: torch.Tensor | None = None, fps_ordered: bool = False
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``fps_ordered``: ``xyz`` is itself a farthest-point-sampling sequence from its first point
-        (another set abstraction's centres), so its FPS is the prefix ``0..npoint−1``: at every step
-        the point the larger sampling chose is in the subset and ahead of every other candidate."""
-        if self.backend == "torch":
-            return self._forward_reference(xyz, features)
-        B, N, _ = xyz.shape
-        if fps_ordered and self.npoint <= N:
+    def select(self, xyz: torch.Tensor, fps_ordered: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """Index selection only: the centres (B, npoint, 3) and their ball-query groups (B, npoint, nsample).
+
+        ``fps_ordered``: ``xyz`` is itself a farthest-point-sampling sequence from its first point
+        (another set abstraction's centres), so its FPS is the prefix ``0..npoint−1`` and is not
+        computed: at every step the point the larger sampling chose is in the subset, and every
+        other candidate comes after it in the subset's order, ties included.
+        """
+        if fps_ordered and self.npoint <= xyz.shape[1]:
             centres = xyz[:, : self.npoint]
         else:
             centres = index_points(xyz, farthest_point_sample(xyz, self.npoint))
-        group = ball_query(xyz, centres, self.radius, self.nsample)
+        return centres, ball_query(xyz, centres, self.radius, self.nsample)
+
+    def forward(
+        self,
+        xyz: torch.Tensor,
+        features: torch.Tensor | None = None,
+        fps_ordered: bool = False,
+        selection: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``fps_ordered`` as for :meth:`select`; ``selection``: its result, if already computed."""
+        if self.backend == "torch":
+            return self._forward_reference(xyz, features)
+        B, N, _ = xyz.shape
+        centres, group = selection if selection is not None else self.select(xyz, fps_ordered)
         S, K = self.npoint, self.nsample
         flat = _flat_index(group, N)
         offsets = (_gather_rows(xyz, flat).view(B, S, K, 3) - centres.unsqueeze(2)).view(-1, 3)

@@ -64,22 +64,61 @@ class OdometryNet(nn.Module):
         self.dropout = nn.Dropout(p=1.0 - c.keep_prob)
         self.rotation_head = _head(c.flat_features, c.fc, rotation_outputs)
         self.translation_head = _head(c.flat_features, c.fc, 3)
-        set_backend(self, backend)
+        self.set_backend(backend)
 
     def set_backend(self, backend: str) -> OdometryNet:
         """Switch every layer to ``backend`` (``auto`` or ``torch``); returns the network."""
-        return set_backend(self, backend)
+        set_backend(self, backend)
+        self.backend = backend
+        return self
 
-    def encode(self, nonground: torch.Tensor, ground: torch.Tensor | None) -> Encoded:
-        """Shared feature layers of one frame: (B, N, 3) [+ (B, M, 3)] → PREF."""
-        xyz1, f1 = self.sa1(nonground)
-        xyz2, f2 = self.sa2(xyz1, f1, fps_ordered=True)  # sa1's centres are an FPS sequence
+    def _check_ground(self, ground: torch.Tensor | None) -> None:
+        if self.ground is not None and (ground is None or ground.shape[1] == 0):
+            raise ValueError(f"model {self.config.name!r} has a ground branch but got no ground points")
+
+    def select(self, nonground: torch.Tensor, ground: torch.Tensor | None) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+        """Index selection (centres, groups) of the encoder's set abstractions for clouds (B, N, 3) [+ (B, M, 3)]."""
+        self._check_ground(ground)
+        sel = {"sa1": self.sa1.select(nonground)}
+        sel["sa2"] = self.sa2.select(sel["sa1"][0], fps_ordered=True)
+        if self.ground is not None:
+            sel["ground"] = self.ground.select(ground)
+        return sel
+
+    def encode(
+        self, nonground: torch.Tensor, ground: torch.Tensor | None, selection: dict | None = None
+    ) -> Encoded:
+        """Shared feature layers of one frame: (B, N, 3) [+ (B, M, 3)] → PREF (``selection``: from :meth:`select`)."""
+        sel = selection or {}
+        xyz1, f1 = self.sa1(nonground, selection=sel.get("sa1"))
+        xyz2, f2 = self.sa2(xyz1, f1, fps_ordered=True, selection=sel.get("sa2"))  # sa1's centres are an FPS sequence
         if self.ground is None:
             return Encoded(xyz2, f2)
-        if ground is None or ground.shape[1] == 0:
-            raise ValueError(f"model {self.config.name!r} has a ground branch but got no ground points")
-        gx, gf = self.ground(ground)
+        self._check_ground(ground)
+        gx, gf = self.ground(ground, selection=sel.get("ground"))
         return Encoded(torch.cat([gx, xyz2], 1), torch.cat([gf, f2], 1))
+
+    def _batch_statistics(self) -> bool:
+        return any(m.training for m in self.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm))
+
+    def _encode_both(self, src_ng, src_g, tgt_ng, tgt_g) -> tuple[Encoded, Encoded]:
+        """Both frames' PREF. With the fast layers and same-shaped frames, the frames are stacked
+        along the batch: at inference the whole encoder runs once; in training (batch norm
+        statistics are per frame, as in separate passes) only the index selection is shared."""
+        same = src_ng.shape == tgt_ng.shape and (
+            (src_g is None and tgt_g is None) or (src_g is not None and tgt_g is not None and src_g.shape == tgt_g.shape)
+        )
+        if self.backend == "torch" or not same:
+            return self.encode(src_ng, src_g), self.encode(tgt_ng, tgt_g)
+        B = src_ng.shape[0]
+        ng = torch.cat([src_ng, tgt_ng])
+        g = None if src_g is None else torch.cat([src_g, tgt_g])
+        if not self._batch_statistics():
+            both = self.encode(ng, g)
+            return (Encoded(both.xyz[:B], both.features[:B]), Encoded(both.xyz[B:], both.features[B:]))
+        sel = self.select(ng, g)
+        halves = [{k: (c[part], i[part]) for k, (c, i) in sel.items()} for part in (slice(0, B), slice(B, None))]
+        return self.encode(src_ng, src_g, halves[0]), self.encode(tgt_ng, tgt_g, halves[1])
 
     def forward(
         self,
@@ -91,11 +130,13 @@ class OdometryNet(nn.Module):
     ):
         """``(rotation (B, 3|9), translation (B, 3))``; with ``return_features`` also a dict
         ``{"PREF": (source Encoded, target Encoded), "POSF": (B, P, C), "FCLF": (B, flat)}``."""
-        src = self.encode(source_nonground, source_ground)
-        tgt = self.encode(target_nonground, target_ground)
+        src, tgt = self._encode_both(source_nonground, source_ground, target_nonground, target_ground)
         embedded = self.flow(src.xyz, src.features, tgt.xyz, tgt.features)
         _, reduced = self.post(src.xyz, embedded)
-        flat = reduced.flatten(1)
+        if self.config.head == "pool":
+            flat = torch.cat([reduced.max(dim=1).values, reduced.mean(dim=1)], dim=1)
+        else:
+            flat = reduced.flatten(1)
         x = self.dropout(flat)
         rotation, translation = self.rotation_head(x), self.translation_head(x)
         if return_features:

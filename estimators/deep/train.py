@@ -28,7 +28,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from kittiodom import __version__
-from kittiodom.atomic import claim_output_dir, mark_output_dir, write_json, write_text
+from kittiodom.atomic import claim_output_dir, mark_output_dir, output_lock, write_json, write_text
 from kittiodom.errors import InputError, KittiodomError
 from kittiodom.estimators.deep import checkpoint as ckpt
 from kittiodom.estimators.deep.augment import augmentation_rng, random_motions
@@ -468,10 +468,11 @@ def train(
     on_start: Callable[[Trainer], None] | None = None,
 ) -> dict:
     """Train a hierarchical run into ``out``; returns the ``run.json`` summary."""
-    trainer = Trainer(shards, out, config, val_shards, resume, model_config, stop_after, show_progress)
-    if on_start is not None:
-        on_start(trainer)
-    return trainer.run()
+    with output_lock(Path(out), "--out"):
+        trainer = Trainer(shards, out, config, val_shards, resume, model_config, stop_after, show_progress)
+        if on_start is not None:
+            on_start(trainer)
+        return trainer.run()
 
 
 def default_config(preset_name: str, **overrides: Any) -> TrainConfig:

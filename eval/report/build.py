@@ -18,7 +18,7 @@ from pathlib import Path
 import matplotlib.colors
 import pandas as pd
 
-from kittiodom.atomic import atomic_dir, claim_output_dir, mark_output_dir, write_text
+from kittiodom.atomic import atomic_dir, claim_output_dir, mark_output_dir, output_lock, write_text
 from kittiodom.errors import InputError
 from kittiodom.eval.report import plots
 from kittiodom.eval.report.ablation import find_ablations
@@ -68,6 +68,12 @@ def _check_out(out: Path, inputs: list[str]) -> None:
 
 
 def build_report(request: ReportRequest) -> Path:
+    """Write the report (see :func:`_build_report`), one run at a time per ``--out``."""
+    with output_lock(Path(request.out), "--out"):
+        return _build_report(request)
+
+
+def _build_report(request: ReportRequest) -> Path:
     """Write the report folder (atomically: complete or not at all); returns its ``report.html``."""
     results, sequences = load_results(request.inputs)
     aligns = {str(r.run.get("align", r.metrics.get("align"))) for r in results}

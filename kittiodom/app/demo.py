@@ -96,7 +96,15 @@ def plan(config: DemoConfig) -> list[Step]:
     ]
     inputs = [str(results / "baselines")]
     if config.deep:
-        shards, run = w / "shards", w / "tiny"  # labels: deep-tiny, deep+icp-tiny
+        steps.append(
+            # the shipped model (trained on SimKITTI-v1): labels deep-pretrained, deep+icp-pretrained
+            Step("evaluate-pretrained", ["evaluate", "--estimator", "deep:pretrained", "--param", "threads=1",
+                                         "--estimator", "deep+icp:pretrained", "--param", "threads=1",
+                                         "--param", "icp_input=voxel", "--dataset", str(kitti),
+                                         "--sequences", TEST_SEQUENCE, "--out", str(results / "pretrained")],
+                 needs=DEEP, outputs=(results / "pretrained",)))
+        inputs.append(str(results / "pretrained"))
+        shards, run = w / "shards", w / "tiny"  # labels: deep-tiny, deep+icp-tiny: training shown, not accuracy
         steps += [
             Step("simulate-train", ["simulate", "--out", str(kitti), "--sequence-id", TRAIN_SEQUENCE,
                                     "--frames", f"{TRAIN_OFFSET}:{TRAIN_OFFSET + n}", "--seed", str(config.seed), "--workers",

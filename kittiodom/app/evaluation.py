@@ -24,7 +24,15 @@ from typing import Any
 import numpy as np
 
 from kittiodom import __version__, kitti
-from kittiodom.atomic import atomic_dir, claim_output_dir, mark_output_dir, output_kind, read_json, write_json
+from kittiodom.atomic import (
+    atomic_dir,
+    claim_output_dir,
+    mark_output_dir,
+    output_kind,
+    output_lock,
+    read_json,
+    write_json,
+)
 from kittiodom.dataset import KittiOdometry, Sequence, parse_sequences
 from kittiodom.errors import InputError, KittiodomError
 from kittiodom.parsing import parse_frame_range
@@ -43,6 +51,7 @@ class EvaluateRequest:
     """What ``kittiodom evaluate`` was asked to do."""
 
     estimators: list[tuple[str, dict[str, str]]]
+    """``(spec, {parameter: value})`` per ``--estimator``."""
     dataset: str
     sequences: list[str]
     out: str
@@ -52,6 +61,8 @@ class EvaluateRequest:
     plots: bool = True
     progress: bool = True
     command: list[str] = field(default_factory=current_command)
+    labels: list[str | None] | None = None
+    """``--label`` per estimator (``None``: derived from the spec, :func:`labels_for`)."""
 
 
 @dataclass
@@ -162,6 +173,13 @@ def plan(request: EvaluateRequest) -> Plan:
     if request.frames is not None:
         frames = parse_frame_range(request.frames, "--frames", open_ended=True, min_frames=2)
     labels = labels_for([spec for spec, _ in request.estimators])
+    for i, given in enumerate(request.labels or []):
+        if given is not None:
+            if not re.fullmatch(r"[A-Za-z0-9_.+-]+", given):
+                raise InputError(f"--label {given!r}: use letters, digits and . _ + - only (it names a folder)")
+            labels[i] = given
+    if len(set(labels)) != len(labels):
+        raise InputError(f"--label: two estimators are called the same ({', '.join(labels)})")
     methods = [Method(label, spec, dict(params), registry.create(spec, params))
                for label, (spec, params) in zip(labels, request.estimators, strict=True)]
     for seq in sequences:  # every ground truth and calibration up front: a bad file fails before any work
@@ -372,7 +390,15 @@ def write_comparison(folder: Path, docs: dict[str, dict], scored: dict[str, list
 
 
 def evaluate(request: EvaluateRequest) -> dict[str, dict]:
-    """Run the request; returns ``{label: metrics document}``. Raises :class:`KittiodomError`."""
+    """Run the request; returns ``{label: metrics document}``. Raises :class:`KittiodomError`.
+
+    One run at a time writes an ``OUT_DIR`` (:func:`kittiodom.atomic.output_lock`).
+    """
+    with output_lock(Path(request.out), "--out"):
+        return _evaluate(request)
+
+
+def _evaluate(request: EvaluateRequest) -> dict[str, dict]:
     from kittiodom.eval.results import format_table
 
     plan_ = plan(request)

@@ -55,6 +55,10 @@ def run(args: argparse.Namespace) -> int:
     from kittiodom.provenance import jsonable
 
     entries = [describe(name, target, name in BUILTIN) for name, target in available().items()]
+    shipped = _pretrained() if "deep" in available() else []
+    for e in entries:
+        if e["name"] in ("deep", "deep+icp"):
+            e["pretrained"] = [f"{e['name']}:pretrained" + ("" if n == shipped_default() else f":{n}") for n in shipped]
     if args.json:
         print(json.dumps(jsonable(entries), indent=2))
         return 0
@@ -74,4 +78,18 @@ def run(args: argparse.Namespace) -> int:
                 print(line.rstrip())
                 if p["doc"]:
                     print(f"{pad}      {p['doc']}")
+            if e.get("pretrained"):
+                print(f"{pad}  shipped models: {', '.join(e['pretrained'])} (see kittiodom/data/pretrained/*/MODEL_CARD.md)")
     return 0
+
+
+def _pretrained() -> list[str]:
+    from kittiodom.estimators.deep.pretrained import available
+
+    return available()
+
+
+def shipped_default() -> str:
+    from kittiodom.estimators.deep.pretrained import DEFAULT
+
+    return DEFAULT

@@ -10,8 +10,16 @@ HELP = "score estimators (or trajectory files) against KITTI ground truth: drift
 class _EstimatorAction(argparse.Action):
     def __call__(self, parser, namespace, values, option_string=None):
         items = getattr(namespace, "estimators", None) or []
-        items.append({"spec": values, "params": {}})
+        items.append({"spec": values, "params": {}, "label": None})
         namespace.estimators = items
+
+
+class _LabelAction(argparse.Action):
+    def __call__(self, parser, namespace, values, option_string=None):
+        items = getattr(namespace, "estimators", None)
+        if not items:
+            parser.error("--label must follow the --estimator it names")
+        items[-1]["label"] = values
 
 
 class _ParamAction(argparse.Action):
@@ -44,6 +52,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="a parameter of the --estimator before it (see `kittiodom estimators --verbose`)",
     )
+    p.add_argument(
+        "--label",
+        action=_LabelAction,
+        metavar="NAME",
+        help="name of the --estimator before it in results and reports (default: from its spec)",
+    )
     p.add_argument("--dataset", required=True, metavar="KITTI_ROOT", help="folder holding poses/ and sequences/")
     p.add_argument("--sequences", nargs="+", required=True, metavar="SEQ", help="ids or ranges: 09 10, 00-10")
     p.add_argument("--align", default="none", choices=("none", "se3", "sim3", "scale"), help="alignment (default none)")
@@ -64,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
 
     request = EvaluateRequest(
         estimators=[(e["spec"], e["params"]) for e in args.estimators],
+        labels=[e["label"] for e in args.estimators],
         dataset=args.dataset,
         sequences=args.sequences,
         align=args.align,

@@ -56,8 +56,7 @@ def read_points(path: str):
         raise InputError(f"unsupported scan format {suffix or '(none)'!r}: use .bin (KITTI), .ply or .pcd", p)
     if len(points) == 0:
         raise InputError(f"scan holds no point (empty, or not a valid {suffix[1:]} file)", p)
-    if not np.isfinite(points[:, :3]).all():
-        raise InputError("scan holds non-finite coordinates", p)
+    kitti.check_scan(points, p)
     return points
 
 

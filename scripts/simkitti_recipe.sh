@@ -1,0 +1,52 @@
+#!/usr/bin/env bash
+# The shipped model's recipe, end to end on a 2-core CPU machine (about 2 hours):
+#   SimKITTI-v1 (simulate) -> shards (prepare) -> the `small` model, 2 hierarchical iterations with
+#   motion augmentation (train) -> 09 and 10 with every estimator (evaluate) -> reports/simkitti (report).
+#
+#   bash scripts/simkitti_recipe.sh [WORK_DIR] [REPORT_DIR]      (defaults runs/simkitti-v1, reports/simkitti)
+#
+# Every step resumes when rerun (finished steps are skipped by the commands themselves).
+# Set TOY=1 for the same pipeline at toy size in a minute (what CI runs: tests/test_recipe.py).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+WORK="${1:-runs/simkitti-v1}"
+REPORT="${2:-reports/simkitti}"
+K="${KITTIODOM:-.venv/bin/kittiodom}"
+export KITTIODOM_NO_PROGRESS="${KITTIODOM_NO_PROGRESS:-0}"
+
+PROTOCOL=simkitti-v1 SAMPLING=2k+1k PRESET=small EPOCHS=2 LR_STEP=1 ITERATIONS=2 THREADS=2 WORKERS=2
+if [ "${TOY:-0}" = "1" ]; then
+  PROTOCOL=simkitti-toy SAMPLING=256+128 PRESET=tiny EPOCHS=1 THREADS=1 WORKERS=1
+fi
+DATA="$WORK/data" VAL="$WORK/data-validation" SHARDS="$WORK/shards" RUN="$WORK/model" EVAL="$WORK/eval"
+
+step() { echo "== $* ($(date +%H:%M:%S))"; }
+
+step simulate
+$K simkitti --out "$DATA" --validation-out "$VAL" --protocol "$PROTOCOL" --workers "$WORKERS"
+
+step prepare
+$K prepare --dataset "$DATA" --sequences 00-08 --train-sequences 00-08 --sampling "$SAMPLING" --augment \
+  --out "$SHARDS/train" --workers "$WORKERS"
+$K prepare --dataset "$VAL" --sequences 08 --train-sequences 08 --sampling "$SAMPLING" --out "$SHARDS/val"
+
+step train
+if [ -f "$RUN/run.json" ]; then RESUME=--resume; else RESUME=; fi
+$K train --shards "$SHARDS/train" --val-shards "$SHARDS/val" --out "$RUN" --preset "$PRESET" \
+  --iterations "$ITERATIONS" --epochs "$EPOCHS" --lr-step "$LR_STEP" --param augment=1.0 --threads "$THREADS" \
+  --seed 0 $RESUME
+
+step evaluate
+$K evaluate --estimator identity --estimator constant-velocity --estimator icp --estimator icp --param init=identity --label icp-from-identity \
+  --estimator kiss-icp --dataset "$DATA" --sequences 09 10 --out "$EVAL/baselines"
+DEEP=()
+for k in $(seq 1 "$ITERATIONS"); do
+  DEEP+=(--estimator "deep:$RUN" --param "iterations=$k" --param "threads=$THREADS" --label "deep-it$k")
+done
+$K evaluate "${DEEP[@]}" --estimator "deep+icp:$RUN" --param "threads=$THREADS" --label deep+icp --dataset "$DATA" --sequences 09 10 \
+  --out "$EVAL/deep"
+
+step report
+$K report "$EVAL/baselines" "$EVAL/deep" --out "$REPORT" --literature paper \
+  --title "SimKITTI-v1: the paper's protocol on simulated KITTI (train 00-08, test 09 and 10)"
+step done
