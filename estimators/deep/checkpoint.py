@@ -158,8 +158,13 @@ def trained_iterations(run_dir: str | os.PathLike) -> int:
     """Number of consecutive iterations 1..K whose training finished."""
     k = 0
     while True:
-        last = iteration_dir(run_dir, k + 1) / "last.pt"
-        if not last.is_file() or not load(last).get("complete"):
+        folder = iteration_dir(run_dir, k + 1)
+        last = folder / "last.pt"
+        if not last.is_file():  # an exported (inference-only) run keeps best.pt alone, marked complete
+            last = folder / "best.pt"
+            if not last.is_file() or not load(last).get("exported"):
+                return k
+        if not load(last).get("complete"):
             return k
         k += 1
 

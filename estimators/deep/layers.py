@@ -9,9 +9,11 @@ Index selection (FPS, ball query, kNN) has two implementations of the same defin
   ``|a|² + |b|² − 2a·b`` in float32 (one matrix product), so a point within ~3e-4 m² of a ball's
   border at 50 m from the origin, or a near-tie between neighbours, may be decided differently
   from exact arithmetic. FPS is a tensor loop (one step per sampled point).
-- CPU methods (``backend="auto"`` for CPU tensors): ball query and kNN by a KD-tree
-  (``scipy.spatial.cKDTree``, ``workers`` = torch's intra-op threads) with the distances of the
-  candidates recomputed exactly in float64; FPS by ``fpsample`` (the same vanilla FPS in C++).
+- CPU methods (``backend="auto"`` for CPU tensors): ball query by a KD-tree dual search
+  (``scipy.spatial.cKDTree.sparse_distance_matrix``) and kNN by ``cKDTree.query``, both decided
+  by exact float64 distances; FPS by a NumPy loop over buckets of points (all clouds of a call at
+  once, skipping buckets a step cannot change) or ``fpsample`` for small calls. They equal the
+  brute-force definitions, ties included (``tests/test_deep_fast.py``).
 
 Either way index selection runs with autocast disabled, so mixed precision never changes which
 points are chosen.
@@ -19,9 +21,11 @@ points are chosen.
 Set abstraction and flow embedding compute their first MLP layer without building the grouped
 input: a ``Linear`` of a concatenation ``[offsets, features]`` is the sum of a ``Linear`` of each
 part, so the feature part is computed once per *point* and gathered (once) for every group
-member, and only the 3 (or 4) offset channels are computed per member. The result is the same
-up to float rounding; ``backend="torch"`` on the modules keeps the previous implementation
-(tensor ball query / kNN, concatenated group features) as the reference.
+member, and only the 3 (or 4) offset channels are computed per member. At inference the MLP runs
+in blocks that stay in cache (:meth:`SharedMLP.pool_groups`), and :func:`fold_batchnorm` merges
+batch norm into the weights. The result is the same up to float rounding; ``backend="torch"`` on
+the modules keeps the previous implementation (tensor ball query / kNN, concatenated group
+features) as the reference.
 """
 
 from __future__ import annotations
@@ -473,7 +477,7 @@ class SharedMLP(nn.Module):
         self.layers = nn.ModuleList(layers)
         self.folded = False
 
-    POOL_ROWS = 16384
+    POOL_ROWS = 4096
     """Rows (group members) per block of :meth:`pool_groups` at inference."""
 
     @property
