@@ -157,8 +157,8 @@ def mark_output_dir(path: str | os.PathLike, kind: str) -> None:
 def output_lock(path: str | os.PathLike, what: str = "--out") -> Iterator[None]:
     """Hold the one writer's lock of output folder ``path`` while the block runs.
 
-    The lock is an ``flock`` on ``.NAME.lock`` beside the folder, released when the block ends or
-    the process dies. A second kittiodom run writing the same folder meanwhile is refused with an
+    The lock is an ``flock`` on ``.NAME.lock`` beside the folder, removed and released when the
+    block ends (released by the system if the process dies). A second kittiodom run writing the same folder meanwhile is refused with an
     :class:`~kittiodom.errors.InputError` instead of interleaving its files with the first's.
     """
     import fcntl
@@ -168,15 +168,24 @@ def output_lock(path: str | os.PathLike, what: str = "--out") -> Iterator[None]:
     path = Path(path).resolve()
     path.parent.mkdir(parents=True, exist_ok=True)
     lock = path.parent / f".{path.name}.lock"
-    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
+    while True:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise InputError(f"{what}: another kittiodom run is writing this folder now; wait for it to finish "
+                             "or choose another folder", path) from None
+        try:
+            if os.stat(lock).st_ino == os.fstat(fd).st_ino:
+                break  # the lock file is still the one on disk (not removed by a run that just ended)
+        except FileNotFoundError:
+            pass
         os.close(fd)
-        raise InputError(f"{what}: another kittiodom run is writing this folder now; wait for it to finish "
-                         "or choose another folder", path) from None
     try:
         yield
     finally:
+        with contextlib.suppress(FileNotFoundError):
+            lock.unlink()  # removed while still held: a run waiting on the old file retries above
         fcntl.flock(fd, fcntl.LOCK_UN)
         os.close(fd)

@@ -25,7 +25,8 @@ def test_verbose_lists_parameters_with_defaults(capsys):
     assert "max_correspondence_distance" in out and "point-to-plane|point-to-point" in out
     assert "correct_scan" in out and "speed" in out and "0.958" in out
     assert "kind: trajectory source; spec: file:DIR" in out
-    assert "kind: estimator, sequence pipeline (not pairwise)" in out and "kind: estimator, pairwise" in out
+    assert "kind: estimator, pairwise" in out
+    assert "shipped models: deep:pretrained" in out  # the shipped model (kittiodom/data/pretrained)
     voxel = next(ln for ln in out.splitlines() if ln.split()[:1] == ["voxel_size"] and "0.3" in ln)
     assert voxel.split()[1:] == ["float", "default", "0.3", ">", "0"]  # name, type, default, range
     assert "Voxel edge for ``input=voxel``" in out  # the field's docstring
@@ -44,7 +45,8 @@ def test_json(capsys):
     assert icp["parameters"]["max_iterations"]["range"] == ">= 1"
     assert icp["parameters"]["method"]["type"] == "point-to-plane|point-to-point"
     kiss = entries["kiss-icp"]
-    assert kiss["pairwise"] is False
+    assert kiss["pairwise"] is True  # a fresh pipeline registers two scans; in a sequence it keeps its map
+    assert entries["deep"]["pretrained"] == ["deep:pretrained"]
     assert kiss["parameters"]["voxel_size"]["default"] is None and kiss["parameters"]["voxel_size"]["optional"]
     assert entries["file"]["kind"] == "trajectory source" and "pairwise" not in entries["file"]
     assert entries["file"]["spec"] == "file:DIR"

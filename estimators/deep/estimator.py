@@ -143,6 +143,13 @@ class DeepEstimator(Estimator):
     def _clouds(self, source: DeepInput, target: DeepInput):
         import torch
 
+        for cloud in (source, target):
+            counts = (len(cloud.nonground), len(cloud.ground))
+            if counts != (self.sampling.nonground, self.sampling.ground):
+                raise InputError(
+                    f"the model was trained on {self.sampling.name} sampling ({self.sampling.nonground} non-ground + "
+                    f"{self.sampling.ground} ground points), got clouds of {counts[0]} + {counts[1]}: give raw scans "
+                    f"(they are sampled as in training) or clouds prepared with --sampling {self.sampling.name}")
         self.model_config.check_sampling(
             {"name": "input", "nonground": len(source.nonground), "ground": len(source.ground),
              "split": self.model_config.split}

@@ -10,10 +10,14 @@ HELP = "simulate SimKITTI: sequences 00-10 along the real KITTI trajectories, on
 
 
 def _default_poses_root() -> Path:
-    """The KITTI ground truth shipped with a checkout (tests/data/kitti), if present."""
+    """The KITTI ground truth of a checkout (``tests/data/kitti``): the package's own checkout,
+    else the working directory's."""
     import kittiodom
 
-    return Path(kittiodom.__file__).resolve().parents[1] / "tests" / "data" / "kitti"
+    for base in (Path(kittiodom.__file__).resolve().parents[1], Path.cwd()):
+        if (base / "tests" / "data" / "kitti" / "poses").is_dir():
+            return base / "tests" / "data" / "kitti"
+    return Path("tests/data/kitti")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -1,0 +1,81 @@
+"""Shipped models: export of a run for inference, ``deep:pretrained``, and their bad input."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from test_deep_shards_fixture import make_shards  # noqa: E402
+
+from kittiodom.app.cli import main  # noqa: E402
+from kittiodom.errors import InputError  # noqa: E402
+from kittiodom.estimators.deep import pretrained  # noqa: E402
+from kittiodom.estimators.deep.train import default_config, train  # noqa: E402
+from kittiodom.estimators.registry import create  # noqa: E402
+from kittiodom.kitti import read_scan  # noqa: E402
+from kittiodom.shards import ShardDataset  # noqa: E402
+
+SCANS = Path(__file__).resolve().parent / "data" / "kitti" / "sequences" / "00" / "velodyne"
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pretrained")
+    shards = make_shards(root / "shards", frames=4, nonground=384, ground=128)
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    train(shards, root / "run", default_config("tiny", epochs=2, iterations=2, batch_size=2), show_progress=False)
+    torch.set_num_threads(before)
+    return shards, root / "run"
+
+
+def _size(folder: Path) -> int:
+    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
+
+
+def test_an_exported_run_estimates_exactly_as_the_run(run, tmp_path):
+    shards, run_dir = run
+    out = pretrained.export_run(run_dir, tmp_path / "model")
+    assert sorted(p.name for p in (out / "iter_1").iterdir()) == ["best.pt", "metrics.csv"]
+    assert _size(out) < _size(run_dir) / 2  # no optimizer, scheduler or last.pt
+    p = ShardDataset(shards).pair(0)
+    clouds = (p.source_nonground, p.source_ground), (p.target_nonground, p.target_ground)
+    a = create(f"deep:{run_dir}").register(*clouds).transformation
+    b = create(f"deep:{out}").register(*clouds).transformation
+    np.testing.assert_array_equal(a, b)
+    assert len(create(f"deep:{out}").chain) == 2
+    assert len(create(f"deep:{out}", {"iterations": "1"}).chain) == 1
+
+
+def test_the_shipped_model_registers_real_scans():
+    names = pretrained.available()
+    assert pretrained.DEFAULT in names
+    est = create("deep:pretrained", {"threads": "1"})
+    assert est.model_config.name == "small" and len(est.chain) >= 2
+    T = est.register(est.preprocess(read_scan(SCANS / "000094.bin")), est.preprocess(read_scan(SCANS / "000095.bin")))
+    T = T.transformation
+    assert np.isfinite(T).all() and np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6)
+    assert -1.5 < T[0, 3] < 0.0  # the car drives forward: points move backwards into the next frame
+    card = (pretrained.resolve("pretrained") / "MODEL_CARD.md").read_text()
+    assert "simkitti" in card.lower() and "kittiodom train" in card
+    files = [p for p in pretrained.resolve("pretrained").rglob("*") if p.is_file()]
+    assert sum(p.stat().st_size for p in files) <= 20 * 2**20
+
+
+def test_bad_pretrained_input_is_one_line(capsys):
+    with pytest.raises(InputError, match="no pretrained model 'nope'; shipped: pretrained:simkitti-v1-small"):
+        create("deep:pretrained:nope")
+    est = create("deep:pretrained", {"threads": "1"})
+    n, m = est.sampling.nonground, est.sampling.ground
+    rng = np.random.default_rng(0)
+    wrong = (rng.normal(0, 10, (2 * n, 3)).astype(np.float32), rng.normal(0, 10, (m, 3)).astype(np.float32))
+    with pytest.raises(InputError, match=f"trained on {est.sampling.name} sampling"):
+        est.register(wrong, wrong)
+    scan = str(SCANS / "000094.bin")
+    assert main(["register", "--estimator", "deep:pretrained:nope", scan, scan]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "no pretrained model 'nope'" in err and len(err.splitlines()) == 1
