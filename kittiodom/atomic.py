@@ -158,8 +158,9 @@ def output_lock(path: str | os.PathLike, what: str = "--out") -> Iterator[None]:
     """Hold the one writer's lock of output folder ``path`` while the block runs.
 
     The lock is an ``flock`` on ``.NAME.lock`` beside the folder, removed and released when the
-    block ends (released by the system if the process dies). A second kittiodom run writing the same folder meanwhile is refused with an
-    :class:`~kittiodom.errors.InputError` instead of interleaving its files with the first's.
+    block ends (released by the system if the process dies). A second kittiodom run writing the
+    same folder meanwhile is refused with an :class:`~kittiodom.errors.InputError` instead of
+    interleaving its files with the first's.
     """
     import fcntl
 

@@ -120,7 +120,7 @@ def test_deep_bad_input(run, tmp_path):
     with pytest.raises(InputError, match="unreadable checkpoint"):
         ckpt.load(bad / "last.pt")
     est = create(f"deep:{run_dir}")
-    with pytest.raises(InputError, match=r"trained on 1024\+256 sampling \(1024 non-ground \+ 256 ground points\), got clouds of 50 \+ 256"):
+    with pytest.raises(InputError, match=r"1024 non-ground \+ 256 ground points\), got clouds of 50 \+ 256"):
         est.register((np.zeros((50, 3)), np.zeros((256, 3))), (np.zeros((50, 3)), np.zeros((256, 3))))
 
 
