@@ -1,0 +1,33 @@
+"""The shipped model's recipe (scripts/simkitti_recipe.sh) end to end, at toy size (TOY=1)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(importlib.util.find_spec("torch") is None, reason="the deep model needs PyTorch")
+def test_recipe_runs_end_to_end_at_toy_size(tmp_path):
+    work, report = tmp_path / "work", tmp_path / "report"
+    env = {**os.environ, "TOY": "1", "KITTIODOM_NO_PROGRESS": "1", "MPLBACKEND": "Agg",
+           "KITTIODOM": str(Path(sys.executable).with_name("kittiodom"))}
+    out = subprocess.run(["bash", str(ROOT / "scripts" / "simkitti_recipe.sh"), str(work), str(report)], env=env,
+                         capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    for step in ("simulate", "prepare", "train", "evaluate", "report", "done"):
+        assert f"== {step}" in out.stdout
+    deep = json.loads((work / "eval" / "deep" / "comparison.json").read_text())
+    assert deep["estimators"] == ["deep-it1", "deep-it2", "deep+icp"]
+    baselines = json.loads((work / "eval" / "baselines" / "comparison.json").read_text())
+    assert baselines["estimators"] == ["identity", "constant-velocity", "icp", "icp-from-identity", "kiss-icp"]
+    md = (report / "report.md").read_text()
+    assert "deep-it2" in md and "[quoted]" in md and "09" in md and "10" in md
