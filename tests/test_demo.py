@@ -145,8 +145,8 @@ def test_changed_step_reruns_itself_and_everything_after_it(tmp_path, monkeypatc
     monkeypatch.setattr(demo, "check_available", lambda steps: None)
     config = demo.DemoConfig(work=tmp_path / "w", report=tmp_path / "r", frames=30)
     demo.run_demo(config)
-    assert [c[0] for c in calls] == ["simulate", "evaluate", "simulate", "prepare", "prepare", "train", "evaluate",
-                                     "report"]
+    assert [c[0] for c in calls] == ["simulate", "evaluate", "evaluate", "simulate", "prepare", "prepare", "train",
+                                     "evaluate", "report"]
     calls.clear()
     demo.run_demo(config)
     assert [c[0] for c in calls] == ["report"]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 from pathlib import Path
 
 import numpy as np
@@ -73,7 +75,7 @@ def test_bad_pretrained_input_is_one_line(capsys):
     n, m = est.sampling.nonground, est.sampling.ground
     rng = np.random.default_rng(0)
     wrong = (rng.normal(0, 10, (2 * n, 3)).astype(np.float32), rng.normal(0, 10, (m, 3)).astype(np.float32))
-    with pytest.raises(InputError, match=f"trained on {est.sampling.name} sampling"):
+    with pytest.raises(InputError, match=f"trained on {re.escape(est.sampling.name)} sampling"):
         est.register(wrong, wrong)
     scan = str(SCANS / "000094.bin")
     assert main(["register", "--estimator", "deep:pretrained:nope", scan, scan]) == 2
