@@ -14,7 +14,7 @@ REPORT="${2:-reports/simkitti}"
 K="${KITTIODOM:-.venv/bin/kittiodom}"
 export KITTIODOM_NO_PROGRESS="${KITTIODOM_NO_PROGRESS:-0}"
 
-PROTOCOL=simkitti-v1 SAMPLING=2k+1k PRESET=small EPOCHS=2 LR_STEP=1 ITERATIONS=2 THREADS=2 WORKERS=2
+PROTOCOL=simkitti-v1 SAMPLING=2k+1k PRESET=small EPOCHS=2 LR_STEP=1 ITERATIONS=2 THREADS=1 WORKERS=2
 if [ "${TOY:-0}" = "1" ]; then
   PROTOCOL=simkitti-toy SAMPLING=256+128 PRESET=tiny EPOCHS=1 THREADS=1 WORKERS=1
 fi
@@ -43,7 +43,9 @@ DEEP=()
 for k in $(seq 1 "$ITERATIONS"); do
   DEEP+=(--estimator "deep:$RUN" --param "iterations=$k" --param "threads=$THREADS" --label "deep-it$k")
 done
-$K evaluate "${DEEP[@]}" --estimator "deep+icp:$RUN" --param "threads=$THREADS" --label deep+icp --dataset "$DATA" --sequences 09 10 \
+$K evaluate "${DEEP[@]}" --estimator "deep+icp:$RUN" --param "threads=$THREADS" --label deep+icp \
+  --estimator "deep+icp:$RUN" --param "threads=$THREADS" --param icp_input=voxel --label deep+icp-voxel \
+  --dataset "$DATA" --sequences 09 10 \
   --out "$EVAL/deep"
 
 step report

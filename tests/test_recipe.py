@@ -26,7 +26,7 @@ def test_recipe_runs_end_to_end_at_toy_size(tmp_path):
     for step in ("simulate", "prepare", "train", "evaluate", "report", "done"):
         assert f"== {step}" in out.stdout
     deep = json.loads((work / "eval" / "deep" / "comparison.json").read_text())
-    assert deep["estimators"] == ["deep-it1", "deep-it2", "deep+icp"]
+    assert deep["estimators"] == ["deep-it1", "deep-it2", "deep+icp", "deep+icp-voxel"]
     baselines = json.loads((work / "eval" / "baselines" / "comparison.json").read_text())
     assert baselines["estimators"] == ["identity", "constant-velocity", "icp", "icp-from-identity", "kiss-icp"]
     md = (report / "report.md").read_text()
