@@ -113,6 +113,6 @@ def test_every_package_folder_is_installed():
         for init in (ROOT / folder).rglob("__init__.py"):
             rel = init.parent.relative_to(ROOT / folder).parts
             found.add(".".join([name, *rel]))
-    assert found | {"kittiodom.data"} == listed  # kittiodom/data holds package data, no code
+    assert found | {"kittiodom.data", "kittiodom.data.pretrained"} == listed  # package data, no code
     assert project["package-dir"] == {"kittiodom": "kittiodom", "kittiodom.estimators": "estimators",
                                       "kittiodom.eval": "eval"}

@@ -54,6 +54,8 @@ def test_the_wheel_installs_one_top_level_name(wheel):
     assert recorded - dist_info == {"kittiodom"}
     assert "kittiodom/estimators/base.py" in names and "kittiodom/eval/metrics.py" in names
     assert "kittiodom/data/literature.json" in names
+    shipped = "kittiodom/data/pretrained/simkitti-v1-small/"
+    assert {shipped + f for f in ("run.json", "MODEL_CARD.md", "iter_1/best.pt", "iter_2/best.pt")} <= set(names)
 
 
 def test_the_wheel_works_alone_and_the_old_names_are_gone(unpacked, tmp_path):
