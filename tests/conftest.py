@@ -40,3 +40,14 @@ def tiny_kitti_root(tmp_path):
         return root
 
     return make
+
+
+@pytest.fixture
+def one_torch_thread():
+    """One torch thread for the test: small tensors run as fast on one, and far faster when the
+    machine's cores are shared (test modules use it with ``pytestmark``)."""
+    torch = pytest.importorskip("torch")
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -18,13 +18,7 @@ from kittiodom.estimators.deep import layers  # noqa: E402
 from kittiodom.estimators.deep.config import preset  # noqa: E402
 from kittiodom.estimators.deep.model import OdometryNet  # noqa: E402
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _cloud(B, N, seed, scale):

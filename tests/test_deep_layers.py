@@ -7,14 +7,7 @@ torch = pytest.importorskip("torch")
 
 from kittiodom.estimators.deep import layers  # noqa: E402
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one thread is faster than several, and far faster on a shared machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _cloud(B, N, seed, scale=2.0):

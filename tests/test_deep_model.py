@@ -8,14 +8,7 @@ from kittiodom.errors import InputError  # noqa: E402
 from kittiodom.estimators.deep.config import PRESETS, ModelConfig, preset  # noqa: E402
 from kittiodom.estimators.deep.model import OdometryNet  # noqa: E402
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one thread is faster than several, and far faster on a shared machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _clouds(B, n, m, seed=0):

@@ -15,14 +15,7 @@ from kittiodom.errors import InputError  # noqa: E402
 from kittiodom.estimators.deep import checkpoint as ckpt  # noqa: E402
 from kittiodom.estimators.deep.train import default_config, train  # noqa: E402
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one thread is faster than several, and far faster on a shared machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
