@@ -375,7 +375,7 @@ def test_python_m_kittiodom_evaluate_sequence_00_stays_light(tmp_path):
     results.mkdir()
     shutil.copy(TRAJECTORIES / "kitti00_orb_slam2.txt", results / "00.txt")
     (tmp_path / "wrap.py").write_text(WRAPPER)
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # the installed kittiodom only
     cmd = [sys.executable, str(tmp_path / "wrap.py"), "evaluate", "--estimator", f"file:{results}"]
     cmd += ["--dataset", str(KITTI), "--sequences", "00", "--out", str(tmp_path / "out")]
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=tmp_path, timeout=120)

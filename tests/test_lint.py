@@ -22,5 +22,5 @@ def test_cli_start_up_imports_no_heavy_library():
         "heavy = [m for m in ('open3d', 'torch', 'matplotlib', 'h5py', 'pandas', 'scipy') if m in sys.modules]\n"
         "print(','.join(heavy))\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-P", "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "", f"imported at CLI start-up: {out.stdout.strip()}"

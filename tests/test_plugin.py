@@ -100,7 +100,7 @@ def test_pip_installed_plugin(tmp_path):
         check=True, env=env, capture_output=True, timeout=300,
     )
     assert (target / PACKAGE / "__init__.py").is_file()
-    env["PYTHONPATH"] = os.pathsep.join([str(target), str(ROOT)])
+    env["PYTHONPATH"] = str(target)  # kittiodom itself: the installed package (editable or wheel)
     listing = subprocess.run(
         [sys.executable, "-m", "kittiodom", "estimators"], env=env, cwd=tmp_path, capture_output=True, text=True,
         timeout=120,
@@ -108,7 +108,7 @@ def test_pip_installed_plugin(tmp_path):
     assert listing.returncode == 0, listing.stderr
     assert any(ln.startswith("example-centroid") and "plugin" in ln for ln in listing.stdout.splitlines())
     # and without the plugin on the path, it is gone
-    env["PYTHONPATH"] = str(ROOT)
+    env.pop("PYTHONPATH")
     bare = subprocess.run([sys.executable, "-m", "kittiodom", "estimators"], env=env, cwd=tmp_path,
                           capture_output=True, text=True, timeout=120)
     assert bare.returncode == 0 and "example-centroid" not in bare.stdout

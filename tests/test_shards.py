@@ -155,6 +155,6 @@ def test_reader_does_not_import_torch(shards):
         "import sys; from kittiodom.shards import ShardDataset; "
         f"ds = ShardDataset({str(shards)!r}); ds.pair(0); print('torch' in sys.modules)"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+    out = subprocess.run([sys.executable, "-P", "-c", code], capture_output=True, text=True, check=True,
                          cwd=Path(__file__).parents[1])
     assert out.stdout.strip() == "False"
