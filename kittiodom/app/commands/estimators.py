@@ -55,10 +55,10 @@ def run(args: argparse.Namespace) -> int:
     from kittiodom.provenance import jsonable
 
     entries = [describe(name, target, name in BUILTIN) for name, target in available().items()]
-    shipped = _pretrained() if "deep" in available() else []
+    shipped = _shipped_specs()
     for e in entries:
-        if e["name"] in ("deep", "deep+icp"):
-            e["pretrained"] = [f"{e['name']}:pretrained" + ("" if n == shipped_default() else f":{n}") for n in shipped]
+        if e["name"] in ("deep", "deep+icp") and "error" not in e:
+            e["pretrained"] = [f"{e['name']}:{spec}" for spec in shipped]
     if args.json:
         print(json.dumps(jsonable(entries), indent=2))
         return 0
@@ -83,13 +83,8 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _pretrained() -> list[str]:
-    from kittiodom.estimators.deep.pretrained import available
+def _shipped_specs() -> list[str]:
+    """``pretrained`` (the default shipped model) and ``pretrained:NAME`` for each other one."""
+    from kittiodom.estimators.deep.pretrained import DEFAULT, PREFIX, available
 
-    return available()
-
-
-def shipped_default() -> str:
-    from kittiodom.estimators.deep.pretrained import DEFAULT
-
-    return DEFAULT
+    return [PREFIX if name == DEFAULT else f"{PREFIX}:{name}" for name in available()]

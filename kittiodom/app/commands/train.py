@@ -14,7 +14,7 @@ import json
 HELP = "train the hierarchical deep odometry model (PointNet++/FlowNet3D) on prepared shards (needs torch)"
 
 OPTIONS: dict[str, str] = {
-    "preset": "model size: paper, 8k4k, 4k2k, 6k, small or tiny (default paper)",
+    "preset": "model size: paper, 8k4k, 4k2k, 6k, small, small-pool or tiny (default paper)",
     "iterations": "hierarchical iterations (default 3)",
     "loss": "uncertainty weights: comp or indiv (default comp)",
     "labels": "label encoding: euler or tmat (default euler)",
