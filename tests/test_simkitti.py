@@ -69,7 +69,12 @@ def test_bad_input_is_one_line(tmp_path, capsys, argv, message):
     assert not (tmp_path / "o").exists()
 
 
+def test_out_is_required_without_list(capsys):
+    assert main(["simkitti", "--protocol", "simkitti-toy"]) == 2
+    assert "--out KITTI_ROOT is required" in capsys.readouterr().err
+
+
 def test_list_prints_the_frames(capsys):
-    assert main(["simkitti", "--out", "unused", "--list"]) == 0
+    assert main(["simkitti", "--list"]) == 0
     out = capsys.readouterr().out
     assert "09  frames 0:1591" in out and "OUT-validation/08" in out

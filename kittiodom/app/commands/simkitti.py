@@ -21,7 +21,7 @@ def _default_poses_root() -> Path:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", type=Path, required=True, help="KITTI_ROOT to write (poses/, sequences/NN/)")
+    parser.add_argument("--out", type=Path, help="KITTI_ROOT to write (poses/, sequences/NN/); not needed with --list")
     parser.add_argument("--protocol", default="simkitti-v1",
                         help="simkitti-v1 (default), simkitti-full or simkitti-toy; see docs/simulate.md")
     parser.add_argument("--sequences", nargs="+", help="only these sequences (ids or ranges, default all)")
@@ -52,6 +52,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"  OUT-validation/{seq}  frames {a}:{b} of {seq}'s trajectory, world seed {seed}")
         print(f"  {proto.frame_count()} scans, {proto.azimuth_steps} columns a revolution")
         return 0
+    if args.out is None:
+        raise InputError("--out KITTI_ROOT is required (or --list to print the protocol)")
     if args.workers < 1:
         raise InputError(f"--workers must be at least 1, not {args.workers}")
     seqs = parse_sequences(args.sequences) if args.sequences else None
