@@ -394,6 +394,9 @@ class Estimator(Configurable):
     pairwise: ClassVar[bool] = True
     """True: :meth:`register` aligns two independent scans. False: a sequence pipeline (a map, a
     motion model) that implements :meth:`step`; ``kittiodom register`` refuses it."""
+    min_frames: int = 1
+    """Fewest frames of a sequence the estimator can run on (a temporal model: its window);
+    ``run_sequence`` refuses shorter sequences with one line."""
 
     def __init__(self, config: Any | None = None):
         super().__init__(config)

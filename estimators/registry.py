@@ -24,6 +24,7 @@ BUILTIN: dict[str, str] = {
     "kiss-icp": "kittiodom.estimators.kiss:KissICPEstimator",
     "deep": "kittiodom.estimators.deep.estimator:DeepEstimator",
     "deep+icp": "kittiodom.estimators.deep.estimator:DeepICPEstimator",
+    "deep-temporal": "kittiodom.estimators.deep.temporal.estimator:DeepTemporalEstimator",
 }
 
 

@@ -79,6 +79,9 @@ def run_sequence(
     frames = sequence.scan_frames if frames is None else np.asarray(frames, dtype=np.int64)
     if len(frames) == 0:
         raise KittiodomError(f"sequence {sequence.id} has no scans in {sequence.velodyne_dir}")
+    if len(frames) < estimator.min_frames:
+        raise KittiodomError(f"sequence {sequence.id} has {len(frames)} frames to run, fewer than the "
+                             f"{estimator.min_frames} that estimator {estimator.name!r} needs (its window)")
     times = sequence.times if sequence.times_file.is_file() else None
     estimator.reset()
     steps: list[np.ndarray] = []

@@ -242,6 +242,11 @@ class ShardDataset:
         return self.manifest["label_stats"]
 
     @property
+    def pair_table(self) -> dict[str, np.ndarray]:
+        """The pair table of ``index.h5`` (column name → array, one row per pair; read-only use)."""
+        return self._pairs
+
+    @property
     def labels(self) -> np.ndarray:
         """All labels (len, 4, 4) float64."""
         return self._pairs["T"]

@@ -100,9 +100,9 @@ def _refusal(exc: Exception) -> str:
     return f"unreadable checkpoint ({type(exc).__name__}: {first[:300]})"
 
 
-def load(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+def load(path: str | os.PathLike, map_location: str | torch.device = "cpu", fmt: str = FORMAT) -> dict[str, Any]:
     """Read a checkpoint; :class:`InputError` (one line, naming the file) if it is missing, unreadable,
-    holds anything but tensors and plain values, or is not ours."""
+    holds anything but tensors and plain values, or is not a ``fmt`` checkpoint of ours."""
     path = Path(path)
     if not path.is_file():
         raise InputError("checkpoint not found", path)
@@ -110,8 +110,8 @@ def load(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> d
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises assorted errors for truncated, foreign or unsafe files
         raise InputError(_refusal(exc), path) from None
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise InputError(f"not a {FORMAT} checkpoint", path)
+    if not isinstance(payload, dict) or payload.get("format") != fmt:
+        raise InputError(f"not a {fmt} checkpoint", path)
     return payload
 
 

@@ -15,7 +15,7 @@ import sys
 from kittiodom import __version__
 from kittiodom.errors import KittiodomError
 
-COMMANDS = ("simulate", "simkitti", "prepare", "train", "evaluate", "register", "estimators", "report", "demo")
+COMMANDS = ("simulate", "simkitti", "prepare", "train", "train_temporal", "evaluate", "register", "estimators", "report", "demo")
 
 
 def _available_commands() -> list[str]:
@@ -31,7 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in _available_commands():
         module = importlib.import_module(f"kittiodom.app.commands.{name}")
-        p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        p = sub.add_parser(name.replace("_", "-"), help=module.HELP, description=module.HELP)
         module.add_arguments(p)
         p.set_defaults(_run=module.run)
     return parser
