@@ -181,6 +181,17 @@ def test_online_estimator_is_causal_and_matches_training_windows(tmp_path, capsy
     rows = list(csv.DictReader(open(out / "metrics.csv")))
     assert rows[0]["sequence"] == "00" and int(rows[0]["frames"]) == 9
     assert int(rows[0]["failed_frames"]) == 0 and math.isfinite(float(rows[0]["rte_m"]))
+    # the report's temporal table: the temporal variant beside the registration model it was built on
+    assert main(["evaluate", "--estimator", f"deep:{base}", "--dataset", str(sim), "--sequences", "00",
+                 "--out", str(tmp_path / "eval-deep"), "--no-plots", "--quiet"]) == 0
+    assert main(["report", str(out), str(tmp_path / "eval-deep"), "--out", str(tmp_path / "report")]) == 0
+    md = (tmp_path / "report" / "report.md").read_text()
+    section = md.split("## Temporal model", 1)[1].split("\n## ", 1)[0]
+    assert "temporal, POSF, window 5" in section and "registration, iteration 1" in section
+    table = list(csv.DictReader(open(tmp_path / "report" / "tables" / "temporal.csv")))
+    assert {r["model"] for r in table} == {"temporal, POSF, window 5", "registration, iteration 1"}
+    assert all(float(r["runtime_ms_per_frame"]) > 0 for r in table)
+    capsys.readouterr()
     code = main(["evaluate", "--estimator", f"deep-temporal:{temporal}", "--dataset", str(sim), "--sequences", "00",
                  "--frames", "0:3", "--out", str(tmp_path / "short"), "--no-plots", "--quiet"])
     err = capsys.readouterr().err.strip()

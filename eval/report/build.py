@@ -37,6 +37,7 @@ from kittiodom.eval.report.literature import Literature, load_literature
 from kittiodom.eval.report.provenance import provenance_blocks
 from kittiodom.eval.report.runs import EstimatorResult, load_results, mean_sequences, summary_value
 from kittiodom.eval.report.tables import QUOTED_SUFFIX, drift_table, errors_table, fmt, pooled_row, runtime_table
+from kittiodom.eval.report.temporal import temporal_table
 from kittiodom.eval.report.training import TrainingRun, find_training_runs
 from kittiodom.provenance import command_line
 
@@ -221,6 +222,21 @@ def _ablation_section(doc, root, results, sequences, runs, colours) -> None:
             doc.add(Image(rel, f"ablation over {ab.setting}", f"RTE and RRE per `{ab.setting}` ({title})."))
 
 
+def _temporal_section(doc, root, results, sequences, runs) -> None:
+    table = temporal_table(results, runs, sequences)
+    if table is None:
+        return
+    header, rows, records = table
+    digits = (2, 2, 4, 4, 1)
+    shown = [row[:3] + [fmt(v, d) for v, d in zip(row[3:], digits, strict=True)] for row in rows]
+    doc.add(Heading("Temporal model"),
+            Paragraph("The paper's temporal ablation (Section 4.3): the temporal model over each feature level of "
+                      "the frozen registration network (iteration 1), beside the registration network after each "
+                      "iteration."),
+            Table(header=header, rows=shown, align=["l", "l", "l"] + ["r"] * 5))
+    _csv(root, "temporal.csv", pd.DataFrame.from_records(records))
+
+
 def write_report(
     root: Path,
     results: list[EstimatorResult],
@@ -254,6 +270,7 @@ def write_report(
     runs = find_training_runs(results)
     _training_section(doc, root, runs)
     _ablation_section(doc, root, results, sequences, runs, colours)
+    _temporal_section(doc, root, results, sequences, runs)
     doc.add(*provenance_blocks(results, sequences, runs, report_command, created))
     write_text(root / "report.md", to_markdown(doc))
     write_text(root / "report.html", to_html(doc, root))

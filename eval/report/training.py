@@ -82,8 +82,15 @@ def normalise_log(df: pd.DataFrame) -> pd.DataFrame | None:
     return out.dropna(subset=["epoch"])
 
 
+TEMPORAL_SUMMARY = "temporal.json"
+"""The summary of a ``kittiodom train-temporal`` folder (its log is ``metrics.csv`` beside it, shown as iteration 1)."""
+
+
 def load_training_run(folder: Path) -> TrainingRun | None:
-    """Logs of every ``iter_K/metrics.csv`` under ``folder``; ``None`` if it holds none."""
+    """Logs of every ``iter_K/metrics.csv`` under ``folder`` (or the one ``metrics.csv`` of a
+    temporal model's folder); ``None`` if it holds none."""
+    if (folder / TEMPORAL_SUMMARY).is_file():
+        return _load_temporal_run(folder)
     logs: dict[int, pd.DataFrame] = {}
     for sub in sorted(folder.glob("iter_*")):
         m = re.fullmatch(r"iter_(\d+)", sub.name)
@@ -105,6 +112,17 @@ def load_training_run(folder: Path) -> TrainingRun | None:
         except (OSError, json.JSONDecodeError):
             summary = {}
     return TrainingRun(folder=folder, logs=logs, summary=summary if isinstance(summary, dict) else {})
+
+
+def _load_temporal_run(folder: Path) -> TrainingRun | None:
+    try:
+        summary = json.loads((folder / TEMPORAL_SUMMARY).read_text())
+        df = normalise_log(pd.read_csv(folder / "metrics.csv"))
+    except (OSError, json.JSONDecodeError, pd.errors.EmptyDataError, pd.errors.ParserError):
+        return None
+    if df is None or not len(df) or not isinstance(summary, dict):
+        return None
+    return TrainingRun(folder=folder, logs={1: df}, summary=summary)
 
 
 def find_training_runs(results: list[EstimatorResult]) -> list[TrainingRun]:
