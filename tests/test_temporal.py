@@ -28,10 +28,10 @@ def setup(tmp_path_factory):
     return shards, base
 
 
-def _train(setup, out, level="fclf", epochs=2, **model):
+def _train(setup, out, level="fclf", epochs=2, run_length=4, **model):
     shards, base = setup
     cfg = TemporalConfig(level=level, **model)
-    tc = TemporalTrainConfig(epochs=epochs, batch_size=4, lr_step=100)
+    tc = TemporalTrainConfig(epochs=epochs, batch_size=4, lr_step=100, run_length=run_length)
     return train_temporal(str(base), shards, out, cfg, tc, val_shards=shards, show_progress=False)
 
 
@@ -67,6 +67,21 @@ def test_windows_chain_pairs_and_pad_at_the_start(setup):
     assert np.all(w[:, -1] == np.arange(9))  # the last pair is the predicted one
 
 
+def test_an_epoch_keeps_the_rebalancing_and_batches_share_pairs(setup, monkeypatch):
+    ds = open_shards(setup[0])
+    repeats = np.array([1, 3, 1, 1, 2, 1, 1, 1, 1])
+    monkeypatch.setattr(ds, "repeats", repeats)
+    order = tf.epoch_order(ds, run_length=2, seed=0, epoch=0)
+    assert np.array_equal(np.bincount(order, minlength=9), repeats)  # window i appears repeats[i] times
+    others = [tf.epoch_order(ds, run_length=2, seed=0, epoch=e) for e in (1, 2, 3)]
+    assert any(not np.array_equal(order, o) for o in others)  # reshuffled each epoch
+    assert np.array_equal(order, tf.epoch_order(ds, run_length=2, seed=0, epoch=0))  # and seeded
+    w = tf.windows(ds, 4)
+    batch = tf.WindowInputs({"fclf": torch.arange(9.0)[:, None]}, "fclf", ds, w).batch(order[:6], torch.device("cpu"))
+    assert len(batch["fclf"]) < 6 * 4  # each distinct pair once
+    assert torch.equal(batch["fclf"][batch["index"]][..., 0], torch.from_numpy(w[order[:6]]).float())
+
+
 @pytest.mark.parametrize("level", ["posf", "pref"])
 def test_gradients_reach_the_temporal_layers_and_not_the_frozen_base(setup, tmp_path, level):
     shards, base_dir = setup
@@ -87,7 +102,7 @@ def test_gradients_reach_the_temporal_layers_and_not_the_frozen_base(setup, tmp_
 
 
 def test_a_tiny_configuration_overfits_a_few_windows(setup, tmp_path):
-    summary = _train(setup, tmp_path / "t", epochs=60, dropout=0.0)
+    summary = _train(setup, tmp_path / "t", epochs=60, dropout=0.0, run_length=1)
     errors = [r["val_error"] for r in summary["history"]]
     assert summary["complete"] and len(errors) == 60
     assert min(errors[-5:]) < errors[0] / 4, (errors[0], errors[-5:])
@@ -109,7 +124,7 @@ def test_resume_is_exact_and_the_checkpoint_round_trips(setup, tmp_path):
     net, base_model, payload = load_temporal(tmp_path / "full")
     saved = TemporalNet(cfg, base_model.config, 3)
     saved.load_state_dict(torch.load(tmp_path / "full" / "best.pt", weights_only=True)["model"])
-    x = {"fclf": torch.randn(3, cfg.steps, base_model.config.flat_features)}
+    x = {"fclf": torch.randn(5, base_model.config.flat_features), "index": torch.tensor([[0, 1, 2, 3], [1, 2, 3, 4]])}
     assert torch.equal(net(x)[0], saved.eval()(x)[0])
     with pytest.raises(Exception, match="pass --resume"):
         _train(setup, tmp_path / "full", epochs=3)
@@ -196,3 +211,16 @@ def test_online_estimator_is_causal_and_matches_training_windows(tmp_path, capsy
                  "--frames", "0:3", "--out", str(tmp_path / "short"), "--no-plots", "--quiet"])
     err = capsys.readouterr().err.strip()
     assert code == 2 and "fewer than the 5" in err and len(err.splitlines()) == 1, err
+
+
+def test_a_cache_larger_than_memory_is_read_from_disk_with_the_same_batches(setup, tmp_path):
+    shards, base_dir = setup
+    base = tf.base_from_run(base_dir)
+    ds = open_shards(shards)
+    path = tf.build_cache(base, ds, "pref", tmp_path, "train", show_progress=False)
+    w = tf.windows(ds, 4)
+    memory = tf.WindowInputs(tf.read_cache(path), "pref", ds, w).batch(np.array([8, 0, 3, 3]), torch.device("cpu"))
+    disk_cache = tf.read_cache(path, memory_limit=0)
+    assert not isinstance(disk_cache["xyz"], torch.Tensor)
+    disk = tf.WindowInputs(disk_cache, "pref", ds, w).batch(np.array([8, 0, 3, 3]), torch.device("cpu"))
+    assert disk.keys() == memory.keys() and all(torch.equal(disk[k], memory[k]) for k in memory)

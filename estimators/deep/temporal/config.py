@@ -78,6 +78,10 @@ class TemporalTrainConfig:
     ohem_start: float = Field(0.5, gt=0, le=1)
     ohem_ramp: float = Field(0.5, ge=0, le=1)
     grad_clip: float = Field(10.0, ge=0)
+    run_length: int = Field(4, ge=1)
+    """Consecutive pairs an epoch keeps together (see ``features.epoch_order``): a batch's windows
+    then share their pairs and the ``posf`` / ``pref`` fronts run once per distinct pair; 1: a
+    plain shuffle."""
     seed: int = Field(0, ge=0)
     device: str = Field("cpu", pattern=r"^(cpu|cuda(:\d+)?)$")
 

@@ -115,7 +115,8 @@ class DeepTemporalEstimator(Estimator):
         self._window.append(self._pair_inputs(previous, current))
         items = list(self._window)
         items = [items[0]] * (self.steps - len(items)) + items
-        inputs = {k: torch.stack([it[k][0] for it in items])[None] for k in items[0]}
+        inputs = {k: torch.cat([it[k] for it in items]) for k in items[0]}
+        inputs["index"] = torch.arange(self.steps, device=self.device)[None]
         with torch.no_grad():
             rot, trans = self.net(inputs)
         T = self.base.codec.decode(rot.cpu().numpy(), trans.cpu().numpy())[0]

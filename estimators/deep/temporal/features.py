@@ -224,15 +224,41 @@ def _frames(ds, rows, device) -> tuple[torch.Tensor, torch.Tensor]:
     return ng, g
 
 
-def read_cache(path: str | os.PathLike) -> dict[str, torch.Tensor]:
-    """A cache file's arrays as float32 tensors (in memory)."""
+MEMORY_LIMIT = 8 << 30
+"""Caches up to this size (bytes) are read into memory; larger ones are read per batch from disk."""
+
+
+class _DiskArray:
+    """Rows of an HDF5 dataset read on demand: ``a[idx]`` for an integer tensor of any shape."""
+
+    def __init__(self, path: Path, name: str):
+        self.path, self.name = path, name
+        self._file = None
+
+    def __getitem__(self, idx: torch.Tensor) -> torch.Tensor:
+        import h5py
+
+        if self._file is None:
+            self._file = h5py.File(self.path, "r")
+        flat = idx.reshape(-1).numpy()
+        unique, inverse = np.unique(flat, return_inverse=True)
+        rows = torch.from_numpy(self._file[self.name][unique])  # h5py reads sorted unique rows
+        return rows[torch.from_numpy(inverse)].reshape(*idx.shape, *rows.shape[1:])
+
+
+def read_cache(path: str | os.PathLike, memory_limit: int = MEMORY_LIMIT) -> dict[str, torch.Tensor]:
+    """A cache file's arrays as float32 tensors: in memory up to ``memory_limit`` bytes, else read
+    per batch from the file (slower, any size)."""
     import h5py
 
+    path = Path(path)
     try:
         with h5py.File(path, "r") as f:
+            if sum(f[k].size * 4 for k in f.keys()) > memory_limit:
+                return {k: _DiskArray(path, k) for k in f.keys()}
             return {k: torch.from_numpy(f[k][:]) for k in f.keys()}
     except (OSError, KeyError) as exc:
-        raise InputError(f"unreadable feature cache ({exc}); delete it to recompute", Path(path)) from None
+        raise InputError(f"unreadable feature cache ({exc}); delete it to recompute", path) from None
 
 
 # --- windows ------------------------------------------------------------------------------------
@@ -259,8 +285,31 @@ def windows(ds, steps: int) -> np.ndarray:
     return out
 
 
+def epoch_order(ds, run_length: int, seed: int, epoch: int) -> np.ndarray:
+    """The windows (by last pair) of one epoch: pair ``i`` ``repeats[i]`` times (the rebalancing),
+    in shuffled *runs* of ``run_length`` consecutive pairs of a sequence (an identity pair is a run
+    of its own), so that a batch's windows share most of their pairs and each pair's front is
+    computed once per batch. ``run_length`` 1 is a plain shuffle. Seeded by ``(seed, epoch)``."""
+    p = ds.pair_table
+    identity = p["identity"].astype(bool)
+    seq = p["sequence"].astype(str)
+    runs: list[np.ndarray] = []
+    for s in np.unique(seq[~identity]):
+        members = np.flatnonzero((seq == s) & ~identity)
+        members = members[np.argsort(p["source_frame"][members], kind="stable")]
+        runs += [members[k: k + run_length] for k in range(0, len(members), run_length)]
+    runs += [np.array([i]) for i in np.flatnonzero(identity)]
+    rng = np.random.default_rng([seed, epoch])
+    shuffled = [runs[k] for k in rng.permutation(len(runs))]
+    return np.repeat(np.concatenate(shuffled), ds.repeats[np.concatenate(shuffled)]) if shuffled else np.zeros(0, int)
+
+
 class WindowInputs:
-    """Batches of a level's inputs for windows, gathered from the in-memory cache."""
+    """Batches of a level's inputs for windows, gathered from the cache.
+
+    A batch holds each distinct pair of its windows once (``U`` pairs) and ``index`` (B, S), the
+    position of every window's pairs among them: the model's front runs once per distinct pair.
+    """
 
     def __init__(self, cache: dict[str, torch.Tensor], level: str, ds, windows: np.ndarray):
         self.cache, self.level, self.windows = cache, level, torch.from_numpy(windows)
@@ -268,13 +317,17 @@ class WindowInputs:
         self.target = torch.from_numpy(ds.pair_table["target"].astype(np.int64))
 
     def batch(self, pairs: np.ndarray, device: torch.device) -> dict[str, torch.Tensor]:
-        """Inputs of the windows of ``pairs`` (B,) → tensors (B, S, …) on ``device``."""
+        """Inputs of the windows of ``pairs`` (B,): ``index`` (B, S) and the level's tensors (U, …) on ``device``."""
         w = self.windows[torch.from_numpy(np.asarray(pairs, dtype=np.int64))]  # (B, S)
+        unique, index = torch.unique(w, return_inverse=True)
+        out = {"index": index.to(device)}
         if self.level != "pref":
-            return {k: v[w].to(device) for k, v in self.cache.items()}
-        src, tgt = self.source[w], self.target[w]
-        return {"src_xyz": self.cache["xyz"][src].to(device), "src_features": self.cache["features"][src].to(device),
-                "tgt_xyz": self.cache["xyz"][tgt].to(device), "tgt_features": self.cache["features"][tgt].to(device)}
+            out.update({k: v[unique].to(device) for k, v in self.cache.items()})
+            return out
+        src, tgt = self.source[unique], self.target[unique]
+        out.update({"src_xyz": self.cache["xyz"][src].to(device), "src_features": self.cache["features"][src].to(device),
+                    "tgt_xyz": self.cache["xyz"][tgt].to(device), "tgt_features": self.cache["features"][tgt].to(device)})
+        return out
 
 
 def stats_of(base: Base) -> LabelStats:

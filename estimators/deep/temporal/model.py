@@ -115,32 +115,34 @@ class TemporalNet(nn.Module):
         self.translation_head = nn.Linear(c.fc_out, 3)
 
     def step_vectors(self, inputs: dict[str, torch.Tensor]) -> torch.Tensor:
-        """The front: one vector (B, S, flat) per pair of each window from the level's inputs.
+        """The front: one vector (B, S, flat) per pair of each window (see :meth:`front`)."""
+        return self.front(inputs)[inputs["index"]]
 
-        ``fclf``: ``{"fclf": (B, S, flat)}``; ``posf``: ``{"xyz": (B, S, P, 3), "features": (B, S, P, C)}``
-        (the source points, metres, and the flow embedding's features); ``pref``: ``{"src_xyz",
-        "src_features", "tgt_xyz", "tgt_features"}`` of the same shapes (each frame before the flow).
+    def front(self, inputs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """One vector (U, flat) per distinct pair of a batch.
+
+        ``inputs["index"]`` (B, S) points every window's pairs into the ``U`` distinct pairs whose
+        level inputs follow: ``fclf``: ``{"fclf": (U, flat)}``; ``posf``: ``{"xyz": (U, P, 3),
+        "features": (U, P, C)}`` (the source points, metres, and the flow embedding's features);
+        ``pref``: ``{"src_xyz", "src_features", "tgt_xyz", "tgt_features"}`` (each frame before
+        the flow embedding). The front runs once per distinct pair.
         """
         level = self.config.level
         if level == "fclf":
-            return inputs["fclf"]
-        key = "xyz" if level == "posf" else "src_xyz"
-        B, S, P, _ = inputs[key].shape
-        xyz = inputs[key].reshape(B * S, P, 3)
-        if level == "posf":
-            embedded = inputs["features"].reshape(B * S, P, -1)
+            vectors = inputs["fclf"]
         else:
-            tgt_xyz = inputs["tgt_xyz"].reshape(B * S, -1, 3)
-            embedded = self.flow(xyz, inputs["src_features"].reshape(B * S, P, -1), tgt_xyz,
-                                 inputs["tgt_features"].reshape(B * S, tgt_xyz.shape[1], -1))
-        _, reduced = self.post(xyz, embedded)
-        return flatten_reduced(reduced, self.base_config.head).view(B, S, -1)
+            xyz = inputs["xyz"] if level == "posf" else inputs["src_xyz"]
+            if level == "posf":
+                embedded = inputs["features"]
+            else:
+                embedded = self.flow(xyz, inputs["src_features"], inputs["tgt_xyz"], inputs["tgt_features"])
+            _, reduced = self.post(xyz, embedded)
+            vectors = flatten_reduced(reduced, self.base_config.head)
+        return vectors
 
     def forward(self, inputs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """``(rotation (B, 3|9), translation (B, 3))`` for the last pair of each window."""
-        x = self.step_vectors(inputs)
-        B, S, F = x.shape
-        x = self.fc(x.reshape(B * S, F)).view(B, S, -1)
+        x = self.fc(self.front(inputs))[inputs["index"]]  # per distinct pair, then (B, S, 128)
         x = self.lstm(x)
         if isinstance(x, tuple):  # nn.LSTM returns (output, state)
             x = x[0]

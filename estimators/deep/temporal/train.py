@@ -158,8 +158,7 @@ class TemporalTrainer:
                 return self.summary
             t0 = time.perf_counter()
             keep = ohem_fraction(epoch, tc.epochs, tc.ohem_start, tc.ohem_ramp)
-            order = np.repeat(np.arange(len(self.ds)), self.ds.repeats)
-            order = order[np.random.default_rng([tc.seed, epoch]).permutation(len(order))]
+            order = tf.epoch_order(self.ds, tc.run_length, tc.seed, epoch)
             loss, error = self._epoch(net, criterion, optimizer, train_in, labels, codec, order, keep,
                                       f"temporal epoch {epoch + 1}/{tc.epochs}")
             row = {"epoch": epoch + 1, "train_loss": loss, "train_error": error,
