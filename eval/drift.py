@@ -74,7 +74,8 @@ def pool(parts: list[Segments]) -> Segments:
     fields = ("first_frame", "length", "speed", "t_err", "r_err")
     if not parts:
         return Segments(*(np.zeros(0) for _ in fields))
-    return Segments(*(np.concatenate([getattr(p, f) for p in parts]) for f in fields))
+    cls = type(parts[0])  # float32 segments (kittiodom.eval.devkit32) pool with float32 sums
+    return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in fields))
 
 
 def path_distances(poses: np.ndarray) -> np.ndarray:

@@ -13,9 +13,13 @@ import numpy as np
 
 from kittiodom.eval.align import align
 from kittiodom.eval.ate import ate_rmse
+from kittiodom.eval.devkit32 import segment_errors32
 from kittiodom.eval.drift import LENGTHS, Segments, segment_errors
 from kittiodom.eval.rpe import frame_errors
 from kittiodom.trajectory import Trajectory
+
+DEVKIT_MODES: tuple[str, ...] = ("float64", "float32")
+"""Drift arithmetic: the devkit's definition in float64, or the official binary's float32."""
 
 METRIC_KEYS = (
     "t_rel_pct",
@@ -47,9 +51,19 @@ class SequenceMetrics:
 
 
 def evaluate_sequence(
-    gt: Trajectory, est: Trajectory, alignment: str = "none", lengths: tuple[float, ...] = LENGTHS
+    gt: Trajectory,
+    est: Trajectory,
+    alignment: str = "none",
+    lengths: tuple[float, ...] = LENGTHS,
+    devkit: str = "float64",
 ) -> SequenceMetrics:
-    """Score ``est`` against ``gt`` (camera-0 poses) after ``alignment`` (see :mod:`kittiodom.eval.align`)."""
+    """Score ``est`` against ``gt`` (camera-0 poses) after ``alignment`` (see :mod:`kittiodom.eval.align`).
+
+    ``devkit`` picks the drift arithmetic: ``float64`` (the devkit's definition, default) or
+    ``float32`` (the official binary's, :mod:`kittiodom.eval.devkit32`); other metrics are float64.
+    """
+    if devkit not in DEVKIT_MODES:
+        raise ValueError(f"unknown devkit arithmetic {devkit!r}; choose one of {', '.join(DEVKIT_MODES)}")
     if not gt.is_dense:
         raise ValueError("ground truth must hold frames 0..N-1")
     n = len(gt)
@@ -68,9 +82,12 @@ def evaluate_sequence(
     inv_gt_full = np.linalg.inv(gt_full)
     inv_est_full = inv_gt_full.copy()
     inv_est_full[frames] = np.linalg.inv(est_common)
-    segments = segment_errors(
-        gt_full, est_full, None if len(frames) == n else available, lengths, inv_gt=inv_gt_full, inv_est=inv_est_full
-    )
+    sparse = None if len(frames) == n else available
+    if devkit == "float32":
+        segments = segment_errors32(gt_full, est_full, sparse, lengths, inv_gt=inv_gt_full, inv_est=inv_est_full,
+                                    distance_poses=gt.poses)
+    else:
+        segments = segment_errors(gt_full, est_full, sparse, lengths, inv_gt=inv_gt_full, inv_est=inv_est_full)
     consecutive = np.diff(frames) == 1
     rte, rre = frame_errors(gt_common, est_common, consecutive, inv_gt=inv_gt_full[frames], inv_est=inv_est_full[frames])
     values = {

@@ -6,7 +6,8 @@ no code with them: plain Python loops, one 4x4 ``np.linalg.inv`` at a time, pose
 (``evaluate_odometry.cpp``: ``trajectoryDistances``, ``lastFrameFromSegmentLength``,
 ``rotationError``, ``translationError``, ``calcSequenceErrors``, ``saveErrorPlots``) and the
 toolbox's alignment (re-anchor at the first estimated frame, then ``scale`` / Umeyama), in
-float64 throughout (the devkit itself uses float32 distances; the toolbox float64).
+float64 throughout (the devkit itself uses float32 distances; the toolbox float64). The
+``*32`` functions at the end port the binary's float32 arithmetic the same plain way.
 
 Sparse (13-column) estimates: a segment counts only when both its ends have an estimate, and
 distances run along the full ground truth; RTE/RRE use the pairs of adjacent frames that are
@@ -317,3 +318,80 @@ def evaluate(poses_gt: dict, poses_result: dict, method: str = "none") -> dict:
         "rte": rte,
         "rre": rre,
     }
+
+
+# ----------------------------------------------------------------------------------------------
+# the official binary's float32 arithmetic (evaluate_odometry.cpp as compiled: ``float`` distances,
+# errors and sums; ``double`` matrices), one scalar at a time with numpy float32 scalars
+
+
+F32 = np.float32
+
+
+def trajectory_distances32(poses: dict[int, np.ndarray]) -> list:
+    """``vector<float> dist``: ``float dx = P1 - P2`` (double difference), ``dist[i-1] + sqrt(...)`` in float."""
+    frames = sorted(poses)
+    dist = [F32(0.0)]
+    for i in range(1, len(frames)):
+        P1 = poses[frames[i - 1]]
+        P2 = poses[frames[i]]
+        dx = F32(P1[0, 3] - P2[0, 3])
+        dy = F32(P1[1, 3] - P2[1, 3])
+        dz = F32(P1[2, 3] - P2[2, 3])
+        dist.append(F32(dist[i - 1] + np.sqrt(F32(dx * dx + dy * dy + dz * dz))))
+    return dist
+
+
+def last_frame_from_segment_length32(dist: list, first_frame: int, length) -> int:
+    for i in range(first_frame, len(dist)):
+        if dist[i] > F32(dist[first_frame] + length):
+            return i
+    return -1
+
+
+def rotation_error32(E: np.ndarray):
+    a = F32(E[0, 0])
+    b = F32(E[1, 1])
+    c = F32(E[2, 2])
+    d = F32(0.5 * (float(F32(F32(a + b) + c)) - 1.0))  # float + float, then double arithmetic, stored as float
+    d = max(min(d, F32(1.0)), F32(-1.0))
+    return F32(math.acos(float(d)))  # acosf, correctly rounded
+
+
+def translation_error32(E: np.ndarray):
+    dx = F32(E[0, 3])
+    dy = F32(E[1, 3])
+    dz = F32(E[2, 3])
+    return np.sqrt(F32(F32(dx * dx + dy * dy) + dz * dz))
+
+
+def calc_sequence_errors32(poses_gt: dict, poses_result: dict, lengths=LENGTHS, step_size=STEP_SIZE) -> list:
+    """``calcSequenceErrors`` in float32: ``(first_frame, r_err, t_err, len, speed)``, floats as ``np.float32``."""
+    err = []
+    dist = trajectory_distances32(poses_gt)
+    for first_frame in range(0, len(poses_gt), step_size):
+        for length in lengths:
+            length = F32(length)
+            last_frame = last_frame_from_segment_length32(dist, first_frame, length)
+            if last_frame == -1:
+                continue
+            pose_delta_gt = np.linalg.inv(poses_gt[first_frame]) @ poses_gt[last_frame]
+            pose_delta_result = np.linalg.inv(poses_result[first_frame]) @ poses_result[last_frame]
+            pose_error = np.linalg.inv(pose_delta_result) @ pose_delta_gt
+            r_err = rotation_error32(pose_error)
+            t_err = translation_error32(pose_error)
+            num_frames = F32(last_frame - first_frame + 1)
+            speed = F32(float(length) / (0.1 * float(num_frames)))
+            err.append((first_frame, F32(r_err / length), F32(t_err / length), length, speed))
+    return err
+
+
+def save_stats32(err) -> tuple[float, float]:
+    """``saveStats``: float32 sums in order over float32 count; ``(t_rel_pct, r_rel_deg_per_100m)``."""
+    t_err = F32(0.0)
+    r_err = F32(0.0)
+    for e in err:
+        t_err = F32(t_err + e[2])
+        r_err = F32(r_err + e[1])
+    num = F32(len(err))
+    return float(F32(t_err / num)) * 100.0, math.degrees(float(F32(r_err / num))) * 100.0

@@ -17,6 +17,7 @@ from __future__ import annotations
 import datetime
 import re
 import shutil
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,7 +34,7 @@ from kittiodom.atomic import (
     read_json,
     write_json,
 )
-from kittiodom.dataset import KittiOdometry, Sequence, parse_sequences
+from kittiodom.dataset import Sequence
 from kittiodom.errors import InputError, KittiodomError
 from kittiodom.parsing import parse_frame_range
 from kittiodom.provenance import current_command, package_versions, sha256_file, sha256_json
@@ -63,6 +64,10 @@ class EvaluateRequest:
     command: list[str] = field(default_factory=current_command)
     labels: list[str | None] | None = None
     """``--label`` per estimator (``None``: derived from the spec, :func:`labels_for`)."""
+    devkit: str = "float64"
+    """Drift arithmetic: ``float64`` (devkit definition) or ``float32`` (the official binary's)."""
+    save_format: tuple[str, ...] = ("kitti",)
+    """Formats of the trajectory files written: ``kitti`` (``NN.txt``) and/or ``tum`` (``NN.tum``)."""
 
 
 @dataclass
@@ -114,6 +119,8 @@ class Estimate:
     failures: list[dict] = field(default_factory=list)
     source_file: Path | None = None
     """The trajectory file read (trajectory sources only)."""
+    association: dict | None = None
+    """How the poses of a TUM file were matched to frames (:func:`kittiodom.tum.to_trajectory`)."""
 
 
 @dataclass
@@ -164,11 +171,18 @@ def claim_out(out: Path) -> None:
 def plan(request: EvaluateRequest) -> Plan:
     """Check the request and read what every later step needs (ground truth, calibration)."""
     from kittiodom.estimators import registry
+    from kittiodom.eval.metrics import DEVKIT_MODES
+    from kittiodom.folder_dataset import open_dataset, select_sequences
 
     out = Path(request.out).resolve()
     claim_out(out)
-    dataset = KittiOdometry(request.dataset)
-    sequences = [dataset.sequence(s) for s in parse_sequences(request.sequences)]
+    if request.devkit not in DEVKIT_MODES:
+        raise InputError(f"--devkit {request.devkit!r}: choose one of {', '.join(DEVKIT_MODES)}")
+    bad_formats = set(request.save_format) - set(SAVE_FORMATS)
+    if bad_formats or not request.save_format:
+        raise InputError(f"--save-format: choose from {', '.join(SAVE_FORMATS)}")
+    dataset = open_dataset(request.dataset)
+    sequences = [dataset.sequence(s) for s in select_sequences(dataset, request.sequences)]
     frames = None
     if request.frames is not None:
         frames = parse_frame_range(request.frames, "--frames", open_ended=True, min_frames=2)
@@ -232,7 +246,14 @@ def estimate(method: Method, seq: Sequence, plan_: Plan, cache: EstimateCache) -
     from kittiodom.estimators.runner import run_sequence
 
     if method.reads_files:
-        return Estimate(method.producer.trajectory(seq), source_file=method.producer.trajectory_file(seq.id))
+        traj = method.producer.trajectory(seq)
+        association = getattr(method.producer, "associations", {}).get(seq.id)
+        source = method.producer.trajectory_file(seq.id)
+        if association and association["unmatched"]:
+            print(f"warning: {source}: {association['unmatched']} of {association['poses']} poses match no frame "
+                  f"within {association['tolerance_s']:g} s (first at {association['unmatched_times'][0]:.6f} s); "
+                  "they are not scored", file=sys.stderr)
+        return Estimate(traj, source_file=source, association=association)
     cached = cache.get(method.label, seq.id)
     if cached is not None:
         return cached
@@ -275,23 +296,44 @@ def runtime_values(estimate_: Estimate) -> dict[str, Any]:
     return out
 
 
-def score(estimate_: Estimate, seq: Sequence, align: str) -> Scored:
-    """The metrics of one estimate against the sequence's ground truth (if it has one)."""
+def score(estimate_: Estimate, seq: Sequence, align: str, devkit: str = "float64") -> Scored:
+    """The metrics of one estimate against the sequence's ground truth (if it has one).
+
+    ``devkit`` is the drift arithmetic (:data:`kittiodom.eval.metrics.DEVKIT_MODES`).
+    """
     from kittiodom.eval.metrics import METRIC_KEYS, evaluate_sequence
 
     extra = runtime_values(estimate_)
+    if estimate_.association is not None:
+        extra["association"] = estimate_.association
     if not seq.has_poses:
         values = {**dict.fromkeys(METRIC_KEYS), "ground_truth": False, "frames": len(estimate_.trajectory), **extra}
         return Scored(seq.id, estimate_, values)
     _check_estimate(estimate_.trajectory, seq, estimate_.source_file)
     try:
-        m = evaluate_sequence(seq.ground_truth, estimate_.trajectory, align)
+        m = evaluate_sequence(seq.ground_truth, estimate_.trajectory, align, devkit=devkit)
     except ValueError as exc:
         raise InputError(str(exc), estimate_.source_file or seq.poses_file) from None
     return Scored(seq.id, estimate_, {**m.values, **extra, "ground_truth": True}, m)
 
 
 # --- 4. write -------------------------------------------------------------------------------
+
+SAVE_FORMATS = ("kitti", "tum")
+
+
+def write_trajectory(folder: Path, name: str, traj: Trajectory, seq: Sequence, formats: tuple[str, ...]) -> None:
+    """``folder/NAME.txt`` (KITTI) and/or ``folder/NAME.tum`` (TUM, times from the sequence's ``times.txt``)."""
+    if "kitti" in formats:
+        kitti.write_poses(folder / f"{name}.txt", traj)
+    if "tum" in formats:
+        from kittiodom import tum
+
+        times = seq.times
+        if len(times) <= int(traj.frames[-1]):
+            raise InputError(f"{len(times)} timestamps, but the trajectory has frame {int(traj.frames[-1])}",
+                             seq.times_file)
+        tum.write_tum(folder / f"{name}.tum", times[traj.frames], traj.poses)
 
 
 def _created() -> str:
@@ -329,15 +371,15 @@ def write_results(folder: Path, method: Method, scored: list[Scored], plan_: Pla
     failures = []
     for s in scored:
         failures += [{"sequence": s.sequence, **f} for f in s.estimate.failures]
-        kitti.write_poses(folder / f"{s.sequence}.txt", s.estimate.trajectory)
+        seq = next(q for q in plan_.sequences if q.id == s.sequence)
+        write_trajectory(folder, s.sequence, s.estimate.trajectory, seq, plan_.request.save_format)
         t = s.estimate.timings
         if t is not None and len(t) > 1:
             write_csv(folder / f"{s.sequence}_timings.csv",
                       pd.DataFrame(t, columns=["frame", "step_s", "load_s"]).astype({"frame": int}))
         if s.metrics is None:
             continue
-        seq = next(q for q in plan_.sequences if q.id == s.sequence)
-        kitti.write_poses(folder / "gt" / f"{s.sequence}.txt", seq.ground_truth)
+        write_trajectory(folder / "gt", s.sequence, seq.ground_truth, seq, plan_.request.save_format)
         write_sequence_tables(folder, s.sequence, s.metrics)
         if plan_.request.plots:
             _plot_sequence(folder / "plots", s.sequence, {method.label: s})
@@ -345,13 +387,15 @@ def write_results(folder: Path, method: Method, scored: list[Scored], plan_: Pla
         write_json(folder / "failures.json", failures)
     pooled = pool([s.metrics.segments for s in scored if s.metrics is not None])
     pooled_values = {"t_rel_pct": pooled.t_rel_pct if len(pooled) else None,
-                     "r_rel_deg_per_100m": pooled.r_rel_deg_per_100m if len(pooled) else None}
+                     "r_rel_deg_per_100m": pooled.r_rel_deg_per_100m if len(pooled) else None,
+                     "segments": len(pooled), "devkit": plan_.request.devkit}
     doc = write_metrics(folder, method.label, plan_.request.align, {s.sequence: s.values for s in scored}, pooled_values)
     write_json(folder / "run.json", {
         "kind": RUN_KIND, "version": __version__, "created": _created(), "command": plan_.request.command,
         "estimator": {"name": method.producer.name, "label": method.label, "spec": method.spec,
                       "params": method.params, "config": method.producer.describe_config()},
-        "align": plan_.request.align, "frames": plan_.request.frames,
+        "align": plan_.request.align, "frames": plan_.request.frames, "devkit": plan_.request.devkit,
+        "save_format": list(plan_.request.save_format),
         "dataset": {"root": str(Path(plan_.request.dataset).resolve()),
                     "sequences": {s.id: _gt_info(s) for s in plan_.sequences}},
         "versions": package_versions(VERSION_PACKAGES),
@@ -403,7 +447,8 @@ def _evaluate(request: EvaluateRequest) -> dict[str, dict]:
 
     plan_ = plan(request)
     cache = EstimateCache(plan_.out, plan_.state_key())
-    scored = {m.label: [score(estimate(m, seq, plan_, cache), seq, request.align) for seq in plan_.sequences]
+    scored = {m.label: [score(estimate(m, seq, plan_, cache), seq, request.align, request.devkit)
+                        for seq in plan_.sequences]
               for m in plan_.methods}
     multi = len(plan_.methods) > 1
     with atomic_dir(plan_.out) as build:

@@ -58,8 +58,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="NAME",
         help="name of the --estimator before it in results and reports (default: from its spec)",
     )
-    p.add_argument("--dataset", required=True, metavar="KITTI_ROOT", help="folder holding poses/ and sequences/")
-    p.add_argument("--sequences", nargs="+", required=True, metavar="SEQ", help="ids or ranges: 09 10, 00-10")
+    p.add_argument("--dataset", required=True, metavar="KITTI_ROOT",
+                   help="folder holding poses/ and sequences/, or folder:PATH, a folder of .bin/.pcd/.ply scans")
+    p.add_argument("--sequences", nargs="+", metavar="SEQ",
+                   help="ids or ranges: 09 10, 00-10 (required for a KITTI_ROOT; a scan folder is one sequence)")
     p.add_argument("--align", default="none", choices=("none", "se3", "sim3", "scale"), help="alignment (default none)")
     p.add_argument(
         "--out",
@@ -71,11 +73,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keep-going", action="store_true", help="record failed frames and go on instead of stopping")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--devkit", default="float64", choices=("float64", "float32"),
+                   help="drift arithmetic: float64 (devkit definition, default) or float32 (the official binary's)")
+    p.add_argument("--format", dest="trajectory_format", choices=("kitti", "tum"),
+                   help="format of file:DIR trajectories (default kitti; tum: matched to times.txt by timestamp)")
+    p.add_argument("--max-time-diff", type=float, metavar="S",
+                   help="TUM trajectories: seconds a timestamp may differ from its frame's (default 0.01)")
+    p.add_argument("--save-format", nargs="+", default=["kitti"], choices=("kitti", "tum"),
+                   help="formats of the trajectories written: kitti (NN.txt), tum (NN.tum), or both (default kitti)")
 
 
 def run(args: argparse.Namespace) -> int:
     from kittiodom.app.evaluation import EvaluateRequest, evaluate
 
+    for e in args.estimators:  # --format / --max-time-diff are the defaults of every file: source
+        if e["spec"].partition(":")[0] == "file":
+            if args.trajectory_format is not None:
+                e["params"].setdefault("format", args.trajectory_format)
+            if args.max_time_diff is not None:
+                e["params"].setdefault("max_time_diff", str(args.max_time_diff))
     request = EvaluateRequest(
         estimators=[(e["spec"], e["params"]) for e in args.estimators],
         labels=[e["label"] for e in args.estimators],
@@ -88,6 +104,8 @@ def run(args: argparse.Namespace) -> int:
         plots=not args.no_plots,
         progress=not args.quiet,
         command=list(getattr(args, "_argv", [])),
+        devkit=args.devkit,
+        save_format=tuple(dict.fromkeys(args.save_format)),
     )
     evaluate(request)
     return 0

@@ -1,0 +1,267 @@
+"""A folder of scans as a one-sequence dataset (``--dataset folder:PATH``).
+
+::
+
+    PATH/                       scans here, or in PATH/scans/ or PATH/velodyne/ (first with any)
+      *.bin | *.pcd | *.ply     one scan a file (.bin as KITTI: float32 x y z reflectance)
+      times.txt                 optional: one time in seconds per scan, in scan order
+      poses.txt                 optional ground truth, KITTI format: one pose per scan, in scan order
+      poses.tum                 optional ground truth, TUM format (also groundtruth.txt): matched
+                                to the scans by time within ``max_time_diff`` seconds
+      calib.txt                 optional: a KITTI ``Tr:`` line (scan frame → pose frame); default
+                                identity, i.e. the poses are those of the scanner
+      dataset.json              optional manifest overriding the defaults (all keys optional):
+                                {"id": "00", "scans": "scans", "sort": "name" | "timestamp",
+                                 "timestamp_unit": "s" | "ms" | "us" | "ns",
+                                 "ground_truth": "poses.txt", "ground_truth_format": "kitti" | "tum",
+                                 "max_time_diff": 0.01}
+
+Scans are frames 0..N-1 in the order of their file names (``sort: name``, default) or of the
+timestamps their names spell (``sort: timestamp``, e.g. ``1317384506.123.pcd`` or
+``1564718063503232284.pcd`` with ``timestamp_unit: ns``; these are then the scan times).
+Scan times: ``times.txt``, else the name timestamps, else 0.1 s apart. Everything is read on
+first use, like :class:`kittiodom.dataset.Sequence`, whose interface :class:`FolderSequence`
+keeps, so ``evaluate`` and ``prepare`` take either.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+from kittiodom import kitti, tum
+from kittiodom.dataset import KittiOdometry, Sequence, parse_sequences
+from kittiodom.errors import InputError
+from kittiodom.trajectory import Trajectory
+
+SCAN_SUFFIXES = (".bin", ".pcd", ".ply")
+MANIFEST = "dataset.json"
+PREFIX = "folder:"
+INTENSITY_FIELDS = ("intensity", "scalar_intensity", "reflectance", "remission", "scalar_reflectance")
+_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
+_KEYS = {"id", "scans", "sort", "timestamp_unit", "ground_truth", "ground_truth_format", "max_time_diff"}
+
+
+def read_points(path: str | os.PathLike) -> np.ndarray:
+    """(N, 4) float32 ``x y z reflectance`` of a ``.bin`` (KITTI), ``.pcd`` or ``.ply`` scan, in its own frame.
+
+    For PCD/PLY the reflectance is the first field named like intensity (``intensity``,
+    ``reflectance``, …), else 0. An empty or non-finite scan is an :class:`InputError`.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".bin":
+        return kitti.check_scan(kitti.read_scan(path), path)
+    if suffix not in (".pcd", ".ply"):
+        raise InputError(f"unsupported scan format {suffix or '(none)'!r}: use .bin (KITTI), .pcd or .ply", path)
+    if not path.is_file():
+        raise InputError("scan file not found", path)
+    import open3d as o3d
+
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        cloud = o3d.t.io.read_point_cloud(str(path))
+    names = set(cloud.point)
+    if "positions" not in names or len(cloud.point.positions) == 0:
+        raise InputError(f"scan holds no point (empty, or not a valid {suffix[1:]} file)", path)
+    xyz = cloud.point.positions.numpy()
+    points = np.zeros((len(xyz), 4), np.float32)
+    points[:, :3] = xyz
+    field = next((f for f in INTENSITY_FIELDS if f in names), None)
+    if field is not None:
+        points[:, 3] = cloud.point[field].numpy().reshape(len(xyz), -1)[:, 0]
+    return kitti.check_scan(points, path)
+
+
+def scan_size_problem(path: Path) -> str | None:
+    """Why a scan file is unusable from its size alone (``None`` when it may be fine)."""
+    size = path.stat().st_size
+    if size == 0:
+        return "empty scan file"
+    if path.suffix.lower() == ".bin" and size % kitti.POINT_BYTES:
+        return f"corrupt scan: {size} bytes is not a positive multiple of 16 (x y z r float32)"
+    return None
+
+
+def _stamp(name: str) -> float | None:
+    try:
+        return float(name)
+    except ValueError:
+        return None
+
+
+class FolderSequence(Sequence):
+    """The one sequence of a scan folder (see the module docstring for the layout)."""
+
+    def __init__(self, root: Path, manifest: dict | None = None):
+        self.manifest = dict(manifest or {})
+        self.root = Path(root)
+        self.id = str(self.manifest.get("id", "00"))
+        self.dir = self.root
+        self.calib_file = self.root / "calib.txt"
+        self.times_file = self.root / "times.txt"
+        self.labels_dir = self.root / "labels"
+        self.velodyne_dir = self._scan_dir()
+        self.gt_format = self.manifest.get("ground_truth_format")
+        gt = self.manifest.get("ground_truth")
+        if gt is None:
+            for name, fmt in (("poses.txt", "kitti"), ("poses.tum", "tum"), ("groundtruth.txt", "tum")):
+                if (self.root / name).is_file():
+                    gt, self.gt_format = name, self.gt_format or fmt
+                    break
+        self.poses_file = self.root / (gt or "poses.txt")
+        if self.gt_format is None:
+            self.gt_format = "tum" if self.poses_file.suffix == ".tum" else "kitti"
+        self.max_time_diff = float(self.manifest.get("max_time_diff", tum.DEFAULT_MAX_TIME_DIFF))
+        self.association: dict | None = None
+        """The TUM ground truth's association report, once read."""
+
+    def __repr__(self) -> str:
+        return f"FolderSequence({str(self.root)!r})"
+
+    def _scan_dir(self) -> Path:
+        if "scans" in self.manifest:
+            return self.root / str(self.manifest["scans"])
+        for d in (self.root, self.root / "scans", self.root / "velodyne"):
+            if d.is_dir() and any(p.suffix.lower() in SCAN_SUFFIXES for p in d.iterdir()):
+                return d
+        return self.root
+
+    @functools.cached_property
+    def scan_files(self) -> list[Path]:
+        """The scan files, frame 0 first."""
+        if not self.velodyne_dir.is_dir():
+            raise InputError("scan folder not found", self.velodyne_dir)
+        files = [p for p in self.velodyne_dir.iterdir() if p.suffix.lower() in SCAN_SUFFIXES and p.is_file()]
+        if self.manifest.get("sort", "name") == "timestamp":
+            bad = [p.name for p in files if _stamp(p.stem) is None]
+            if bad:
+                raise InputError(f"sort 'timestamp': scan name {bad[0]!r} is not a timestamp", self.velodyne_dir)
+            files.sort(key=lambda p: (_stamp(p.stem), p.name))
+        else:
+            files.sort(key=lambda p: p.name)
+        return files
+
+    @functools.cached_property
+    def scan_frames(self) -> np.ndarray:
+        return np.arange(len(self.scan_files), dtype=np.int64)
+
+    def __len__(self) -> int:
+        return len(self.scan_files)
+
+    def scan_file(self, frame: int) -> Path:
+        return self.scan_files[int(frame)]
+
+    def scan(self, frame: int, mmap: bool = False) -> np.ndarray:
+        """Scan of ``frame`` as (N, 4) float32 ``x y z reflectance`` (scanner frame)."""
+        return read_points(self.scan_file(frame))
+
+    @functools.cached_property
+    def times(self) -> np.ndarray:
+        """Scan times in seconds: ``times.txt``, the name timestamps (``sort: timestamp``), or 0.1 s apart."""
+        if self.times_file.is_file():
+            times = kitti.read_times(self.times_file)
+            if len(times) != len(self):
+                raise InputError(f"{len(times)} timestamps for {len(self)} scans", self.times_file)
+            return times
+        if self.manifest.get("sort", "name") == "timestamp":
+            unit = _UNITS[self.manifest.get("timestamp_unit", "s")]
+            return np.array([_stamp(p.stem) for p in self.scan_files]) * unit
+        return np.arange(len(self)) * 0.1
+
+    @property
+    def has_poses(self) -> bool:
+        return self.poses_file.is_file()
+
+    @functools.cached_property
+    def ground_truth(self) -> Trajectory:
+        """Ground-truth poses of every scan, frames 0..N-1 (KITTI: by line; TUM: by time)."""
+        if not self.has_poses:
+            raise InputError(f"sequence {self.id} has no ground truth", self.poses_file)
+        if self.gt_format == "kitti":
+            traj = kitti.read_poses(self.poses_file)
+            if not traj.is_dense or len(traj) != len(self):
+                raise InputError(f"ground truth has {len(traj)} poses for {len(self)} scans", self.poses_file)
+            return traj
+        traj, self.association = tum.to_trajectory(tum.read_tum(self.poses_file), self.times, self.max_time_diff,
+                                                   self.poses_file, min_share=0.0)
+        if len(traj) != len(self):
+            missing = sorted(set(range(len(self))) - {int(f) for f in traj.frames})
+            raise InputError(f"no ground-truth pose within {self.max_time_diff:g} s of {len(missing)} of {len(self)} "
+                             f"scans (first: {self.scan_file(missing[0]).name})", self.poses_file)
+        return traj
+
+    @functools.cached_property
+    def Tr(self) -> np.ndarray:
+        """Scanner → pose-frame extrinsic: ``calib.txt``'s ``Tr``, else identity."""
+        if self.calib_file.is_file():
+            return kitti.read_tr(self.calib_file)
+        return np.eye(4)
+
+
+class FolderDataset:
+    """``folder:PATH``: one sequence of scans (see the module docstring)."""
+
+    def __init__(self, root: str | os.PathLike):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise InputError("dataset folder not found", self.root)
+        manifest: dict = {}
+        if (self.root / MANIFEST).is_file():
+            from kittiodom.atomic import read_json
+
+            manifest = read_json(self.root / MANIFEST, "dataset manifest")
+            unknown = set(manifest) - _KEYS
+            if unknown:
+                raise InputError(f"unknown key {sorted(unknown)[0]!r} (known: {', '.join(sorted(_KEYS))})",
+                                 self.root / MANIFEST)
+            if manifest.get("sort", "name") not in ("name", "timestamp"):
+                raise InputError("'sort' must be 'name' or 'timestamp'", self.root / MANIFEST)
+            if manifest.get("timestamp_unit", "s") not in _UNITS:
+                raise InputError(f"'timestamp_unit' must be one of {', '.join(_UNITS)}", self.root / MANIFEST)
+            if manifest.get("ground_truth_format", "kitti") not in ("kitti", "tum"):
+                raise InputError("'ground_truth_format' must be 'kitti' or 'tum'", self.root / MANIFEST)
+            if not re.fullmatch(r"[A-Za-z0-9_.+-]+", str(manifest.get("id", "00"))):
+                raise InputError("'id' may hold letters, digits and . _ + - only (it names files)", self.root / MANIFEST)
+        self.seq = FolderSequence(self.root, manifest)
+        if not self.seq.scan_files:
+            raise InputError(f"no scans ({', '.join(SCAN_SUFFIXES)}) in the folder", self.seq.velodyne_dir)
+
+    def __repr__(self) -> str:
+        return f"FolderDataset({str(self.root)!r})"
+
+    def sequence_ids(self) -> list[str]:
+        return [self.seq.id]
+
+    def sequence(self, sequence_id: str | int) -> FolderSequence:
+        if str(sequence_id) != self.seq.id:
+            raise InputError(f"sequence {sequence_id} not found: the folder is sequence {self.seq.id}", self.root)
+        return self.seq
+
+    def __getitem__(self, sequence_id: str | int) -> FolderSequence:
+        return self.sequence(sequence_id)
+
+
+def open_dataset(spec: str | os.PathLike) -> KittiOdometry | FolderDataset:
+    """``folder:PATH`` → :class:`FolderDataset`; anything else a KITTI_ROOT (:class:`KittiOdometry`)."""
+    text = os.fspath(spec)
+    if text.startswith(PREFIX):
+        return FolderDataset(text[len(PREFIX):])
+    return KittiOdometry(text)
+
+
+def select_sequences(dataset: KittiOdometry | FolderDataset, specs: list[str] | str | None) -> list[str]:
+    """Sequence ids to process: ``specs`` parsed (``00-10``); for a folder its one sequence by default."""
+    if isinstance(dataset, FolderDataset):
+        if not specs:
+            return dataset.sequence_ids()
+        specs = [specs] if isinstance(specs, str) else list(specs)
+        for s in specs:
+            dataset.sequence(s)
+        return dataset.sequence_ids()
+    if not specs:
+        raise InputError("--sequences is required for a KITTI_ROOT dataset")
+    return parse_sequences(specs)
