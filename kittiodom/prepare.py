@@ -21,8 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from kittiodom.atomic import claim_output_dir, mark_output_dir, output_kind, output_lock
-from kittiodom.dataset import KittiOdometry, Sequence, parse_sequences
+from kittiodom.dataset import Sequence, parse_sequences
 from kittiodom.errors import InputError, KittiodomError
+from kittiodom.folder_dataset import PREFIX, FolderDataset, open_dataset, scan_size_problem, select_sequences
 from kittiodom.labels import camera_to_lidar, frame_to_frame
 from kittiodom.provenance import current_command, invoked_as_kittiodom, sha256_file, sha256_json
 from kittiodom.rebalance import PAPER_COUNTS, RebalanceConfig, Rebalancing, rebalance
@@ -42,10 +43,11 @@ class PrepareRequest:
     """Everything :func:`prepare` needs; the ``kittiodom prepare`` flags map one to one."""
 
     dataset: str
-    """KITTI odometry root (``poses/``, ``sequences/``)."""
+    """KITTI odometry root (``poses/``, ``sequences/``) or ``folder:PATH`` (:mod:`kittiodom.folder_dataset`)."""
     out: str
     """Shards folder to write."""
-    sequences: list[str] | str = field(default_factory=lambda: ["00-08"])
+    sequences: list[str] | str | None = None
+    """``None``: 00-08 of a KITTI root, the one sequence of a scan folder."""
     sampling: str = "8k4k"
     augment: bool = False
     """Rebalance the training pairs and add identity pairs."""
@@ -173,9 +175,9 @@ def plan_sequence(seq: Sequence, request: PrepareRequest, skipped: list[dict]) -
     for f in candidates:
         path = seq.scan_file(f)
         st = path.stat()
-        if st.st_size % 16 or st.st_size == 0:
-            _bad(skipped, request.skip_bad, seq.id, f, path,
-                 f"corrupt scan: {st.st_size} bytes is not a positive multiple of 16 (x y z r float32)")
+        problem = scan_size_problem(path)
+        if problem is not None:
+            _bad(skipped, request.skip_bad, seq.id, f, path, problem)
             continue
         plan.frames.append(f)
         plan.sizes[f] = st.st_size
@@ -204,12 +206,12 @@ def _init_worker(config_dict: dict) -> None:
 
 def _process_frame(task: tuple[str, list[int]]):
     """Read and sample one scan; returns ``("ok", nonground, ground, counts)`` or ``("error", message)``."""
-    from kittiodom.kitti import check_scan, read_scan
+    from kittiodom.folder_dataset import read_points
     from kittiodom.sampling import sample_frame
 
     path, seed = task
     try:
-        sampled = sample_frame(check_scan(read_scan(path), path), _WORKER_CONFIG, seed)
+        sampled = sample_frame(read_points(path), _WORKER_CONFIG, seed)
     except KittiodomError as exc:
         return ("error", str(exc))
     return ("ok", sampled.nonground, sampled.ground, sampled.counts)
@@ -425,9 +427,10 @@ def _prepare(request: PrepareRequest) -> dict:
     rebalance_config = RebalanceConfig(request.a, request.D, request.identity_probability, request.rule)
     if request.workers < 1:
         raise InputError(f"--workers must be at least 1, not {request.workers}")
-    sequences = parse_sequences(request.sequences)
+    dataset = open_dataset(request.dataset)
+    folder = isinstance(dataset, FolderDataset)
+    sequences = select_sequences(dataset, request.sequences if request.sequences or folder else ["00-08"])
     train = set(parse_sequences(request.train_sequences))
-    dataset = KittiOdometry(request.dataset)
     out = Path(request.out)
     claim_output_dir(out, OUTPUT_KIND, legacy=_earlier_output)
 
@@ -478,7 +481,7 @@ def _prepare(request: PrepareRequest) -> dict:
         "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "command": current_command()[1:] if invoked_as_kittiodom() else None,  # the arguments after "kittiodom"
         "dry_run": request.dry_run,
-        "dataset": str(Path(request.dataset).resolve()),
+        "dataset": f"{PREFIX}{dataset.root.resolve()}" if folder else str(Path(request.dataset).resolve()),
         "label_frame": "velodyne",
         "label_convention": "T_{i,i+1} = Q_{i+1}^-1 Q_i maps frame-i points into frame i+1; camera: Tr T Tr^-1",
         "vector": ["alpha", "beta", "gamma", "tx", "ty", "tz"],

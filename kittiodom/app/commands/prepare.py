@@ -11,8 +11,10 @@ HELP = "down-sample scans (crop, ground split, FPS), label and rebalance pairs, 
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--dataset", required=True, metavar="KITTI_ROOT", help="KITTI odometry root (poses/, sequences/)")
-    parser.add_argument("--sequences", nargs="+", default=["00-08"], help="sequences, e.g. 00-08 or 09 10 (default 00-08)")
+    parser.add_argument("--dataset", required=True, metavar="KITTI_ROOT",
+                        help="KITTI odometry root (poses/, sequences/), or folder:PATH, a folder of .bin/.pcd/.ply scans")
+    parser.add_argument("--sequences", nargs="+",
+                        help="sequences, e.g. 00-08 or 09 10 (default 00-08; a scan folder is one sequence)")
     parser.add_argument(
         "--sampling", default="8k4k", help="8k4k, 4k2k, 6k, N+M (non-ground+ground) or N (global); default 8k4k"
     )
