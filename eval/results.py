@@ -88,7 +88,9 @@ def _fmt(value, digits: int) -> str:
 def format_table(docs: dict[str, dict]) -> str:
     """A readable table of {label: metrics document}: one row per sequence and estimator.
 
-    With several estimators the best t_rel of each sequence is starred.
+    With several estimators the best t_rel of each sequence is starred. Over several sequences,
+    row ``mean`` is the per-sequence (unweighted) mean and row ``pooled`` the devkit's mean over
+    all segments; a footnote says so.
     """
     header = ["seq", "estimator", "t_rel %", "r_rel °/100m", "ATE m", "RTE m", "RRE °", "frames", "fps"]
     rows: list[list[str]] = []
@@ -114,6 +116,11 @@ def format_table(docs: dict[str, dict]) -> str:
                     _fmt(e.get("fps"), 1),
                 ]
             )
+    for lab, d in docs.items():
+        pooled = d.get("pooled") or {}
+        if len(d["sequences"]) > 1 and pooled.get("t_rel_pct") is not None:
+            rows.append(["pooled", lab, _fmt(pooled.get("t_rel_pct"), 3), _fmt(pooled.get("r_rel_deg_per_100m"), 3),
+                         *["—"] * 5])
     widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
     line = "  ".join(h.ljust(w) if i < 2 else h.rjust(w) for i, (h, w) in enumerate(zip(header, widths, strict=True)))
     out = [line, "-" * len(line)]
@@ -121,4 +128,7 @@ def format_table(docs: dict[str, dict]) -> str:
         out.append("  ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True))))
     if len(docs) > 1:
         out.append("* lowest t_rel of the sequence")
+    if any(len(d["sequences"]) > 1 for d in docs.values()):
+        out.append("mean: per-sequence mean (unweighted over sequences); "
+                   "pooled: the devkit's mean over all segments (the leaderboard's figure)")
     return "\n".join(out)

@@ -86,6 +86,7 @@ def test_folder_gives_the_kitti_layout_trajectory(tmp_path, kitti_run, suffix):
     assert tum.read_tum(out / "00.tum").times.tolist() == [0.0, 0.1]  # no times.txt: 0.1 s apart
     run = json.loads((out / "run.json").read_text())
     assert run["dataset"]["sequences"]["00"]["frames"] == 2
+    assert run["dataset"]["root"] == f"folder:{folder.resolve()}"
 
 
 def test_pcd_and_ply_keep_every_float(tmp_path):

@@ -108,7 +108,9 @@ def _drift_section(doc, root, results, sequences, literature: Literature | None)
         "The best measured value of each row is **bold**."
     )
     if len(sequences) > 1:
-        notes += f" Row *{title}* is the unweighted mean over sequences {', '.join(over)}."
+        notes += (f" Row *{title}* is the **per-sequence mean**: the unweighted mean of the rows of sequences "
+                  f"{', '.join(over)} (how e.g. KISS-ICP reports its 0.50 % on KITTI), not the devkit's pooled mean "
+                  "below.")
     no_gt = [s for s in sequences if not all(r.has_ground_truth(s) for r in results)]
     if no_gt:
         notes += f" Sequence{'s' if len(no_gt) > 1 else ''} {', '.join(no_gt)} ha{'ve' if len(no_gt) > 1 else 's'} " \
@@ -117,7 +119,10 @@ def _drift_section(doc, root, results, sequences, literature: Literature | None)
     doc.add(table)
     if len(sequences) > 1:
         cells = pooled_row(results)
-        doc.add(Paragraph("Pooled over every segment of every sequence (the devkit's overall figure): "
+        arithmetic = sorted({str((r.metrics.get("pooled") or {}).get("devkit", "float64")) for r in results})
+        doc.add(Paragraph("**Devkit pooled mean** over every segment of every sequence of the run (the official "
+                          "devkit's overall figure, as on the leaderboard; longer sequences weigh more), "
+                          f"`t_rel / r_rel`, drift arithmetic {' / '.join(arithmetic)}: "
                           + "; ".join(f"{r.label} {c}" for r, c in zip(results, cells, strict=True)) + "."))
     if literature:
         doc.add(Paragraph(

@@ -101,7 +101,7 @@ class Plan:
         """Identifies the cached estimates: the same estimators, data and frames resume."""
         state = {
             "estimators": [[m.spec, m.params] for m in self.methods],
-            "dataset": str(Path(self.request.dataset).resolve()),
+            "dataset": dataset_ref(self.request.dataset),
             "frames": self.request.frames,
             "keep_going": self.request.keep_going,
         }
@@ -135,6 +135,15 @@ class Scored:
 
 
 # --- 1. plan --------------------------------------------------------------------------------
+
+
+def dataset_ref(spec: str) -> str:
+    """``--dataset`` as recorded: the absolute KITTI_ROOT, or ``folder:`` and the absolute scan folder."""
+    from kittiodom.folder_dataset import PREFIX
+
+    if spec.startswith(PREFIX):
+        return PREFIX + str(Path(spec[len(PREFIX):]).resolve())
+    return str(Path(spec).resolve())
 
 
 def labels_for(specs: list[str]) -> list[str]:
@@ -396,7 +405,7 @@ def write_results(folder: Path, method: Method, scored: list[Scored], plan_: Pla
                       "params": method.params, "config": method.producer.describe_config()},
         "align": plan_.request.align, "frames": plan_.request.frames, "devkit": plan_.request.devkit,
         "save_format": list(plan_.request.save_format),
-        "dataset": {"root": str(Path(plan_.request.dataset).resolve()),
+        "dataset": {"root": dataset_ref(plan_.request.dataset),
                     "sequences": {s.id: _gt_info(s) for s in plan_.sequences}},
         "versions": package_versions(VERSION_PACKAGES),
     })
