@@ -184,3 +184,12 @@ def test_prepare_a_pcd_folder(tmp_path):
     np.testing.assert_allclose(pair.T, KittiOdometry(KITTI)["00"].labels("velodyne")[94], atol=1e-9)
     assert pair.source_nonground.shape == (4000, 3)
     assert ds.manifest["dataset"] == f"folder:{folder.resolve()}"
+
+
+def test_sequences_required_for_kitti_roots_and_format_for_files_only(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert _evaluate(str(KITTI), out) == 2
+    assert capsys.readouterr().err.strip() == "error: --sequences is required for a KITTI_ROOT dataset"
+    assert _evaluate(str(KITTI), out, "--sequences", "00", "--format", "tum") == 2
+    assert capsys.readouterr().err.strip() == "error: --format and --max-time-diff apply to file:DIR estimators only"
+    assert not out.exists()

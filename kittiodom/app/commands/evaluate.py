@@ -85,7 +85,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from kittiodom.app.evaluation import EvaluateRequest, evaluate
+    from kittiodom.errors import InputError
 
+    has_files = any(e["spec"].partition(":")[0] == "file" for e in args.estimators)
+    if not has_files and (args.trajectory_format is not None or args.max_time_diff is not None):
+        raise InputError("--format and --max-time-diff apply to file:DIR estimators only")
     for e in args.estimators:  # --format / --max-time-diff are the defaults of every file: source
         if e["spec"].partition(":")[0] == "file":
             if args.trajectory_format is not None:
