@@ -151,17 +151,14 @@ def associate(stamps: np.ndarray, times: np.ndarray, max_diff: float) -> np.ndar
     pick = np.where(np.abs(times[left] - stamps) <= np.abs(times[right] - stamps), left, right)
     diff = np.abs(times[pick] - stamps)
     match = np.where(diff <= max_diff, pick, -1)
-    # one stamp per time: keep the closest (stable order: the earlier stamp on a tie)
-    order = np.lexsort((np.arange(len(stamps)), diff))
-    seen = np.zeros(len(times), dtype=bool)
-    for i in order:
-        j = match[i]
-        if j >= 0:
-            if seen[j]:
-                match[i] = -1
-            else:
-                seen[j] = True
-    return match.astype(np.int64)
+    # one stamp per time: the closest keeps it (the earlier stamp on a tie)
+    cand = np.flatnonzero(match >= 0)
+    order = cand[np.lexsort((cand, diff[cand], match[cand]))]
+    keep = np.ones(len(order), dtype=bool)
+    keep[1:] = match[order[1:]] != match[order[:-1]]
+    out = np.full(len(stamps), -1, dtype=np.int64)
+    out[order[keep]] = match[order[keep]]
+    return out
 
 
 def to_trajectory(
