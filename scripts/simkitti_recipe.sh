@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The shipped model's recipe, end to end on a 2-core CPU machine (about 2 hours):
 #   SimKITTI-v1 (simulate) -> shards (prepare) -> the `small` model, 2 hierarchical iterations with
-#   motion augmentation (train) -> 09 and 10 with every estimator (evaluate) -> reports/simkitti (report).
+#   motion augmentation (train) -> the temporal model over its FCLF / POSF / PREF features (train-temporal)
+#   -> 09 and 10 with every estimator (evaluate) -> reports/simkitti (report).
 #
 #   bash scripts/simkitti_recipe.sh [WORK_DIR] [REPORT_DIR]      (defaults runs/simkitti-v1, reports/simkitti)
 #
@@ -15,8 +16,11 @@ K="${KITTIODOM:-.venv/bin/kittiodom}"
 export KITTIODOM_NO_PROGRESS="${KITTIODOM_NO_PROGRESS:-0}"
 
 PROTOCOL=simkitti-v1 SAMPLING=2k+1k PRESET=small EPOCHS=2 LR_STEP=1 ITERATIONS=2 THREADS=1 WORKERS=2
+# temporal model, per level: epochs, lr step, extra options (each level within about 45 min on one core)
+TEMPORAL=("fclf 10 4 --param run_length=1" "posf 5 2" "pref 2 1")
 if [ "${TOY:-0}" = "1" ]; then
   PROTOCOL=simkitti-toy SAMPLING=256+128 PRESET=tiny EPOCHS=1 THREADS=1 WORKERS=1
+  TEMPORAL=("fclf 1 1" "posf 1 1" "pref 1 1")
 fi
 DATA="$WORK/data" VAL="$WORK/data-validation" SHARDS="$WORK/shards" RUN="$WORK/model" EVAL="$WORK/eval"
 
@@ -36,6 +40,18 @@ $K train --shards "$SHARDS/train" --val-shards "$SHARDS/val" --out "$RUN" --pres
   --iterations "$ITERATIONS" --epochs "$EPOCHS" --lr-step "$LR_STEP" --param augment=1.0 --threads "$THREADS" \
   --seed 0 $RESUME
 
+step train-temporal
+TEMPORAL_EST=()
+for spec in "${TEMPORAL[@]}"; do
+  read -r LEVEL T_EPOCHS T_STEP T_EXTRA <<< "$spec"
+  if [ -f "$WORK/temporal-$LEVEL/temporal.json" ]; then T_RESUME=--resume; else T_RESUME=; fi
+  # shellcheck disable=SC2086
+  $K train-temporal --from "$RUN" --features "$LEVEL" --shards "$SHARDS/train" --val-shards "$SHARDS/val" \
+    --cache "$WORK/temporal-cache" --out "$WORK/temporal-$LEVEL" --epochs "$T_EPOCHS" --lr-step "$T_STEP" \
+    --threads "$THREADS" $T_EXTRA $T_RESUME
+  TEMPORAL_EST+=(--estimator "deep-temporal:$WORK/temporal-$LEVEL" --param "threads=$THREADS" --label "deep-temporal-$LEVEL")
+done
+
 step evaluate
 $K evaluate --estimator identity --estimator constant-velocity --estimator icp --estimator icp --param init=identity --label icp-from-identity \
   --estimator kiss-icp --dataset "$DATA" --sequences 09 10 --out "$EVAL/baselines"
@@ -47,8 +63,9 @@ $K evaluate "${DEEP[@]}" --estimator "deep+icp:$RUN" --param "threads=$THREADS" 
   --estimator "deep+icp:$RUN" --param "threads=$THREADS" --param icp_input=voxel --label deep+icp-voxel \
   --dataset "$DATA" --sequences 09 10 \
   --out "$EVAL/deep"
+$K evaluate "${TEMPORAL_EST[@]}" --dataset "$DATA" --sequences 09 10 --out "$EVAL/temporal"
 
 step report
-$K report "$EVAL/baselines" "$EVAL/deep" --out "$REPORT" --literature paper \
+$K report "$EVAL/baselines" "$EVAL/deep" "$EVAL/temporal" --out "$REPORT" --literature paper \
   --title "SimKITTI-v1: the paper's protocol on simulated KITTI (train 00-08, test 09 and 10)"
 step done

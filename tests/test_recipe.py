@@ -23,11 +23,14 @@ def test_recipe_runs_end_to_end_at_toy_size(tmp_path):
     out = subprocess.run(["bash", str(ROOT / "scripts" / "simkitti_recipe.sh"), str(work), str(report)], env=env,
                          capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    for step in ("simulate", "prepare", "train", "evaluate", "report", "done"):
+    for step in ("simulate", "prepare", "train", "train-temporal", "evaluate", "report", "done"):
         assert f"== {step}" in out.stdout
     deep = json.loads((work / "eval" / "deep" / "comparison.json").read_text())
     assert deep["estimators"] == ["deep-it1", "deep-it2", "deep+icp", "deep+icp-voxel"]
     baselines = json.loads((work / "eval" / "baselines" / "comparison.json").read_text())
     assert baselines["estimators"] == ["identity", "constant-velocity", "icp", "icp-from-identity", "kiss-icp"]
+    temporal = json.loads((work / "eval" / "temporal" / "comparison.json").read_text())
+    assert temporal["estimators"] == ["deep-temporal-fclf", "deep-temporal-posf", "deep-temporal-pref"]
     md = (report / "report.md").read_text()
+    assert "## Temporal model" in md and "temporal, PREF, window 5" in md
     assert "deep-it2" in md and "[quoted]" in md and "09" in md and "10" in md
