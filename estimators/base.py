@@ -507,3 +507,16 @@ class TrajectorySource(Configurable):
     def trajectory_file(self, sequence_id: str) -> Path | None:
         """The file :meth:`trajectory` reads for ``sequence_id`` (``None`` when not from a file)."""
         return None
+
+
+MIN_POINTS = 20
+"""Fewest points (or correspondences) a registration may rest on: with fewer, a method's transform
+(often the identity it started from) would be passed on as if it were a measurement."""
+
+
+def require_points(count: int, what: str, hint: str = "") -> int:
+    """``count`` if at least :data:`MIN_POINTS`; a ``ValueError`` saying what ran short otherwise
+    (the runner reports it as a failed frame, ``--keep-going`` counts it)."""
+    if count < MIN_POINTS:
+        raise ValueError(f"too few {what} to register: {count} (at least {MIN_POINTS}){'; ' + hint if hint else ''}")
+    return count

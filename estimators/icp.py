@@ -23,7 +23,7 @@ from typing import Any, Literal
 import numpy as np
 
 from kittiodom.errors import InputError
-from kittiodom.estimators.base import Estimator, Field, Registration, configuration
+from kittiodom.estimators.base import Estimator, Field, Registration, configuration, require_points
 
 
 @configuration
@@ -97,8 +97,8 @@ class ICPEstimator(Estimator):
             cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
             if c.input == "voxel":
                 cloud = cloud.voxel_down_sample(c.voxel_size)
-        if len(cloud.points) == 0:
-            raise ValueError("no point left after preprocessing")
+        require_points(len(cloud.points), f"points left after preprocessing (input={c.input})",
+                       f"voxel_size={c.voxel_size}" if c.input == "voxel" else "")
         if c.method == "point-to-plane":
             cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=c.normal_radius, max_nn=30))
         return cloud
@@ -132,6 +132,8 @@ class ICPEstimator(Estimator):
                 f"ICP found no correspondence within {c.max_correspondence_distance} m "
                 "(raise max_correspondence_distance or give --init)"
             )
+        require_points(len(result.correspondence_set), f"ICP correspondences within {c.max_correspondence_distance} m",
+                       "raise max_correspondence_distance or give --init")
         return Registration(
             np.asarray(result.transformation), fitness=result.fitness, inlier_rmse=result.inlier_rmse,
             seconds=time.perf_counter() - t0, info={"correspondences": len(result.correspondence_set)},

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from kiss_icp.config.config import AdaptiveThresholdConfig, DataConfig, MappingConfig, RegistrationConfig
 
-from kittiodom.estimators.base import Estimator, Field, Frame, Registration, configuration
+from kittiodom.estimators.base import Estimator, Field, Frame, Registration, configuration, require_points
 from kittiodom.transforms import inverse
 
 _DATA, _MAPPING, _REGISTRATION, _THRESHOLD = DataConfig(), MappingConfig(), RegistrationConfig(), AdaptiveThresholdConfig()
@@ -146,6 +146,11 @@ class KissICPEstimator(Estimator):
         super().reset()
         self.pipeline = None
 
+    def _enough(self, count: int) -> None:
+        c = self.config
+        require_points(count, "points left after kiss-icp's range and voxel filters",
+                       f"min_range={c.min_range}, max_range={c.max_range}, voxel_size={c.voxel_size}")
+
     def step(self, frame: Frame) -> Registration | None:
         """Register ``frame`` into the map; ``T_{prev,this} = Q_this⁻¹ · Q_prev``, ``None`` first."""
         t0 = time.perf_counter()
@@ -155,6 +160,7 @@ class KissICPEstimator(Estimator):
             self.pipeline = self.new_pipeline()
         previous = self.pipeline.last_pose.copy()
         _, source = self.pipeline.register_frame(xyz, self._times(xyz))
+        self._enough(len(source))
         if first:
             return None
         T = inverse(self.pipeline.last_pose) @ previous
@@ -170,11 +176,13 @@ class KissICPEstimator(Estimator):
         source = np.ascontiguousarray(np.asarray(source)[:, :3], dtype=np.float64)
         target = np.ascontiguousarray(np.asarray(target)[:, :3], dtype=np.float64)
         pipeline = self.new_pipeline()
-        pipeline.register_frame(source, self._times(source))
+        _, kept = pipeline.register_frame(source, self._times(source))
+        self._enough(len(kept))
         if init is not None:
             # Sophus (inside kiss-icp) aborts the process on a rotation that is not orthonormal to
             # machine precision, as KITTI's 7-digit poses are not: project onto SO(3) first
             pipeline.last_delta = inverse(orthonormalized(np.asarray(init, dtype=np.float64)))
         _, registered = pipeline.register_frame(target, self._times(target))
+        self._enough(len(registered))
         return Registration(inverse(pipeline.last_pose), seconds=time.perf_counter() - t0,
                             info={"registered_points": len(registered)})

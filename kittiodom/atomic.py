@@ -33,10 +33,32 @@ def atomic_path(target: str | os.PathLike) -> Iterator[Path]:
     try:
         yield tmp_path
         os.replace(tmp_path, target)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
+        if isinstance(exc, (OSError, RuntimeError)) and not getattr(exc, "filename", None):
+            reason = write_failure(exc, target.parent)
+            if reason is not None:
+                raise reason from exc
         raise
+
+
+def write_failure(exc: BaseException, folder: Path) -> OSError | None:
+    """An ``OSError`` naming the file for a failed write whose library said less (NumPy's "N requested
+    and M written", torch's "unexpected pos"): ``ENOSPC`` when ``folder``'s disk is full; ``None``
+    when nothing better can be said."""
+    import errno
+
+    try:
+        st = os.statvfs(folder)
+        full = st.f_bavail * st.f_frsize < 2**20  # what remains is less than one more write of the kind that failed
+    except OSError:
+        full = False
+    if full or getattr(exc, "errno", None) == errno.ENOSPC:
+        return OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(folder))
+    if isinstance(exc, OSError) and exc.errno is not None:
+        return OSError(exc.errno, exc.strerror or os.strerror(exc.errno), str(folder))
+    return None
 
 
 def write_text(target: str | os.PathLike, text: str) -> None:
@@ -170,7 +192,10 @@ def output_lock(path: str | os.PathLike, what: str = "--out") -> Iterator[None]:
     path.parent.mkdir(parents=True, exist_ok=True)
     lock = path.parent / f".{path.name}.lock"
     while True:
-        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+        try:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+        except OSError as exc:  # a read-only, immutable or full parent folder: name the output, not the lock file
+            raise OSError(exc.errno, f"{what}: cannot write here: {exc.strerror}", str(path)) from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -190,3 +215,21 @@ def output_lock(path: str | os.PathLike, what: str = "--out") -> Iterator[None]:
             lock.unlink()  # removed while still held: a run waiting on the old file retries above
         fcntl.flock(fd, fcntl.LOCK_UN)
         os.close(fd)
+
+
+@contextlib.contextmanager
+def discard_if_unused(path: str | os.PathLike, disposable: Callable[[Path], bool] | None = None) -> Iterator[None]:
+    """Run the block; if it fails and output folder ``path`` did not exist before, remove the folder
+    again when it holds nothing worth keeping: only its marker (:data:`OUTPUT_MARKER`), empty folders
+    and files that ``disposable(file)`` accepts. Work done so far (e.g. finished frames, kept to
+    resume) is never removed, nor is a folder that existed before."""
+    path = Path(path)
+    existed = path.exists()
+    try:
+        yield
+    except BaseException:
+        if not existed and path.is_dir():
+            files = [p for p in path.rglob("*") if not p.is_dir()]
+            if all(p == path / OUTPUT_MARKER or (disposable is not None and disposable(p)) for p in files):
+                shutil.rmtree(path, ignore_errors=True)
+        raise

@@ -59,7 +59,7 @@ def _parse_rows(path: Path, text: str, widths: tuple[int, ...], what: str) -> tu
 
 def _read_text(path: Path, what: str) -> str:
     try:
-        return path.read_text()
+        return path.read_text(encoding="utf-8-sig")  # a byte-order mark (some Windows editors write one) is not data
     except FileNotFoundError:
         raise InputError(f"{what} file not found", path) from None
     except IsADirectoryError:

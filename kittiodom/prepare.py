@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kittiodom.atomic import claim_output_dir, mark_output_dir, output_kind, output_lock
+from kittiodom.atomic import claim_output_dir, discard_if_unused, mark_output_dir, output_kind, output_lock
 from kittiodom.dataset import KittiOdometry, Sequence, parse_sequences
 from kittiodom.errors import InputError, KittiodomError
 from kittiodom.labels import camera_to_lidar, frame_to_frame
@@ -28,6 +28,7 @@ from kittiodom.provenance import current_command, invoked_as_kittiodom, sha256_f
 from kittiodom.rebalance import PAPER_COUNTS, RebalanceConfig, Rebalancing, rebalance
 from kittiodom.sampling import SamplingConfig, frame_seed
 from kittiodom.shards import FORMAT, FRAMES_DIR, INDEX, MANIFEST, Storage, write_index, write_manifest
+from kittiodom.validate import MAX_SEED, MAX_WORKERS, check_number
 
 FPS_SEED = "numpy.random.default_rng(kittiodom.sampling.frame_seed(seed, frame)) = ([seed, frame])"
 """How a frame's FPS start points are seeded (recorded in the manifest and in each shard's key)."""
@@ -197,8 +198,12 @@ def plan_sequence(seq: Sequence, request: PrepareRequest, skipped: list[dict]) -
 _WORKER_CONFIG: SamplingConfig | None = None
 
 
-def _init_worker(config_dict: dict) -> None:
+def _init_worker(config_dict: dict, worker: bool = False) -> None:
     global _WORKER_CONFIG
+    if worker:  # Ctrl-C is the main process's to handle (it cancels the pool): no traceback from every worker
+        import signal
+
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     _WORKER_CONFIG = SamplingConfig.from_dict(config_dict)
 
 
@@ -211,7 +216,8 @@ def _process_frame(task: tuple[str, list[int]]):
     try:
         sampled = sample_frame(check_scan(read_scan(path), path), _WORKER_CONFIG, seed)
     except KittiodomError as exc:
-        return ("error", str(exc))
+        message = str(exc)
+        return ("error", message if message.startswith(str(path)) else f"{path}: {message}")
     return ("ok", sampled.nonground, sampled.ground, sampled.counts)
 
 
@@ -256,7 +262,7 @@ def _results(tasks: list[tuple[str, list[int]]], config: SamplingConfig, request
         # an executor, not multiprocessing.Pool: a worker that dies raises BrokenProcessPool
         # instead of being respawned forever
         pool = ProcessPoolExecutor(request.workers, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_init_worker, initargs=(config.to_dict(),))
+                                   initializer=_init_worker, initargs=(config.to_dict(), True))
         results = pool.map(_process_frame, tasks, chunksize=4)
     else:
         _init_worker(config.to_dict())
@@ -314,8 +320,8 @@ def sample_frames(plans: list[SequencePlan], config: SamplingConfig, request: Pr
                 result = next(results)
                 if result[0] == "error":
                     path = unit.plan.seq.scan_file(f)
-                    if not request.skip_bad:
-                        raise InputError(result[1] + " (use --skip-bad to skip it)", path)
+                    if not request.skip_bad:  # the message names the scan already
+                        raise InputError(result[1] + " (use --skip-bad to skip it)")
                     unit_skipped.append({"sequence": unit.plan.id, "frame": f, "file": str(path), "reason": result[1]})
                     continue
                 row = len(kept)
@@ -406,7 +412,7 @@ def _label_stats(vectors: np.ndarray, rows: np.ndarray, seqs: list[str]) -> dict
 
 def prepare(request: PrepareRequest) -> dict:
     """Prepare shards as ``request`` says (see :func:`_prepare`), one run at a time per ``--out``."""
-    with output_lock(Path(request.out), "--out"):
+    with output_lock(Path(request.out), "--out"), discard_if_unused(request.out):
         return _prepare(request)
 
 
@@ -421,10 +427,16 @@ def _prepare(request: PrepareRequest) -> dict:
     from kittiodom import __version__
     from kittiodom.transforms import to_vector
 
+    check_number("--crop", request.crop, 0.01, 1000.0)
     config = SamplingConfig.parse(request.sampling, crop=request.crop)
     rebalance_config = RebalanceConfig(request.a, request.D, request.identity_probability, request.rule)
     if request.workers < 1:
         raise InputError(f"--workers must be at least 1, not {request.workers}")
+    check_number("--workers", request.workers, 1, MAX_WORKERS, integer=True)
+    check_number("--seed", request.seed, 0, MAX_SEED, integer=True)
+    check_number("--max-shard-mb", request.max_shard_mb, 0.001, 65536.0)
+    for name, value in (("--a", request.a), ("--D", request.D), ("--identity-probability", request.identity_probability)):
+        check_number(name, value)
     sequences = parse_sequences(request.sequences)
     train = set(parse_sequences(request.train_sequences))
     dataset = KittiOdometry(request.dataset)

@@ -77,6 +77,12 @@ class SamplingConfig:
             raise InputError(f"sampling {self.name!r}: a configuration without split has no ground part")
         if self.crop <= 0 or self.fps_height < 1:
             raise InputError(f"sampling {self.name!r}: crop and fps_height must be positive")
+        from kittiodom.validate import MAX_SAMPLED_POINTS, check_number
+
+        if self.total > MAX_SAMPLED_POINTS:
+            raise InputError(f"sampling {self.name!r}: at most {MAX_SAMPLED_POINTS} points a frame, "
+                             f"not {self.total} (a KITTI scan holds about 120 000)")
+        check_number("--crop", self.crop, 0.01, 1000.0)
 
     @classmethod
     def parse(cls, spec: str, **overrides) -> SamplingConfig:

@@ -25,6 +25,7 @@ is ``Tr · T · Tr⁻¹`` with ``Tr`` from ``manifest["sequences"][NN]["Tr"]``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from collections.abc import Iterator
@@ -70,6 +71,24 @@ class Storage:
         }
 
 
+@contextlib.contextmanager
+def _h5_file(path: str | os.PathLike) -> Iterator:
+    """A new HDF5 file built in memory, written to ``path`` atomically when the block ends.
+
+    HDF5 writing straight to a disk that fills up prints errors from its destructors and can
+    crash the process on exit; built in memory, the file reaches the disk in one plain write,
+    whose failure is an ordinary ``OSError`` (and the temporary file is removed)."""
+    import io
+
+    import h5py
+
+    buffer = io.BytesIO()
+    with h5py.File(buffer, "w") as f:
+        yield f
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(buffer.getbuffer())
+
+
 def shard_name(sequence: str, first_frame: int) -> str:
     return f"{sequence}_{int(first_frame):06d}.h5"
 
@@ -88,10 +107,9 @@ def write_frame_shard(
     storage: Storage | None = None,
 ) -> None:
     """Write one frame shard atomically (temporary name, renamed when complete)."""
-    import h5py
 
     storage = storage or Storage()
-    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+    with _h5_file(path) as f:
         f.attrs["format"] = FRAME_FORMAT
         f.attrs["sequence"] = sequence
         f.attrs["key"] = key
@@ -138,15 +156,19 @@ def is_frame_shard(path: str | os.PathLike) -> bool:
 
 def write_index(path: str | os.PathLike, shards: list[str], frames: dict, pairs: dict) -> None:
     """Write ``index.h5`` atomically from column dicts (see the module docstring)."""
-    import h5py
 
-    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+    with _h5_file(path) as f:
         f.attrs["format"] = FORMAT
         f.attrs["shards"] = json.dumps(shards)
         for group, table in (("frames", frames), ("pairs", pairs)):
             g = f.create_group(group)
             for name, column in table.items():
                 g.create_dataset(name, data=column)
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{exc.__class__.__name__}: {text[0][:200] if text else ''}"
 
 
 def write_manifest(out_dir: str | os.PathLike, manifest: dict) -> Path:
@@ -217,15 +239,75 @@ class ShardDataset:
             raise InputError("index not found", index_path) from None
         except (OSError, KeyError, ValueError) as exc:
             raise InputError(f"corrupt index ({exc})", index_path) from None
-        self._frame_shard = frames["shard"].astype(np.int64)
-        self._frame_row = frames["row"].astype(np.int64)
-        self.frame_sequence = frames["sequence"].astype(str)
-        self.frame_index = frames["frame"].astype(np.int64)
-        self._pairs = pairs
-        self._sequence = pairs["sequence"].astype(str)
-        self.repeats = pairs["repeats"].astype(np.int64)
+        try:
+            self._frame_shard = frames["shard"].astype(np.int64)
+            self._frame_row = frames["row"].astype(np.int64)
+            self.frame_sequence = frames["sequence"].astype(str)
+            self.frame_index = frames["frame"].astype(np.int64)
+            self._pairs = pairs
+            self._sequence = pairs["sequence"].astype(str)
+            self.repeats = pairs["repeats"].astype(np.int64)
+        except (KeyError, ValueError, TypeError) as exc:
+            raise InputError(f"corrupt index ({exc.__class__.__name__}: {exc})", index_path) from None
         self._handles: dict[int, object] = {}
         self._pid = os.getpid()
+        self._check(index_path)
+
+    def _check(self, index_path: Path) -> None:
+        """Everything read from the manifest and the index is checked before it is used (a hand-edited
+        or corrupted folder gives one error naming the file): shard names stay inside ``frames/``, rows
+        point into the tables, the label statistics and labels are finite, and every shard holds
+        frames of the manifest's sampling."""
+        from kittiodom.validate import check_finite, member_path, sequence_key
+
+        where = self.dir / MANIFEST
+        s = self.manifest.get("sampling")
+        if not isinstance(s, dict) or not all(k in s for k in ("name", "nonground", "ground", "split")):
+            raise InputError('no valid "sampling" entry (name, nonground, ground, split)', where)
+        if not all(isinstance(s[k], int) and not isinstance(s[k], bool) and s[k] >= 0 for k in ("nonground", "ground")):
+            raise InputError('"sampling": nonground and ground must be non-negative integers', where)
+        stats = self.manifest.get("label_stats")
+        if not isinstance(stats, dict):
+            raise InputError('no "label_stats" entry (mean and std of the labels)', where)
+        for key in ("mean", "std"):
+            v = stats.get(key)
+            if not (isinstance(v, list) and len(v) == 6 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                               for x in v)):
+                raise InputError(f'"label_stats.{key}" must be a list of 6 numbers, not {v!r:.80}', where)
+            check_finite(np.array(v, float), f'"label_stats.{key}"', where)
+        if not isinstance(self.shards, list):
+            raise InputError('the "shards" attribute is not a list of file names', index_path)
+        self._shard_paths = [member_path(self.dir / FRAMES_DIR, name, "shard", index_path) for name in self.shards]
+        n_frames, n_shards = len(self._frame_shard), len(self.shards)
+        if len(self._frame_shard) and (self._frame_shard.min() < 0 or self._frame_shard.max() >= n_shards):
+            raise InputError(f"frame table names a shard outside the {n_shards} listed", index_path)
+        for key in ("source", "target"):
+            rows = self._pairs[key]
+            if len(rows) and (rows.min() < 0 or rows.max() >= n_frames):
+                raise InputError(f"pair table: a {key} row outside the {n_frames} frames", index_path)
+        for seq in set(self._sequence) | set(self.frame_sequence):
+            sequence_key(seq, index_path)
+        labelled = self._pairs["has_label"].astype(bool)
+        check_finite(self._pairs["T"][labelled], "labels of the pair table", index_path)
+        import h5py
+
+        used = np.unique(self._frame_shard)
+        for i in used:
+            path = self._shard_paths[i]
+            need = int(self._frame_row[self._frame_shard == i].max()) + 1
+            try:
+                with h5py.File(path, "r") as f:
+                    shapes = f["nonground"].shape, f["ground"].shape
+            except FileNotFoundError:
+                raise InputError("shard listed in the index not found", path) from None
+            except (OSError, KeyError, ValueError, RuntimeError) as exc:
+                raise InputError(f"corrupt shard ({_first_line(exc)})", path) from None
+            want = ((s["nonground"], 3), (s["ground"], 3))
+            if (shapes[0][1:], shapes[1][1:]) != want or min(shapes[0][0], shapes[1][0]) < need:
+                raise InputError(
+                    f"shard holds {shapes[0][0]} frames of {shapes[0][1]} non-ground + {shapes[1][1]} ground points, "
+                    f"but the manifest says sampling {s['name']!r} ({s['nonground']} + {s['ground']}) and the index "
+                    f"{need} frames (edited or mixed shards folder?)", path)
 
     @property
     def sampling(self) -> dict:
@@ -262,19 +344,29 @@ class ShardDataset:
             self._pid = os.getpid()
         handle = self._handles.get(i)
         if handle is None:
-            path = self.dir / FRAMES_DIR / self.shards[i]
+            path = self._shard_paths[i]
             try:
                 handle = h5py.File(path, "r")
             except OSError as exc:
-                raise InputError(f"cannot open shard ({exc})", path) from None
+                raise InputError(f"cannot open shard ({_first_line(exc)})", path) from None
             self._handles[i] = handle
         return handle
 
     def frame(self, row: int) -> tuple[np.ndarray, np.ndarray]:
-        """``(nonground, ground)`` points of row ``row`` of the frame table."""
-        f = self._shard(int(self._frame_shard[row]))
+        """``(nonground, ground)`` points of row ``row`` of the frame table; an :class:`InputError`
+        naming the shard and the frame if it cannot be read or holds a non-finite point."""
+        i = int(self._frame_shard[row])
+        f = self._shard(i)
         r = int(self._frame_row[row])
-        return f["nonground"][r], f["ground"][r]
+        where = f"{self._shard_paths[i]}: frame {self.frame_sequence[row]}/{int(self.frame_index[row]):06d}"
+        try:
+            nonground, ground = f["nonground"][r], f["ground"][r]
+        except (OSError, KeyError, ValueError, RuntimeError) as exc:  # h5py's errors for damaged bytes
+            raise InputError(f"corrupt shard ({_first_line(exc)})", where) from None
+        if not (np.isfinite(nonground).all() and np.isfinite(ground).all()):
+            bad = int((~np.isfinite(nonground).all(axis=1)).sum() + (~np.isfinite(ground).all(axis=1)).sum())
+            raise InputError(f"{bad} sampled points hold NaN or infinite values (corrupted or edited shard)", where)
+        return nonground, ground
 
     def pair(self, i: int) -> Pair:
         n = len(self)
@@ -302,6 +394,11 @@ class ShardDataset:
             identity=bool(p["identity"][i]),
             repeats=int(self.repeats[i]),
         )
+
+    def pair_name(self, i: int) -> str:
+        """``SEQ/SOURCE->TARGET`` frames of pair ``i``, e.g. ``00/000002->000003``, for messages."""
+        p = self._pairs
+        return f"{self._sequence[i]}/{int(p['source_frame'][i]):06d}->{int(p['target_frame'][i]):06d}"
 
     def __getitem__(self, i: int) -> Pair:
         return self.pair(i)

@@ -198,39 +198,39 @@ class TrainConfig:
 
     preset: PresetName = "paper"
     """Model size (:data:`PRESETS`)."""
-    iterations: int = Field(3, ge=1)
+    iterations: int = Field(3, ge=1, le=20)
     """Hierarchical iterations (networks trained one after the other on the residual)."""
     loss: Literal["comp", "indiv"] = "comp"
     """``comp`` (one learned weight for rotation, one for translation) or ``indiv`` (one per output)."""
     labels: Literal["euler", "tmat"] = "euler"
     """``euler`` (normalized [α, β, γ, tx, ty, tz]) or ``tmat`` (the 12 numbers of the 3x4 matrix)."""
-    epochs: int = Field(20, ge=1)
+    epochs: int = Field(20, ge=1, le=100_000)
     """Epochs per iteration."""
-    batch_size: int = Field(8, ge=1)
+    batch_size: int = Field(8, ge=1, le=4096)
     """Pairs per batch."""
-    lr: float = Field(1e-3, gt=0)
+    lr: float = Field(1e-3, gt=0, le=10)
     """Adam learning rate."""
-    lr_step: int = Field(8, ge=1)
+    lr_step: int = Field(8, ge=1, le=100_000)
     """Epochs between learning-rate decays (step schedule)."""
     lr_gamma: float = Field(0.5, gt=0, le=1)
     """Learning-rate decay factor."""
-    weight_decay: float = Field(0.0, ge=0)
+    weight_decay: float = Field(0.0, ge=0, le=1)
     """Adam weight decay."""
     ohem_start: float = Field(0.5, gt=0, le=1)
     """Fraction of each batch kept by OHEM in the first epoch (the hardest examples)."""
     ohem_ramp: float = Field(0.5, ge=0, le=1)
     """Fraction of the epochs over which the kept fraction grows linearly to 1 (all examples)."""
-    grad_clip: float = Field(10.0, ge=0)
+    grad_clip: float = Field(10.0, ge=0, le=1e6)
     """Gradient-norm clipping (0: none)."""
-    augment: float = Field(0.0, ge=0)
+    augment: float = Field(0.0, ge=0, le=10)
     """Scale of the on-the-fly motion augmentation (:mod:`kittiodom.estimators.deep.augment`): each
     pair's source is moved by a random rigid motion of up to ``√3 · augment · σ`` per component
     (σ: the labels' spread); 0: none."""
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, le=2**32 - 1)
     """Random seed."""
     amp: bool = True
     """Mixed precision (float16 autocast + gradient scaling); only used on CUDA."""
-    num_workers: int = Field(0, ge=0)
+    num_workers: int = Field(0, ge=0, le=256)
     """DataLoader worker processes."""
     device: str = Field("cpu", pattern=DEVICE_PATTERN)
     """``cpu``, ``cuda`` or ``cuda:N``."""

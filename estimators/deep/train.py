@@ -28,7 +28,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from kittiodom import __version__
-from kittiodom.atomic import claim_output_dir, mark_output_dir, output_lock, write_json, write_text
+from kittiodom.atomic import claim_output_dir, discard_if_unused, mark_output_dir, output_lock, write_json, write_text
 from kittiodom.errors import InputError, KittiodomError
 from kittiodom.estimators.deep import checkpoint as ckpt
 from kittiodom.estimators.deep.augment import augmentation_rng, random_motions
@@ -85,6 +85,52 @@ def _is_training_run(folder: Path) -> bool:
         return (folder / ckpt.RUN_FILE).is_file() and bool(ckpt.read_run(folder))
     except InputError:
         return False
+
+
+def _before_first_epoch(path: Path) -> bool:
+    """Files of a run that failed before finishing its first epoch (nothing to resume: removed with
+    the folder it created)."""
+    return path.name in (ckpt.RUN_FILE, "best.pt", "metrics.csv") or "tensorboard" in path.parts
+
+
+def _has_progress(out: Path) -> bool:
+    """Whether a run folder holds a finished epoch (a ``last.pt``) or an iteration summary in ``run.json``."""
+    if any(out.glob("iter_*/last.pt")) or any(out.glob("iter_*/best.pt")):
+        return True
+    try:
+        return bool(ckpt.read_run(out).get("iterations"))
+    except InputError:
+        return True  # not ours to judge: claim_output_dir / read_run report it
+
+
+RESUME_IGNORED = ("device", "num_workers", "iterations")
+"""Training settings that may change on ``--resume`` (where it runs, and how many iterations in all)."""
+
+
+def check_checkpoint(payload: dict, k: int, run: dict, path: Path) -> None:
+    """Refuse a checkpoint in ``iter_K`` of a run folder that is not this run's iteration ``k``: one of
+    another iteration, preset, sampling or training configuration (a file copied in from elsewhere)."""
+    def norm(value):  # tuples (checkpoint) and lists (run.json) alike
+        return json.loads(json.dumps(value, default=str))
+
+    payload = {key: norm(payload.get(key)) for key in ("iteration", "model_config", "sampling", "train_config")}
+    run = {key: norm(run.get(key)) for key in ("model_config", "sampling", "train_config")}
+    if payload.get("iteration") != k:
+        raise InputError(f"cannot resume: the checkpoint is of iteration {payload.get('iteration')!r}, "
+                         f"but it lies in the folder of iteration {k}", path)
+    if payload.get("model_config") != run["model_config"]:
+        name = (payload.get("model_config") or {}).get("name")
+        raise InputError(f"cannot resume: the checkpoint is of preset {name!r}, the run of "
+                         f"{run['model_config'].get('name')!r} (a checkpoint of another run?)", path)
+    if payload.get("sampling") != run["sampling"]:
+        raise InputError(f"cannot resume: the checkpoint was trained on sampling "
+                         f"{(payload.get('sampling') or {}).get('name')!r}, the run on "
+                         f"{run['sampling'].get('name')!r} (a checkpoint of another run?)", path)
+    saved, wanted = payload.get("train_config") or {}, run["train_config"]
+    for key in sorted(set(saved) | set(wanted)):
+        if key not in RESUME_IGNORED and saved.get(key) != wanted.get(key):
+            raise InputError(f"cannot resume: the checkpoint has {key} = {saved.get(key)!r}, the run "
+                             f"{wanted.get(key)!r} (a checkpoint of another run?)", path)
 
 
 def move_points(P: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
@@ -175,7 +221,7 @@ def _tensorboard(log_dir: Path):
 
 
 def _compare_configs(saved: dict, wanted: dict, where: Path) -> None:
-    ignore = {"device", "num_workers", "iterations"}  # more (or fewer) iterations may be asked on resume
+    ignore = set(RESUME_IGNORED)  # more (or fewer) iterations may be asked on resume
     for key in sorted(set(saved) | set(wanted)):
         if key in ignore:
             continue
@@ -236,6 +282,8 @@ class Trainer:
     def _prepare_out(self, resume: bool) -> None:
         run_file = self.out / ckpt.RUN_FILE
         claim_output_dir(self.out, OUTPUT_KIND, "--out", legacy=_is_training_run)
+        if run_file.exists() and not _has_progress(self.out):
+            run_file.unlink()  # a run that failed before finishing any epoch holds nothing to resume or keep
         if run_file.exists():
             if not resume:
                 raise InputError("a training run already exists here; pass --resume to continue it", self.out)
@@ -285,7 +333,9 @@ class Trainer:
             finished = self._train_iteration(k, chain)
             if not finished:
                 return self.summary
-            payload = ckpt.load(ckpt.iteration_dir(self.out, k) / "best.pt")
+            best_path = ckpt.iteration_dir(self.out, k) / "best.pt"
+            payload = ckpt.load(best_path)
+            check_checkpoint(payload, k, self.summary, best_path)
             chain.append(ckpt.build_model(payload, self.device))
         self.summary["complete"] = True
         self._write_summary()
@@ -296,8 +346,14 @@ class Trainer:
         it_dir = ckpt.iteration_dir(self.out, k)
         last_path = it_dir / "last.pt"
         state = ckpt.load(last_path, self.device) if last_path.is_file() else None
-        if state is not None and state.get("complete"):
-            return True
+        if state is not None:
+            check_checkpoint(state, k, self.summary, last_path)
+            # last.pt is the commit point of an epoch: the record (metrics.csv, run.json) is rebuilt
+            # from it, so a kill between the files cannot leave them disagreeing
+            _write_metrics(it_dir / "metrics.csv", list(state["history"]))
+            self._record(k, list(state["history"]), dict(state["best"]), LabelStats.from_dict(state["stats"]))
+            if state.get("complete"):
+                return True
         bs, workers = cfg.batch_size, cfg.num_workers
         show = self.show_progress
         train_priors = chain_priors(chain, self.ds, bs, self.device, workers, f"iter {k}: earlier estimates", show)
@@ -420,6 +476,13 @@ class Trainer:
             with torch.autocast(device_type=self.device.type, dtype=torch.float16, enabled=use_amp):
                 rot, trans = net(*clouds)
             loss, error = criterion(rot, trans, rot_t, trans_t, keep)
+            if not bool(torch.isfinite(loss)):
+                names = [self.ds.pair_name(int(i)) for i in idx]
+                shown = ", ".join(names[:8]) + (f" and {len(names) - 8} more" if len(names) > 8 else "")
+                raise KittiodomError(
+                    f"{desc}: the training loss is {float(loss.detach())} on the batch of pairs {shown} "
+                    f"(diverged: lower --lr (now {self.config.lr:g}), or check these pairs' shards); "
+                    "the last finished epoch is kept for --resume")
             optimizer.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
             if self.config.grad_clip:
@@ -468,7 +531,7 @@ def train(
     on_start: Callable[[Trainer], None] | None = None,
 ) -> dict:
     """Train a hierarchical run into ``out``; returns the ``run.json`` summary."""
-    with output_lock(Path(out), "--out"):
+    with output_lock(Path(out), "--out"), discard_if_unused(out, _before_first_epoch):
         trainer = Trainer(shards, out, config, val_shards, resume, model_config, stop_after, show_progress)
         if on_start is not None:
             on_start(trainer)

@@ -84,8 +84,20 @@ def _inline_html(text: str) -> str:
     return "".join(out)
 
 
+def _md_text(text: str) -> str:
+    """Inline text for Markdown: ``&``, ``<`` and ``>`` outside code spans as HTML entities, so that
+    text from the inputs (a title, a label) is shown, never run as HTML by a Markdown viewer."""
+    out, pos = [], 0
+    for m in _INLINE.finditer(text):
+        out.append(html.escape(text[pos:m.start()], quote=False))
+        out.append(m.group(0) if m.group(2) is not None else html.escape(m.group(0), quote=False))
+        pos = m.end()
+    out.append(html.escape(text[pos:], quote=False))
+    return "".join(out)
+
+
 def _md_cell(text: str) -> str:
-    return text.replace("|", "\\|").replace("\n", " ")
+    return _md_text(text).replace("|", "\\|").replace("\n", " ")
 
 
 def _aligns(table: Table) -> list[str]:
@@ -94,26 +106,26 @@ def _aligns(table: Table) -> list[str]:
 
 def to_markdown(doc: Document) -> str:
     """The document as GitHub-flavoured Markdown."""
-    lines = [f"# {doc.title}", ""]
+    lines = [f"# {_md_text(doc.title)}", ""]
     for b in doc.blocks:
         if isinstance(b, Heading):
-            lines += ["#" * b.level + " " + b.text, ""]
+            lines += ["#" * b.level + " " + _md_text(b.text), ""]
         elif isinstance(b, Paragraph):
-            lines += [b.text, ""]
+            lines += [_md_text(b.text), ""]
         elif isinstance(b, Bullets):
-            lines += [f"- {item}" for item in b.items] + [""]
+            lines += [f"- {_md_text(item)}" for item in b.items] + [""]
         elif isinstance(b, Table):
             if b.caption:
-                lines += [b.caption, ""]
+                lines += [_md_text(b.caption), ""]
             lines.append("| " + " | ".join(_md_cell(h) for h in b.header) + " |")
             lines.append("|" + "|".join("---:" if a == "r" else ":---" for a in _aligns(b)) + "|")
             for row in b.rows:
                 lines.append("| " + " | ".join(_md_cell(c) for c in row) + " |")
             lines.append("")
         elif isinstance(b, Image):
-            lines += [f"![{b.alt}]({b.path})", ""]
+            lines += [f"![{_md_text(b.alt)}]({b.path})", ""]
             if b.caption:
-                lines += [f"*{b.caption}*", ""]
+                lines += [f"*{_md_text(b.caption)}*", ""]
         elif isinstance(b, Code):
             lines += [f"```{b.language}", b.text.rstrip("\n"), "```", ""]
         else:  # pragma: no cover - programming error

@@ -15,6 +15,7 @@ from typing import Any
 
 from kittiodom.errors import InputError
 from kittiodom.provenance import sha256_file
+from kittiodom.validate import member_path, sequence_key
 
 RUN_KIND = "kittiodom-evaluate"
 COMPARISON_KIND = "kittiodom-comparison"
@@ -123,10 +124,29 @@ def _load_estimator_folder(folder: Path, source: Path, comparison: dict | None =
     if not metrics["sequences"]:
         raise InputError("holds no sequences", metrics_path)
     for seq, vals in metrics["sequences"].items():
+        sequence_key(seq, metrics_path)  # it names files of the report (plots, tables)
         if not isinstance(vals, dict):
             raise InputError(f"sequence {seq!r}: expected an object of metrics", metrics_path)
+        _check_values(vals, f"sequence {seq}", metrics_path)
+    for group in ("mean", "pooled"):
+        if metrics.get(group) is not None:
+            if not isinstance(metrics[group], dict):
+                raise InputError(f'"{group}": expected an object of metrics', metrics_path)
+            _check_values(metrics[group], f'"{group}"', metrics_path)
+    for seq in ((run.get("dataset") or {}).get("sequences") or {}) if isinstance(run.get("dataset"), dict) else ():
+        sequence_key(seq, run_path)
     label = str((run.get("estimator") or {}).get("label") or metrics.get("estimator") or folder.name)
     return EstimatorResult(label=label, folder=folder, run=run, metrics=metrics, source=source, comparison=comparison)
+
+
+def _check_values(values: dict, what: str, where: Path) -> None:
+    """Every figure of a metrics entry is a number or null (a hand-edited string would reach the tables)."""
+    from kittiodom.eval.results import ALL_KEYS
+
+    for key in ALL_KEYS:
+        v = values.get(key)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or v != v or abs(v) == float("inf")):
+            raise InputError(f"{what}: {key} must be a finite number or null, not {v!r:.60}", where)
 
 
 def load_result_dir(path: str | Path) -> list[EstimatorResult]:
@@ -146,7 +166,7 @@ def load_result_dir(path: str | Path) -> list[EstimatorResult]:
             raise InputError('"estimators" must be a non-empty list of labels', comparison_path)
         out = []
         for label in labels:
-            sub = path / str(label)
+            sub = member_path(path, label, "estimator folder", comparison_path)
             if not sub.is_dir():
                 raise InputError(f"estimator folder {label!r} listed in comparison.json is missing", sub)
             out.append(_load_estimator_folder(sub, path, comparison))

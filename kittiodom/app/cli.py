@@ -37,6 +37,30 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def one_line(text: str) -> str:
+    """An error message as one line: an error re-raised from a worker process (torch's DataLoader
+    puts the worker's traceback into the message) keeps only the original error's own line."""
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    if len(lines) <= 1:
+        return lines[0] if lines else text
+    if any(line.startswith("Original Traceback") for line in lines):
+        last = lines[-1]
+        return last.split(": ", 1)[1] if last.split(": ", 1)[0].endswith("Error") else last
+    return " ".join(lines)
+
+
+def os_error_text(exc: OSError) -> str:
+    """``PATH: cannot write: Read-only file system`` for an operating-system error (EROFS, EPERM, ENOSPC …)."""
+    import errno
+
+    path = exc.filename if exc.filename is not None else getattr(exc, "filename2", None)
+    reason = exc.strerror or (errno.errorcode.get(exc.errno or 0) if exc.errno else None) or one_line(str(exc))
+    hint = {errno.ENOSPC: " (free some space or choose another folder)", errno.EROFS: " (choose a writable folder)",
+            errno.EACCES: " (no permission; choose another folder)",
+            errno.EPERM: " (not permitted: an immutable file or folder?)"}.get(exc.errno or -1, "")
+    return f"{path}: {reason}{hint}" if path is not None else f"{reason}{hint}"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -47,8 +71,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         code = args._run(args)
     except KittiodomError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {one_line(str(exc))}", file=sys.stderr)
         return 2
+    except OSError as exc:  # the environment, not the input: a read-only, immutable or full output folder
+        print(f"error: {os_error_text(exc)}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

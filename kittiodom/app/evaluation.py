@@ -38,6 +38,7 @@ from kittiodom.errors import InputError, KittiodomError
 from kittiodom.parsing import parse_frame_range
 from kittiodom.provenance import current_command, package_versions, sha256_file, sha256_json
 from kittiodom.trajectory import Trajectory
+from kittiodom.validate import files_identity
 
 KIND = "evaluate"
 """The output-folder kind of this command (:func:`kittiodom.atomic.claim_output_dir`)."""
@@ -208,20 +209,24 @@ class EstimateCache:
     def _paths(self, label: str, seq: str) -> tuple[Path, Path]:
         return self.folder / "cache" / label / f"{seq}.txt", self.folder / "cache" / label / f"{seq}.json"
 
-    def get(self, label: str, seq: str) -> Estimate | None:
+    def get(self, label: str, seq: str, inputs: str | None = None) -> Estimate | None:
+        """The cached estimate, if there is one computed from inputs of identity ``inputs``
+        (:func:`kittiodom.validate.files_identity`: a scan replaced since is estimated afresh)."""
         traj_file, meta_file = self._paths(label, seq)
         if not (traj_file.is_file() and meta_file.is_file()):
             return None
         meta = read_json(meta_file, "cached run")
+        if inputs is not None and meta.get("inputs") != inputs:
+            return None
         timings = np.array(meta["timings"]) if meta.get("timings") is not None else None
         return Estimate(kitti.read_poses(traj_file), timings, meta["failures"])
 
-    def put(self, label: str, seq: str, estimate: Estimate, gaps: list[dict]) -> Estimate:
+    def put(self, label: str, seq: str, estimate: Estimate, gaps: list[dict], inputs: str | None = None) -> Estimate:
         traj_file, meta_file = self._paths(label, seq)
         kitti.write_poses(traj_file, estimate.trajectory, with_index=True)
         timings = None if estimate.timings is None else estimate.timings.tolist()
-        write_json(meta_file, {"timings": timings, "failures": estimate.failures, "gaps": gaps})
-        return self.get(label, seq)  # exactly what a resumed run reads back
+        write_json(meta_file, {"timings": timings, "failures": estimate.failures, "gaps": gaps, "inputs": inputs})
+        return self.get(label, seq, inputs)  # exactly what a resumed run reads back
 
     def remove(self) -> None:
         shutil.rmtree(self.folder, ignore_errors=True)
@@ -233,9 +238,6 @@ def estimate(method: Method, seq: Sequence, plan_: Plan, cache: EstimateCache) -
 
     if method.reads_files:
         return Estimate(method.producer.trajectory(seq), source_file=method.producer.trajectory_file(seq.id))
-    cached = cache.get(method.label, seq.id)
-    if cached is not None:
-        return cached
     if not seq.has_scans:
         raise InputError(f"sequence {seq.id} has no scans for estimator {method.label!r}", seq.velodyne_dir)
     sel = seq.scan_frames
@@ -243,10 +245,15 @@ def estimate(method: Method, seq: Sequence, plan_: Plan, cache: EstimateCache) -
         sel = sel[(sel >= plan_.frames[0]) & (sel < plan_.frames[1])]
         if len(sel) < 2:
             raise InputError(f"sequence {seq.id}: fewer than two scans in frames {plan_.request.frames}", seq.velodyne_dir)
+    # the resume key covers the inputs' identity: scans (or the calibration) replaced since are estimated afresh
+    inputs = files_identity([*(seq.scan_file(int(f)) for f in sel), seq.calib_file])
+    cached = cache.get(method.label, seq.id, inputs)
+    if cached is not None:
+        return cached
     result = run_sequence(method.producer, seq, sel, keep_going=plan_.request.keep_going,
                           show_progress=plan_.request.progress)
     timings = np.stack([result.trajectory.frames, result.step_seconds, result.load_seconds], axis=1)
-    return cache.put(method.label, seq.id, Estimate(result.trajectory, timings, result.failures), result.gaps)
+    return cache.put(method.label, seq.id, Estimate(result.trajectory, timings, result.failures), result.gaps, inputs)
 
 
 # --- 3. score -------------------------------------------------------------------------------
@@ -403,15 +410,20 @@ def _evaluate(request: EvaluateRequest) -> dict[str, dict]:
 
     plan_ = plan(request)
     cache = EstimateCache(plan_.out, plan_.state_key())
-    scored = {m.label: [score(estimate(m, seq, plan_, cache), seq, request.align) for seq in plan_.sequences]
-              for m in plan_.methods}
-    multi = len(plan_.methods) > 1
-    with atomic_dir(plan_.out) as build:
-        docs = {m.label: write_results(build / m.label if multi else build, m, scored[m.label], plan_)
-                for m in plan_.methods}
-        if multi:
-            write_comparison(build, docs, scored, plan_)
-        mark_output_dir(build, KIND)
+    try:
+        scored = {m.label: [score(estimate(m, seq, plan_, cache), seq, request.align) for seq in plan_.sequences]
+                  for m in plan_.methods}
+        multi = len(plan_.methods) > 1
+        with atomic_dir(plan_.out) as build:
+            docs = {m.label: write_results(build / m.label if multi else build, m, scored[m.label], plan_)
+                    for m in plan_.methods}
+            if multi:
+                write_comparison(build, docs, scored, plan_)
+            mark_output_dir(build, KIND)
+    except BaseException:
+        if not any((cache.folder / "cache").rglob("*.json")):
+            cache.remove()  # no finished estimate to resume from: leave nothing behind
+        raise
     cache.remove()
     print(format_table(docs))
     print(f"results written to {plan_.out}")

@@ -25,13 +25,22 @@ from pathlib import Path
 import numpy as np
 
 from kittiodom import kitti
-from kittiodom.atomic import claim_output_dir, mark_output_dir, output_kind, write_json, write_text
+from kittiodom.atomic import (
+    claim_output_dir,
+    discard_if_unused,
+    mark_output_dir,
+    output_kind,
+    output_lock,
+    write_json,
+    write_text,
+)
 from kittiodom.calibration import DEFAULT_TR
 from kittiodom.errors import InputError
 from kittiodom.labels import camera_to_lidar, lidar_to_camera
 from kittiodom.sim.config import SimConfig
 from kittiodom.sim.drive import procedural_drive
 from kittiodom.sim.world import World, build_world
+from kittiodom.validate import MAX_AZIMUTH_STEPS, MAX_FRAMES, MAX_SEED, MAX_WORKERS, check_number
 
 MANIFEST = "simulation.json"
 OUTPUT_KIND = "simulate"
@@ -60,6 +69,8 @@ def load_poses(config: SimConfig) -> tuple[np.ndarray, np.ndarray]:
     start, stop = (int(v) for v in config.frames)
     if start < 0 or stop <= start:
         raise InputError(f"invalid frame range {start}:{stop} (need 0 <= start < stop)")
+    if stop - start > MAX_FRAMES:
+        raise InputError(f"--frames {start}:{stop}: at most {MAX_FRAMES} frames a sequence, not {stop - start}")
     Tr = DEFAULT_TR if config.calib is None else kitti.read_tr(config.calib)
     if config.trajectory is None:
         Q = procedural_drive(stop, config.seed, config.sensor.rate_hz)[start:stop]
@@ -169,8 +180,13 @@ def _done(seq_dir: Path, k: int) -> bool:
 _WORKER: dict = {}
 
 
-def _init_worker(world: World, config: SimConfig, seq_dir: Path, Q: np.ndarray) -> None:
+def _init_worker(world: World, config: SimConfig, seq_dir: Path, Q: np.ndarray, worker: bool = False) -> None:
     from kittiodom.sim.scanner import Scanner
+
+    if worker:  # Ctrl-C is the main process's to handle (it cancels the pool): no traceback from every worker
+        import signal
+
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     _WORKER.update(scanner=Scanner(world, config.sensor, config.seed), seq_dir=seq_dir, Q=Q,
                    rate=config.sensor.rate_hz)
@@ -195,14 +211,38 @@ def simulate(out_root: str | Path, config: SimConfig, workers: int = 1, progress
     """Simulate ``config`` into the KITTI layout under ``out_root``; returns the sequence folder.
 
     Resumes an interrupted run, does nothing for a complete one, and raises :class:`InputError`
-    (before writing anything) for bad input or a folder holding something else.
+    (before writing anything) for bad input or a folder holding something else. One run at a
+    time writes ``out_root`` (:func:`kittiodom.atomic.output_lock`).
     """
-    out_root = Path(out_root)
+    check_number("--seed", config.seed, 0, MAX_SEED, integer=True)
+    check_number("--workers", workers, 1, MAX_WORKERS, integer=True)
+    check_number("--azimuth-steps", config.sensor.azimuth_steps, 16, MAX_AZIMUTH_STEPS, integer=True)
+    with output_lock(Path(out_root), "--out"), discard_if_unused(out_root, _is_bookkeeping):
+        return _simulate(Path(out_root), config, workers, progress)
+
+
+def _is_bookkeeping(path: Path) -> bool:
+    """Files a failed first run may leave that hold no simulated scan (removed with the folder it made)."""
+    return path.name in (MANIFEST, "calib.txt", "times.txt") or path.parent.name == "poses"
+
+
+def _remove_leftovers(folders: list[Path]) -> None:
+    """Remove the temporary files (``.NAME.tmp-*``) of a run that was killed; called under the output lock,
+    so that they cannot be a live run's."""
+    for folder in folders:
+        for stale in folder.glob(".*.tmp-*") if folder.is_dir() else ():
+            if stale.is_file():
+                stale.unlink(missing_ok=True)
+
+
+def _simulate(out_root: Path, config: SimConfig, workers: int, progress: bool) -> Path:
     seq = sequence_id(config.sequence_id)
     config = dataclasses.replace(config, sequence_id=seq, frames=tuple(int(f) for f in config.frames))
     seq_dir = out_root / "sequences" / seq
     Q, Tr = load_poses(config)
-    if _check_out(out_root, seq, config):
+    complete = _check_out(out_root, seq, config)
+    _remove_leftovers([seq_dir, seq_dir / "velodyne", seq_dir / "labels", out_root / "poses"])
+    if complete:
         n = len(Q)
         if all(_done(seq_dir, k) for k in range(n)):
             return seq_dir
@@ -246,7 +286,10 @@ def _run(todo: list[int], world: World, config: SimConfig, seq_dir: Path, Q: np.
         ctx.set_forkserver_preload(["kittiodom.sim.scanner"])
     else:
         ctx = mp.get_context("spawn")
-    with cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                                initargs=(world, config, seq_dir, Q)) as pool:
+    pool = cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
+                                  initargs=(world, config, seq_dir, Q, True))
+    try:
         for _ in wrap(pool.map(_write_frame, todo)):
             pass
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)  # on Ctrl-C or an error: no queued scan starts

@@ -39,6 +39,8 @@ def read_points(path: str):
     from kittiodom.errors import InputError
 
     p = Path(path)
+    if p.is_dir():
+        raise InputError("is a folder, not a scan file (give one .bin, .ply or .pcd file)", p)
     if not p.is_file():
         raise InputError("scan not found", p)
     suffix = p.suffix.lower()

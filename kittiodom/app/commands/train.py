@@ -44,7 +44,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--params", metavar="FILE", help="training parameters from a JSON object or TOML table")
     parser.add_argument("--val-shards", default=None, metavar="DIR", help="validation shards (RTE/RRE per epoch)")
     parser.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR exactly where it stopped")
-    parser.add_argument("--threads", type=int, default=None, help="CPU threads for torch (default: torch's choice)")
+    parser.add_argument("--threads", default="1", metavar="N",
+                        help="CPU threads for torch (default 1: two runs with the same settings give bit-identical "
+                             "weights on CPU; 0: torch's choice, faster for large models on many cores, but "
+                             "not bit-reproducible)")
 
 
 def config_from_args(args: argparse.Namespace):
@@ -62,6 +65,9 @@ def config_from_args(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
+    from kittiodom.validate import check_number
+
+    threads = check_number("--threads", args.threads, 0, 1024, integer=True)
     config = config_from_args(args)
     try:
         import torch
@@ -71,8 +77,8 @@ def run(args: argparse.Namespace) -> int:
         raise KittiodomError("kittiodom train needs PyTorch: pip install 'kittiodom[deep]'") from None
     from kittiodom.estimators.deep.train import train
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    if threads:
+        torch.set_num_threads(threads)
     summary = train(args.shards, args.out, config, val_shards=args.val_shards, resume=args.resume)
     for it in summary["iterations"]:
         figures = ""
