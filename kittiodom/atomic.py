@@ -36,6 +36,8 @@ def atomic_path(target: str | os.PathLike) -> Iterator[Path]:
     except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
+        if isinstance(exc, OSError) and exc.filename == str(tmp_path) and exc.errno is not None:
+            raise OSError(exc.errno, exc.strerror, str(target)) from exc  # name the file being written
         if isinstance(exc, (OSError, RuntimeError)) and not getattr(exc, "filename", None):
             reason = write_failure(exc, target.parent)
             if reason is not None:

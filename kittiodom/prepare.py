@@ -23,6 +23,7 @@ import numpy as np
 from kittiodom.atomic import claim_output_dir, discard_if_unused, mark_output_dir, output_kind, output_lock
 from kittiodom.dataset import KittiOdometry, Sequence, parse_sequences
 from kittiodom.errors import InputError, KittiodomError
+from kittiodom.interrupts import workers_ignore_interrupts
 from kittiodom.labels import camera_to_lidar, frame_to_frame
 from kittiodom.provenance import current_command, invoked_as_kittiodom, sha256_file, sha256_json
 from kittiodom.rebalance import PAPER_COUNTS, RebalanceConfig, Rebalancing, rebalance
@@ -198,12 +199,8 @@ def plan_sequence(seq: Sequence, request: PrepareRequest, skipped: list[dict]) -
 _WORKER_CONFIG: SamplingConfig | None = None
 
 
-def _init_worker(config_dict: dict, worker: bool = False) -> None:
+def _init_worker(config_dict: dict) -> None:
     global _WORKER_CONFIG
-    if worker:  # Ctrl-C is the main process's to handle (it cancels the pool): no traceback from every worker
-        import signal
-
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
     _WORKER_CONFIG = SamplingConfig.from_dict(config_dict)
 
 
@@ -262,8 +259,9 @@ def _results(tasks: list[tuple[str, list[int]]], config: SamplingConfig, request
         # an executor, not multiprocessing.Pool: a worker that dies raises BrokenProcessPool
         # instead of being respawned forever
         pool = ProcessPoolExecutor(request.workers, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_init_worker, initargs=(config.to_dict(), True))
-        results = pool.map(_process_frame, tasks, chunksize=4)
+                                   initializer=_init_worker, initargs=(config.to_dict(),))
+        with workers_ignore_interrupts():  # the workers start here; Ctrl-C is the main process's to handle
+            results = pool.map(_process_frame, tasks, chunksize=4)
     else:
         _init_worker(config.to_dict())
         results = map(_process_frame, tasks)

@@ -146,8 +146,8 @@ def test_missing_or_corrupt_manifest(tmp_path, shards):
     shutil.copytree(shards, broken)
     for f in (broken / "frames").glob("*.h5"):
         f.unlink()
-    with pytest.raises(InputError, match="cannot open shard"):
-        ShardDataset(broken).pair(0)
+    with pytest.raises(InputError, match="shard listed in the index not found"):
+        ShardDataset(broken)  # checked when the folder is opened, before any work
 
 
 def test_reader_does_not_import_torch(shards):

@@ -78,7 +78,7 @@ def test_rerun_is_a_no_op_and_resume_rewrites_only_missing(small, tmp_path):
     after = _files(out)
     unchanged = [k for k in before if "000002" not in k and "000004" not in k and "simulation.json" not in k]
     assert all(after[k] == before[k] for k in unchanged)
-    (velo / ".000003.bin.tmp-x").unlink()
+    assert not (velo / ".000003.bin.tmp-x").exists()  # a killed run's leftover is removed (#14)
 
 
 def test_output_folder_is_marked_and_unmarked_folders_still_resume(small, tmp_path):

@@ -85,8 +85,8 @@ def plain(value: Any, where: str = "payload") -> Any:
 def save(path: str | os.PathLike, payload: dict[str, Any]) -> None:
     """Write a checkpoint atomically (temporary name, then rename), as plain data (:func:`plain`)."""
     payload = plain(payload)
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:  # our handle: closed even when the write fails
+        torch.save(payload, f)
 
 
 def _refusal(exc: Exception) -> str:

@@ -62,6 +62,15 @@ def os_error_text(exc: OSError) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; returns the exit code (2: bad input, 1: the environment, 130: interrupted)."""
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # also while starting up, before a command runs
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+def _main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     args._argv = ["kittiodom", *(sys.argv[1:] if argv is None else argv)]  # provenance, also in-process

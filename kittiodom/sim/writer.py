@@ -36,6 +36,7 @@ from kittiodom.atomic import (
 )
 from kittiodom.calibration import DEFAULT_TR
 from kittiodom.errors import InputError
+from kittiodom.interrupts import workers_ignore_interrupts
 from kittiodom.labels import camera_to_lidar, lidar_to_camera
 from kittiodom.sim.config import SimConfig
 from kittiodom.sim.drive import procedural_drive
@@ -180,13 +181,8 @@ def _done(seq_dir: Path, k: int) -> bool:
 _WORKER: dict = {}
 
 
-def _init_worker(world: World, config: SimConfig, seq_dir: Path, Q: np.ndarray, worker: bool = False) -> None:
+def _init_worker(world: World, config: SimConfig, seq_dir: Path, Q: np.ndarray) -> None:
     from kittiodom.sim.scanner import Scanner
-
-    if worker:  # Ctrl-C is the main process's to handle (it cancels the pool): no traceback from every worker
-        import signal
-
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     _WORKER.update(scanner=Scanner(world, config.sensor, config.seed), seq_dir=seq_dir, Q=Q,
                    rate=config.sensor.rate_hz)
@@ -287,9 +283,11 @@ def _run(todo: list[int], world: World, config: SimConfig, seq_dir: Path, Q: np.
     else:
         ctx = mp.get_context("spawn")
     pool = cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                                  initargs=(world, config, seq_dir, Q, True))
+                                  initargs=(world, config, seq_dir, Q))
     try:
-        for _ in wrap(pool.map(_write_frame, todo)):
+        with workers_ignore_interrupts():  # the workers (and the forkserver) start here; Ctrl-C is ours
+            results = pool.map(_write_frame, todo)
+        for _ in wrap(results):
             pass
     finally:
         pool.shutdown(wait=True, cancel_futures=True)  # on Ctrl-C or an error: no queued scan starts

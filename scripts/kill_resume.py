@@ -1,0 +1,195 @@
+"""kill -9 at random moments, then rerun: the outputs must be those of an uninterrupted run.
+
+For each of ``simulate``, ``prepare``, ``evaluate`` and ``train`` (tiny simulated inputs), this
+script runs the command once without interruption (the reference), then ``--trials`` times:
+starts it, sends SIGKILL to its whole process group (workers included) after a random delay
+within the reference's duration, reruns the same command (``train`` with ``--resume``) and checks
+
+- the rerun exits 0;
+- the output holds the same files as the reference, byte-identical except the timestamps and
+  durations listed in ``VOLATILE`` (also listed in README, "What each command guarantees");
+  checkpoints are compared tensor by tensor, as ``torch.load`` reads them;
+- no temporary file is left anywhere (``*.tmp-*``, ``.*.lock``, ``.*.partial-*``, ``.*.old-*``).
+
+    python scripts/kill_resume.py --trials 3 --seed 0      # ≈ 2-4 minutes on 2 cores
+
+Prints one line per trial and a summary; exits 1 if any trial failed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+VOLATILE = {
+    "created",  # manifest.json, evaluate's run.json / comparison.json: when the file was written
+    "runtime_ms_per_frame", "fps",  # evaluate's metrics.json / metrics.csv / comparison.*: measured speed
+    "step_s", "load_s",  # evaluate's NN_timings.csv: measured durations
+    "seconds", "best_seconds",  # train's metrics.csv, run.json and checkpoint histories: epoch durations
+}
+"""Fields that hold timestamps or measured durations: they differ between any two runs."""
+
+LEFTOVER_PATTERNS = ("*.tmp-*", ".*.lock", ".*.partial-*", ".*.old-*")
+
+
+def _env() -> dict:
+    return {**os.environ, "KITTIODOM_NO_PROGRESS": "1", "MPLBACKEND": "Agg"}
+
+
+def commands(data: Path) -> dict[str, tuple[list[str], list[str] | None]]:
+    """name → (command run in a fresh folder writing ``out``, the rerun's command or None = the same)."""
+    k = [sys.executable, "-m", "kittiodom"]
+    sim, shards = data / "sim", data / "shards"
+    train = [*k, "train", "--shards", str(shards), "--out", "out", "--preset", "tiny", "--epochs", "2",
+             "--iterations", "2", "--batch-size", "2"]
+    return {
+        "simulate": ([*k, "simulate", "--out", "out", "--frames", "0:8", "--azimuth-steps", "400", "--workers", "2",
+                      "--no-progress"], None),
+        "prepare": ([*k, "prepare", "--dataset", str(sim), "--sequences", "00", "--sampling", "512+256",
+                     "--workers", "2", "--max-shard-mb", "0.01", "--out", "out"], None),
+        "evaluate": ([*k, "evaluate", "--estimator", "icp", "--estimator", "constant-velocity", "--dataset", str(sim),
+                      "--sequences", "00", "--quiet", "--out", "out"], None),
+        "train": (train, [*train, "--resume"]),
+    }
+
+
+def _strip(value):
+    if isinstance(value, dict):
+        return {k: _strip(v) for k, v in value.items() if k not in VOLATILE}
+    if isinstance(value, (list, tuple)):
+        return [_strip(v) for v in value]
+    return value
+
+
+def _same_tensors(a, b) -> bool:
+    import torch
+
+    if isinstance(a, torch.Tensor) or isinstance(b, torch.Tensor):
+        return isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor) and a.shape == b.shape and \
+            a.dtype == b.dtype and bool(torch.equal(a, b))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same_tensors(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same_tensors(x, y) for x, y in zip(a, b, strict=True))
+    return a == b
+
+
+def same_file(a: Path, b: Path) -> bool:
+    """Whether two output files agree, :data:`VOLATILE` fields aside."""
+    if a.read_bytes() == b.read_bytes():
+        return True
+    if a.suffix == ".json":
+        return _strip(json.loads(a.read_text())) == _strip(json.loads(b.read_text()))
+    if a.suffix == ".csv":
+        def rows(p: Path):
+            return [{k: v for k, v in r.items() if k not in VOLATILE} for r in csv.DictReader(io.StringIO(p.read_text()))]
+        return rows(a) == rows(b)
+    if a.suffix == ".pt":
+        import torch
+
+        pa, pb = (torch.load(p, weights_only=True) for p in (a, b))
+        return _same_tensors(_strip(pa), _strip(pb))
+    return False
+
+
+def files(folder: Path) -> dict[str, Path]:
+    return {str(p.relative_to(folder)): p for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def leftovers(folder: Path) -> list[str]:
+    return sorted({str(p.relative_to(folder)) for pattern in LEFTOVER_PATTERNS for p in folder.rglob(pattern)})
+
+
+def run(cmd: list[str], cwd: Path, kill_after: float | None = None) -> tuple[int, float, str]:
+    """Run ``cmd`` in ``cwd`` (its own process group); with ``kill_after`` SIGKILL the group then."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, cwd=cwd, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            start_new_session=True)
+    if kill_after is not None:
+        try:
+            proc.wait(timeout=kill_after)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+    _, err = proc.communicate()
+    return proc.returncode, time.perf_counter() - t0, err.decode(errors="replace").strip()
+
+
+def make_inputs(data: Path) -> None:
+    """A tiny simulated sequence and its shards, the inputs of prepare / evaluate / train."""
+    k = [sys.executable, "-m", "kittiodom"]
+    for cmd in ([*k, "simulate", "--out", str(data / "sim"), "--frames", "0:8", "--azimuth-steps", "400",
+                 "--workers", "1", "--no-progress"],
+                [*k, "prepare", "--dataset", str(data / "sim"), "--sequences", "00", "--sampling", "512+256",
+                 "--out", str(data / "shards")]):
+        subprocess.run(cmd, check=True, env=_env(), stdout=subprocess.DEVNULL)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--trials", type=int, default=3, help="kills per command (default 3)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the kill moments (default 0)")
+    ap.add_argument("--only", nargs="+", choices=("simulate", "prepare", "evaluate", "train"), help="these commands only")
+    ap.add_argument("--keep", action="store_true", help="keep the work folder (printed)")
+    args = ap.parse_args(argv)
+    rng = random.Random(args.seed)
+    work = Path(tempfile.mkdtemp(prefix="kittiodom-kill-"))
+    failures = 0
+    try:
+        make_inputs(work / "data")
+        for name, (cmd, rerun) in commands(work / "data").items():
+            if args.only and name not in args.only:
+                continue
+            ref = work / name / "ref"
+            ref.mkdir(parents=True)
+            code, seconds, err = run(cmd, ref)
+            if code != 0:
+                print(f"{name}: reference run failed ({code}): {err}")
+                return 1
+            expected = files(ref / "out")
+            for trial in range(args.trials):
+                folder = work / name / f"trial{trial}"
+                folder.mkdir()
+                delay = rng.uniform(0.05, 0.95) * seconds
+                killed_code, _, _ = run(cmd, folder, kill_after=delay)
+                killed = killed_code == -signal.SIGKILL
+                code, _, err = run(rerun or cmd, folder)
+                got = files(folder / "out") if (folder / "out").is_dir() else {}
+                problems = []
+                if code != 0:
+                    problems.append(f"rerun exit {code}: {err[-300:]}")
+                if set(got) != set(expected):
+                    problems.append(f"files differ: missing {sorted(set(expected) - set(got))[:5]}, "
+                                    f"extra {sorted(set(got) - set(expected))[:5]}")
+                differing = [rel for rel in sorted(set(got) & set(expected)) if not same_file(got[rel], expected[rel])]
+                if differing:
+                    problems.append(f"content differs: {differing[:5]}")
+                left = leftovers(folder)
+                if left:
+                    problems.append(f"leftovers: {left[:5]}")
+                failures += bool(problems)
+                state = "killed" if killed else f"finished before the kill (exit {killed_code})"
+                print(f"{name:<8} trial {trial}: kill -9 at {delay:5.2f} s of {seconds:5.2f} s ({state}); "
+                      f"{len(got)} files: " + ("; ".join(problems) if problems else "identical, no leftovers"),
+                      flush=True)
+        print(f"{'FAILED' if failures else 'OK'}: {failures} failed trial(s)")
+        return 1 if failures else 0
+    finally:
+        if args.keep:
+            print(f"work folder: {work}")
+        else:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,463 @@
+"""Hostile input through every command (issue #14): each bad input gives exit != 0 and one line on
+stderr without a traceback, deletes or changes nothing it did not write, and leaves nothing partial.
+
+The inputs are a tiny simulated sequence, its shards, a trained tiny run and an evaluation, built
+once per module; each case copies what it damages into its own folder.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kittiodom.app.cli import main
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+SAMPLING = "256+128"
+BASE: dict[str, Path] = {}
+"""``root``: the folder of the module's inputs (:func:`base`), for damage functions that copy from it."""
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory) -> Path:
+    """``sim`` (frames 0:5, 300 columns), ``shards`` of it, ``run`` (tiny, 2 iterations of 1 epoch),
+    ``other`` (the same with seed 5), ``ev`` (constant-velocity evaluation)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    root = tmp_path_factory.mktemp("hostile")
+    quiet = ["--quiet", "--no-plots"]
+    steps = [
+        ["simulate", "--out", str(root / "sim"), "--frames", "0:5", "--azimuth-steps", "300", "--workers", "1",
+         "--no-progress"],
+        ["prepare", "--dataset", str(root / "sim"), "--sequences", "00", "--sampling", SAMPLING, "--out",
+         str(root / "shards")],
+        ["train", "--shards", str(root / "shards"), "--out", str(root / "run"), "--preset", "tiny", "--epochs", "1",
+         "--iterations", "2"],
+        ["train", "--shards", str(root / "shards"), "--out", str(root / "other"), "--preset", "tiny", "--epochs", "1",
+         "--iterations", "1", "--seed", "5"],
+        ["evaluate", "--estimator", "constant-velocity", "--dataset", str(root / "sim"), "--sequences", "00",
+         "--out", str(root / "ev"), *quiet],
+    ]
+    for argv in steps:
+        assert main(argv) == 0, argv
+    torch.set_num_threads(threads)
+    BASE["root"] = root
+    return root
+
+
+def _snapshot(folder: Path) -> dict[str, str]:
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def _h5_edit(path: Path, fn) -> None:
+    import h5py
+
+    with h5py.File(path, "r+") as f:
+        fn(f)
+
+
+def _json_edit(path: Path, fn) -> None:
+    doc = json.loads(path.read_text())
+    fn(doc)
+    path.write_text(json.dumps(doc))
+
+
+def _scan(case: Path, frame: int = 2) -> Path:
+    return case / "sim" / "sequences" / "00" / "velodyne" / f"{frame:06d}.bin"
+
+
+def _shard(case: Path, name: str = "shards") -> Path:
+    return next((case / name / "frames").glob("*.h5"))
+
+
+def _nan_scan(case):
+    p = _scan(case)
+    a = np.fromfile(p, "<f4").reshape(-1, 4)
+    a[:-1, 0] = np.nan
+    a.tofile(p)
+
+
+def _nan_shard(case, value=np.nan):
+    def fn(f):
+        x = f["nonground"][2]
+        x[:] = value
+        f["nonground"][2] = x
+    _h5_edit(_shard(case), fn)
+
+
+def _overwrite_shard_bytes(case):
+    p = _shard(case)
+    data = bytearray(p.read_bytes())
+    data[len(data) // 3:] = b"\xff" * (len(data) - len(data) // 3)
+    p.write_bytes(bytes(data))
+
+
+def _foreign_prepare_out(case):
+    (case / "out" / "frames").mkdir(parents=True)
+    (case / "out" / "frames" / "my_other_data.h5").write_text("mine")
+    (case / "out" / "manifest.json").write_text('{"mine": 1}')
+
+
+def _iter2_into_iter1(case):
+    shutil.rmtree(case / "run" / "iter_2")
+    for name in ("best.pt", "last.pt"):
+        shutil.copy(BASE["root"] / "run" / "iter_2" / name, case / "run" / "iter_1" / name)
+    _json_edit(case / "run" / "run.json", lambda d: d.update(complete=False, iterations=d["iterations"][:1]))
+
+
+def _foreign_iter1(case):
+    shutil.rmtree(case / "run" / "iter_2")
+    shutil.rmtree(case / "run" / "iter_1")
+    shutil.copytree(BASE["root"] / "other" / "iter_1", case / "run" / "iter_1")
+    _json_edit(case / "run" / "run.json", lambda d: d.update(complete=False, iterations=d["iterations"][:1]))
+
+
+def _escape_sequence(case):
+    _json_edit(case / "ev" / "metrics.json",
+               lambda d: d.update(sequences={"../../../escape/PWN": d["sequences"]["00"]}))
+
+
+def _string_metric(case):
+    _json_edit(case / "ev" / "metrics.json", lambda d: d["sequences"]["00"].update(ate_m="abc"))
+
+
+def _escape_shard_name(case):
+    (case / "outside").mkdir()
+    shutil.copy(_shard(case), case / "outside" / "stolen.h5")
+    _h5_edit(case / "shards" / "index.h5", lambda f: f.attrs.__setitem__("shards", json.dumps(["../../outside/stolen.h5"])))
+
+
+def _no_tr(case):
+    calib = case / "sim" / "sequences" / "00" / "calib.txt"
+    calib.write_bytes(calib.read_bytes().replace(b"Tr:", b"Tx:"))
+
+
+T = ["--preset", "tiny", "--epochs", "1", "--iterations", "1"]
+S = ["--frames", "0:3", "--azimuth-steps", "300", "--workers", "1", "--no-progress"]
+E = ["--dataset", "{sim}", "--sequences", "00", "--quiet", "--no-plots"]
+
+CASES = [
+    # (id, inputs copied into the case folder, damage(case) or None, argv with {names} of case paths, expected words)
+    ("simulate-seed", [], None, ["simulate", "--out", "{out}", "--seed", "-1", *S], "--seed"),
+    ("simulate-huge-frames", [], None, ["simulate", "--out", "{out}", "--frames", "0:99999999999999999999",
+                                        "--azimuth-steps", "300", "--no-progress"], "at most"),
+    ("simulate-huge-columns", [], None, ["simulate", "--out", "{out}", "--frames", "0:2", "--azimuth-steps",
+                                         "99999999999", "--no-progress"], "--azimuth-steps"),
+    ("simulate-workers", [], None, ["simulate", "--out", "{out}", *S[:4], "--workers", "-1"], "--workers"),
+    ("simulate-into-run", ["run"], None, ["simulate", "--out", "{run}", *S], "holds something else"),
+    ("prepare-huge-sampling", ["sim"], None, ["prepare", "--dataset", "{sim}", "--sequences", "00", "--sampling",
+                                              "1000000000", "--out", "{out}"], "at most"),
+    ("prepare-overflow-sampling", ["sim"], None, ["prepare", "--dataset", "{sim}", "--sequences", "00", "--sampling",
+                                                  "99999999999999999999", "--out", "{out}"], "at most"),
+    ("prepare-seed", ["sim"], None, ["prepare", "--dataset", "{sim}", "--sequences", "00", "--sampling", SAMPLING,
+                                     "--seed", "-1", "--out", "{out}"], "--seed"),
+    ("prepare-nan-scan", ["sim"], _nan_scan, ["prepare", "--dataset", "{sim}", "--sequences", "00", "--sampling",
+                                              SAMPLING, "--out", "{out}"], "non-finite"),
+    ("prepare-foreign-out", ["sim"], _foreign_prepare_out, ["prepare", "--dataset", "{sim}", "--sequences", "00",
+                                                            "--sampling", SAMPLING, "--out", "{out}"], "refusing"),
+    ("prepare-into-run", ["sim", "run"], None, ["prepare", "--dataset", "{sim}", "--sequences", "00", "--sampling",
+                                                SAMPLING, "--out", "{run}"], "refusing"),
+    ("train-lr-negative", ["shards"], None, ["train", "--shards", "{shards}", "--out", "{out}", *T, "--lr", "-1"], "lr"),
+    ("train-lr-nan", ["shards"], None, ["train", "--shards", "{shards}", "--out", "{out}", *T, "--lr", "nan"], "lr"),
+    ("train-lr-step", ["shards"], None, ["train", "--shards", "{shards}", "--out", "{out}", *T, "--lr-step", "0"],
+     "lr_step"),
+    ("train-workers", ["shards"], None, ["train", "--shards", "{shards}", "--out", "{out}", *T, "--workers", "-1"],
+     "num_workers"),
+    ("train-seed", ["shards"], None, ["train", "--shards", "{shards}", "--out", "{out}", *T, "--seed", "-1"], "seed"),
+    ("train-huge-batch", ["shards"], None, ["train", "--shards", "{shards}", "--out", "{out}", *T, "--batch-size",
+                                            "100000000000000000000"], "batch_size"),
+    ("train-threads", ["shards"], None, ["train", "--shards", "{shards}", "--out", "{out}", *T, "--threads", "-2"],
+     "--threads"),
+    ("train-out-is-a-file", ["shards"], lambda c: (c / "out").write_text("a file"),
+     ["train", "--shards", "{shards}", "--out", "{out}", *T], "not a folder"),
+    ("train-nan-in-shard", ["shards"], _nan_shard, ["train", "--shards", "{shards}", "--out", "{out}", *T],
+     "NaN or infinite"),
+    ("train-nan-loss", ["shards"], lambda c: _nan_shard(c, 3e38), ["train", "--shards", "{shards}", "--out", "{out}",
+                                                                   *T], "00/00000"),
+    ("train-shard-bytes", ["shards"], _overwrite_shard_bytes, ["train", "--shards", "{shards}", "--out", "{out}", *T],
+     "shard"),
+    ("train-no-label-stats", ["shards"], lambda c: _json_edit(c / "shards" / "manifest.json",
+                                                              lambda d: d.pop("label_stats")),
+     ["train", "--shards", "{shards}", "--out", "{out}", *T], "label_stats"),
+    ("train-string-label-mean", ["shards"], lambda c: _json_edit(c / "shards" / "manifest.json",
+                                                                 lambda d: d["label_stats"].update(mean="abc")),
+     ["train", "--shards", "{shards}", "--out", "{out}", *T], "label_stats.mean"),
+    ("train-edited-sampling", ["shards"], lambda c: _json_edit(
+        c / "shards" / "manifest.json", lambda d: d["sampling"].update(name="4k4k", nonground=4000, ground=4000)),
+     ["train", "--shards", "{shards}", "--out", "{out}", *T], "manifest says"),
+    ("train-shard-outside", ["shards"], _escape_shard_name, ["train", "--shards", "{shards}", "--out", "{out}", *T],
+     "not a plain file name"),
+    ("train-resume-iter2-in-iter1", ["shards", "run"], _iter2_into_iter1,
+     ["train", "--shards", "{shards}", "--out", "{run}", *T[:4], "--iterations", "2", "--resume"], "iteration 2"),
+    ("train-resume-foreign-iter1", ["shards", "run"], _foreign_iter1,
+     ["train", "--shards", "{shards}", "--out", "{run}", *T[:4], "--iterations", "2", "--resume"], "another run"),
+    ("evaluate-into-run", ["sim", "run"], None, ["evaluate", "--estimator", "deep:{run}", *E, "--out", "{run}"],
+     "refusing"),
+    ("evaluate-nan-scan", ["sim"], _nan_scan, ["evaluate", "--estimator", "icp", *E, "--out", "{out}"], "non-finite"),
+    ("evaluate-empty-scan", ["sim"], lambda c: _scan(c).write_bytes(b""),
+     ["evaluate", "--estimator", "kiss-icp", *E, "--out", "{out}"], "empty scan"),
+    ("evaluate-kiss-max-range", ["sim"], None, ["evaluate", "--estimator", "kiss-icp", "--param", "max_range=1", *E,
+                                                "--out", "{out}"], "too few points"),
+    ("evaluate-voxel-inf", ["sim"], None, ["evaluate", "--estimator", "icp", "--param", "voxel_size=inf", *E,
+                                           "--out", "{out}"], "voxel_size"),
+    ("evaluate-no-tr", ["sim"], _no_tr, ["evaluate", "--estimator", "icp", *E, "--out", "{out}"], "Tr"),
+    ("register-voxel-nan", ["sim"], None, ["register", "{scan0}", "{scan1}", "--param", "voxel_size=nan"], "voxel_size"),
+    ("register-folder", ["sim"], None, ["register", "{sim}", "{scan1}"], "is a folder"),
+    ("register-nan-scan", ["sim"], _nan_scan, ["register", "{scan2}", "{scan1}"], "non-finite"),
+    ("report-escaping-sequence", ["ev"], _escape_sequence, ["report", "{ev}", "--out", "{out}"], "invalid sequence id"),
+    ("report-string-metric", ["ev"], _string_metric, ["report", "{ev}", "--out", "{out}"], "ate_m"),
+    ("report-into-run", ["ev", "run"], None, ["report", "{ev}", "--out", "{run}"], "refusing"),
+]
+
+
+@pytest.mark.parametrize("name, inputs, damage, argv, words", CASES, ids=[c[0] for c in CASES])
+def test_hostile_input(base, tmp_path, capsys, name, inputs, damage, argv, words):
+    case = tmp_path / "case"
+    case.mkdir()
+    for item in inputs:
+        shutil.copytree(base / item, case / item)
+    if damage is not None:
+        damage(case)
+    before = _snapshot(tmp_path)
+    velo = case / "sim" / "sequences" / "00" / "velodyne"
+    names = {"out": case / "out", "sim": case / "sim", "shards": case / "shards", "run": case / "run",
+             "ev": case / "ev", **{f"scan{i}": velo / f"{i:06d}.bin" for i in range(3)}}
+    args = [a.format(**{k: str(v) for k, v in names.items()}) for a in argv]
+    capsys.readouterr()
+    code = main(args)
+    err = capsys.readouterr().err.strip()
+    assert code != 0, f"{name}: exit 0"
+    assert len(err.splitlines()) == 1 and err.startswith("error: ") and "Traceback" not in err, err
+    assert words in err, err
+    after = _snapshot(tmp_path)
+    changed = [p for p, digest in before.items() if after.get(p) != digest]
+    assert not changed, f"changed or deleted: {changed}"
+    new = sorted(set(after) - set(before))
+    assert not new, f"left behind: {new}"
+    assert not (tmp_path.parent / "escape").exists() and not list(tmp_path.rglob("PWN*"))
+
+
+def test_a_byte_order_mark_is_not_data(base, tmp_path, capsys):
+    sim = tmp_path / "sim"
+    shutil.copytree(base / "sim", sim)
+    calib = sim / "sequences" / "00" / "calib.txt"
+    calib.write_bytes(b"\xef\xbb\xbf" + calib.read_bytes())
+    assert main(["evaluate", "--estimator", "constant-velocity", "--dataset", str(sim), "--sequences", "00",
+                 "--out", str(tmp_path / "ev"), "--quiet", "--no-plots"]) == 0
+
+
+def test_report_markdown_escapes_html(base, tmp_path):
+    assert main(["report", str(base / "ev"), "--out", str(tmp_path / "rep"), "--title", "<script>x</script> & co"]) == 0
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert md.startswith("# &lt;script&gt;x&lt;/script&gt; &amp; co\n")
+    outside_code = [line for line in md.splitlines() if "`" not in line]
+    assert not any("<script>" in line for line in outside_code)
+
+
+def test_kiss_running_out_of_points_is_a_failed_frame(base, tmp_path):
+    out = tmp_path / "ev"
+    assert main(["evaluate", "--estimator", "kiss-icp", "--param", "max_range=1", "--dataset", str(base / "sim"),
+                 "--sequences", "00", "--out", str(out), "--quiet", "--no-plots", "--keep-going"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["sequences"]["00"]["failed_frames"] == 5
+
+
+def test_evaluate_resume_is_keyed_on_the_inputs(base, tmp_path, capsys):
+    """An interrupted evaluation does not reuse the estimate of a sequence whose scans were replaced."""
+    data = tmp_path / "data"
+    shutil.copytree(base / "sim", data)
+    assert main(["simulate", "--out", str(data), "--sequence-id", "01", "--frames", "0:5", "--azimuth-steps", "300",
+                 "--workers", "1", "--no-progress", "--seed", "1"]) == 0
+    broken = data / "sequences" / "01" / "velodyne" / "000002.bin"
+    good = broken.read_bytes()
+    broken.write_bytes(b"")
+    args = ["evaluate", "--estimator", "icp", "--dataset", str(data), "--sequences", "00", "01", "--quiet", "--no-plots"]
+    assert main([*args, "--out", str(tmp_path / "ev")]) == 2  # 00 is finished and cached, 01 fails
+    assert list(tmp_path.glob(".ev.partial-*"))
+    other = tmp_path / "other"
+    assert main(["simulate", "--out", str(other), "--frames", "0:5", "--azimuth-steps", "300", "--workers", "1",
+                 "--no-progress", "--seed", "7"]) == 0
+    for scan in (other / "sequences" / "00" / "velodyne").glob("*.bin"):
+        shutil.copy(scan, data / "sequences" / "00" / "velodyne" / scan.name)
+    broken.write_bytes(good)
+    assert main([*args, "--out", str(tmp_path / "ev")]) == 0
+    assert main([*args, "--out", str(tmp_path / "fresh")]) == 0
+    resumed = json.loads((tmp_path / "ev" / "metrics.json").read_text())["sequences"]["00"]
+    fresh = json.loads((tmp_path / "fresh" / "metrics.json").read_text())["sequences"]["00"]
+    assert resumed["ate_m"] == fresh["ate_m"]
+    assert not list(tmp_path.glob(".*.partial-*"))
+
+
+def test_simulate_holds_the_output_lock_and_removes_its_leftovers(tmp_path, capsys):
+    from kittiodom.atomic import output_lock
+
+    out = tmp_path / "sim"
+    args = ["simulate", "--out", str(out), "--frames", "0:3", "--azimuth-steps", "300", "--workers", "1",
+            "--no-progress"]
+    with output_lock(out):
+        assert main(args) == 2
+    assert "another kittiodom run" in capsys.readouterr().err
+    assert main(args) == 0
+    velo = out / "sequences" / "00" / "velodyne"
+    (velo / "000001.bin").unlink()  # as if killed while writing frame 1
+    (velo / ".000001.bin.tmp-abc123").write_bytes(b"\0" * 100)
+    (out / "sequences" / "00" / "labels" / ".000001.label.tmp-xyz").write_bytes(b"\0" * 8)
+    assert main(args) == 0
+    assert not list(out.rglob("*.tmp-*"))
+    assert (velo / "000001.bin").is_file()
+
+
+def _weights(run: Path) -> dict:
+    import torch
+
+    return torch.load(run / "iter_1" / "best.pt", weights_only=True)["model"]
+
+
+def test_train_default_is_bit_reproducible_and_says_so(base, tmp_path, capsys):
+    import torch
+
+    args = ["train", "--shards", str(base / "shards"), "--preset", "tiny", "--epochs", "1", "--iterations", "1"]
+    torch.set_num_threads(2)  # what a user's machine may default to: the command's default (1 thread) wins
+    assert main([*args, "--out", str(tmp_path / "a")]) == 0
+    assert main([*args, "--out", str(tmp_path / "b")]) == 0
+    a, b = _weights(tmp_path / "a"), _weights(tmp_path / "b")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    assert "bit-identical" in capsys.readouterr().out
+
+
+def test_a_failed_first_run_does_not_block_the_rerun(base, tmp_path, capsys):
+    from kittiodom.estimators.deep.config import train_config
+    from kittiodom.estimators.deep.train import train
+
+    out = tmp_path / "run"
+    train(base / "shards", out, train_config("tiny", epochs=1, iterations=1, lr=0.5), stop_after=0,
+          show_progress=False)  # killed before its first epoch: run.json, no checkpoint
+    assert (out / "run.json").is_file()
+    assert main(["train", "--shards", str(base / "shards"), "--out", str(out), "--preset", "tiny", "--epochs", "1",
+                 "--iterations", "1", "--lr", "0.001"]) == 0
+    assert json.loads((out / "run.json").read_text())["train_config"]["lr"] == 0.001
+
+
+def test_train_record_is_rebuilt_from_the_last_checkpoint(base, tmp_path):
+    """A kill between ``last.pt`` and ``metrics.csv`` / ``run.json`` cannot leave them disagreeing."""
+    from kittiodom.estimators.deep.config import train_config
+    from kittiodom.estimators.deep.train import train
+
+    cfg = train_config("tiny", epochs=2, iterations=1)
+    out = tmp_path / "run"
+    train(base / "shards", out, cfg, stop_after=2, show_progress=False)
+    metrics = out / "iter_1" / "metrics.csv"
+    full = metrics.read_text()
+    metrics.write_text(full.splitlines()[0] + "\n" + full.splitlines()[1] + "\n")  # the record of epoch 1 only
+    _json_edit(out / "run.json", lambda d: d.update(iterations=[], complete=False))
+    summary = train(base / "shards", out, cfg, resume=True, show_progress=False)
+    assert metrics.read_text() == full
+    assert summary["complete"] and summary["iterations"][0]["epochs_done"] == 2
+    assert json.loads((out / "run.json").read_text())["iterations"][0]["best_epoch"] == summary["iterations"][0][
+        "best_epoch"]
+
+
+def _mounted(tmp_path: Path, options: str) -> Path:
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        pytest.skip("needs root to mount a small tmpfs")
+    target = tmp_path / f"mnt-{options.replace(',', '-').replace('=', '')}"
+    target.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(target)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here")
+    return target
+
+
+@pytest.fixture
+def unwritable(tmp_path, request):
+    """A folder that cannot be written: read-only (``ro``), immutable (``immutable``) or full (``full``)."""
+    kind = request.param
+    mounts = []
+    if kind == "ro":
+        if os.geteuid() != 0:
+            folder = tmp_path / "ro"
+            folder.mkdir()
+            folder.chmod(0o555)
+            yield folder
+            folder.chmod(0o755)
+            return
+        folder = _mounted(tmp_path, "size=1m,ro")
+        mounts.append(folder)
+    elif kind == "immutable":
+        folder = tmp_path / "imm"
+        folder.mkdir()
+        if os.geteuid() != 0 or subprocess.run(["chattr", "+i", str(folder)], capture_output=True).returncode:
+            pytest.skip("chattr +i needs root and a file system that supports it")
+    else:
+        folder = _mounted(tmp_path, "size=16k")
+        mounts.append(folder)
+    try:
+        yield folder
+    finally:
+        if kind == "immutable":
+            subprocess.run(["chattr", "-i", str(folder)], check=False)
+        for m in mounts:
+            subprocess.run(["umount", "--lazy", str(m)], check=False)
+
+
+@pytest.mark.parametrize("unwritable", ["ro", "immutable", "full"], indirect=True)
+@pytest.mark.parametrize("command", ["simulate", "prepare", "evaluate", "train", "report"])
+def test_an_unwritable_output_is_one_line(base, unwritable, command, capsys):
+    out = str(unwritable / "x")
+    argv = {
+        "simulate": ["simulate", "--out", out, "--frames", "0:3", "--azimuth-steps", "300", "--workers", "2",
+                     "--no-progress"],
+        "prepare": ["prepare", "--dataset", str(base / "sim"), "--sequences", "00", "--sampling", SAMPLING, "--out", out],
+        "evaluate": ["evaluate", "--estimator", "constant-velocity", "--dataset", str(base / "sim"), "--sequences", "00",
+                     "--out", out, "--quiet"],
+        "train": ["train", "--shards", str(base / "shards"), "--out", out, "--preset", "tiny", "--epochs", "1",
+                  "--iterations", "1"],
+        "report": ["report", str(base / "ev"), "--out", out],
+    }[command]
+    capsys.readouterr()
+    code = main(argv)
+    err = capsys.readouterr().err.strip()
+    assert code != 0
+    assert len(err.splitlines()) == 1 and err.startswith("error: ") and "Traceback" not in err, err
+    assert str(unwritable) in err
+    # no half-written file, no temporary one; evaluate keeps its finished estimates to resume
+    assert not [p for p in unwritable.rglob("*") if p.is_file() and ".x.partial-" not in str(p)]
+
+
+@pytest.mark.parametrize("command", ["simulate", "prepare"])
+def test_ctrl_c_with_workers_prints_no_traceback(base, tmp_path, command):
+    out = tmp_path / "out"
+    argv = {"simulate": ["simulate", "--out", str(out), "--frames", "0:40", "--azimuth-steps", "2000",
+                         "--workers", "2", "--no-progress"],
+            "prepare": ["prepare", "--dataset", str(tmp_path / "many"), "--sequences", "00", "--sampling", "4000+2000",
+                        "--workers", "2", "--out", str(out)]}[command]
+    if command == "prepare":  # 400 frames without poses, hard links to the five scans
+        velo = tmp_path / "many" / "sequences" / "00" / "velodyne"
+        velo.mkdir(parents=True)
+        shutil.copy(base / "sim" / "sequences" / "00" / "calib.txt", velo.parent / "calib.txt")
+        for i in range(400):
+            os.link(base / "sim" / "sequences" / "00" / "velodyne" / f"{i % 5:06d}.bin", velo / f"{i:06d}.bin")
+    proc = subprocess.Popen([sys.executable, "-m", "kittiodom", *argv], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            env={**os.environ, "KITTIODOM_NO_PROGRESS": "1"})
+    time.sleep(2.5)  # workers started (spawning and importing take about a second)
+    os.killpg(proc.pid, signal.SIGINT)  # as the terminal does: the whole process group
+    _, err = proc.communicate(timeout=60)
+    if proc.returncode == 0:
+        pytest.skip("finished before the interrupt")
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and err.strip() == "interrupted", err
