@@ -76,14 +76,21 @@ def write_bytes(target: str | os.PathLike, data: bytes) -> None:
 
 
 @contextlib.contextmanager
-def atomic_dir(target: str | os.PathLike) -> Iterator[Path]:
+def atomic_dir(target: str | os.PathLike, remove_stale: bool = False) -> Iterator[Path]:
     """Yield a temporary directory that replaces ``target`` as a whole on success.
 
     An existing ``target`` is replaced only once the new content is complete; on error the
-    temporary directory is removed and ``target`` is left as it was.
+    temporary directory is removed and ``target`` is left as it was. With ``remove_stale`` (for a
+    caller that holds :func:`output_lock` of ``target``, so that no other run is building one) the
+    temporary folders of a run that was killed (``.NAME.tmp-*``, ``.NAME.old-*``) are removed first.
     """
     target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
+    if remove_stale:
+        for pattern in (f".{target.name}.tmp-*", f".{target.name}.old-*"):
+            for stale in target.parent.glob(pattern):
+                if stale.is_dir() and not stale.is_symlink():
+                    shutil.rmtree(stale, ignore_errors=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
     os.chmod(tmp, 0o777 & ~_umask())
     try:

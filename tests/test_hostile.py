@@ -461,3 +461,13 @@ def test_ctrl_c_with_workers_prints_no_traceback(base, tmp_path, command):
         pytest.skip("finished before the interrupt")
     assert proc.returncode == 130, err
     assert "Traceback" not in err and err.strip() == "interrupted", err
+
+
+def test_evaluate_and_report_remove_the_staging_folders_of_a_killed_run(base, tmp_path):
+    for name in (".ev.tmp-killed1", ".rep.tmp-killed2"):
+        (tmp_path / name / "plots").mkdir(parents=True)
+        (tmp_path / name / "plots" / ".00_trajectory.png.tmp-x").write_bytes(b"half")
+    assert main(["evaluate", "--estimator", "constant-velocity", "--dataset", str(base / "sim"), "--sequences", "00",
+                 "--out", str(tmp_path / "ev"), "--quiet", "--no-plots"]) == 0
+    assert main(["report", str(tmp_path / "ev"), "--out", str(tmp_path / "rep")]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ev", "rep"]

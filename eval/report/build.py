@@ -83,7 +83,7 @@ def _build_report(request: ReportRequest) -> Path:
     literature = load_literature(request.literature) if request.literature else None
     out = Path(request.out)
     _check_out(out, request.inputs)
-    with atomic_dir(out) as tmp:
+    with atomic_dir(out, remove_stale=True) as tmp:  # under the output lock
         write_report(tmp, results, sequences, literature, request.title, command_line(request.command))
         mark_output_dir(tmp, OUTPUT_KIND)
     return out / "report.html"

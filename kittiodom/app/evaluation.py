@@ -414,7 +414,7 @@ def _evaluate(request: EvaluateRequest) -> dict[str, dict]:
         scored = {m.label: [score(estimate(m, seq, plan_, cache), seq, request.align) for seq in plan_.sequences]
                   for m in plan_.methods}
         multi = len(plan_.methods) > 1
-        with atomic_dir(plan_.out) as build:
+        with atomic_dir(plan_.out, remove_stale=True) as build:  # under the output lock
             docs = {m.label: write_results(build / m.label if multi else build, m, scored[m.label], plan_)
                     for m in plan_.methods}
             if multi:
