@@ -8,7 +8,9 @@ within the reference's duration, reruns the same command (``train`` with ``--res
 - the rerun exits 0;
 - the output holds the same files as the reference, byte-identical except the timestamps and
   durations listed in ``VOLATILE`` (also listed in README, "What each command guarantees");
-  checkpoints are compared tensor by tensor, as ``torch.load`` reads them;
+  checkpoints are compared tensor by tensor, as ``torch.load`` reads them; evaluate's ``icp``
+  figures within a relative 1e-9 (Open3D's multi-threaded ICP differs in the 12th digit between
+  any two runs, interrupted or not);
 - no temporary file is left anywhere (``*.tmp-*``, ``.*.lock``, ``.*.partial-*``, ``.*.old-*``).
 
     python scripts/kill_resume.py --trials 3 --seed 0      # ≈ 2-4 minutes on 2 cores
@@ -22,6 +24,7 @@ import argparse
 import csv
 import io
 import json
+import math
 import os
 import random
 import shutil
@@ -39,6 +42,9 @@ VOLATILE = {
     "seconds", "best_seconds",  # train's metrics.csv, run.json and checkpoint histories: epoch durations
 }
 """Fields that hold timestamps or measured durations: they differ between any two runs."""
+
+TOLERANT = {"evaluate"}
+"""Commands whose figures are compared within :data:`RTOL` (they run Open3D's ICP)."""
 
 LEFTOVER_PATTERNS = ("*.tmp-*", ".*.lock", ".*.partial-*", ".*.old-*")
 
@@ -85,22 +91,57 @@ def _same_tensors(a, b) -> bool:
     return a == b
 
 
-def same_file(a: Path, b: Path) -> bool:
-    """Whether two output files agree, :data:`VOLATILE` fields aside."""
+def _close(a, b) -> bool:
+    """Equal structure, strings and integers; floats within :data:`RTOL`."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_close(a[k], b[k]) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_close(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, float) or isinstance(b, float):
+        return isinstance(a, (int, float)) and isinstance(b, (int, float)) and math.isclose(a, b, rel_tol=RTOL,
+                                                                                              abs_tol=1e-12)
+    return a == b
+
+
+def _numbers(text: str) -> list:
+    out = []
+    for token in text.replace(",", " ").split():
+        try:
+            out.append(float(token))
+        except ValueError:
+            out.append(token)
+    return out
+
+
+RTOL = 1e-9
+"""How close the figures of ``icp`` runs must be: Open3D's multi-threaded reductions make them
+differ in the 12th digit between any two runs (docs: README, "What each command guarantees")."""
+
+
+def same_file(a: Path, b: Path, tolerant: bool = False) -> str | None:
+    """``"identical"`` if two output files agree, :data:`VOLATILE` fields aside; with ``tolerant``,
+    ``"close"`` if their numbers agree within :data:`RTOL`; ``None`` otherwise."""
     if a.read_bytes() == b.read_bytes():
-        return True
+        return "identical"
     if a.suffix == ".json":
-        return _strip(json.loads(a.read_text())) == _strip(json.loads(b.read_text()))
+        ja, jb = _strip(json.loads(a.read_text())), _strip(json.loads(b.read_text()))
+        return "identical" if ja == jb else ("close" if tolerant and _close(ja, jb) else None)
     if a.suffix == ".csv":
         def rows(p: Path):
             return [{k: v for k, v in r.items() if k not in VOLATILE} for r in csv.DictReader(io.StringIO(p.read_text()))]
-        return rows(a) == rows(b)
+        ra, rb = rows(a), rows(b)
+        if ra == rb:
+            return "identical"
+        flat = [[_numbers(" ".join(r.values())) for r in rows_] for rows_ in (ra, rb)]
+        return "close" if tolerant and _close(*flat) else None
     if a.suffix == ".pt":
         import torch
 
         pa, pb = (torch.load(p, weights_only=True) for p in (a, b))
-        return _same_tensors(_strip(pa), _strip(pb))
-    return False
+        return "identical" if _same_tensors(_strip(pa), _strip(pb)) else None
+    if tolerant and a.suffix == ".txt":
+        return "close" if _close(_numbers(a.read_text()), _numbers(b.read_text())) else None
+    return None
 
 
 def files(folder: Path) -> dict[str, Path]:
@@ -171,7 +212,10 @@ def main(argv: list[str] | None = None) -> int:
                 if set(got) != set(expected):
                     problems.append(f"files differ: missing {sorted(set(expected) - set(got))[:5]}, "
                                     f"extra {sorted(set(got) - set(expected))[:5]}")
-                differing = [rel for rel in sorted(set(got) & set(expected)) if not same_file(got[rel], expected[rel])]
+                verdicts = {rel: same_file(got[rel], expected[rel], tolerant=name in TOLERANT)
+                            for rel in sorted(set(got) & set(expected))}
+                differing = [rel for rel, v in verdicts.items() if v is None]
+                close = [rel for rel, v in verdicts.items() if v == "close"]
                 if differing:
                     problems.append(f"content differs: {differing[:5]}")
                 left = leftovers(folder)
@@ -180,7 +224,10 @@ def main(argv: list[str] | None = None) -> int:
                 failures += bool(problems)
                 state = "killed" if killed else f"finished before the kill (exit {killed_code})"
                 print(f"{name:<8} trial {trial}: kill -9 at {delay:5.2f} s of {seconds:5.2f} s ({state}); "
-                      f"{len(got)} files: " + ("; ".join(problems) if problems else "identical, no leftovers"),
+                      f"{len(got)} files: " + ("; ".join(problems) if problems else
+                                               (f"identical ({len(close)} icp file(s) within {RTOL:g}: "
+                                                f"{', '.join(close[:3])})" if close else "identical")
+                                               + ", no leftovers"),
                       flush=True)
         print(f"{'FAILED' if failures else 'OK'}: {failures} failed trial(s)")
         return 1 if failures else 0

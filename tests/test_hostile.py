@@ -184,6 +184,8 @@ CASES = [
      ["train", "--shards", "{shards}", "--out", "{out}", *T], "not a folder"),
     ("train-nan-in-shard", ["shards"], _nan_shard, ["train", "--shards", "{shards}", "--out", "{out}", *T],
      "NaN or infinite"),
+    ("train-nan-in-shard-worker", ["shards"], _nan_shard, ["train", "--shards", "{shards}", "--out", "{out}", *T,
+                                                           "--workers", "1"], "NaN or infinite"),
     ("train-nan-loss", ["shards"], lambda c: _nan_shard(c, 3e38), ["train", "--shards", "{shards}", "--out", "{out}",
                                                                    *T], "00/00000"),
     ("train-shard-bytes", ["shards"], _overwrite_shard_bytes, ["train", "--shards", "{shards}", "--out", "{out}", *T],

@@ -16,6 +16,7 @@ same number of points, so an interrupted run resumes where it stopped.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import dataclasses
 import json
 import multiprocessing as mp
@@ -280,12 +281,18 @@ def _run(todo: list[int], world: World, config: SimConfig, seq_dir: Path, Q: np.
     if "forkserver" in mp.get_all_start_methods():
         ctx = mp.get_context("forkserver")
         ctx.set_forkserver_preload(["kittiodom.sim.scanner"])
+        from multiprocessing import forkserver
+
+        with workers_ignore_interrupts():  # the server (and every worker it forks) ignores Ctrl-C from the start
+            forkserver.ensure_running()
+        starting = contextlib.nullcontext()
     else:
         ctx = mp.get_context("spawn")
+        starting = workers_ignore_interrupts()  # spawned workers start in pool.map
     pool = cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
                                   initargs=(world, config, seq_dir, Q))
     try:
-        with workers_ignore_interrupts():  # the workers (and the forkserver) start here; Ctrl-C is ours
+        with starting:
             results = pool.map(_write_frame, todo)
         for _ in wrap(results):
             pass

@@ -71,6 +71,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keep-going", action="store_true", help="record failed frames and go on instead of stopping")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.epilog = ("Reproducibility: a rerun gives the same files except timestamps (created) and measured speed "
+                "(runtime_ms_per_frame, fps, *_timings.csv); icp and kiss-icp run multi-threaded (Open3D, "
+                "kiss-icp's max_num_threads=0), so their poses agree to about 1e-12, not bit for bit "
+                "(kiss-icp: --param max_num_threads=1 makes it bit-identical). An interrupted run resumes "
+                "from the estimates it finished, unless their scans changed since.")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -38,6 +38,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+    parser.epilog = ("Reproducibility: the same options and scans give bit-identical shards, whatever --workers "
+                     "(manifest.json differs only in 'created' and the recorded command); an interrupted run resumes, "
+                     "reusing finished shards.")
+
+
 def run(args: argparse.Namespace) -> int:
     from kittiodom.prepare import PrepareRequest, prepare, summary
 
