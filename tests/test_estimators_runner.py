@@ -89,9 +89,11 @@ def root(tmp_path) -> Path:
     shutil.copy(DATA / "sequences" / "00" / "calib.txt", seq_dir / "calib.txt")
     gt = KittiOdometry(DATA)["00"].poses[:N_FRAMES]
     kitti.write_poses(root / "poses" / "00.txt", gt)
-    rng = np.random.default_rng(0)
+    # one cloud for every frame: ICP registers it fully (unrelated random clouds share too few points
+    # within 1 m to register, which the estimators rightly report as a failed frame)
+    cloud = np.random.default_rng(0).uniform(-20, 20, (500, 4)).astype(np.float32)
     for i in range(N_FRAMES):
-        kitti.write_scan(seq_dir / "velodyne" / f"{i:06d}.bin", rng.uniform(-20, 20, (500, 4)).astype(np.float32))
+        kitti.write_scan(seq_dir / "velodyne" / f"{i:06d}.bin", cloud)
     return root
 
 
