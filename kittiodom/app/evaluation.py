@@ -402,7 +402,19 @@ def evaluate(request: EvaluateRequest) -> dict[str, dict]:
     One run at a time writes an ``OUT_DIR`` (:func:`kittiodom.atomic.output_lock`).
     """
     with output_lock(Path(request.out), "--out"):
-        return _evaluate(request)
+        try:
+            return _evaluate(request)
+        except BaseException:
+            _remove_empty_caches(Path(request.out).resolve())
+            raise
+
+
+def _remove_empty_caches(out: Path) -> None:
+    """After a failed run: remove the estimate caches beside ``out`` that hold no finished estimate
+    (nothing to resume from; a cache with one is kept for the rerun)."""
+    for folder in out.parent.glob(f".{out.name}.partial-*"):
+        if output_kind(folder) == "evaluate-cache" and not any((folder / "cache").rglob("*.json")):
+            shutil.rmtree(folder, ignore_errors=True)
 
 
 def _evaluate(request: EvaluateRequest) -> dict[str, dict]:
@@ -410,20 +422,15 @@ def _evaluate(request: EvaluateRequest) -> dict[str, dict]:
 
     plan_ = plan(request)
     cache = EstimateCache(plan_.out, plan_.state_key())
-    try:
-        scored = {m.label: [score(estimate(m, seq, plan_, cache), seq, request.align) for seq in plan_.sequences]
-                  for m in plan_.methods}
-        multi = len(plan_.methods) > 1
-        with atomic_dir(plan_.out, remove_stale=True) as build:  # under the output lock
-            docs = {m.label: write_results(build / m.label if multi else build, m, scored[m.label], plan_)
-                    for m in plan_.methods}
-            if multi:
-                write_comparison(build, docs, scored, plan_)
-            mark_output_dir(build, KIND)
-    except BaseException:
-        if not any((cache.folder / "cache").rglob("*.json")):
-            cache.remove()  # no finished estimate to resume from: leave nothing behind
-        raise
+    scored = {m.label: [score(estimate(m, seq, plan_, cache), seq, request.align) for seq in plan_.sequences]
+              for m in plan_.methods}
+    multi = len(plan_.methods) > 1
+    with atomic_dir(plan_.out, remove_stale=True) as build:  # under the output lock
+        docs = {m.label: write_results(build / m.label if multi else build, m, scored[m.label], plan_)
+                for m in plan_.methods}
+        if multi:
+            write_comparison(build, docs, scored, plan_)
+        mark_output_dir(build, KIND)
     cache.remove()
     print(format_table(docs))
     print(f"results written to {plan_.out}")
