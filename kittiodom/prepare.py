@@ -20,15 +20,17 @@ from pathlib import Path
 
 import numpy as np
 
-from kittiodom.atomic import claim_output_dir, mark_output_dir, output_kind, output_lock
+from kittiodom.atomic import claim_output_dir, discard_if_unused, mark_output_dir, output_kind, output_lock
 from kittiodom.dataset import Sequence, parse_sequences
 from kittiodom.errors import InputError, KittiodomError
 from kittiodom.folder_dataset import PREFIX, FolderDataset, open_dataset, scan_size_problem, select_sequences
+from kittiodom.interrupts import workers_ignore_interrupts
 from kittiodom.labels import camera_to_lidar, frame_to_frame
 from kittiodom.provenance import current_command, invoked_as_kittiodom, sha256_file, sha256_json
 from kittiodom.rebalance import PAPER_COUNTS, RebalanceConfig, Rebalancing, rebalance
 from kittiodom.sampling import SamplingConfig, frame_seed
 from kittiodom.shards import FORMAT, FRAMES_DIR, INDEX, MANIFEST, Storage, write_index, write_manifest
+from kittiodom.validate import MAX_SEED, MAX_WORKERS, check_number
 
 FPS_SEED = "numpy.random.default_rng(kittiodom.sampling.frame_seed(seed, frame)) = ([seed, frame])"
 """How a frame's FPS start points are seeded (recorded in the manifest and in each shard's key)."""
@@ -213,7 +215,8 @@ def _process_frame(task: tuple[str, list[int]]):
     try:
         sampled = sample_frame(read_points(path), _WORKER_CONFIG, seed)
     except KittiodomError as exc:
-        return ("error", str(exc))
+        message = str(exc)
+        return ("error", message if message.startswith(str(path)) else f"{path}: {message}")
     return ("ok", sampled.nonground, sampled.ground, sampled.counts)
 
 
@@ -259,7 +262,8 @@ def _results(tasks: list[tuple[str, list[int]]], config: SamplingConfig, request
         # instead of being respawned forever
         pool = ProcessPoolExecutor(request.workers, mp_context=multiprocessing.get_context("spawn"),
                                    initializer=_init_worker, initargs=(config.to_dict(),))
-        results = pool.map(_process_frame, tasks, chunksize=4)
+        with workers_ignore_interrupts():  # the workers start here; Ctrl-C is the main process's to handle
+            results = pool.map(_process_frame, tasks, chunksize=4)
     else:
         _init_worker(config.to_dict())
         results = map(_process_frame, tasks)
@@ -316,8 +320,8 @@ def sample_frames(plans: list[SequencePlan], config: SamplingConfig, request: Pr
                 result = next(results)
                 if result[0] == "error":
                     path = unit.plan.seq.scan_file(f)
-                    if not request.skip_bad:
-                        raise InputError(result[1] + " (use --skip-bad to skip it)", path)
+                    if not request.skip_bad:  # the message names the scan already
+                        raise InputError(result[1] + " (use --skip-bad to skip it)")
                     unit_skipped.append({"sequence": unit.plan.id, "frame": f, "file": str(path), "reason": result[1]})
                     continue
                 row = len(kept)
@@ -408,7 +412,7 @@ def _label_stats(vectors: np.ndarray, rows: np.ndarray, seqs: list[str]) -> dict
 
 def prepare(request: PrepareRequest) -> dict:
     """Prepare shards as ``request`` says (see :func:`_prepare`), one run at a time per ``--out``."""
-    with output_lock(Path(request.out), "--out"):
+    with output_lock(Path(request.out), "--out"), discard_if_unused(request.out):
         return _prepare(request)
 
 
@@ -423,10 +427,16 @@ def _prepare(request: PrepareRequest) -> dict:
     from kittiodom import __version__
     from kittiodom.transforms import to_vector
 
+    check_number("--crop", request.crop, 0.01, 1000.0)
     config = SamplingConfig.parse(request.sampling, crop=request.crop)
     rebalance_config = RebalanceConfig(request.a, request.D, request.identity_probability, request.rule)
     if request.workers < 1:
         raise InputError(f"--workers must be at least 1, not {request.workers}")
+    check_number("--workers", request.workers, 1, MAX_WORKERS, integer=True)
+    check_number("--seed", request.seed, 0, MAX_SEED, integer=True)
+    check_number("--max-shard-mb", request.max_shard_mb, 0.001, 65536.0)
+    for name, value in (("--a", request.a), ("--D", request.D), ("--identity-probability", request.identity_probability)):
+        check_number(name, value)
     dataset = open_dataset(request.dataset)
     folder = isinstance(dataset, FolderDataset)
     sequences = select_sequences(dataset, request.sequences if request.sequences or folder else ["00-08"])

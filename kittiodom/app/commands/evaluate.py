@@ -81,6 +81,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="TUM trajectories: seconds a timestamp may differ from its frame's (default 0.01)")
     p.add_argument("--save-format", nargs="+", default=["kitti"], choices=("kitti", "tum"),
                    help="formats of the trajectories written: kitti (NN.txt), tum (NN.tum), or both (default kitti)")
+    p.epilog = ("Reproducibility: a rerun gives the same files except timestamps (created) and measured speed "
+                "(runtime_ms_per_frame, fps, *_timings.csv); icp and kiss-icp run multi-threaded (Open3D, "
+                "kiss-icp's max_num_threads=0), so their poses agree to about 1e-12, not bit for bit "
+                "(kiss-icp: --param max_num_threads=1 makes it bit-identical). An interrupted run resumes "
+                "from the estimates it finished, unless their scans changed since.")
 
 
 def run(args: argparse.Namespace) -> int:
