@@ -440,6 +440,19 @@ def test_an_unwritable_output_is_one_line(base, unwritable, command, capsys):
     assert not [p for p in unwritable.rglob("*") if p.is_file() and ".x.partial-" not in str(p)]
 
 
+def _children(pid: int) -> list[int]:
+    """Process ids whose parent is ``pid`` (from /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
 @pytest.mark.parametrize("command", ["simulate", "prepare"])
 def test_ctrl_c_with_workers_prints_no_traceback(base, tmp_path, command):
     out = tmp_path / "out"
@@ -456,7 +469,10 @@ def test_ctrl_c_with_workers_prints_no_traceback(base, tmp_path, command):
     proc = subprocess.Popen([sys.executable, "-m", "kittiodom", *argv], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True, start_new_session=True,
                             env={**os.environ, "KITTIODOM_NO_PROGRESS": "1"})
-    time.sleep(2.5)  # workers started (spawning and importing take about a second)
+    deadline = time.monotonic() + 60  # wait until the worker processes exist (slower on a loaded machine)
+    while time.monotonic() < deadline and proc.poll() is None and not _children(proc.pid):
+        time.sleep(0.1)
+    time.sleep(1.0)  # and have imported what they run
     os.killpg(proc.pid, signal.SIGINT)  # as the terminal does: the whole process group
     _, err = proc.communicate(timeout=60)
     if proc.returncode == 0:
