@@ -130,6 +130,10 @@ class DeepEstimator(Estimator):
         self.sampling = SamplingConfig.from_dict({k: v for k, v in first["sampling"].items() if k in fields})
         self.model_config = self.chain[0][0].config
 
+    def describe_config(self) -> dict[str, Any]:
+        """The configuration, with ``iterations`` the number of iterations actually loaded."""
+        return {**super().describe_config(), "iterations": len(self.chain)}
+
     # --- input ----------------------------------------------------------------------------------
 
     def preprocess(self, points: np.ndarray) -> DeepInput:
