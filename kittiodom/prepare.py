@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import datetime
 import hashlib
+import itertools
 import json
 import sys
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -66,6 +68,8 @@ class PrepareRequest:
     compression: str | None = None
     """``None``, ``"lzf"`` or ``"gzip"``."""
     progress: bool = True
+    scheduler: str | None = None
+    """Dask scheduler address or ``local:N`` (:mod:`kittiodom.cluster`) instead of ``workers``."""
 
 
 @dataclass
@@ -266,15 +270,64 @@ def _results(tasks: list[tuple[str, list[int]]], config: SamplingConfig, request
     return results, pool
 
 
+@dataclass
+class _ShardJob:
+    """What writing one frame shard needs, as plain values (it travels to Dask workers)."""
+
+    path: str
+    sequence: str
+    frames: list[int]
+    scans: list[str]
+    sizes: list[int]
+    mtimes: list[int]
+    key: str
+
+
+def write_shard(job: _ShardJob, results: Iterable, config: SamplingConfig, storage: Storage,
+                skip_bad: bool) -> dict:
+    """Write the frame shard of ``job`` from its frames' :func:`_process_frame` results (in frame
+    order); returns its header ``{"frame", "counts", "skipped"}``. A frame that failed raises
+    :class:`InputError`, or is recorded as skipped with ``skip_bad``."""
+    from kittiodom.shards import write_frame_shard
+
+    n = len(job.frames)
+    ng = np.empty((n, config.nonground, 3), np.float32)
+    g = np.empty((n, config.ground, 3), np.float32)
+    counts = np.empty((n, 5), np.int32)
+    kept: list[int] = []
+    rows: list[int] = []
+    unit_skipped: list[dict] = []
+    for i, (f, result) in enumerate(zip(job.frames, results, strict=True)):
+        if result[0] == "error":
+            if not skip_bad:
+                raise InputError(result[1] + " (use --skip-bad to skip it)", job.scans[i])
+            unit_skipped.append({"sequence": job.sequence, "frame": f, "file": job.scans[i], "reason": result[1]})
+            continue
+        row = len(kept)
+        ng[row], g[row], counts[row] = result[1], result[2], result[3]
+        kept.append(f)
+        rows.append(i)
+    k = len(kept)
+    write_frame_shard(
+        job.path, job.sequence, np.array(kept, np.int32), ng[:k], g[:k], counts[:k],
+        np.array([job.sizes[i] for i in rows], np.int64), np.array([job.mtimes[i] for i in rows], np.int64),
+        job.key, unit_skipped, storage,
+    )
+    return {"frame": np.array(kept), "counts": counts[:k], "skipped": unit_skipped}
+
+
 def sample_frames(plans: list[SequencePlan], config: SamplingConfig, request: PrepareRequest,
-                  skipped: list[dict]) -> tuple[list[str], dict, Storage]:
+                  skipped: list[dict], client=None) -> tuple[list[str], dict, Storage]:
     """Write (or reuse, when complete and unchanged) the frame shards.
+
+    With a ``distributed.Client`` the frames are sampled and the shards written by its workers
+    (:func:`kittiodom.cluster.prepare_on_dask`); otherwise in ``request.workers`` processes.
 
     Returns the shard names, the frame table (columns ``sequence, frame, shard, row, repeated,
     counts``) and the storage settings; frames that fail to sample are added to ``skipped``
     (with ``skip_bad``) or raise :class:`InputError`.
     """
-    from kittiodom.shards import is_frame_shard, read_shard_header, shard_name, write_frame_shard
+    from kittiodom.shards import is_frame_shard, read_shard_header, shard_name
 
     storage = Storage(compression=request.compression, level=4 if request.compression == "gzip" else None,
                       max_shard_mb=request.max_shard_mb)
@@ -301,34 +354,22 @@ def sample_frames(plans: list[SequencePlan], config: SamplingConfig, request: Pr
     if reused:
         print(f"resuming: {reused} frames already prepared, {len(tasks)} to go", file=sys.stderr)
 
-    results, pool = _results(tasks, config, request)
+    jobs = [_ShardJob(str((frames_dir / u.name).resolve()), u.plan.id, u.frames,
+                      [str(u.plan.seq.scan_file(f)) for f in u.frames], [u.plan.sizes[f] for f in u.frames],
+                      [u.plan.mtimes[f] for f in u.frames], u.key) for u in todo]
+    if client is not None:
+        from kittiodom.cluster import prepare_on_dask
+
+        for unit, header in zip(todo, prepare_on_dask(client, jobs, tasks, config, storage, request), strict=True):
+            unit.header = header
+        for stale in frames_dir.glob(".*.tmp-*"):  # left by a task whose worker died while writing
+            stale.unlink(missing_ok=True)
+        todo = jobs = []
+    results, pool = _results(tasks if jobs else [], config, request)
     try:
-        for unit in todo:
-            n = len(unit.frames)
-            ng = np.empty((n, config.nonground, 3), np.float32)
-            g = np.empty((n, config.ground, 3), np.float32)
-            counts = np.empty((n, 5), np.int32)
-            kept: list[int] = []
-            unit_skipped: list[dict] = []
-            for f in unit.frames:
-                result = next(results)
-                if result[0] == "error":
-                    path = unit.plan.seq.scan_file(f)
-                    if not request.skip_bad:
-                        raise InputError(result[1] + " (use --skip-bad to skip it)", path)
-                    unit_skipped.append({"sequence": unit.plan.id, "frame": f, "file": str(path), "reason": result[1]})
-                    continue
-                row = len(kept)
-                ng[row], g[row], counts[row] = result[1], result[2], result[3]
-                kept.append(f)
-            k = len(kept)
-            write_frame_shard(
-                frames_dir / unit.name, unit.plan.id, np.array(kept, np.int32), ng[:k], g[:k], counts[:k],
-                np.array([unit.plan.sizes[f] for f in kept], np.int64),
-                np.array([unit.plan.mtimes[f] for f in kept], np.int64),
-                unit.key, unit_skipped, storage,
-            )
-            unit.header = {"frame": np.array(kept), "counts": counts[:k], "skipped": unit_skipped}
+        for unit, job in zip(todo, jobs, strict=True):
+            unit.header = write_shard(job, itertools.islice(results, len(job.frames)), config, storage,
+                                      request.skip_bad)
     finally:
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
@@ -407,10 +448,19 @@ def _label_stats(vectors: np.ndarray, rows: np.ndarray, seqs: list[str]) -> dict
 def prepare(request: PrepareRequest) -> dict:
     """Prepare shards as ``request`` says (see :func:`_prepare`), one run at a time per ``--out``."""
     with output_lock(Path(request.out), "--out"):
-        return _prepare(request)
+        if request.scheduler is None or request.dry_run:
+            return _prepare(request)
+        from kittiodom.cluster import check_workers_flag, connect
+
+        check_workers_flag(request.scheduler, request.workers)
+        out = Path(request.out).resolve()
+        shared = {"--dataset": (Path(request.dataset), "dir"),
+                  "--out (write)": (out if out.is_dir() else out.parent, "dir")}
+        with connect(request.scheduler, shared) as client:
+            return _prepare(request, client)
 
 
-def _prepare(request: PrepareRequest) -> dict:
+def _prepare(request: PrepareRequest, client=None) -> dict:
     """Run the whole preparation; returns the manifest written (last) to ``OUT/manifest.json``.
 
     Raises :class:`InputError` for bad input, and for an ``OUT`` that is not a shards folder
@@ -439,7 +489,7 @@ def _prepare(request: PrepareRequest) -> dict:
     if not request.dry_run:
         # The manifest is the commit point: remove it while shards may change.
         (out / MANIFEST).unlink(missing_ok=True)
-        shard_names, frame_table, storage = sample_frames(plans, config, request, skipped)
+        shard_names, frame_table, storage = sample_frames(plans, config, request, skipped, client)
         kept: dict[str, list[int]] = {}
         for s, f in zip(frame_table["sequence"], frame_table["frame"], strict=True):
             kept.setdefault(s, []).append(f)

@@ -29,6 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--crop", type=float, default=50.0, help="crop half-width in metres, |x|,|y| <= crop (50)")
     parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    from kittiodom.cluster import SCHEDULER_HELP
+
+    parser.add_argument("--scheduler", metavar="ADDRESS|local:N", help=SCHEDULER_HELP)
     parser.add_argument("--seed", type=int, default=0, help="seed of FPS start points and identity pairs (0)")
     parser.add_argument("--dry-run", action="store_true", help="read poses only: labels, rebalancing, manifest")
     parser.add_argument("--skip-bad", action="store_true", help="skip bad or missing scans (listed in the manifest)")
@@ -54,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
         rule=args.rule,
         crop=args.crop,
         workers=args.workers,
+        scheduler=args.scheduler,
         seed=args.seed,
         dry_run=args.dry_run,
         skip_bad=args.skip_bad,
