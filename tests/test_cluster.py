@@ -198,3 +198,46 @@ def test_a_worker_that_cannot_see_the_dataset_is_one_line_and_writes_nothing(roo
             worker.wait(30)
     assert "--dataset: Dask worker" in line and "cannot see this path" in line and str(root) in line
     assert not out.exists()
+
+
+EVALUATE = ["--estimator", "kiss-icp", "--param", "max_num_threads=1", "--estimator", "constant-velocity",
+            "--sequences", "00", "--no-plots"]
+"""kiss-icp on one thread: with more, its TBB reductions make even two serial runs differ in the last digits."""
+RUN_DIFFERS = ("created", "command")
+"""Fields of run.json / comparison.json that legitimately differ: the time and the command line."""
+TIMING = ("runtime_ms_per_frame", "fps")
+"""Metrics that legitimately differ: wall-clock time per frame (and the *_timings.csv files)."""
+
+
+def _without_timing(name: str, data: bytes):
+    import io
+
+    import pandas as pd
+
+    if name.endswith("_timings.csv"):
+        return None
+    if name.endswith(".csv"):
+        table = pd.read_csv(io.BytesIO(data), dtype=str)
+        return table.drop(columns=[c for c in TIMING if c in table]).to_csv(index=False)
+    if name.endswith(".json"):
+        def strip(v):
+            if isinstance(v, dict):
+                return {k: strip(x) for k, x in v.items() if k not in TIMING + RUN_DIFFERS}
+            return [strip(x) for x in v] if isinstance(v, list) else v
+        return strip(json.loads(data))
+    return data
+
+
+def test_evaluate_on_a_dask_cluster_matches_the_pool(root, cluster, tmp_path, capsys):
+    a, b = tmp_path / "pool", tmp_path / "dask"
+    assert main(["evaluate", *EVALUATE, "--dataset", str(root), "--out", str(a), "--workers", "2"]) == 0
+    assert main(["evaluate", *EVALUATE, "--dataset", str(root), "--out", str(b),
+                 "--scheduler", cluster[0].scheduler_address]) == 0
+    fa, fb = files(a), files(b)
+    assert sorted(fa) == sorted(fb) and "kiss-icp/metrics.json" in fa and "kiss-icp/00_timings.csv" in fa
+    identical = [n for n in fa if fa[n] == fb[n]]
+    assert {"kiss-icp/00.txt", "constant-velocity/00.txt", "kiss-icp/00_errors.csv"} <= set(identical)
+    for name in fa:
+        assert _without_timing(name, fa[name]) == _without_timing(name, fb[name]), name
+    assert json.loads(fb["kiss-icp/metrics.json"])["sequences"]["00"]["frames"] == 12
+    assert not list(tmp_path.glob(".*partial*"))  # the cache of estimates is gone once the results are written

@@ -63,6 +63,10 @@ class EvaluateRequest:
     command: list[str] = field(default_factory=current_command)
     labels: list[str | None] | None = None
     """``--label`` per estimator (``None``: derived from the spec, :func:`labels_for`)."""
+    workers: int = 1
+    """Processes running the (estimator, sequence) estimates (:mod:`kittiodom.app.evaluation_tasks`)."""
+    scheduler: str | None = None
+    """Dask scheduler address or ``local:N`` running them instead (:mod:`kittiodom.cluster`)."""
 
 
 @dataclass
@@ -401,8 +405,14 @@ def evaluate(request: EvaluateRequest) -> dict[str, dict]:
 def _evaluate(request: EvaluateRequest) -> dict[str, dict]:
     from kittiodom.eval.results import format_table
 
+    if request.workers < 1:
+        raise InputError(f"--workers must be at least 1, not {request.workers}")
     plan_ = plan(request)
     cache = EstimateCache(plan_.out, plan_.state_key())
+    if request.workers > 1 or request.scheduler is not None:
+        from kittiodom.app.evaluation_tasks import estimate_in_parallel
+
+        estimate_in_parallel(plan_, cache)  # into the cache, read back below as a resumed run would
     scored = {m.label: [score(estimate(m, seq, plan_, cache), seq, request.align) for seq in plan_.sequences]
               for m in plan_.methods}
     multi = len(plan_.methods) > 1

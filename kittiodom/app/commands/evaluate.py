@@ -71,6 +71,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keep-going", action="store_true", help="record failed frames and go on instead of stopping")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--workers", type=int, default=1, help="processes running the estimates, one "
+                   "(estimator, sequence) each (default 1)")
+    from kittiodom.cluster import SCHEDULER_HELP
+
+    p.add_argument("--scheduler", metavar="ADDRESS|local:N", help=SCHEDULER_HELP)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -88,6 +93,8 @@ def run(args: argparse.Namespace) -> int:
         plots=not args.no_plots,
         progress=not args.quiet,
         command=list(getattr(args, "_argv", [])),
+        workers=args.workers,
+        scheduler=args.scheduler,
     )
     evaluate(request)
     return 0
