@@ -129,7 +129,6 @@ def connect(spec: str, paths: dict[str, tuple[Path, str]] | None = None) -> Iter
 
 def _connect_timeout() -> float:
     import dask
-
     from distributed.utils import parse_timedelta
 
     return parse_timedelta(dask.config.get("distributed.comm.timeouts.connect"))
@@ -228,3 +227,36 @@ def prepare_on_dask(client, jobs: list, tasks: list[tuple[str, list[int]]], conf
         for f in parts.pop(i):  # the sampled frames are in the shard now: free the workers' memory
             f.release()
     return [headers[i] for i in range(len(jobs))]
+
+
+# --- simulate ---------------------------------------------------------------------------------
+
+SCANS_PER_TASK = 4
+"""Scans written by one Dask task of ``simulate``."""
+_SCANNERS: dict = {}  # per worker process: the scanner of the run being simulated, by run token
+
+
+def _simulate_chunk(world, config, seq_dir: str, Q, frames: list[int], token: str) -> int:
+    """Worker: write scans and labels of ``frames`` (each file atomically); returns the points written."""
+    from kittiodom.sim import writer
+
+    if token not in _SCANNERS:
+        from kittiodom.sim.scanner import Scanner
+
+        _SCANNERS.clear()
+        _SCANNERS[token] = Scanner(world, config.sensor, config.seed)
+    writer._WORKER.update(scanner=_SCANNERS[token], seq_dir=Path(seq_dir), Q=Q, rate=config.sensor.rate_hz)
+    return sum(writer._write_frame(k) for k in frames)
+
+
+def simulate_on_dask(client, todo: list[int], world, config, seq_dir: Path, Q, progress: bool = True) -> None:
+    """Write the scans ``todo`` of a simulated sequence on the cluster's workers (the world and the
+    poses are sent to each worker once)."""
+    import uuid
+
+    world_f, q_f = client.scatter([world, Q], broadcast=True)
+    token = uuid.uuid4().hex
+    futures = [client.submit(_simulate_chunk, world_f, config, str(seq_dir), q_f, todo[i : i + SCANS_PER_TASK],
+                             token, pure=False) for i in range(0, len(todo), SCANS_PER_TASK)]
+    for _, future in as_completed_results(futures, f"simulate {seq_dir.name}", "task", show=progress):
+        future.result()

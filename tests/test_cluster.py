@@ -241,3 +241,13 @@ def test_evaluate_on_a_dask_cluster_matches_the_pool(root, cluster, tmp_path, ca
         assert _without_timing(name, fa[name]) == _without_timing(name, fb[name]), name
     assert json.loads(fb["kiss-icp/metrics.json"])["sequences"]["00"]["frames"] == 12
     assert not list(tmp_path.glob(".*partial*"))  # the cache of estimates is gone once the results are written
+
+
+def test_simulate_on_a_dask_cluster_writes_the_same_sequence(cluster, tmp_path):
+    a, b = tmp_path / "pool", tmp_path / "dask"
+    common = ["--frames", "0:6", "--azimuth-steps", "200", "--no-progress"]
+    assert main(["simulate", "--out", str(a), *common, "--workers", "2"]) == 0
+    assert main(["simulate", "--out", str(b), *common, "--scheduler", cluster[0].scheduler_address]) == 0
+    fa, fb = files(a), files(b)
+    assert len([n for n in fa if n.endswith(".bin")]) == 6
+    assert fa == fb  # scans, labels, poses, calib, times and simulation.json, byte for byte

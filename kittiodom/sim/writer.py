@@ -191,13 +191,26 @@ def prepare_world(config: SimConfig) -> tuple[np.ndarray, np.ndarray, World]:
     return Q, Tr, world
 
 
-def simulate(out_root: str | Path, config: SimConfig, workers: int = 1, progress: bool = True) -> Path:
+def simulate(out_root: str | Path, config: SimConfig, workers: int = 1, progress: bool = True,
+             scheduler: str | None = None) -> Path:
     """Simulate ``config`` into the KITTI layout under ``out_root``; returns the sequence folder.
 
     Resumes an interrupted run, does nothing for a complete one, and raises :class:`InputError`
-    (before writing anything) for bad input or a folder holding something else.
+    (before writing anything) for bad input or a folder holding something else. ``scheduler``
+    (a Dask scheduler address or ``local:N``, :mod:`kittiodom.cluster`) writes the scans on its
+    workers instead of ``workers`` local processes.
     """
-    out_root = Path(out_root)
+    if scheduler is None:
+        return _simulate(Path(out_root), config, workers, progress, None)
+    from kittiodom.cluster import connect
+
+    full = Path(out_root).resolve()
+    seen = next(p for p in (full, *full.parents) if p.is_dir())
+    with connect(scheduler, {"--out (write)": (seen, "dir")}) as client:
+        return _simulate(Path(out_root), config, workers, progress, client)
+
+
+def _simulate(out_root: Path, config: SimConfig, workers: int, progress: bool, client) -> Path:
     seq = sequence_id(config.sequence_id)
     config = dataclasses.replace(config, sequence_id=seq, frames=tuple(int(f) for f in config.frames))
     seq_dir = out_root / "sequences" / seq
@@ -220,7 +233,12 @@ def simulate(out_root: str | Path, config: SimConfig, workers: int = 1, progress
     todo = [k for k in range(len(Q)) if not _done(seq_dir, k)]
     if todo:
         world = build_world(Q, len(Q) / config.sensor.rate_hz, config.seed, config.world, config.sensor)
-        _run(todo, world, config, seq_dir, Q, workers, progress)
+        if client is not None:
+            from kittiodom.cluster import simulate_on_dask
+
+            simulate_on_dask(client, todo, world, config, seq_dir.resolve(), Q, progress)
+        else:
+            _run(todo, world, config, seq_dir, Q, workers, progress)
     write_json(seq_dir / MANIFEST, {**manifest, "complete": True})
     return seq_dir
 

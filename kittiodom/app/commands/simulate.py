@@ -20,6 +20,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="world and noise seed (default 0)")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                         help="worker processes (default: min(2, CPUs))")
+    from kittiodom.cluster import SCHEDULER_HELP
+
+    parser.add_argument("--scheduler", metavar="ADDRESS|local:N", help=SCHEDULER_HELP)
     parser.add_argument("--azimuth-steps", type=int, default=None, help="columns per revolution (default 2000)")
     parser.add_argument("--no-noise", action="store_true", help="exact ranges: no range noise, no dropouts")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -46,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
         sensor = dataclasses.replace(sensor, range_noise_std=0.0, dropout=0.0, weak_return_range=0.0)
     config = SimConfig(sequence_id=args.sequence_id, frames=frames, seed=args.seed,
                        trajectory=args.trajectory, calib=args.calib, sensor=sensor)
-    seq_dir = simulate(args.out, config, workers=args.workers, progress=not args.no_progress)
+    seq_dir = simulate(args.out, config, workers=args.workers, progress=not args.no_progress,
+                       scheduler=args.scheduler)
     print(f"wrote {seq_dir} ({config.frames[1] - config.frames[0]} scans)")
     return 0
