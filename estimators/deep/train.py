@@ -203,12 +203,18 @@ class Trainer:
         model_config: ModelConfig | None = None,
         stop_after: int | None = None,
         show_progress: bool = True,
+        ddp=None,
     ):
         """``stop_after``: leave after that many epochs in this invocation, as if interrupted (a job
-        limited in time; ``--resume`` continues exactly)."""
+        limited in time; ``--resume`` continues exactly). ``ddp``: this process's rank in a torchrun
+        job (:class:`kittiodom.estimators.deep.distributed.Ddp`); None for a single process."""
         self.config = config
         self.out = Path(out)
+        self.ddp = ddp
+        self.main = ddp is None or ddp.main
         self.device = resolve_device(config.device)
+        if ddp is not None:
+            self.device = ddp.device(self.device)
         self.model_config = model_config or preset(config.preset)
         self.ds = open_shards(shards)
         from kittiodom.shards import MANIFEST
@@ -228,7 +234,7 @@ class Trainer:
         )
         self.stop_after = stop_after
         self.epochs_run = 0
-        self.show_progress = show_progress
+        self.show_progress = show_progress and self.main
         self._prepare_out(resume)
 
     # --- run folder -----------------------------------------------------------------------------
@@ -236,7 +242,8 @@ class Trainer:
     def _prepare_out(self, resume: bool) -> None:
         run_file = self.out / ckpt.RUN_FILE
         claim_output_dir(self.out, OUTPUT_KIND, "--out", legacy=_is_training_run)
-        if run_file.exists():
+        self._fresh = not run_file.exists()
+        if not self._fresh:
             if not resume:
                 raise InputError("a training run already exists here; pass --resume to continue it", self.out)
             run = ckpt.read_run(self.out)
@@ -253,13 +260,15 @@ class Trainer:
                     f"sampled as {self.sampling.get('name')!r}",
                     run_file,
                 )
+            world = self.ddp.world if self.ddp is not None else 1
+            if run.get("world_size", 1) != world:
+                raise InputError(f"cannot resume exactly: the run was trained by {run.get('world_size', 1)} "
+                                 f"processes, this launch has {world} (the batches would differ)", run_file)
             if run["train_config"]["iterations"] != self.config.iterations:
                 run["train_config"]["iterations"] = self.config.iterations
                 run["complete"] = False
             self.summary = run
         else:
-            self.out.mkdir(parents=True, exist_ok=True)
-            mark_output_dir(self.out, OUTPUT_KIND)
             self.summary = {
                 "format": ckpt.RUN_FORMAT,
                 "version": __version__,
@@ -271,10 +280,22 @@ class Trainer:
                 "iterations": [],
                 "complete": False,
             }
+            if self.ddp is not None:
+                self.summary.update(world_size=self.ddp.world, sync_batchnorm=self.ddp.sync_batchnorm)
+            if self.ddp is None:
+                self.create_out()
+
+    def create_out(self) -> None:
+        """Create and mark a fresh run folder (rank 0; a torchrun job calls it once every rank has
+        checked the folder)."""
+        if self._fresh and self.main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            mark_output_dir(self.out, OUTPUT_KIND)
             self._write_summary()
 
     def _write_summary(self) -> None:
-        write_json(self.out / ckpt.RUN_FILE, self.summary)
+        if self.main:
+            write_json(self.out / ckpt.RUN_FILE, self.summary)
 
     # --- training -------------------------------------------------------------------------------
 
@@ -285,6 +306,8 @@ class Trainer:
             finished = self._train_iteration(k, chain)
             if not finished:
                 return self.summary
+            if self.ddp is not None:
+                self.ddp.barrier()  # rank 0 has written best.pt
             payload = ckpt.load(ckpt.iteration_dir(self.out, k) / "best.pt")
             chain.append(ckpt.build_model(payload, self.device))
         self.summary["complete"] = True
@@ -313,6 +336,9 @@ class Trainer:
 
         torch.manual_seed(cfg.seed * 1000 + k)
         net = OdometryNet(self.model_config, codec.rotation_outputs).to(self.device)
+        if self.ddp is not None:
+            net = self.ddp.prepare_net(net)
+            self.ddp.reseed(cfg.seed * 1000 + k)
         criterion = UncertaintyLoss(cfg.loss, codec.rotation_outputs).to(self.device)
         optimizer = torch.optim.Adam(
             list(net.parameters()) + list(criterion.parameters()), lr=cfg.lr, weight_decay=cfg.weight_decay
@@ -330,7 +356,7 @@ class Trainer:
             scheduler.load_state_dict(state["scheduler"])
             scaler.load_state_dict(state["scaler"])
             history, best, start = list(state["history"]), dict(state["best"]), int(state["epoch"])
-            _set_rng_state(state["rng"], self.device)
+            _set_rng_state(state["rng_ranks"][self.ddp.rank] if self.ddp is not None else state["rng"], self.device)
             stats = LabelStats.from_dict(state["stats"])
             codec = LabelCodec(cfg.labels, stats)
 
@@ -338,7 +364,8 @@ class Trainer:
 
         train_set = TorchPairs(self.ds, expand_repeats=True)
         val_set = TorchPairs(self.val, expand_repeats=False) if self.val is not None else None
-        writer = _tensorboard(it_dir / "tensorboard")
+        writer = _tensorboard(it_dir / "tensorboard") if self.main else None
+        model = self.ddp.wrap(net, self.device) if self.ddp is not None else net
         base = {
             "format": ckpt.FORMAT, "version": __version__, "iteration": k,
             "model_config": self.model_config.to_dict(), "train_config": cfg.to_dict(), "sampling": self.sampling,
@@ -350,12 +377,16 @@ class Trainer:
                     return False
                 t0 = time.perf_counter()
                 keep = ohem_fraction(epoch, cfg.epochs, cfg.ohem_start, cfg.ohem_ramp)
-                loader = _loader(train_set, bs, cfg.seed * 1_000_003 + k * 1009 + epoch, workers)
+                shuffle_seed = cfg.seed * 1_000_003 + k * 1009 + epoch
+                if self.ddp is not None:
+                    loader = self.ddp.loader(train_set, bs, shuffle_seed, workers)
+                else:
+                    loader = _loader(train_set, bs, shuffle_seed, workers)
                 motions = None
                 if cfg.augment > 0.0:
                     motions = (augmentation_rng(cfg.seed, k, epoch), stats.std, cfg.augment)
                 train_loss, train_error = self._train_epoch(
-                    net, criterion, optimizer, scaler, loader, codec, labels, train_priors, keep, use_amp,
+                    model, criterion, optimizer, scaler, loader, codec, labels, train_priors, keep, use_amp,
                     f"iter {k} epoch {epoch + 1}/{cfg.epochs}", motions,
                 )
                 row = {
@@ -364,7 +395,9 @@ class Trainer:
                     "w": [round(float(x), 6) for x in criterion.w.detach().cpu()],
                 }
                 scheduler.step()
-                if val_set is not None:
+                if val_set is not None and self.ddp is not None:
+                    row.update(self.ddp.on_main(lambda: self._validate(net, chain, codec, val_set, val_priors, k)))
+                elif val_set is not None:
                     row.update(self._validate(net, chain, codec, val_set, val_priors, k))
                 row["seconds"] = round(time.perf_counter() - t0, 3)
                 history.append(row)
@@ -377,10 +410,13 @@ class Trainer:
                     scheduler=scheduler.state_dict(), scaler=scaler.state_dict(), epoch=epoch + 1,
                     complete=epoch + 1 == cfg.epochs, best=best, history=history, rng=_rng_state(self.device),
                 )
-                if improved:
+                if self.ddp is not None:
+                    payload.update(rng_ranks=self.ddp.rng_states(payload["rng"]), world_size=self.ddp.world)
+                if improved and self.main:
                     ckpt.save(it_dir / "best.pt", payload)
-                ckpt.save(last_path, payload)
-                _write_metrics(it_dir / "metrics.csv", history)
+                if self.main:
+                    ckpt.save(last_path, payload)
+                    _write_metrics(it_dir / "metrics.csv", history)
                 if writer is not None:
                     for key, value in row.items():
                         if isinstance(value, (int, float)) and key != "epoch":
@@ -413,15 +449,23 @@ class Trainer:
             prior = priors[idx]
             if motions is not None:
                 rng, std, scale = motions
-                prior = random_motions(rng, len(idx), std, scale) @ prior
+                if self.ddp is not None:
+                    prior = self.ddp.motions(rng, len(idx), std, scale) @ prior
+                else:
+                    prior = random_motions(rng, len(idx), std, scale) @ prior
             clouds = _batch_clouds(batch, self.device, prior)
             target = residual(labels[idx], [prior])
             rot_t, trans_t = (torch.from_numpy(a).float().to(self.device) for a in codec.encode(target))
             with torch.autocast(device_type=self.device.type, dtype=torch.float16, enabled=use_amp):
                 rot, trans = net(*clouds)
-            loss, error = criterion(rot, trans, rot_t, trans_t, keep)
+            if self.ddp is not None:
+                loss, error = self.ddp.loss(criterion, rot, trans, rot_t, trans_t, keep)
+            else:
+                loss, error = criterion(rot, trans, rot_t, trans_t, keep)
             optimizer.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
+            if self.ddp is not None:
+                self.ddp.after_backward(criterion)
             if self.config.grad_clip:
                 scaler.unscale_(optimizer)
                 torch.nn.utils.clip_grad_norm_(net.parameters(), self.config.grad_clip)
@@ -431,6 +475,8 @@ class Trainer:
             total_loss += float(loss.detach()) * n
             total_error += float(error.detach()) * n
             count += n
+        if self.ddp is not None:
+            total_loss, total_error, count = self.ddp.totals(total_loss, total_error, count)
         return total_loss / count, total_error / count
 
     @torch.no_grad()
@@ -466,8 +512,24 @@ def train(
     stop_after: int | None = None,
     show_progress: bool = True,
     on_start: Callable[[Trainer], None] | None = None,
+    ddp=None,
 ) -> dict:
-    """Train a hierarchical run into ``out``; returns the ``run.json`` summary."""
+    """Train a hierarchical run into ``out``; returns the ``run.json`` summary.
+
+    ``ddp``: this process's rank of a torchrun job (:mod:`kittiodom.estimators.deep.distributed`,
+    already started): every rank checks the inputs, rank 0 holds the ``--out`` lock and writes.
+    """
+    if ddp is not None:
+        import contextlib
+
+        with contextlib.ExitStack() as lock:
+            ddp.agree(lambda: lock.enter_context(output_lock(Path(out), "--out")) if ddp.main else None)
+            trainer = ddp.agree(lambda: Trainer(shards, out, config, val_shards, resume, model_config, stop_after,
+                                                show_progress, ddp))
+            ddp.agree(trainer.create_out)
+            if on_start is not None:
+                on_start(trainer)
+            return trainer.run()
     with output_lock(Path(out), "--out"):
         trainer = Trainer(shards, out, config, val_shards, resume, model_config, stop_after, show_progress)
         if on_start is not None:

@@ -45,6 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--val-shards", default=None, metavar="DIR", help="validation shards (RTE/RRE per epoch)")
     parser.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR exactly where it stopped")
     parser.add_argument("--threads", type=int, default=None, help="CPU threads for torch (default: torch's choice)")
+    parser.add_argument("--sync-bn", action="store_true",
+                        help="under torchrun: batch-norm statistics over the global batch of all processes")
 
 
 def config_from_args(args: argparse.Namespace):
@@ -69,11 +71,21 @@ def run(args: argparse.Namespace) -> int:
         from kittiodom.errors import KittiodomError
 
         raise KittiodomError("kittiodom train needs PyTorch: pip install 'kittiodom[deep]'") from None
-    from kittiodom.estimators.deep.train import train
+    from kittiodom.estimators.deep.distributed import from_environment
+    from kittiodom.estimators.deep.train import resolve_device, train
 
+    ddp = from_environment(args.sync_bn)  # a torchrun job (docs/scale.md), or None
     if args.threads:
         torch.set_num_threads(args.threads)
-    summary = train(args.shards, args.out, config, val_shards=args.val_shards, resume=args.resume)
+    if ddp is not None:
+        ddp.start(ddp.device(resolve_device(config.device)))
+    try:
+        summary = train(args.shards, args.out, config, val_shards=args.val_shards, resume=args.resume, ddp=ddp)
+    finally:
+        if ddp is not None:
+            ddp.stop()
+    if ddp is not None and not ddp.main:
+        return 0  # rank 0 reports
     for it in summary["iterations"]:
         figures = ""
         if "best_val_rte_mean" in it:
