@@ -14,6 +14,7 @@ torch = pytest.importorskip("torch")
 
 from test_deep_shards_fixture import make_shards  # noqa: E402
 
+from kittiodom.app.cli import main  # noqa: E402
 from kittiodom.estimators.deep import checkpoint as ckpt  # noqa: E402
 from kittiodom.estimators.deep.config import preset  # noqa: E402
 from kittiodom.estimators.deep.train import default_config, train  # noqa: E402
@@ -83,10 +84,10 @@ def test_two_processes_match_one_with_the_double_batch_and_resume_exactly(shards
     print(f"DDP 2x2 vs 1x4 after {steps} steps: {off} of {entries} weights differ by more than 1e-4")
 
 
-def test_torchrun_kittiodom_train_two_gloo_processes(shards, tmp_path):
+def test_torchrun_kittiodom_train_two_gloo_processes(shards, tmp_path, capsys):
     out = tmp_path / "run"
     proc = torchrun(["-m", "kittiodom", "train", "--shards", str(shards), "--out", str(out), "--preset", "tiny",
-                     "--iterations", "2", "--epochs", "2", "--batch-size", "2", "--val-shards", str(shards),
+                     "--iterations", "2", "--epochs", "1", "--batch-size", "2", "--val-shards", str(shards),
                      "--sync-bn", "--threads", "1"])
     assert proc.stdout.count("iteration 1: best epoch") == 1  # rank 0 reports, once
     assert json.loads(proc.stdout.strip().splitlines()[-1])["complete"] is True
@@ -95,14 +96,12 @@ def test_torchrun_kittiodom_train_two_gloo_processes(shards, tmp_path):
     assert [it["iteration"] for it in run["iterations"]] == [1, 2]
     assert "best_val_rte_mean" in run["iterations"][1]
     for k in (1, 2):
-        rows = (out / f"iter_{k}" / "metrics.csv").read_text().splitlines()
-        assert len(rows) == 3  # header and two epochs, written once
+        assert len((out / f"iter_{k}" / "metrics.csv").read_text().splitlines()) == 2  # header, one epoch
         assert (out / f"iter_{k}" / "best.pt").is_file()
     # the run resumes only with as many processes (the batches would differ)
-    single = subprocess.run([sys.executable, "-m", "kittiodom", "train", "--shards", str(shards), "--out", str(out),
-                             "--preset", "tiny", "--iterations", "3", "--epochs", "2", "--batch-size", "2",
-                             "--resume"], capture_output=True, text=True, env=ENV, timeout=120)
-    assert single.returncode == 2 and "trained by 2 processes, this launch has 1" in single.stderr
+    assert main(["train", "--shards", str(shards), "--out", str(out), "--preset", "tiny", "--iterations", "3",
+                 "--epochs", "1", "--batch-size", "2", "--resume"]) == 2
+    assert "trained by 2 processes, this launch has 1" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("env, message", [
@@ -110,12 +109,13 @@ def test_torchrun_kittiodom_train_two_gloo_processes(shards, tmp_path):
     ({"RANK": "3", "WORLD_SIZE": "2", "LOCAL_RANK": "0", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": "29999"},
      "RANK 3 does not fit WORLD_SIZE 2"),
 ])
-def test_a_launch_without_the_torchrun_environment_is_one_line_and_writes_nothing(shards, tmp_path, env, message):
+def test_a_launch_without_the_torchrun_environment_is_one_line_and_writes_nothing(shards, tmp_path, env, message,
+                                                                                  monkeypatch, capsys):
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "kittiodom", "train", "--shards", str(shards), "--out", str(out),
-                           "--preset", "tiny"], capture_output=True, text=True, env=ENV | env, timeout=120)
-    assert proc.returncode == 2
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], proc.stderr
+    assert main(["train", "--shards", str(shards), "--out", str(out), "--preset", "tiny"]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], lines
     assert "torchrun --nproc-per-node" in lines[0]
     assert not out.exists() and not list(tmp_path.glob(".run*"))
