@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Set up kittiodom on a Debian machine with Python >= 3.11: system libraries and a virtual
-# environment in .venv with the package (editable), PyTorch (CPU build) and the test tools.
+# environment in .venv with the package (editable), PyTorch (CPU build), Dask (the cluster extra)
+# and the test tools.
 # Idempotent: a second run only checks. Set KITTIODOM_TEST_DEPS=1 to add the browser used by
 # the report tests (Debian's chromium).
 set -euo pipefail
@@ -35,7 +36,7 @@ pipq install -q --disable-pip-version-check --upgrade pip || true
 if ! python -c "import torch" >/dev/null 2>&1; then
   pipq install -q --disable-pip-version-check "torch==2.13.0"
 fi
-pipq install -q --disable-pip-version-check -e ".[deep,test]"
-python -c "import open3d, kiss_icp, pypatchworkpp, fpsample, h5py, torch" \
+pipq install -q --disable-pip-version-check -e ".[deep,cluster,test]"
+python -c "import open3d, kiss_icp, pypatchworkpp, fpsample, h5py, torch, distributed" \
   || { echo "setup: an installed package fails to import" >&2; exit 1; }
 echo "setup: ready (.venv)"
