@@ -57,7 +57,7 @@ def main() -> None:
 
     n = args.workers
     with tempfile.TemporaryDirectory() as tmp, distributed.LocalCluster(
-        n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=logging.ERROR,
+        n_workers=n, threads_per_worker=1, processes=True, dashboard_address=":0", silence_logs=logging.ERROR,
     ) as cluster, distributed.Client(cluster) as client:
         tmp = Path(tmp)
         make_root(tmp / "kitti", args.frames)

@@ -106,7 +106,7 @@ def connect(spec: str, paths: dict[str, tuple[Path, str]] | None = None) -> Iter
     with contextlib.ExitStack() as stack:
         if isinstance(target, int):
             cluster = stack.enter_context(distributed.LocalCluster(
-                n_workers=target, threads_per_worker=1, processes=True, dashboard_address=None,
+                n_workers=target, threads_per_worker=1, processes=True, dashboard_address=":0",  # a free port
                 silence_logs=logging.ERROR,
             ))
             client = stack.enter_context(distributed.Client(cluster))

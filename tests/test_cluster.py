@@ -37,7 +37,7 @@ def _quiet(monkeypatch):
 def cluster():
     import logging
 
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
                                   silence_logs=logging.ERROR) as c, distributed.Client(c) as client:
         yield c, client
 
@@ -118,7 +118,7 @@ def test_a_worker_killed_mid_prepare_still_ends_complete_and_identical(root, poo
     import logging
 
     marker = tmp_path / "killed"
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0",
                                   silence_logs=logging.CRITICAL) as c, distributed.Client(c) as client:
         client.register_plugin(KillOnce(str(marker)), name="kill-once")
         out = tmp_path / "shards"
@@ -182,7 +182,7 @@ def _hidden_worker(address: str, hide: Path) -> subprocess.Popen | None:
 def test_a_worker_that_cannot_see_the_dataset_is_one_line_and_writes_nothing(root, tmp_path):
     import logging
 
-    with distributed.LocalCluster(n_workers=0, processes=True, dashboard_address=None,
+    with distributed.LocalCluster(n_workers=0, processes=True, dashboard_address=":0",
                                   silence_logs=logging.CRITICAL) as c, distributed.Client(c) as client:
         worker = _hidden_worker(c.scheduler_address, root.parent)
         if worker is None:
