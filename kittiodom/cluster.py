@@ -49,6 +49,13 @@ def parse_scheduler(spec: str) -> int | str:
     return spec
 
 
+def dataset_path(spec: str) -> Path:
+    """The folder a ``--dataset`` spec names (a KITTI_ROOT, or the scans of ``folder:PATH``)."""
+    from kittiodom.folder_dataset import PREFIX
+
+    return Path(spec[len(PREFIX):] if str(spec).startswith(PREFIX) else spec)
+
+
 def check_workers_flag(scheduler: str | None, workers: int, default: int = 1) -> None:
     """``--scheduler`` and ``--workers`` choose the executor: refuse both at once."""
     if scheduler is not None and workers != default:

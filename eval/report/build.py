@@ -37,6 +37,7 @@ from kittiodom.eval.report.literature import Literature, load_literature
 from kittiodom.eval.report.provenance import provenance_blocks
 from kittiodom.eval.report.runs import EstimatorResult, load_results, mean_sequences, summary_value
 from kittiodom.eval.report.tables import QUOTED_SUFFIX, drift_table, errors_table, fmt, pooled_row, runtime_table
+from kittiodom.eval.report.temporal import temporal_table
 from kittiodom.eval.report.training import TrainingRun, find_training_runs
 from kittiodom.provenance import command_line
 
@@ -108,7 +109,9 @@ def _drift_section(doc, root, results, sequences, literature: Literature | None)
         "The best measured value of each row is **bold**."
     )
     if len(sequences) > 1:
-        notes += f" Row *{title}* is the unweighted mean over sequences {', '.join(over)}."
+        notes += (f" Row *{title}* is the **per-sequence mean**: the unweighted mean of the rows of sequences "
+                  f"{', '.join(over)} (how e.g. KISS-ICP reports its 0.50 % on KITTI), not the devkit's pooled mean "
+                  "below.")
     no_gt = [s for s in sequences if not all(r.has_ground_truth(s) for r in results)]
     if no_gt:
         notes += f" Sequence{'s' if len(no_gt) > 1 else ''} {', '.join(no_gt)} ha{'ve' if len(no_gt) > 1 else 's'} " \
@@ -117,7 +120,10 @@ def _drift_section(doc, root, results, sequences, literature: Literature | None)
     doc.add(table)
     if len(sequences) > 1:
         cells = pooled_row(results)
-        doc.add(Paragraph("Pooled over every segment of every sequence (the devkit's overall figure): "
+        arithmetic = sorted({str((r.metrics.get("pooled") or {}).get("devkit", "float64")) for r in results})
+        doc.add(Paragraph("**Devkit pooled mean** over every segment of every sequence of the run (the official "
+                          "devkit's overall figure, as on the leaderboard; longer sequences weigh more), "
+                          f"`t_rel / r_rel`, drift arithmetic {' / '.join(arithmetic)}: "
                           + "; ".join(f"{r.label} {c}" for r, c in zip(results, cells, strict=True)) + "."))
     if literature:
         doc.add(Paragraph(
@@ -221,6 +227,21 @@ def _ablation_section(doc, root, results, sequences, runs, colours) -> None:
             doc.add(Image(rel, f"ablation over {ab.setting}", f"RTE and RRE per `{ab.setting}` ({title})."))
 
 
+def _temporal_section(doc, root, results, sequences, runs) -> None:
+    table = temporal_table(results, runs, sequences)
+    if table is None:
+        return
+    header, rows, records = table
+    digits = (2, 2, 4, 4, 1)
+    shown = [row[:3] + [fmt(v, d) for v, d in zip(row[3:], digits, strict=True)] for row in rows]
+    doc.add(Heading("Temporal model"),
+            Paragraph("The paper's temporal ablation (Section 4.3): the temporal model over each feature level of "
+                      "the frozen registration network (iteration 1), beside the registration network after each "
+                      "iteration."),
+            Table(header=header, rows=shown, align=["l", "l", "l"] + ["r"] * 5))
+    _csv(root, "temporal.csv", pd.DataFrame.from_records(records))
+
+
 def write_report(
     root: Path,
     results: list[EstimatorResult],
@@ -254,6 +275,7 @@ def write_report(
     runs = find_training_runs(results)
     _training_section(doc, root, runs)
     _ablation_section(doc, root, results, sequences, runs, colours)
+    _temporal_section(doc, root, results, sequences, runs)
     doc.add(*provenance_blocks(results, sequences, runs, report_command, created))
     write_text(root / "report.md", to_markdown(doc))
     write_text(root / "report.html", to_html(doc, root))

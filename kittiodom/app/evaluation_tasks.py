@@ -19,13 +19,13 @@ from kittiodom.errors import InputError
 def _estimate_task(request, label: str, index: int, seq_id: str, out: str, key: str) -> str:
     """Worker: the estimate of estimator ``index`` (``label``) on ``seq_id``, written to the cache."""
     from kittiodom.app.evaluation import EstimateCache, Method, Plan, estimate
-    from kittiodom.dataset import KittiOdometry
     from kittiodom.estimators import registry
+    from kittiodom.folder_dataset import open_dataset
     from kittiodom.parsing import parse_frame_range
 
     spec, params = request.estimators[index]
     method = Method(label, spec, dict(params), registry.create(spec, params))
-    seq = KittiOdometry(request.dataset).sequence(seq_id)
+    seq = open_dataset(request.dataset).sequence(seq_id)
     frames = None
     if request.frames is not None:
         frames = parse_frame_range(request.frames, "--frames", open_ended=True, min_frames=2)
@@ -74,11 +74,11 @@ def _on_pool(args: list[tuple], request) -> None:
 
 
 def _on_dask(args: list[tuple], request) -> None:
-    from kittiodom.cluster import as_completed_results, check_workers_flag, connect
+    from kittiodom.cluster import as_completed_results, check_workers_flag, connect, dataset_path
 
     check_workers_flag(request.scheduler, request.workers)
     out = Path(args[0][4])
-    shared = {"--dataset": (Path(request.dataset), "dir"), "--out (write)": (out.parent, "dir")}
+    shared = {"--dataset": (dataset_path(request.dataset), "dir"), "--out (write)": (out.parent, "dir")}
     with connect(request.scheduler, shared) as client:
         futures = [client.submit(_estimate_task, *a, pure=False) for a in args]
         for _, future in as_completed_results(futures, "evaluate", "run", show=request.progress):
