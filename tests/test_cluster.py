@@ -26,6 +26,7 @@ REAL = (94, 95, 198, 199)
 FRAMES = list(range(12))
 PREPARE = ["--sequences", "00", "--sampling", "1024+512", "--max-shard-mb", "0.05"]  # 2 frames a shard: 6 shards
 ENV = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"} | {"KITTIODOM_NO_PROGRESS": "1"}
+"""Subprocesses run in a temporary folder: the installed kittiodom only, never the checkout's folder."""
 
 
 @pytest.fixture(autouse=True)
@@ -133,7 +134,7 @@ def test_local_n_from_the_command_line(root, pool_shards, tmp_path):
     out = tmp_path / "shards"
     cmd = [sys.executable, "-m", "kittiodom", "prepare", "--dataset", str(root), "--out", str(out), *PREPARE,
            "--scheduler", "local:2"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV, timeout=300)
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV, timeout=300, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert_same_shards(pool_shards, out)
     manifest = json.loads((out / "manifest.json").read_text())
@@ -152,7 +153,7 @@ def test_unreachable_scheduler_is_one_line_and_writes_nothing(root, tmp_path):
     env = ENV | {"DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT": "1s"}
     cmd = [sys.executable, "-m", "kittiodom", "prepare", "--dataset", str(root), "--out", str(out), *PREPARE,
            "--scheduler", "tcp://127.0.0.1:9"]
-    line = one_line_error(subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120))
+    line = one_line_error(subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120, cwd=tmp_path))
     assert "cannot reach the Dask scheduler" in line and "tcp://127.0.0.1:9" in line
     assert not out.exists() and not list(tmp_path.glob(".shards*"))
 
@@ -162,7 +163,7 @@ def test_without_dask_the_flag_says_what_to_install(root, tmp_path):
     code = ("import sys; sys.modules['distributed'] = None; from kittiodom.app.cli import main; "
             f"sys.exit(main({['prepare', '--dataset', str(root), '--out', str(out), '--scheduler', 'local:2']!r}))")
     line = one_line_error(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=ENV,
-                                         timeout=120))
+                                         timeout=120, cwd=tmp_path))
     assert "pip install 'kittiodom[cluster]'" in line
     assert not out.exists()
 
@@ -175,7 +176,7 @@ def _hidden_worker(address: str, hide: Path) -> subprocess.Popen | None:
         return None
     script = f"mount -t tmpfs none '{hide}' && exec '{sys.executable}' -m distributed.cli.dask_worker {address} " \
              "--nthreads 1 --no-nanny"
-    return subprocess.Popen([unshare, "-m", "sh", "-c", script], env=ENV, stdout=subprocess.DEVNULL,
+    return subprocess.Popen([unshare, "-m", "sh", "-c", script], env=ENV, cwd="/", stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
 
 
@@ -192,7 +193,8 @@ def test_a_worker_that_cannot_see_the_dataset_is_one_line_and_writes_nothing(roo
             out = tmp_path / "shards"
             cmd = [sys.executable, "-m", "kittiodom", "prepare", "--dataset", str(root), "--out", str(out),
                    *PREPARE, "--scheduler", c.scheduler_address]
-            line = one_line_error(subprocess.run(cmd, capture_output=True, text=True, env=ENV, timeout=120))
+            line = one_line_error(subprocess.run(cmd, capture_output=True, text=True, env=ENV, timeout=120,
+                                                 cwd=tmp_path))
         finally:
             worker.terminate()
             worker.wait(30)

@@ -35,8 +35,9 @@ def shards(tmp_path_factory):
     return make_shards(tmp_path_factory.mktemp("ddp") / "shards", frames=9, nonground=384, ground=128)
 
 
-def torchrun(args: list[str], timeout: int = 300) -> subprocess.CompletedProcess:
-    proc = subprocess.run([*TORCHRUN, *args], capture_output=True, text=True, env=ENV, timeout=timeout)
+def torchrun(args: list[str], cwd: Path, timeout: int = 300) -> subprocess.CompletedProcess:
+    """``args`` under torchrun, run in ``cwd`` (the installed kittiodom only, not the checkout's folder)."""
+    proc = subprocess.run([*TORCHRUN, *args], capture_output=True, text=True, env=ENV, timeout=timeout, cwd=cwd)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     return proc
 
@@ -48,7 +49,7 @@ def test_two_processes_match_one_with_the_double_batch_and_resume_exactly(shards
             "runs": [{"out": str(tmp_path / "ddp")},
                      {"out": str(tmp_path / "part"), "stop_after": 1},
                      {"out": str(tmp_path / "part"), "resume": True}]}
-    torchrun([str(HERE / "ddp_job.py"), json.dumps(spec)])
+    torchrun([str(HERE / "ddp_job.py"), json.dumps(spec)], tmp_path)
     model = dataclasses.replace(preset("tiny"), keep_prob=1.0)
     train(shards, tmp_path / "one", default_config("tiny", **CONFIG, batch_size=4), model_config=model,
           show_progress=False)
@@ -88,7 +89,7 @@ def test_torchrun_kittiodom_train_two_gloo_processes(shards, tmp_path, capsys):
     out = tmp_path / "run"
     proc = torchrun(["-m", "kittiodom", "train", "--shards", str(shards), "--out", str(out), "--preset", "tiny",
                      "--iterations", "2", "--epochs", "1", "--batch-size", "2", "--val-shards", str(shards),
-                     "--sync-bn", "--threads", "1"])
+                     "--sync-bn", "--threads", "1"], tmp_path)
     assert proc.stdout.count("iteration 1: best epoch") == 1  # rank 0 reports, once
     assert json.loads(proc.stdout.strip().splitlines()[-1])["complete"] is True
     run = json.loads((out / "run.json").read_text())
