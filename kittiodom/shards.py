@@ -96,7 +96,7 @@ def write_frame_shard(
         f.attrs["sequence"] = sequence
         f.attrs["key"] = key
         f.attrs["skipped"] = json.dumps(skipped or [])
-        f.create_dataset("frame", data=np.asarray(frames, dtype=np.int32))
+        f.create_dataset("frame", data=np.asarray(frames, dtype=np.int32)).id.close()
         for name, data in (("nonground", nonground), ("ground", ground)):
             data = np.asarray(data, dtype=np.float32)
             kwargs = {}
@@ -107,10 +107,13 @@ def write_frame_shard(
                     "compression_opts": storage.level if storage.compression == "gzip" else None,
                     "shuffle": storage.shuffle,
                 }
-            f.create_dataset(name, data=data, **kwargs)
-        f.create_dataset("counts", data=np.asarray(counts, dtype=np.int32).reshape(-1, 5))
-        f.create_dataset("source_size", data=np.asarray(source_size, dtype=np.int64))
-        f.create_dataset("source_mtime_ns", data=np.asarray(source_mtime_ns, dtype=np.int64))
+            # closed at once: a dataset left open (a reference held elsewhere, e.g. by a Dask worker's
+            # sampling profiler) keeps its chunks in the cache and they land later in the file;
+            # closing each in turn makes the bytes of a shard the same in every process
+            f.create_dataset(name, data=data, **kwargs).id.close()
+        f.create_dataset("counts", data=np.asarray(counts, dtype=np.int32).reshape(-1, 5)).id.close()
+        f.create_dataset("source_size", data=np.asarray(source_size, dtype=np.int64)).id.close()
+        f.create_dataset("source_mtime_ns", data=np.asarray(source_mtime_ns, dtype=np.int64)).id.close()
 
 
 def read_shard_header(path: str | os.PathLike) -> dict | None:

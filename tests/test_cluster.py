@@ -253,3 +253,23 @@ def test_simulate_on_a_dask_cluster_writes_the_same_sequence(cluster, tmp_path):
     fa, fb = files(a), files(b)
     assert len([n for n in fa if n.endswith(".bin")]) == 6
     assert fa == fb  # scans, labels, poses, calib, times and simulation.json, byte for byte
+
+
+def test_shard_bytes_do_not_depend_on_who_holds_its_datasets(tmp_path, monkeypatch):
+    """A Dask worker's sampling profiler can hold h5py objects for a while; an open dataset keeps its
+    chunks cached and they would land elsewhere in the file (seen once in CI as one differing shard)."""
+    import h5py
+    import numpy as np
+
+    from kittiodom.shards import Storage, write_frame_shard
+
+    rng = np.random.default_rng(0)
+    args = ("00", np.arange(2), rng.normal(size=(2, 1024, 3)), rng.normal(size=(2, 512, 3)), np.ones((2, 5)),
+            np.zeros(2), np.zeros(2), "k" * 64, [], Storage(max_shard_mb=0.05))
+    write_frame_shard(tmp_path / "a.h5", *args)
+    held, create = [], h5py.Group.create_dataset
+    monkeypatch.setattr(h5py.Group, "create_dataset", lambda self, *a, **k: held.append(create(self, *a, **k))
+                        or held[-1])
+    write_frame_shard(tmp_path / "b.h5", *args)
+    assert len(held) == 6
+    assert (tmp_path / "a.h5").read_bytes() == (tmp_path / "b.h5").read_bytes()
