@@ -69,6 +69,10 @@ class EvaluateRequest:
     """Drift arithmetic: ``float64`` (devkit definition) or ``float32`` (the official binary's)."""
     save_format: tuple[str, ...] = ("kitti",)
     """Formats of the trajectory files written: ``kitti`` (``NN.txt``) and/or ``tum`` (``NN.tum``)."""
+    workers: int = 1
+    """Processes running the (estimator, sequence) estimates (:mod:`kittiodom.app.evaluation_tasks`)."""
+    scheduler: str | None = None
+    """Dask scheduler address or ``local:N`` running them instead (:mod:`kittiodom.cluster`)."""
 
 
 @dataclass
@@ -473,8 +477,14 @@ def _remove_empty_caches(out: Path) -> None:
 def _evaluate(request: EvaluateRequest) -> dict[str, dict]:
     from kittiodom.eval.results import format_table
 
+    if request.workers < 1:
+        raise InputError(f"--workers must be at least 1, not {request.workers}")
     plan_ = plan(request)
     cache = EstimateCache(plan_.out, plan_.state_key())
+    if request.workers > 1 or request.scheduler is not None:
+        from kittiodom.app.evaluation_tasks import estimate_in_parallel
+
+        estimate_in_parallel(plan_, cache)  # into the cache, read back below as a resumed run would
     scored = {m.label: [score(estimate(m, seq, plan_, cache), seq, request.align, request.devkit)
                         for seq in plan_.sequences]
               for m in plan_.methods}

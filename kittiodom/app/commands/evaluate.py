@@ -81,6 +81,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="TUM trajectories: seconds a timestamp may differ from its frame's (default 0.01)")
     p.add_argument("--save-format", nargs="+", default=["kitti"], choices=("kitti", "tum"),
                    help="formats of the trajectories written: kitti (NN.txt), tum (NN.tum), or both (default kitti)")
+    p.add_argument("--workers", type=int, default=1, help="processes running the estimates, one "
+                   "(estimator, sequence) each (default 1)")
+    from kittiodom.cluster import SCHEDULER_HELP
+
+    p.add_argument("--scheduler", metavar="ADDRESS|local:N", help=SCHEDULER_HELP)
     p.epilog = ("Reproducibility: a rerun gives the same files except timestamps (created) and measured speed "
                 "(runtime_ms_per_frame, fps, *_timings.csv); icp and kiss-icp run multi-threaded (Open3D, "
                 "kiss-icp's max_num_threads=0), so their poses agree to about 1e-12, not bit for bit "
@@ -115,6 +120,8 @@ def run(args: argparse.Namespace) -> int:
         command=list(getattr(args, "_argv", [])),
         devkit=args.devkit,
         save_format=tuple(dict.fromkeys(args.save_format)),
+        workers=args.workers,
+        scheduler=args.scheduler,
     )
     evaluate(request)
     return 0
