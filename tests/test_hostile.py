@@ -456,15 +456,15 @@ def _children(pid: int) -> list[int]:
 @pytest.mark.parametrize("command", ["simulate", "prepare"])
 def test_ctrl_c_with_workers_prints_no_traceback(base, tmp_path, command):
     out = tmp_path / "out"
-    argv = {"simulate": ["simulate", "--out", str(out), "--frames", "0:40", "--azimuth-steps", "2000",
+    argv = {"simulate": ["simulate", "--out", str(out), "--frames", "0:400", "--azimuth-steps", "2000",
                          "--workers", "2", "--no-progress"],
             "prepare": ["prepare", "--dataset", str(tmp_path / "many"), "--sequences", "00", "--sampling", "4000+2000",
                         "--workers", "2", "--out", str(out)]}[command]
-    if command == "prepare":  # 400 frames without poses, hard links to the five scans
+    if command == "prepare":  # 2000 frames without poses, hard links to the five scans
         velo = tmp_path / "many" / "sequences" / "00" / "velodyne"
         velo.mkdir(parents=True)
         shutil.copy(base / "sim" / "sequences" / "00" / "calib.txt", velo.parent / "calib.txt")
-        for i in range(400):
+        for i in range(2000):
             os.link(base / "sim" / "sequences" / "00" / "velodyne" / f"{i % 5:06d}.bin", velo / f"{i:06d}.bin")
     proc = subprocess.Popen([sys.executable, "-m", "kittiodom", *argv], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True, start_new_session=True,
