@@ -453,11 +453,6 @@ def _children(pid: int) -> list[int]:
     return out
 
 
-def _working(out: Path, pid: int) -> bool:
-    """Worker processes exist and the job has written into its output (a scan, a shard being built)."""
-    return bool(_children(pid)) and out.is_dir() and any(p.is_file() and p.suffix != ".json" for p in out.rglob("*"))
-
-
 @pytest.mark.parametrize("command", ["simulate", "prepare"])
 def test_ctrl_c_with_workers_prints_no_traceback(base, tmp_path, command):
     out = tmp_path / "out"
@@ -474,9 +469,10 @@ def test_ctrl_c_with_workers_prints_no_traceback(base, tmp_path, command):
     proc = subprocess.Popen([sys.executable, "-m", "kittiodom", *argv], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True, start_new_session=True,
                             env={**os.environ, "KITTIODOM_NO_PROGRESS": "1"})
-    deadline = time.monotonic() + 60  # wait until the workers are at work (slower on a loaded machine)
-    while time.monotonic() < deadline and proc.poll() is None and not _working(out, proc.pid):
+    deadline = time.monotonic() + 60  # wait until the worker processes exist (slower on a loaded machine)
+    while time.monotonic() < deadline and proc.poll() is None and not _children(proc.pid):
         time.sleep(0.1)
+    time.sleep(1.0)  # and have imported what they run
     os.killpg(proc.pid, signal.SIGINT)  # as the terminal does: the whole process group
     _, err = proc.communicate(timeout=60)
     if proc.returncode == 0:

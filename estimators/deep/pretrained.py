@@ -13,12 +13,11 @@ import os
 import shutil
 from pathlib import Path
 
+from kittiodom import shipped
 from kittiodom.atomic import atomic_dir, write_json
 from kittiodom.errors import InputError
+from kittiodom.shipped import DEFAULT, PREFIX
 
-DEFAULT = "simkitti-v1-small"
-"""The model ``deep:pretrained`` loads."""
-PREFIX = "pretrained"
 INFERENCE_KEYS = ("format", "version", "iteration", "model_config", "train_config", "sampling", "labels", "stats",
                   "model", "loss", "epoch", "best", "history")
 """What an exported checkpoint keeps: everything inference and the model card need."""
@@ -26,9 +25,7 @@ INFERENCE_KEYS = ("format", "version", "iteration", "model_config", "train_confi
 
 def _root() -> Path:
     """The shipped models' folder of the installed package (a wheel or a checkout)."""
-    import kittiodom
-
-    return Path(kittiodom.__file__).resolve().parent / "data" / "pretrained"
+    return shipped.root()
 
 
 def available() -> list[str]:

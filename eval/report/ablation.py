@@ -72,6 +72,8 @@ def settings(result: EstimatorResult, training: dict[Path, TrainingRun] | None =
                 if isinstance(model, dict) and "name" in model:
                     flat["train.model.name"] = str(model["name"])
                 break
+    if "iterations" in flat:  # what the estimator used, not how many the run holds
+        flat.pop("train.train_config.iterations", None)
     return {k: v for k, v in flat.items() if not _ignored(k)}
 
 

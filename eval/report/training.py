@@ -45,6 +45,10 @@ def checkpoint_of(result: EstimatorResult) -> str | None:
 
 
 def _resolve(path: str, result: EstimatorResult) -> Path | None:
+    from kittiodom import shipped
+
+    if shipped.is_shipped(path):
+        return shipped.model_dir(path) if shipped.model_dir(path).is_dir() else None
     p = Path(path)
     candidates = [p] if p.is_absolute() else [Path.cwd() / p, result.folder / p, result.source.parent / p]
     for c in candidates:
