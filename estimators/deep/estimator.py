@@ -88,6 +88,20 @@ def _as_input(value: Any) -> DeepInput:
     raise TypeError("deep estimators register sampled clouds: DeepInput, (nonground, ground) or a SampledFrame")
 
 
+def torch_device(estimator: str, device: str, threads: int):
+    """Import torch for ``estimator`` (one-line :class:`InputError` without it), set its CPU
+    ``threads`` (0: torch's default) and return the ``torch.device`` named ``device``."""
+    try:
+        import torch
+    except ImportError:
+        raise InputError(f"estimator {estimator!r} needs PyTorch: pip install 'kittiodom[deep]'") from None
+    from kittiodom.estimators.deep.train import resolve_device
+
+    if threads:
+        torch.set_num_threads(threads)
+    return resolve_device(device)
+
+
 class DeepEstimator(Estimator):
     """The paper's hierarchical registration network (``kittiodom train`` run folder)."""
 
@@ -107,17 +121,10 @@ class DeepEstimator(Estimator):
         run_dir = pretrained.resolve(c.checkpoint) if pretrained.is_pretrained(c.checkpoint) else Path(c.checkpoint)
         if not run_dir.is_dir():
             raise InputError("run folder not found", run_dir)
-        try:
-            import torch
-        except ImportError:
-            raise InputError(f"estimator {self.name!r} needs PyTorch: pip install 'kittiodom[deep]'") from None
         from kittiodom.estimators.deep import checkpoint as ckpt
-        from kittiodom.estimators.deep.train import resolve_device
         from kittiodom.sampling import SamplingConfig
 
-        if c.threads:
-            torch.set_num_threads(c.threads)
-        self.device = resolve_device(c.device)
+        self.device = torch_device(self.name, c.device, c.threads)
         self.chain, payloads = ckpt.load_chain(run_dir, c.iterations, self.device)
         first = payloads[0]
         model_name = first["model_config"]["name"]

@@ -55,17 +55,12 @@ class DeepTemporalEstimator(Estimator):
         folder = Path(c.checkpoint)
         if not folder.is_dir():
             raise InputError("temporal model folder not found", folder)
-        try:
-            import torch
-        except ImportError:
-            raise InputError(f"estimator {self.name!r} needs PyTorch: pip install 'kittiodom[deep]'") from None
+        from kittiodom.estimators.deep.estimator import torch_device
+
+        self.device = torch_device(self.name, c.device, c.threads)
         from kittiodom.estimators.deep.temporal.train import load_temporal
-        from kittiodom.estimators.deep.train import resolve_device
         from kittiodom.sampling import SamplingConfig
 
-        if c.threads:
-            torch.set_num_threads(c.threads)
-        self.device = resolve_device(c.device)
         self.net, self.base, payload = load_temporal(folder, self.device)
         self.level = self.net.config.level
         self.steps = self.net.config.steps
