@@ -16,7 +16,6 @@ same number of points, so an interrupted run resumes where it stopped.
 from __future__ import annotations
 
 import concurrent.futures as cf
-import contextlib
 import dataclasses
 import json
 import multiprocessing as mp
@@ -300,10 +299,11 @@ def _run(todo: list[int], world: World, config: SimConfig, seq_dir: Path, Q: np.
 
         with workers_ignore_interrupts():  # the server (and every worker it forks) ignores Ctrl-C from the start
             forkserver.ensure_running()
-        starting = contextlib.nullcontext()
     else:
         ctx = mp.get_context("spawn")
-        starting = workers_ignore_interrupts()  # spawned workers start in pool.map
+    # the workers start in pool.map: a Ctrl-C meanwhile waits until every one is registered with the
+    # pool (so that shutdown joins it, instead of leaving one half-started behind)
+    starting = workers_ignore_interrupts()
     pool = cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
                                   initargs=(world, config, seq_dir, Q))
     try:
