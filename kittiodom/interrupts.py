@@ -2,13 +2,13 @@
 
 A terminal sends SIGINT to every process of the foreground group; worker processes (and
 multiprocessing's forkserver) that receive it while importing or working would each print a
-traceback. Started inside :func:`workers_ignore_interrupts`, they inherit an ignored SIGINT
-(Python keeps an ignored SIGINT ignored at start-up, and the forkserver passes it on), so the
-main process alone stops, cancels the pool and prints one line.
-
-The main process also *blocks* SIGINT inside the block: a Ctrl-C that arrives while the workers
-start stays pending (Linux never discards a blocked signal, ignored or not) and is delivered to
-the main process's own handler as soon as the block ends, instead of being lost.
+traceback. Started inside :func:`workers_ignore_interrupts`, they never see it: the main thread
+*blocks* SIGINT there, and a process inherits the signal mask of the thread that starts it
+(through fork and exec, and on to what multiprocessing's forkserver forks), so workers keep it
+blocked for life. The main process does not lose a Ctrl-C of that moment: a native thread (BLAS,
+TBB) that does not block it runs Python's handler, which is replaced inside the block by one that
+only records it; when the block ends (every worker is registered with its pool, so that
+shutting the pool down joins it) the recorded Ctrl-C is raised as ``KeyboardInterrupt``.
 """
 
 from __future__ import annotations
@@ -21,18 +21,22 @@ from collections.abc import Iterator
 
 @contextlib.contextmanager
 def workers_ignore_interrupts() -> Iterator[None]:
-    """Ignore SIGINT while the block starts worker processes, then restore the main process's handler."""
+    """Start worker processes in this block: they never see SIGINT; one that reaches the main
+    process meanwhile is raised as ``KeyboardInterrupt`` when the block ends."""
     if threading.current_thread() is not threading.main_thread():
         yield  # signal handlers can only be changed in the main thread
         return
     from multiprocessing import resource_tracker
 
-    # started here, not inside the block: starting it unblocks SIGINT (and a Ctrl-C would be lost)
+    # started here, not inside the block: starting it unblocks SIGINT in the calling thread
     resource_tracker.ensure_running()
+    caught: list[int] = []
     mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
     try:
         yield
     finally:
         signal.signal(signal.SIGINT, previous)
-        signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # a Ctrl-C of the meantime is delivered now
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # one still pending reaches `previous` now
+    if caught:
+        raise KeyboardInterrupt

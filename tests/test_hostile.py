@@ -472,7 +472,7 @@ def test_ctrl_c_with_workers_prints_no_traceback(base, tmp_path, command):
     deadline = time.monotonic() + 60  # wait until the worker processes exist (slower on a loaded machine)
     while time.monotonic() < deadline and proc.poll() is None and not _children(proc.pid):
         time.sleep(0.1)
-    time.sleep(1.0)  # and have imported what they run
+    time.sleep(0.2)  # while they start: the Ctrl-C is held back, then ends the run in one line
     os.killpg(proc.pid, signal.SIGINT)  # as the terminal does: the whole process group
     _, err = proc.communicate(timeout=60)
     if proc.returncode == 0:
