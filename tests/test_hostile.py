@@ -440,6 +440,13 @@ def test_an_unwritable_output_is_one_line(base, unwritable, command, capsys):
     assert not [p for p in unwritable.rglob("*") if p.is_file() and ".x.partial-" not in str(p)]
 
 
+def _as_from_a_terminal() -> None:
+    """In the child before exec: SIGINT as a shell leaves it (default action, not blocked), whatever
+    the test process inherited."""
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _children(pid: int) -> list[int]:
     """Process ids whose parent is ``pid`` (from /proc)."""
     out = []
@@ -467,7 +474,7 @@ def test_ctrl_c_with_workers_prints_no_traceback(base, tmp_path, command):
         for i in range(2000):
             os.link(base / "sim" / "sequences" / "00" / "velodyne" / f"{i % 5:06d}.bin", velo / f"{i:06d}.bin")
     proc = subprocess.Popen([sys.executable, "-m", "kittiodom", *argv], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True, preexec_fn=_as_from_a_terminal,
                             env={**os.environ, "KITTIODOM_NO_PROGRESS": "1"})
     deadline = time.monotonic() + 60  # wait until the worker processes exist (slower on a loaded machine)
     while time.monotonic() < deadline and proc.poll() is None and not _children(proc.pid):
