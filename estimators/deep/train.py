@@ -203,9 +203,10 @@ def _set_rng_state(state: dict, device: torch.device) -> None:
         torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda"]])
 
 
-def _write_metrics(path: Path, history: list[dict]) -> None:
+def write_metrics(path: Path, history: list[dict], fields: Sequence[str] = METRIC_FIELDS) -> None:
+    """``metrics.csv``: one row per epoch of ``history``, columns ``fields`` (lists as JSON), atomically."""
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=METRIC_FIELDS, extrasaction="ignore")
+    w = csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore")
     w.writeheader()
     for row in history:
         w.writerow({k: (json.dumps(v) if isinstance(v, list) else v) for k, v in row.items()})
@@ -374,7 +375,7 @@ class Trainer:
             check_checkpoint(state, k, self.summary, last_path)
             # last.pt is the commit point of an epoch: the record (metrics.csv, run.json) is rebuilt
             # from it, so a kill between the files cannot leave them disagreeing
-            _write_metrics(it_dir / "metrics.csv", list(state["history"]))
+            write_metrics(it_dir / "metrics.csv", list(state["history"]))
             self._record(k, list(state["history"]), dict(state["best"]), LabelStats.from_dict(state["stats"]))
             if state.get("complete"):
                 return True
@@ -473,7 +474,7 @@ class Trainer:
                     ckpt.save(it_dir / "best.pt", payload)
                 if self.main:
                     ckpt.save(last_path, payload)
-                    _write_metrics(it_dir / "metrics.csv", history)
+                    write_metrics(it_dir / "metrics.csv", history)
                 if writer is not None:
                     for key, value in row.items():
                         if isinstance(value, (int, float)) and key != "epoch":

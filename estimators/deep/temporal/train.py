@@ -17,8 +17,6 @@ An output folder ``TEMPORAL_DIR``::
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import math
 import time
@@ -29,14 +27,14 @@ import numpy as np
 import torch
 
 from kittiodom import __version__
-from kittiodom.atomic import claim_output_dir, mark_output_dir, output_lock, read_json, write_json, write_text
-from kittiodom.errors import InputError
+from kittiodom.atomic import claim_output_dir, mark_output_dir, output_lock, read_json, write_json
+from kittiodom.errors import InputError, KittiodomError
 from kittiodom.estimators.deep import checkpoint as ckpt
 from kittiodom.estimators.deep.loss import UncertaintyLoss, ohem_fraction
 from kittiodom.estimators.deep.temporal import features as tf
 from kittiodom.estimators.deep.temporal.config import TemporalConfig, TemporalTrainConfig
 from kittiodom.estimators.deep.temporal.model import TemporalNet
-from kittiodom.estimators.deep.train import open_shards, resolve_device
+from kittiodom.estimators.deep.train import open_shards, resolve_device, write_metrics
 from kittiodom.labels import relative_errors
 
 FORMAT = "kittiodom-deep-temporal/1"
@@ -178,7 +176,7 @@ class TemporalTrainer:
             if improved:
                 ckpt.save(self.out / "best.pt", payload)
             ckpt.save(last_path, payload)
-            self._write_metrics(history)
+            write_metrics(self.out / "metrics.csv", history, METRIC_FIELDS)
             self.summary.update(history=history, best_epoch=best["epoch"], complete=epoch + 1 == tc.epochs)
             write_json(self.out / SUMMARY, self.summary)
             ran += 1
@@ -200,10 +198,12 @@ class TemporalTrainer:
             rot_t, trans_t = (torch.from_numpy(a).float().to(self.device) for a in codec.encode(labels[idx]))
             rot, trans = net(inputs.batch(idx, self.device))
             loss, error = criterion(rot, trans, rot_t, trans_t, keep)
-            if not torch.isfinite(loss):
-                raise InputError(f"training diverged: the loss is {float(loss)} at the batch of pairs "
-                                 f"{', '.join(str(int(i)) for i in idx[:8])}{' …' if len(idx) > 8 else ''} "
-                                 "(lower --lr)")
+            if not bool(torch.isfinite(loss)):
+                names = [self.ds.pair_name(int(i)) for i in idx]
+                shown = ", ".join(names[:8]) + (f" and {len(names) - 8} more" if len(names) > 8 else "")
+                raise KittiodomError(f"{desc}: the training loss is {float(loss.detach())} on the windows ending "
+                                     f"at the pairs {shown} (diverged: lower --lr (now {self.tc.lr:g})); the last "
+                                     "finished epoch is kept for --resume")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if self.tc.grad_clip:
@@ -228,13 +228,6 @@ class TemporalTrainer:
         t_err, r_err = relative_errors(labels, np.concatenate(estimates))
         return {"val_error": float(np.concatenate(errors).mean()), "val_rte_mean": float(t_err.mean()),
                 "val_rre_mean": float(r_err.mean())}
-
-    def _write_metrics(self, history: list[dict]) -> None:
-        buf = io.StringIO()
-        w = csv.DictWriter(buf, fieldnames=METRIC_FIELDS, extrasaction="ignore")
-        w.writeheader()
-        w.writerows(history)
-        write_text(self.out / "metrics.csv", buf.getvalue())
 
 
 def train_temporal(base_spec: str, shards: str | Path, out: str | Path, config: TemporalConfig,
