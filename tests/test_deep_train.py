@@ -126,6 +126,49 @@ def test_cli_train_and_bad_input(shards, tmp_path, capsys):
         assert "CUDA is not available" in capsys.readouterr().err
 
 
+def _parameters(path):
+    """A checkpoint's learned parameters (batch-norm running statistics move without a learning rate)."""
+    model = ckpt.load(path)["model"]
+    return {k: v for k, v in model.items() if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))}
+
+
+def test_fine_tuning_starts_from_the_source_runs_weights(shards, tmp_path, capsys):
+    """``init_from``: each iteration starts from the source run's best weights of that iteration, so a
+    fine-tune at a vanishing learning rate keeps them, and a run from scratch does not."""
+    src = tmp_path / "src"
+    train(shards, src, default_config("tiny", epochs=2, iterations=2, batch_size=2), show_progress=False)
+    cfg = default_config("tiny", epochs=1, iterations=2, batch_size=2, lr=1e-12, init_from=str(src))
+    train(shards, tmp_path / "ft", cfg, show_progress=False)
+    scratch = default_config("tiny", epochs=1, iterations=2, batch_size=2, lr=1e-12, seed=5)
+    train(shards, tmp_path / "scratch", scratch, show_progress=False)
+    for k in (1, 2):
+        a, b = _parameters(src / f"iter_{k}" / "best.pt"), _parameters(tmp_path / "ft" / f"iter_{k}" / "best.pt")
+        c = _parameters(tmp_path / "scratch" / f"iter_{k}" / "best.pt")
+        assert all(torch.allclose(a[n], b[n], atol=1e-6) for n in a), k
+        assert not all(torch.allclose(a[n], c[n], atol=1e-3) for n in a), k
+    # init_iterations=1: iteration 2 starts from scratch
+    one = default_config("tiny", epochs=1, iterations=2, batch_size=2, lr=1e-12, init_from=str(src), init_iterations=1)
+    train(shards, tmp_path / "one", one, show_progress=False)
+    for k, same in ((1, True), (2, False)):
+        a, b = _parameters(src / f"iter_{k}" / "best.pt"), _parameters(tmp_path / "one" / f"iter_{k}" / "best.pt")
+        assert all(torch.allclose(a[n], b[n], atol=1e-6 if same else 1e-3) for n in a) == same, k
+
+    base = ["train", "--shards", str(shards), "--preset", "tiny", "--iterations", "1", "--epochs", "1"]
+    cases = [
+        (["--init-from", str(tmp_path / "nowhere")], "not a training run folder (no run.json)"),
+        (["--param", f"init_from={src}", "--param", "init_iterations=3"],
+         "init_iterations=3, but the run has 2 finished iteration(s)"),
+        (["--param", f"init_from={src}", "--labels", "tmat"], "the run's labels are 'euler', this run's 'tmat'"),
+        (["--param", "init_from=pretrained"], "the run is of preset 'small', this one of 'tiny'"),
+    ]
+    for i, (extra, message) in enumerate(cases):
+        out = tmp_path / f"bad{i}"
+        assert main(base + ["--out", str(out)] + extra) == 2, extra
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err
+        assert not out.exists()
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_mixed_precision_training_and_resume(shards, tmp_path):
     cfg = default_config("tiny", epochs=2, iterations=2, batch_size=2, device="cuda")

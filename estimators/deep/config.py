@@ -228,6 +228,13 @@ class TrainConfig:
     (σ: the labels' spread); 0: none."""
     seed: int = Field(0, ge=0, le=2**32 - 1)
     """Random seed."""
+    init_from: str | None = None
+    """Fine-tuning: a finished run folder (or ``pretrained[:NAME]``) of the same preset, sampling and
+    label encoding; each iteration this run trains starts from that run's best weights (network and
+    loss weights) of the same iteration instead of a random initialisation. None: from scratch."""
+    init_iterations: int = Field(0, ge=0, le=20)
+    """With ``init_from``: start only iterations 1..N from it (later ones from scratch); 0: every
+    iteration the source has finished."""
     amp: bool = True
     """Mixed precision (float16 autocast + gradient scaling); only used on CUDA."""
     num_workers: int = Field(0, ge=0, le=256)

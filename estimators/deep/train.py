@@ -282,7 +282,38 @@ class Trainer:
         self.stop_after = stop_after
         self.epochs_run = 0
         self.show_progress = show_progress and self.main
+        self.init_dir, self.init_iterations = self._init_source()
         self._prepare_out(resume)
+
+    def _init_source(self) -> tuple[Path | None, int]:
+        """The run folder ``init_from`` names and how many of its iterations start this run's,
+        checked against this run before anything is written (one-line errors)."""
+        spec = self.config.init_from
+        if spec is None:
+            return None, 0
+        from kittiodom.estimators.deep import pretrained
+
+        src = pretrained.resolve(spec) if pretrained.is_pretrained(spec) else Path(spec)
+        run = ckpt.read_run(src)
+        where = src / ckpt.RUN_FILE
+        if ModelConfig.from_dict(run["model_config"]) != self.model_config:
+            raise InputError(f"--init-from: the run is of preset {run['model_config'].get('name')!r}, "
+                             f"this one of {self.model_config.name!r}", where)
+        if run.get("sampling") != self.sampling:
+            raise InputError(f"--init-from: the run was trained on sampling "
+                             f"{(run.get('sampling') or {}).get('name')!r}, these shards are "
+                             f"{self.sampling.get('name')!r}", where)
+        if run["train_config"].get("labels") != self.config.labels:
+            raise InputError(f"--init-from: the run's labels are {run['train_config'].get('labels')!r}, "
+                             f"this run's {self.config.labels!r}", where)
+        finished = ckpt.trained_iterations(src)
+        if finished == 0:
+            raise InputError("--init-from: the run has no finished iteration", src)
+        wanted = self.config.init_iterations or finished
+        if wanted > finished:
+            raise InputError(f"--param init_iterations={wanted}, but the run has {finished} finished "
+                             "iteration(s)", src)
+        return src, wanted
 
     # --- run folder -----------------------------------------------------------------------------
 
@@ -417,6 +448,15 @@ class Trainer:
             _set_rng_state(state["rng_ranks"][self.ddp.rank] if self.ddp is not None else state["rng"], self.device)
             stats = LabelStats.from_dict(state["stats"])
             codec = LabelCodec(cfg.labels, stats)
+        elif k <= self.init_iterations:
+            source = ckpt.iteration_dir(self.init_dir, k) / "best.pt"
+            init = ckpt.load(source)
+            if init.get("iteration") != k:
+                raise InputError(f"--init-from: the checkpoint is of iteration {init.get('iteration')!r}, "
+                                 f"not {k}", source)
+            net.load_state_dict(init["model"])
+            if init.get("loss") is not None:
+                criterion.load_state_dict(init["loss"])
 
         from kittiodom.torch_data import TorchPairs
 

@@ -27,6 +27,8 @@ OPTIONS: dict[str, str] = {
     "ohem_ramp": "share of epochs until all count (0.5)",
     "device": "cpu, cuda or cuda:N (default cpu)",
     "seed": "random seed (default 0)",
+    "init_from": "fine-tune: start each iteration from the best weights of this finished run folder (or "
+                 "pretrained[:NAME]) of the same preset and sampling; --param init_iterations=N for 1..N only",
 }
 """TrainConfig fields with a dedicated option (``--batch-size`` for ``batch_size``); the others via --param."""
 
