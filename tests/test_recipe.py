@@ -23,12 +23,17 @@ def test_recipe_runs_end_to_end_at_toy_size(tmp_path):
     out = subprocess.run(["bash", str(ROOT / "scripts" / "simkitti_recipe.sh"), str(work), str(report)], env=env,
                          capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    for step in ("simulate", "prepare", "train", "train-temporal", "evaluate", "report", "done"):
+    for step in ("simulate", "prepare", "train", "finetune", "train-temporal", "evaluate", "report", "done"):
         assert f"== {step}" in out.stdout
     deep = json.loads((work / "eval" / "deep" / "comparison.json").read_text())
-    assert deep["estimators"] == ["deep-it1", "deep-it2", "deep+icp", "deep+icp-voxel"]
+    assert deep["estimators"] == ["deep-it1", "deep-it2", "deep-stage1", "deep+icp", "deep+icp-voxel", "deep+icp-gate0.3"]
+    # the shipped stage is stage 1 fine-tuned: it starts from stage 1's weights and trains on
+    final = json.loads((work / "model-finetuned" / "run.json").read_text())
+    assert final["complete"] and final["train_config"]["init_from"] == str(work / "model")
     baselines = json.loads((work / "eval" / "baselines" / "comparison.json").read_text())
-    assert baselines["estimators"] == ["identity", "constant-velocity", "icp", "icp-from-identity", "kiss-icp"]
+    assert baselines["estimators"] == ["identity", "constant-velocity", "icp", "icp-from-identity", "icp-gate0.3",
+                                       "icp-gate0.3-from-identity", "icp-sampled", "icp-sampled-from-identity",
+                                       "kiss-icp"]
     temporal = json.loads((work / "eval" / "temporal" / "comparison.json").read_text())
     assert temporal["estimators"] == ["deep-temporal-fclf", "deep-temporal-posf", "deep-temporal-pref"]
     md = (report / "report.md").read_text()
