@@ -2,7 +2,7 @@
 # The shipped model's recipe, end to end on a 2-core CPU machine (about 2 hours):
 #   SimKITTI-v1 (simulate) -> shards (prepare) -> the `small` model, 2 hierarchical iterations with
 #   motion augmentation (train, stage 1) -> 2 more epochs of each iteration at a quarter of the learning
-#   rate (train --init-from, stage 2: the shipped model), beside it the temporal model over stage 1's
+#   rate, without augmentation (train --init-from, stage 2: the shipped model), beside it the temporal model over stage 1's
 #   FCLF / POSF / PREF features (train-temporal) -> 09 and 10 with every estimator (evaluate)
 #   -> reports/simkitti (report).
 #
@@ -49,7 +49,7 @@ step finetune
 if [ -f "$FINAL/run.json" ]; then FT_RESUME=--resume; else FT_RESUME=; fi
 $K train --shards "$SHARDS/train" --val-shards "$SHARDS/val" --out "$FINAL" --preset "$PRESET" \
   --iterations "$ITERATIONS" --epochs "$FT_EPOCHS" --lr "$FT_LR" --lr-step 1 --init-from "$RUN" \
-  --param augment=1.0 --param ohem_start=1.0 --threads "$THREADS" --seed 0 $FT_RESUME > "$WORK/finetune.log" 2>&1 &
+  --param augment=0 --param ohem_start=1.0 --threads "$THREADS" --seed 0 $FT_RESUME > "$WORK/finetune.log" 2>&1 &
 FT_PID=$!
 
 step train-temporal
