@@ -77,7 +77,7 @@ for v in "icp:" "icp-gate0.3:--param max_correspondence_distance=0.3" \
   ICP+=(--estimator icp $OPTS --label "$NAME" --estimator icp $OPTS --param init=identity --label "$NAME-from-identity")
 done
 $K evaluate --estimator identity --estimator constant-velocity "${ICP[@]}" \
-  --estimator kiss-icp --dataset "$DATA" --sequences 09 10 --out "$EVAL/baselines"
+  --estimator kiss-icp --dataset "$DATA" --sequences 09 10 --out "$EVAL/baselines" --workers "$WORKERS"
 DEEP=()
 for k in $(seq 1 "$ITERATIONS"); do
   DEEP+=(--estimator "deep:$FINAL" --param "iterations=$k" --param "threads=$THREADS" --label "deep-it$k")
@@ -88,8 +88,8 @@ $K evaluate "${DEEP[@]}" --estimator "deep:$RUN" --param "threads=$THREADS" --la
   --estimator "deep+icp:$FINAL" --param "threads=$THREADS" --param icp_input=voxel \
   --param icp_max_correspondence_distance=0.3 --label deep+icp-gate0.3 \
   --dataset "$DATA" --sequences 09 10 \
-  --out "$EVAL/deep"
-$K evaluate "${TEMPORAL_EST[@]}" --dataset "$DATA" --sequences 09 10 --out "$EVAL/temporal"
+  --out "$EVAL/deep" --workers "$WORKERS"
+$K evaluate "${TEMPORAL_EST[@]}" --dataset "$DATA" --sequences 09 10 --out "$EVAL/temporal" --workers "$WORKERS"
 
 step report
 $K report "$EVAL/baselines" "$EVAL/deep" "$EVAL/temporal" --out "$REPORT" --literature paper \
