@@ -127,11 +127,6 @@ class ICPEstimator(Estimator):
         )
         guess = np.eye(4) if init is None else np.asarray(init, dtype=np.float64)
         result = reg.registration_icp(src, tgt, float(c.max_correspondence_distance), guess, estimation, criteria)
-        if result.fitness == 0.0:
-            raise ValueError(
-                f"ICP found no correspondence within {c.max_correspondence_distance} m "
-                "(raise max_correspondence_distance or give --init)"
-            )
         require_points(len(result.correspondence_set), f"ICP correspondences within {c.max_correspondence_distance} m",
                        "raise max_correspondence_distance or give --init")
         return Registration(

@@ -125,7 +125,8 @@ def test_deep_icp_keeps_the_network_estimate_where_icp_finds_nothing(run):
     (sng, sg), _, _ = _pair(shards, 0)
     far = (sng + 1000.0, sg + 1000.0)
     result = est.register((sng, sg), far)
-    assert "no correspondence" in result.info["icp_failed"] and est.icp_failures == 1
+    assert "too few ICP correspondences within 0.01 m to register: 0" in result.info["icp_failed"]
+    assert est.icp_failures == 1
     np.testing.assert_array_equal(result.transformation, result.info["network_transformation"])
 
 

@@ -226,7 +226,7 @@ def test_icp_rejects_empty_overlap():
     cloud = np.random.default_rng(0).uniform(-10, 10, size=(2000, 4)).astype(np.float32)
     far = cloud.copy()
     far[:, 0] += 1000.0
-    with pytest.raises(ValueError, match="no correspondence"):
+    with pytest.raises(ValueError, match="too few ICP correspondences within 0.5 m to register: 0 "):
         est.register(est.preprocess(cloud), est.preprocess(far))
 
 

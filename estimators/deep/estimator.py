@@ -10,7 +10,7 @@ recorded from the shards' manifest); :meth:`register` also accepts already sampl
 ``deep+icp`` (the paper's "Ours+ICP") refines the network's estimate with the ``icp`` estimator
 (``kittiodom.estimators.icp``), started from it, on the same sampled clouds (``icp_input=sampled``) or on
 the voxel-downsampled full scan (``icp_input=voxel``, more robust when the sampled clouds are
-small). Where ICP finds no correspondence the network's estimate is returned
+small). Where ICP finds too few correspondences the network's estimate is returned
 (``icp_failures`` counts them, the registration's ``info["icp_failed"]`` says why); the
 network's own estimate is always in ``info["network_transformation"]``.
 
@@ -22,7 +22,6 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -118,7 +117,7 @@ class DeepEstimator(Estimator):
                              f"or the shipped model --estimator {self.name}:pretrained")
         from kittiodom.estimators.deep import pretrained
 
-        run_dir = pretrained.resolve(c.checkpoint) if pretrained.is_pretrained(c.checkpoint) else Path(c.checkpoint)
+        run_dir = pretrained.run_dir(c.checkpoint)
         if not run_dir.is_dir():
             raise InputError("run folder not found", run_dir)
         from kittiodom.estimators.deep import checkpoint as ckpt
@@ -203,7 +202,7 @@ class DeepICPEstimator(DeepEstimator):
             init="identity",
         ))
         self.icp_failures = 0
-        """Pairs where ICP failed (no correspondence) and the network's estimate was returned."""
+        """Pairs where ICP failed (too few correspondences) and the network's estimate was returned."""
 
     def preprocess(self, points: np.ndarray) -> DeepInput:
         frame = super().preprocess(points)
@@ -214,7 +213,7 @@ class DeepICPEstimator(DeepEstimator):
         return frame
 
     def register(self, source: Any, target: Any, init: np.ndarray | None = None) -> Registration:
-        """ICP started from the network's estimate; the network's estimate where ICP finds no correspondence."""
+        """ICP started from the network's estimate; the network's estimate where ICP finds too few correspondences."""
         t0 = time.perf_counter()
         src, tgt = _as_input(source), _as_input(target)
         network = self.estimate(src, tgt)
@@ -229,7 +228,7 @@ class DeepICPEstimator(DeepEstimator):
         info: dict[str, Any] = {"iterations": len(self.chain), "network_transformation": network}
         try:
             refined = self.icp.register(clouds[0], clouds[1], init=network)
-        except ValueError as exc:  # ICP found no correspondence: keep the network's estimate
+        except ValueError as exc:  # ICP found too few correspondences: keep the network's estimate
             self.icp_failures += 1
             return Registration(network, seconds=time.perf_counter() - t0, info={**info, "icp_failed": str(exc)})
         return Registration(refined.transformation, refined.fitness, refined.inlier_rmse,

@@ -16,37 +16,36 @@ from pathlib import Path
 from kittiodom import shipped
 from kittiodom.atomic import atomic_dir, write_json
 from kittiodom.errors import InputError
-from kittiodom.shipped import DEFAULT, PREFIX
+from kittiodom.shipped import DEFAULT, PREFIX  # noqa: F401 (re-exported: the names deep:pretrained resolves)
 
 INFERENCE_KEYS = ("format", "version", "iteration", "model_config", "train_config", "sampling", "labels", "stats",
                   "model", "loss", "epoch", "best", "history")
 """What an exported checkpoint keeps: everything inference and the model card need."""
 
 
-def _root() -> Path:
-    """The shipped models' folder of the installed package (a wheel or a checkout)."""
-    return shipped.root()
-
-
 def available() -> list[str]:
     """Names of the shipped models."""
-    root = _root()
+    root = shipped.root()
     return sorted(p.name for p in root.iterdir() if (p / "run.json").is_file()) if root.is_dir() else []
 
 
-def is_pretrained(spec: str) -> bool:
-    """Whether a ``deep`` checkpoint argument names a shipped model (``pretrained[:NAME]``)."""
-    return spec == PREFIX or spec.startswith(PREFIX + ":")
+is_pretrained = shipped.is_shipped
+"""Whether a ``deep`` checkpoint argument names a shipped model (``pretrained[:NAME]``)."""
 
 
 def resolve(spec: str) -> Path:
     """The folder of the shipped model ``pretrained`` / ``pretrained:NAME``; one-line error if unknown."""
-    name = DEFAULT if spec == PREFIX else spec[len(PREFIX) + 1:]
-    folder = _root() / name
+    folder = shipped.model_dir(spec)
     if not (folder / "run.json").is_file():
         names = ", ".join(f"pretrained:{n}" for n in available()) or "none installed"
-        raise InputError(f"no pretrained model {name!r}; shipped: {names}")
+        raise InputError(f"no pretrained model {folder.name!r}; shipped: {names}")
     return folder
+
+
+def run_dir(spec: str) -> Path:
+    """The run folder a ``deep`` checkpoint argument names: a shipped model (``pretrained[:NAME]``,
+    checked) or a path as given."""
+    return resolve(spec) if is_pretrained(spec) else Path(spec)
 
 
 def export_run(run_dir: str | os.PathLike, out: str | os.PathLike, iterations: int | None = None) -> Path:

@@ -133,6 +133,15 @@ def check_checkpoint(payload: dict, k: int, run: dict, path: Path) -> None:
                              f"{wanted.get(key)!r} (a checkpoint of another run?)", path)
 
 
+def diverged(desc: str, loss: torch.Tensor, names: Sequence[str], lr: float, what: str, hint: str = "") -> KittiodomError:
+    """The one-line error for a non-finite training loss: where (``desc``), the value, the examples
+    of the batch (``what``, the first 8 ``names``) and what to do; the last finished epoch stays
+    resumable."""
+    shown = ", ".join(names[:8]) + (f" and {len(names) - 8} more" if len(names) > 8 else "")
+    return KittiodomError(f"{desc}: the training loss is {float(loss.detach())} on {what} {shown} "
+                          f"(diverged: lower --lr (now {lr:g}){hint}); the last finished epoch is kept for --resume")
+
+
 def move_points(P: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """Apply transforms (B, 4, 4) to clouds (B, N, 3): ``x' = R x + t``."""
     P = P.to(points.dtype)
@@ -293,7 +302,7 @@ class Trainer:
             return None, 0
         from kittiodom.estimators.deep import pretrained
 
-        src = pretrained.resolve(spec) if pretrained.is_pretrained(spec) else Path(spec)
+        src = pretrained.run_dir(spec)
         run = ckpt.read_run(src)
         where = src / ckpt.RUN_FILE
         if ModelConfig.from_dict(run["model_config"]) != self.model_config:
@@ -561,12 +570,8 @@ class Trainer:
             else:
                 loss, error = criterion(rot, trans, rot_t, trans_t, keep)
             if not bool(torch.isfinite(loss)):
-                names = [self.ds.pair_name(int(i)) for i in idx]
-                shown = ", ".join(names[:8]) + (f" and {len(names) - 8} more" if len(names) > 8 else "")
-                raise KittiodomError(
-                    f"{desc}: the training loss is {float(loss.detach())} on the batch of pairs {shown} "
-                    f"(diverged: lower --lr (now {self.config.lr:g}), or check these pairs' shards); "
-                    "the last finished epoch is kept for --resume")
+                raise diverged(desc, loss, [self.ds.pair_name(int(i)) for i in idx], self.config.lr,
+                               "the batch of pairs", ", or check these pairs' shards")
             optimizer.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
             if self.ddp is not None:

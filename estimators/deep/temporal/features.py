@@ -74,7 +74,7 @@ def base_from_run(spec: str | os.PathLike, device: torch.device | str = "cpu") -
     from kittiodom.estimators.deep import pretrained
 
     spec = str(spec)
-    run_dir = pretrained.resolve(spec) if pretrained.is_pretrained(spec) else Path(spec)
+    run_dir = pretrained.run_dir(spec)
     if not run_dir.is_dir():
         raise InputError("--from: not a folder (give a kittiodom train run folder or pretrained)", run_dir)
     ckpt.read_run(run_dir)  # a train output at all

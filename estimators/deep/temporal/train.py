@@ -28,13 +28,13 @@ import torch
 
 from kittiodom import __version__
 from kittiodom.atomic import claim_output_dir, mark_output_dir, output_lock, read_json, write_json
-from kittiodom.errors import InputError, KittiodomError
+from kittiodom.errors import InputError
 from kittiodom.estimators.deep import checkpoint as ckpt
 from kittiodom.estimators.deep.loss import UncertaintyLoss, ohem_fraction
 from kittiodom.estimators.deep.temporal import features as tf
 from kittiodom.estimators.deep.temporal.config import TemporalConfig, TemporalTrainConfig
 from kittiodom.estimators.deep.temporal.model import TemporalNet
-from kittiodom.estimators.deep.train import open_shards, resolve_device, write_metrics
+from kittiodom.estimators.deep.train import diverged, open_shards, resolve_device, write_metrics
 from kittiodom.labels import relative_errors
 
 FORMAT = "kittiodom-deep-temporal/1"
@@ -199,11 +199,8 @@ class TemporalTrainer:
             rot, trans = net(inputs.batch(idx, self.device))
             loss, error = criterion(rot, trans, rot_t, trans_t, keep)
             if not bool(torch.isfinite(loss)):
-                names = [self.ds.pair_name(int(i)) for i in idx]
-                shown = ", ".join(names[:8]) + (f" and {len(names) - 8} more" if len(names) > 8 else "")
-                raise KittiodomError(f"{desc}: the training loss is {float(loss.detach())} on the windows ending "
-                                     f"at the pairs {shown} (diverged: lower --lr (now {self.tc.lr:g})); the last "
-                                     "finished epoch is kept for --resume")
+                raise diverged(desc, loss, [self.ds.pair_name(int(i)) for i in idx], self.tc.lr,
+                               "the windows ending at the pairs")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if self.tc.grad_clip:
