@@ -22,6 +22,7 @@ import dataclasses
 import os
 import re
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -327,11 +328,23 @@ def sample_frame(
     ``seed`` (an int, a list of ints such as :func:`frame_seed`'s ``[seed, frame]``, or a
     SeedSequence) fixes the FPS start points, so the result is reproducible.
     """
+    return sample_frames(points, config, [seed])[0]
+
+
+def sample_frames(
+    points: np.ndarray, config: SamplingConfig | None = None,
+    seeds: Sequence[int | list[int] | np.random.SeedSequence] = (0,),
+) -> list[SampledFrame]:
+    """:func:`sample_frame` of one scan for each of ``seeds``, cropping and splitting it once.
+
+    Element ``k`` equals ``sample_frame(points, config, seeds[k])``: only the FPS start points
+    differ between the samples.
+    """
     config = config or SamplingConfig()
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] < 3:
         raise ValueError(f"points must be (N, 4), got {points.shape}")
-    rng = np.random.default_rng(seed)
+    rngs = [np.random.default_rng(seed) for seed in seeds]
     keep = _crop_mask(points, config.crop)
     n_cropped = int(np.count_nonzero(keep))
     if n_cropped == 0:
@@ -349,18 +362,24 @@ def sample_frame(
         cropped = np.concatenate([cropped[:, :3], np.zeros((len(cropped), 1), cropped.dtype)], axis=1)
     if not config.split:
         xyz = np.ascontiguousarray(cropped[:, :3], dtype=np.float32)
-        ng, ng_unique = _sample_part(xyz, config.nonground, rng, config.fps_height)
-        return SampledFrame(ng, np.zeros((0, 3), np.float32), ng_unique, 0, len(points), n_cropped, 0)
+        frames = []
+        for rng in rngs:
+            ng, ng_unique = _sample_part(xyz, config.nonground, rng, config.fps_height)
+            frames.append(SampledFrame(ng, np.zeros((0, 3), np.float32), ng_unique, 0, len(points), n_cropped, 0))
+        return frames
     if len(cropped):
         ground, nonground = _split_points(cropped, config.ground_params, noise_xyz)
     else:
         ground, nonground = np.zeros((0, 3), np.float32), noise_xyz
-    parts = []
-    for part, n, other in ((nonground, config.nonground, ground), (ground, config.ground, nonground)):
-        if len(part):
-            parts.append(_sample_part(part, n, rng, config.fps_height))
-        else:
-            filled, _ = _sample_part(other, n, rng, config.fps_height)
-            parts.append((filled, 0))
-    (ng, ng_unique), (g, g_unique) = parts
-    return SampledFrame(ng, g, ng_unique, g_unique, len(points), n_cropped, len(ground))
+    frames = []
+    for rng in rngs:
+        parts = []
+        for part, n, other in ((nonground, config.nonground, ground), (ground, config.ground, nonground)):
+            if len(part):
+                parts.append(_sample_part(part, n, rng, config.fps_height))
+            else:
+                filled, _ = _sample_part(other, n, rng, config.fps_height)
+                parts.append((filled, 0))
+        (ng, ng_unique), (g, g_unique) = parts
+        frames.append(SampledFrame(ng, g, ng_unique, g_unique, len(points), n_cropped, len(ground)))
+    return frames

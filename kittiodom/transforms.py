@@ -93,6 +93,18 @@ def from_vector(v: np.ndarray) -> np.ndarray:
     return from_rt(R, flat[:, 3:]).reshape(v.shape[:-1] + (4, 4))
 
 
+def mean_transform(T: np.ndarray) -> np.ndarray:
+    """Mean of rigid transforms (K, 4, 4): the chordal L2 mean rotation (scipy's
+    ``Rotation.mean``, the rotation nearest the mean of the matrices) and the mean translation.
+
+    Meant for estimates of one motion that scatter by little (a few degrees at most).
+    """
+    from scipy.spatial.transform import Rotation
+
+    T = np.asarray(T, dtype=np.float64).reshape(-1, 4, 4)
+    return from_rt(Rotation.from_matrix(T[:, :3, :3]).mean().as_matrix(), T[:, :3, 3].mean(axis=0))
+
+
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply one 4x4 transform to (N, 3+) points; extra columns (reflectance) are kept."""
     points = np.asarray(points)

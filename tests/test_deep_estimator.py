@@ -19,6 +19,7 @@ from kittiodom.estimators.registry import create  # noqa: E402
 from kittiodom.kitti import read_scan  # noqa: E402
 from kittiodom.labels import relative_errors as rte_rre  # noqa: E402
 from kittiodom.shards import ShardDataset  # noqa: E402
+from kittiodom.transforms import mean_transform  # noqa: E402
 
 SCANS = Path(__file__).resolve().parent / "data" / "kitti" / "sequences" / "00" / "velodyne"
 
@@ -94,6 +95,34 @@ def test_deep_samples_raw_scans_like_its_shards(run):
     assert T.shape == (4, 4) and np.isfinite(T).all()
     prepared = est.preprocess(frames[0].points)
     assert prepared.nonground.shape == (1024, 3) and prepared.ground.shape == (256, 3)
+
+
+def test_sampling_ensemble_averages_the_estimates_of_several_samplings(run):
+    _, run_dir = run
+    single = create(f"deep:{run_dir}")
+    ensemble = create(f"deep:{run_dir}", {"samples": "3"})
+    scans = [read_scan(SCANS / f"{f:06d}.bin") for f in (94, 95)]
+    inputs = []
+    for i, points in enumerate(scans):
+        ensemble.current_frame = single.current_frame = i
+        one, three = single.preprocess(points), ensemble.preprocess(points)
+        assert three.nonground.shape == (3, 1024, 3) and three.ground.shape == (3, 256, 3)
+        # sample 0 is the single sampling; the others start FPS elsewhere
+        np.testing.assert_array_equal(three.nonground[0], one.nonground)
+        assert not np.array_equal(three.nonground[1], three.nonground[2])
+        inputs.append((one, three))
+    (s1, s3), (t1, t3) = inputs
+    np.testing.assert_allclose(ensemble.register(s1, t1).transformation, single.register(s1, t1).transformation)
+    per_sample = [single.register((s3.nonground[k], s3.ground[k]), (t3.nonground[k], t3.ground[k])).transformation
+                  for k in range(3)]
+    assert not np.allclose(per_sample[0], per_sample[1])
+    T = ensemble.register(s3, t3).transformation
+    np.testing.assert_allclose(T, mean_transform(np.array(per_sample)), atol=1e-5)
+    with pytest.raises(ValueError, match="same number of samplings"):
+        ensemble.register(s3, t1)
+    deep_icp = create(f"deep+icp:{run_dir}", {"samples": "3", "icp_max_correspondence_distance": "1.5"})
+    result = deep_icp.register(s3, t3)
+    np.testing.assert_allclose(result.info["network_transformation"], T, atol=1e-5)
 
 
 def test_deep_bad_input(run, tmp_path):

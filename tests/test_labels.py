@@ -22,7 +22,7 @@ from kittiodom.labels import (
     relative_errors,
     residual,
 )
-from kittiodom.transforms import from_vector, inverse, is_rigid, rotation_angle, to_vector
+from kittiodom.transforms import from_vector, inverse, is_rigid, mean_transform, rotation_angle, to_vector
 
 
 @pytest.fixture(scope="module")
@@ -216,3 +216,16 @@ def test_relative_errors_definition(seq00):
     np.testing.assert_array_equal(rte2.ravel(), rte)
     with pytest.raises(TypeError):
         relative_errors(T, T_est, M_est=T_est)
+
+
+def test_mean_transform_of_estimates_scattered_around_a_motion_is_that_motion(seq00):
+    T = seq00.labels()[94]
+    rng = np.random.default_rng(0)
+    deltas = from_vector(np.c_[rng.normal(0, 0.005, (6, 3)), rng.normal(0, 0.1, (6, 3))])
+    # each perturbation and its inverse: symmetric scatter around T
+    estimates = np.concatenate([deltas @ T, inverse(deltas) @ T])
+    mean = mean_transform(estimates)
+    assert is_rigid(mean[None])[0]
+    assert np.degrees(rotation_angle(inverse(T) @ mean)) < 0.01
+    np.testing.assert_allclose(mean[:3, 3], estimates[:, :3, 3].mean(0))
+    np.testing.assert_allclose(mean_transform(np.stack([T, T])), T, atol=1e-6)  # KITTI poses are rigid to ~1e-6

@@ -10,7 +10,7 @@ from scipy.spatial import cKDTree
 
 from kittiodom.errors import InputError
 from kittiodom.kitti import read_scan
-from kittiodom.sampling import SamplingConfig, crop, sample_frame, split_ground
+from kittiodom.sampling import SamplingConfig, crop, sample_frame, sample_frames, split_ground
 
 DATA = Path(__file__).parent / "data" / "kitti" / "sequences" / "00" / "velodyne"
 FRAMES = (94, 95, 198, 199)
@@ -109,6 +109,22 @@ def test_deterministic_for_a_seed(scans):
     sample_frame(scans[94], config, 0)
     d = sample_frame(scans[198], config, [3, 198])
     assert np.array_equal(a.ground, d.ground)
+
+
+@pytest.mark.parametrize("name", ["2k+1k", "4k"])
+def test_several_samplings_of_one_scan_equal_separate_ones(scans, name):
+    config = SamplingConfig.parse(name)
+    seeds = [[0, 94], [0, 94, 1], 7]
+    several = sample_frames(scans[94], config, seeds)
+    assert len(several) == 3
+    for frame, seed in zip(several, seeds, strict=True):
+        alone = sample_frame(scans[94], config, seed)
+        np.testing.assert_array_equal(frame.nonground, alone.nonground)
+        np.testing.assert_array_equal(frame.ground, alone.ground)
+        assert np.array_equal(frame.counts, alone.counts)
+    # the samplings differ only in their FPS start points: different points, same split
+    assert not np.array_equal(several[0].nonground, several[1].nonground)
+    assert several[0].n_ground == several[1].n_ground
 
 
 def test_global_sampling_without_split(scans):

@@ -12,7 +12,8 @@ recorded from the shards' manifest); :meth:`register` also accepts already sampl
 the voxel-downsampled full scan (``icp_input=voxel``, more robust when the sampled clouds are
 small). Where ICP finds too few correspondences the network's estimate is returned
 (``icp_failures`` counts them, the registration's ``info["icp_failed"]`` says why); the
-network's own estimate is always in ``info["network_transformation"]``.
+network's own estimate is always in ``info["network_transformation"]``. With ``samples=K`` the
+network's estimate is the mean over K samplings of each scan and ICP runs on sample 0's clouds.
 
 Torch is imported only when an estimator is built.
 """
@@ -47,6 +48,11 @@ class DeepConfig:
     """``cpu``, ``cuda`` or ``cuda:N``."""
     seed: int = Field(0, ge=0)
     """Seed of the farthest-point-sampling start points when sampling raw scans."""
+    samples: int = Field(1, ge=1)
+    """Test-time sampling ensemble: register this many FPS samplings of each raw pair (sample 0
+    is the single sampling of ``samples=1``; sample k starts FPS from seed ``[seed, frame, k]``),
+    in one batch, and average their estimates (chordal mean rotation, mean translation). The
+    network's cost grows about linearly with it."""
     threads: int = Field(0, ge=0)
     """CPU threads for torch (0: torch's default)."""
 
@@ -69,8 +75,9 @@ class DeepICPConfig(DeepConfig):
 
 @dataclass
 class DeepInput:
-    """A preprocessed scan: sampled clouds (float32 (n, 3) / (m, 3), velodyne frame) and, for
-    ``deep+icp``, the ICP estimator's own preprocessed cloud."""
+    """A preprocessed scan: sampled clouds (float32 (n, 3) / (m, 3), velodyne frame; (K, n, 3) /
+    (K, m, 3) for K samplings of one scan) and, for ``deep+icp``, the ICP estimator's own
+    preprocessed cloud."""
 
     nonground: np.ndarray
     ground: np.ndarray
@@ -85,6 +92,16 @@ def _as_input(value: Any) -> DeepInput:
     if hasattr(value, "nonground") and hasattr(value, "ground"):
         return DeepInput(np.asarray(value.nonground, np.float32), np.asarray(value.ground, np.float32))
     raise TypeError("deep estimators register sampled clouds: DeepInput, (nonground, ground) or a SampledFrame")
+
+
+def _first_sample(cloud: np.ndarray) -> np.ndarray:
+    return cloud[0] if cloud.ndim == 3 else cloud
+
+
+def ensemble_seeds(seed: int | list[int], samples: int) -> list[int | list[int]]:
+    """FPS seeds of the ``samples`` samplings of one scan: ``seed`` itself, then ``seed + [k]``."""
+    base = [seed] if isinstance(seed, int) else list(seed)
+    return [seed] + [[*base, k] for k in range(1, samples)]
 
 
 def torch_device(estimator: str, device: str, threads: int):
@@ -143,37 +160,47 @@ class DeepEstimator(Estimator):
     # --- input ----------------------------------------------------------------------------------
 
     def preprocess(self, points: np.ndarray) -> DeepInput:
-        """Sample a raw (N, 4) velodyne scan like the training shards: crop, ground split, FPS."""
-        from kittiodom.sampling import sample_frame
+        """Sample a raw (N, 4) velodyne scan like the training shards: crop, ground split, FPS
+        (``samples`` times, stacked, for the ensemble)."""
+        from kittiodom.sampling import sample_frames
 
-        frame = sample_frame(points, self.sampling, seed=self.sampling_seed(self.config.seed))
-        return DeepInput(frame.nonground, frame.ground)
+        seeds = ensemble_seeds(self.sampling_seed(self.config.seed), self.config.samples)
+        frames = sample_frames(points, self.sampling, seeds)
+        if len(frames) == 1:
+            return DeepInput(frames[0].nonground, frames[0].ground)
+        return DeepInput(np.stack([f.nonground for f in frames]), np.stack([f.ground for f in frames]))
 
 
     def _clouds(self, source: DeepInput, target: DeepInput):
         import torch
 
+        shapes = {cloud.nonground.shape[:-2] for cloud in (source, target)}
+        if len(shapes) > 1 or any(cloud.ground.shape[:-2] != cloud.nonground.shape[:-2] for cloud in (source, target)):
+            raise ValueError("source and target must hold the same number of samplings")
         for cloud in (source, target):
-            counts = (len(cloud.nonground), len(cloud.ground))
+            counts = (cloud.nonground.shape[-2], cloud.ground.shape[-2])
             if counts != (self.sampling.nonground, self.sampling.ground):
                 raise InputError(
                     f"the model was trained on {self.sampling.name} sampling ({self.sampling.nonground} non-ground + "
                     f"{self.sampling.ground} ground points), got clouds of {counts[0]} + {counts[1]}: give raw scans "
                     f"(they are sampled as in training) or clouds prepared with --sampling {self.sampling.name}")
         self.model_config.check_sampling(
-            {"name": "input", "nonground": len(source.nonground), "ground": len(source.ground),
+            {"name": "input", "nonground": source.nonground.shape[-2], "ground": source.ground.shape[-2],
              "split": self.model_config.split}
         )
-        return [torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))[None].to(self.device)
+        return [torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32).reshape(-1, *a.shape[-2:])).to(self.device)
                 for a in (source.nonground, source.ground, target.nonground, target.ground)]
 
     # --- work -----------------------------------------------------------------------------------
 
     def estimate(self, source: Any, target: Any) -> np.ndarray:
-        """The network's ``T̂_k ⋯ T̂_1`` (4x4 float64) for sampled clouds."""
+        """The network's ``T̂_k ⋯ T̂_1`` (4x4 float64) for sampled clouds; for K samplings of each,
+        the mean of their K estimates (:func:`kittiodom.transforms.mean_transform`)."""
         from kittiodom.estimators.deep.train import predict
+        from kittiodom.transforms import mean_transform
 
-        return predict(self.chain, self._clouds(_as_input(source), _as_input(target)))[0]
+        estimates = predict(self.chain, self._clouds(_as_input(source), _as_input(target)))
+        return estimates[0] if len(estimates) == 1 else mean_transform(estimates)
 
     def register(self, source: Any, target: Any, init: np.ndarray | None = None) -> Registration:
         """``T`` mapping ``source`` onto ``target`` (velodyne frame). ``init`` is not used: every
@@ -207,7 +234,7 @@ class DeepICPEstimator(DeepEstimator):
     def preprocess(self, points: np.ndarray) -> DeepInput:
         frame = super().preprocess(points)
         if self.config.icp_input == "sampled":
-            frame.icp = self.icp.preprocess(np.concatenate([frame.nonground, frame.ground]))
+            frame.icp = self.icp.preprocess(np.concatenate([_first_sample(frame.nonground), _first_sample(frame.ground)]))
         else:
             frame.icp = self.icp.preprocess(points)
         return frame
@@ -223,7 +250,7 @@ class DeepICPEstimator(DeepEstimator):
             if cloud is None:
                 if self.config.icp_input == "voxel":
                     raise ValueError("icp_input=voxel needs raw scans (use step / preprocess)")
-                cloud = self.icp.preprocess(np.concatenate([item.nonground, item.ground]))
+                cloud = self.icp.preprocess(np.concatenate([_first_sample(item.nonground), _first_sample(item.ground)]))
             clouds.append(cloud)
         info: dict[str, Any] = {"iterations": len(self.chain), "network_transformation": network}
         try:
