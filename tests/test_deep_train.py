@@ -169,6 +169,20 @@ def test_fine_tuning_starts_from_the_source_runs_weights(shards, tmp_path, capsy
         assert not out.exists()
 
 
+def test_augment_later_augments_only_the_later_iterations(shards, tmp_path):
+    """``augment_later`` changes what iterations 2+ train on and leaves iteration 1 bit-identical."""
+    runs = {}
+    for name, extra in (("plain", {}), ("later", {"augment_later": 1.0}), ("both", {"augment": 1.0})):
+        cfg = default_config("tiny", epochs=1, iterations=2, batch_size=2, **extra)
+        train(shards, tmp_path / name, cfg, show_progress=False)
+        runs[name] = [_parameters(tmp_path / name / f"iter_{k}" / "best.pt") for k in (1, 2)]
+    plain, later, both = runs["plain"], runs["later"], runs["both"]
+    assert all(torch.equal(plain[0][n], later[0][n]) for n in plain[0])
+    assert not all(torch.allclose(plain[1][n], later[1][n], atol=1e-4) for n in plain[1])
+    assert not all(torch.allclose(plain[0][n], both[0][n], atol=1e-4) for n in plain[0])
+    assert ckpt.load(tmp_path / "later" / "iter_2" / "best.pt")["train_config"]["augment_later"] == 1.0
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_mixed_precision_training_and_resume(shards, tmp_path):
     cfg = default_config("tiny", epochs=2, iterations=2, batch_size=2, device="cuda")

@@ -226,6 +226,11 @@ class TrainConfig:
     """Scale of the on-the-fly motion augmentation (:mod:`kittiodom.estimators.deep.augment`): each
     pair's source is moved by a random rigid motion of up to ``√3 · augment · σ`` per component
     (σ: the labels' spread); 0: none."""
+    augment_later: float | None = Field(None, ge=0, le=10)
+    """``augment`` for iterations 2 and later, whose labels are the residuals of the earlier
+    iterations (σ their spread); None: ``augment``. Residuals on the training pairs are smaller
+    than on unseen ones, so augmenting only the later iterations widens what they learn to
+    correct without changing iteration 1."""
     seed: int = Field(0, ge=0, le=2**32 - 1)
     """Random seed."""
     init_from: str | None = None

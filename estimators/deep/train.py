@@ -490,8 +490,9 @@ class Trainer:
                 else:
                     loader = _loader(train_set, bs, shuffle_seed, workers)
                 motions = None
-                if cfg.augment > 0.0:
-                    motions = (augmentation_rng(cfg.seed, k, epoch), stats.std, cfg.augment)
+                scale = cfg.augment if k == 1 or cfg.augment_later is None else cfg.augment_later
+                if scale > 0.0:
+                    motions = (augmentation_rng(cfg.seed, k, epoch), stats.std, scale)
                 train_loss, train_error = self._train_epoch(
                     model, criterion, optimizer, scaler, loader, codec, labels, train_priors, keep, use_amp,
                     f"iter {k} epoch {epoch + 1}/{cfg.epochs}", motions,
