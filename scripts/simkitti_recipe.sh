@@ -18,11 +18,12 @@ K="${KITTIODOM:-.venv/bin/kittiodom}"
 export KITTIODOM_NO_PROGRESS="${KITTIODOM_NO_PROGRESS:-0}"
 
 PROTOCOL=simkitti-v1 SAMPLING=2k+1k PRESET=small EPOCHS=2 LR_STEP=1 ITERATIONS=2 THREADS=1 WORKERS=2
+SAMPLES=8   # the test-time sampling ensemble's size (deep --param samples=K)
 FT_EPOCHS=2 FT_LR=2.5e-4   # stage 2: where stage 1's schedule (1e-3 halved each epoch) would go on
 # temporal model, per level: epochs, lr step, extra options (each level within about 45 min on one core)
 TEMPORAL=("fclf 10 4 --param run_length=1" "posf 5 2" "pref 2 1")
 if [ "${TOY:-0}" = "1" ]; then
-  PROTOCOL=simkitti-toy SAMPLING=256+128 PRESET=tiny EPOCHS=1 THREADS=1 WORKERS=1 FT_EPOCHS=1
+  PROTOCOL=simkitti-toy SAMPLING=256+128 PRESET=tiny EPOCHS=1 THREADS=1 WORKERS=1 FT_EPOCHS=1 SAMPLES=2
   TEMPORAL=("fclf 1 1" "posf 1 1" "pref 1 1")
 fi
 DATA="$WORK/data" VAL="$WORK/data-validation" SHARDS="$WORK/shards" RUN="$WORK/model" EVAL="$WORK/eval"
@@ -82,7 +83,8 @@ DEEP=()
 for k in $(seq 1 "$ITERATIONS"); do
   DEEP+=(--estimator "deep:$FINAL" --param "iterations=$k" --param "threads=$THREADS" --label "deep-it$k")
 done
-$K evaluate "${DEEP[@]}" --estimator "deep:$RUN" --param "threads=$THREADS" --label deep-stage1 \
+$K evaluate "${DEEP[@]}" --estimator "deep:$FINAL" --param "samples=$SAMPLES" --param "threads=$THREADS" \
+  --label "deep-s$SAMPLES" --estimator "deep:$RUN" --param "threads=$THREADS" --label deep-stage1 \
   --estimator "deep+icp:$FINAL" --param "threads=$THREADS" --label deep+icp \
   --estimator "deep+icp:$FINAL" --param "threads=$THREADS" --param icp_input=voxel --label deep+icp-voxel \
   --estimator "deep+icp:$FINAL" --param "threads=$THREADS" --param icp_input=voxel \
