@@ -1,0 +1,101 @@
+"""Where an estimator's frame-to-frame rotation error comes from: yaw, pitch and roll separately.
+
+    python scripts/rotation_breakdown.py EVAL_DIR/LABEL --gt KITTI_ROOT/poses [--sequences 09 10] [--csv OUT.csv]
+
+For each sequence it reads the estimated poses ``SEQ.txt`` of an ``evaluate`` folder and the
+ground truth (both KITTI camera-frame poses), takes the frame-to-frame rotations
+``ΔR_i = R_i⁻¹ R_{i+1}`` of each and splits them into Euler angles about the camera's axes: yaw
+about y (down), pitch about x (right), roll about z (forward), in degrees. Per axis it prints the
+slope and correlation of a least-squares fit of estimated against true angle, the mean absolute
+error and the mean absolute true change (an axis whose error equals its true change is not
+learned). It also prints the RRE (mean rotation angle of ``ΔR_gt⁻¹ ΔR̂``, degrees, as
+``evaluate``) and what it would be with the true yaw, or the true pitch and roll, put in place of
+the estimated ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy.spatial.transform import Rotation
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from kittiodom.errors import InputError  # noqa: E402
+from kittiodom.kitti import read_poses  # noqa: E402
+
+AXES = ("yaw", "pitch", "roll")
+ORDER = "YXZ"
+"""Euler order of the camera frame: yaw about y first, then pitch about x, then roll about z."""
+
+
+def _angles(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Frame-to-frame rotations (N-1, 3, 3) of poses (N, 4, 4) and their ``yaw pitch roll`` degrees."""
+    dR = np.swapaxes(P[:-1, :3, :3], -1, -2) @ P[1:, :3, :3]
+    return dR, Rotation.from_matrix(dR).as_euler(ORDER, degrees=True)
+
+
+def _rre(true: np.ndarray, angles: np.ndarray) -> float:
+    R = Rotation.from_euler(ORDER, angles, degrees=True)
+    return float(np.degrees((Rotation.from_matrix(true).inv() * R).magnitude()).mean())
+
+
+def breakdown(estimate: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """The figures of one sequence from estimated and true camera-frame poses (N, 4, 4)."""
+    if len(estimate) != len(truth):
+        raise ValueError(f"{len(estimate)} estimated poses against {len(truth)} true ones")
+    true_R, true_a = _angles(truth)
+    est_R, est_a = _angles(estimate)
+    out: dict[str, float] = {"pairs": len(true_R)}
+    out["rre_deg"] = float(np.degrees((Rotation.from_matrix(true_R).inv() * Rotation.from_matrix(est_R)).magnitude()).mean())
+    for k, axis in enumerate(AXES):
+        t, e = true_a[:, k], est_a[:, k]
+        out[f"{axis}_slope"] = float(np.polyfit(t, e, 1)[0]) if np.ptp(t) > 0 else float("nan")
+        out[f"{axis}_corr"] = float(np.corrcoef(t, e)[0, 1]) if np.std(t) > 0 and np.std(e) > 0 else float("nan")
+        out[f"{axis}_mean_abs_error_deg"] = float(np.abs(e - t).mean())
+        out[f"{axis}_mean_abs_true_deg"] = float(np.abs(t).mean())
+    with_yaw = est_a.copy()
+    with_yaw[:, 0] = true_a[:, 0]
+    with_pitch_roll = est_a.copy()
+    with_pitch_roll[:, 1:] = true_a[:, 1:]
+    out["rre_true_yaw_deg"] = _rre(true_R, with_yaw)
+    out["rre_true_pitch_roll_deg"] = _rre(true_R, with_pitch_roll)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("estimate", type=Path, help="an evaluate folder of one estimator (holds SEQ.txt)")
+    ap.add_argument("--gt", type=Path, required=True, help="folder of the true poses SEQ.txt (KITTI_ROOT/poses)")
+    ap.add_argument("--sequences", nargs="+", help="default: every SEQ.txt of the estimate folder")
+    ap.add_argument("--csv", type=Path, help="also write the table here")
+    args = ap.parse_args(argv)
+    try:
+        sequences = args.sequences or sorted(p.stem for p in args.estimate.glob("[0-9][0-9].txt"))
+        if not sequences:
+            raise InputError("no SEQ.txt poses in the estimate folder", args.estimate)
+        rows = []
+        for seq in sequences:
+            est, gt = args.estimate / f"{seq}.txt", args.gt / f"{seq}.txt"
+            estimate, truth = read_poses(est).poses, read_poses(gt).poses
+            try:
+                rows.append({"sequence": seq, **breakdown(estimate, truth)})
+            except ValueError as exc:
+                raise InputError(str(exc), est) from None
+    except InputError as exc:
+        print(f"rotation_breakdown: {exc}", file=sys.stderr)
+        return 2
+    table = pd.DataFrame(rows).set_index("sequence")
+    print(table.T.to_string(float_format=lambda v: f"{v:.3f}"))
+    if args.csv:
+        table.to_csv(args.csv)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,63 @@
+"""scripts/rotation_breakdown.py on the real KITTI 00 ground truth and estimates built from it."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy.spatial.transform import Rotation
+
+from kittiodom.kitti import read_poses, write_poses
+
+ROOT = Path(__file__).resolve().parents[1]
+POSES = ROOT / "tests" / "data" / "kitti" / "poses"
+FRAMES = 600
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "scripts" / "rotation_breakdown.py"), *args],
+                          capture_output=True, text=True, timeout=120)
+
+
+def _estimate(P: np.ndarray, yaw_scale: float) -> np.ndarray:
+    """Poses whose frame-to-frame yaw is scaled and whose pitch and roll changes are dropped."""
+    dT = np.linalg.inv(P[:-1]) @ P[1:]
+    angles = Rotation.from_matrix(dT[:, :3, :3]).as_euler("YXZ")
+    dT[:, :3, :3] = Rotation.from_euler("YXZ", np.c_[yaw_scale * angles[:, 0], np.zeros((len(dT), 2))]).as_matrix()
+    out = [P[0]]
+    for step in dT:
+        out.append(out[-1] @ step)
+    return np.array(out)
+
+
+def test_breakdown_finds_a_shrunk_yaw_and_unlearned_pitch_and_roll(tmp_path):
+    truth = read_poses(POSES / "00.txt").poses[:FRAMES]
+    (tmp_path / "gt").mkdir()
+    (tmp_path / "est").mkdir()
+    write_poses(tmp_path / "gt" / "00.txt", truth)
+    write_poses(tmp_path / "est" / "00.txt", _estimate(truth, 0.8))
+    run = _run(str(tmp_path / "est"), "--gt", str(tmp_path / "gt"), "--csv", str(tmp_path / "out.csv"))
+    assert run.returncode == 0, run.stderr
+    assert "yaw_slope" in run.stdout
+    row = pd.read_csv(tmp_path / "out.csv", dtype={"sequence": str}).set_index("sequence").loc["00"]
+    assert row["pairs"] == FRAMES - 1
+    assert abs(row["yaw_slope"] - 0.8) < 0.01 and row["yaw_corr"] > 0.999
+    for axis in ("pitch", "roll"):  # not estimated at all: the error is the true change
+        assert abs(row[f"{axis}_mean_abs_error_deg"] - row[f"{axis}_mean_abs_true_deg"]) < 1e-6
+    # with the truth put in for the wrong parts the error shrinks; with both it would vanish
+    assert row["rre_true_yaw_deg"] < row["rre_deg"] and row["rre_true_pitch_roll_deg"] < row["rre_deg"]
+    assert row["rre_true_pitch_roll_deg"] > 0.01
+
+
+def test_bad_input_is_one_line(tmp_path):
+    truth = read_poses(POSES / "00.txt").poses[:FRAMES]
+    (tmp_path / "est").mkdir()
+    write_poses(tmp_path / "est" / "00.txt", truth[:100])
+    run = _run(str(tmp_path / "est"), "--gt", str(POSES))
+    assert run.returncode == 2 and run.stderr.count("\n") == 1
+    assert "00.txt" in run.stderr and "100 estimated poses against" in run.stderr
+    run = _run(str(tmp_path), "--gt", str(POSES))
+    assert run.returncode == 2 and "no SEQ.txt poses" in run.stderr and run.stderr.count("\n") == 1
