@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The shipped model's recipe, end to end on a 2-core CPU machine (about 3 h 15 min, estimated from its stages):
+# The shipped model's recipe, end to end on a 2-core CPU machine (about 3 h 25 min, estimated from its stages):
 #   SimKITTI-v1 (simulate) -> shards (prepare) -> the `small` model, 2 hierarchical iterations with
 #   motion augmentation (train, stage 1) -> 2 more epochs of each iteration at a quarter of the learning
 #   rate, without augmentation (train --init-from, stage 2: the shipped model), beside it the temporal model over stage 1's
