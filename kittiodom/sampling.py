@@ -338,7 +338,8 @@ def sample_frames(
     """:func:`sample_frame` of one scan for each of ``seeds``, cropping and splitting it once.
 
     Element ``k`` equals ``sample_frame(points, config, seeds[k])``: only the FPS start points
-    differ between the samples.
+    differ between the samples. ``seeds`` is a list of seeds, so one :func:`frame_seed` seed is
+    ``[frame_seed(seed, frame)]``, not ``frame_seed(seed, frame)`` (two samplings).
     """
     config = config or SamplingConfig()
     points = np.asarray(points)

@@ -118,11 +118,35 @@ def test_sampling_ensemble_averages_the_estimates_of_several_samplings(run):
     assert not np.allclose(per_sample[0], per_sample[1])
     T = ensemble.register(s3, t3).transformation
     np.testing.assert_allclose(T, mean_transform(np.array(per_sample)), atol=1e-5)
-    with pytest.raises(ValueError, match="same number of samplings"):
+    with pytest.raises(InputError, match="same number of samplings"):
         ensemble.register(s3, t1)
+    with pytest.raises(InputError, match=r"\(n, 3\) or \(K, n, 3\) arrays, got shape \(1024,\)"):
+        ensemble.register((s1.nonground[:, 0], s1.ground), t1)
     deep_icp = create(f"deep+icp:{run_dir}", {"samples": "3", "icp_max_correspondence_distance": "1.5"})
     result = deep_icp.register(s3, t3)
     np.testing.assert_allclose(result.info["network_transformation"], T, atol=1e-5)
+
+
+def test_clouds_without_a_ground_split_reach_the_network(tmp_path):
+    """An unsplit model (``6k``) gets (0, 3) ground clouds, one sampling or several."""
+    from kittiodom.estimators.deep.config import preset
+    from kittiodom.estimators.deep.estimator import DeepEstimator, DeepInput
+    from kittiodom.estimators.deep.model import OdometryNet
+    from kittiodom.sampling import SamplingConfig
+
+    est = object.__new__(DeepEstimator)
+    est.sampling, est.model_config, est.device = SamplingConfig.parse("6k"), preset("6k"), torch.device("cpu")
+    net = OdometryNet(est.model_config).eval()
+    rng = np.random.default_rng(0)
+    for shape in ((6000, 3), (2, 6000, 3)):
+        empty = np.zeros(shape[:-2] + (0, 3), np.float32)
+        cloud = DeepInput(rng.normal(0, 10, shape).astype(np.float32), empty)
+        clouds = est._clouds(cloud, cloud)
+        batch = 1 if len(shape) == 2 else 2
+        assert [tuple(c.shape) for c in clouds] == [(batch, 6000, 3), (batch, 0, 3)] * 2
+        with torch.no_grad():
+            rotation, translation = net(*clouds)
+        assert rotation.shape == (batch, 3) and translation.shape == (batch, 3)
 
 
 def test_deep_bad_input(run, tmp_path):

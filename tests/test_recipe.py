@@ -26,8 +26,8 @@ def test_recipe_runs_end_to_end_at_toy_size(tmp_path):
     for step in ("simulate", "prepare", "train", "finetune", "train-temporal", "evaluate", "report", "done"):
         assert f"== {step}" in out.stdout
     deep = json.loads((work / "eval" / "deep" / "comparison.json").read_text())
-    assert deep["estimators"] == ["deep-it1", "deep-it2", "deep-s2", "deep-stage1", "deep+icp", "deep+icp-voxel",
-                                  "deep+icp-gate0.3"]
+    assert deep["estimators"] == ["deep-it1", "deep-it1-s2", "deep-it2", "deep-it2-s2", "deep-stage1", "deep+icp",
+                                  "deep+icp-voxel", "deep+icp-gate0.3"]
     # the shipped stage is stage 1 fine-tuned: it starts from stage 1's weights and trains on
     final = json.loads((work / "model-finetuned" / "run.json").read_text())
     assert final["complete"] and final["train_config"]["init_from"] == str(work / "model")

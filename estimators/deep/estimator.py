@@ -48,9 +48,10 @@ class DeepConfig:
     """``cpu``, ``cuda`` or ``cuda:N``."""
     seed: int = Field(0, ge=0)
     """Seed of the farthest-point-sampling start points when sampling raw scans."""
-    samples: int = Field(1, ge=1)
+    samples: int = Field(1, ge=1, le=64)
     """Test-time sampling ensemble: register this many FPS samplings of each raw pair (sample 0
-    is the single sampling of ``samples=1``; sample k starts FPS from seed ``[seed, frame, k]``),
+    is the single sampling of ``samples=1``; sample k starts FPS from seed ``[seed, frame, k]``
+    inside a sequence, ``[seed, k]`` for a lone pair),
     in one batch, and average their estimates (chordal mean rotation, mean translation). The
     network's cost grows about linearly with it."""
     threads: int = Field(0, ge=0)
@@ -100,7 +101,7 @@ def _first_sample(cloud: np.ndarray) -> np.ndarray:
 
 def ensemble_seeds(seed: int | list[int], samples: int) -> list[int | list[int]]:
     """FPS seeds of the ``samples`` samplings of one scan: ``seed`` itself, then ``seed + [k]``."""
-    base = [seed] if isinstance(seed, int) else list(seed)
+    base = [int(seed)] if isinstance(seed, (int, np.integer)) else [int(s) for s in seed]
     return [seed] + [[*base, k] for k in range(1, samples)]
 
 
@@ -170,13 +171,18 @@ class DeepEstimator(Estimator):
             return DeepInput(frames[0].nonground, frames[0].ground)
         return DeepInput(np.stack([f.nonground for f in frames]), np.stack([f.ground for f in frames]))
 
-
     def _clouds(self, source: DeepInput, target: DeepInput):
         import torch
 
-        shapes = {cloud.nonground.shape[:-2] for cloud in (source, target)}
-        if len(shapes) > 1 or any(cloud.ground.shape[:-2] != cloud.nonground.shape[:-2] for cloud in (source, target)):
-            raise ValueError("source and target must hold the same number of samplings")
+        for cloud in (source, target):
+            for part in (cloud.nonground, cloud.ground):
+                if part.ndim not in (2, 3) or part.shape[-1] != 3:
+                    raise InputError(f"sampled clouds must be (n, 3) or (K, n, 3) arrays, got shape {part.shape}")
+        samplings = [(len(c.nonground) if c.nonground.ndim == 3 else 1, len(c.ground) if c.ground.ndim == 3 else 1)
+                     for c in (source, target)]
+        if len(set(samplings)) > 1 or samplings[0][0] != samplings[0][1]:
+            raise InputError(f"source and target must hold the same number of samplings in both parts, got "
+                             f"{samplings[0]} and {samplings[1]} (non-ground, ground)")
         for cloud in (source, target):
             counts = (cloud.nonground.shape[-2], cloud.ground.shape[-2])
             if counts != (self.sampling.nonground, self.sampling.ground):
@@ -188,7 +194,7 @@ class DeepEstimator(Estimator):
             {"name": "input", "nonground": source.nonground.shape[-2], "ground": source.ground.shape[-2],
              "split": self.model_config.split}
         )
-        return [torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32).reshape(-1, *a.shape[-2:])).to(self.device)
+        return [torch.from_numpy(np.ascontiguousarray(a if a.ndim == 3 else a[None], dtype=np.float32)).to(self.device)
                 for a in (source.nonground, source.ground, target.nonground, target.ground)]
 
     # --- work -----------------------------------------------------------------------------------
