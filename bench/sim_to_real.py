@@ -40,6 +40,7 @@ def main() -> int:
     arg = args.model.partition(":")[2]
     methods = {
         "deep": create(args.model, {"threads": "1"}),
+        "deep samples=8": create(args.model, {"threads": "1", "samples": "8"}),
         "deep+icp": create(f"deep+icp:{arg}", {"threads": "1", "icp_input": "voxel"}),
         "icp": create("icp", {"init": "identity"}),
         "constant-velocity": create("constant-velocity"),
@@ -60,14 +61,15 @@ def main() -> int:
     scans = sorted(args.unidentified.glob("*.bin")) if args.unidentified.is_dir() else []
     if len(scans) >= 2:
         print(f"\n## Six real consecutive scans without ground truth ({args.unidentified.name}): against ICP\n")
-        print("| pair | ICP motion (m, °) | deep − ICP (cm, °) | deep+icp − ICP (cm, °) |")
-        print("|---|---|---|---|")
+        compared = ("deep", "deep samples=8", "deep+icp")
+        print("| pair | ICP motion (m, °) | " + " | ".join(f"{m} − ICP (cm, °)" for m in compared) + " |")
+        print("|---|---|" + "---|" * len(compared))
         for i in range(len(scans) - 1):
             a, b = read_scan(scans[i]), read_scan(scans[i + 1])
             ref = _register(methods["icp"], a, b)
             motion_t, motion_r = relative_errors(np.eye(4), ref)
             row = [f"{float(motion_t):.3f}, {float(motion_r):.3f}"]
-            for name in ("deep", "deep+icp"):
+            for name in compared:
                 t, r = relative_errors(ref, _register(methods[name], a, b))
                 row.append(f"{float(t) * 100:.1f}, {float(r):.3f}")
             print(f"| {scans[i].stem}→{scans[i + 1].stem} | " + " | ".join(row) + " |")
