@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# The shipped model's recipe, end to end on a 2-core CPU machine (about 3 h 35 min, estimated from its stages):
+# The shipped model's recipe, end to end on a 2-core CPU machine (about 3 h 20 min, estimated from its stages):
 #   SimKITTI-v1 (simulate) -> shards (prepare) -> the `small` model, 2 hierarchical iterations with
-#   motion augmentation (train, stage 1) -> 2 more epochs of each iteration at a quarter of the learning
+#   motion augmentation (train, stage 1; the baselines are evaluated beside it) -> 2 more epochs of each iteration at a quarter of the learning
 #   rate, without augmentation (train --init-from, stage 2: the shipped model), beside it the temporal model over stage 1's
 #   FCLF / POSF / PREF features (train-temporal) -> 09 and 10 with every estimator (evaluate)
 #   -> reports/simkitti (report).
@@ -39,6 +39,22 @@ $K prepare --dataset "$DATA" --sequences 00-08 --train-sequences 00-08 --samplin
   --out "$SHARDS/train" --workers "$WORKERS"
 $K prepare --dataset "$VAL" --sequences 08 --train-sequences 08 --sampling "$SAMPLING" --out "$SHARDS/val"
 
+step evaluate-baselines
+# on one core, beside stage 1's training on the other (the baselines need no model)
+# ICP three ways, each from constant velocity (the previous estimate) and from the identity: on the voxelized
+# scan with the default 1 m correspondence gate, with a 0.3 m gate, and on the paper's sampled clouds
+ICP=()
+for v in "icp:" "icp-gate0.3:--param max_correspondence_distance=0.3" \
+         "icp-sampled:--param input=sampled --param sampling=$SAMPLING"; do
+  NAME=${v%%:*} OPTS=${v#*:}
+  # shellcheck disable=SC2206
+  ICP+=(--estimator icp $OPTS --label "$NAME" --estimator icp $OPTS --param init=identity --label "$NAME-from-identity")
+done
+$K evaluate --estimator identity --estimator constant-velocity "${ICP[@]}" \
+  --estimator kiss-icp --dataset "$DATA" --sequences 09 10 --out "$EVAL/baselines" --workers 1 \
+  > "$WORK/baselines.log" 2>&1 &
+BASE_PID=$!
+
 step train
 if [ -f "$RUN/run.json" ]; then RESUME=--resume; else RESUME=; fi
 $K train --shards "$SHARDS/train" --val-shards "$SHARDS/val" --out "$RUN" --preset "$PRESET" \
@@ -68,17 +84,7 @@ done
 if ! wait "$FT_PID"; then cat "$WORK/finetune.log"; exit 1; fi
 
 step evaluate
-# ICP three ways, each from constant velocity (the previous estimate) and from the identity: on the voxelized
-# scan with the default 1 m correspondence gate, with a 0.3 m gate, and on the paper's sampled clouds
-ICP=()
-for v in "icp:" "icp-gate0.3:--param max_correspondence_distance=0.3" \
-         "icp-sampled:--param input=sampled --param sampling=$SAMPLING"; do
-  NAME=${v%%:*} OPTS=${v#*:}
-  # shellcheck disable=SC2206
-  ICP+=(--estimator icp $OPTS --label "$NAME" --estimator icp $OPTS --param init=identity --label "$NAME-from-identity")
-done
-$K evaluate --estimator identity --estimator constant-velocity "${ICP[@]}" \
-  --estimator kiss-icp --dataset "$DATA" --sequences 09 10 --out "$EVAL/baselines" --workers "$WORKERS"
+if ! wait "$BASE_PID"; then cat "$WORK/baselines.log"; exit 1; fi
 DEEP=()
 for k in $(seq 1 "$ITERATIONS"); do
   DEEP+=(--estimator "deep:$FINAL" --param "iterations=$k" --param "threads=$THREADS" --label "deep-it$k")

@@ -23,7 +23,8 @@ def test_recipe_runs_end_to_end_at_toy_size(tmp_path):
     out = subprocess.run(["bash", str(ROOT / "scripts" / "simkitti_recipe.sh"), str(work), str(report)], env=env,
                          capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    for step in ("simulate", "prepare", "train", "finetune", "train-temporal", "evaluate", "report", "done"):
+    for step in ("simulate", "prepare", "evaluate-baselines", "train", "finetune", "train-temporal", "evaluate", "report",
+                 "done"):
         assert f"== {step}" in out.stdout
     deep = json.loads((work / "eval" / "deep" / "comparison.json").read_text())
     assert deep["estimators"] == ["deep-it1", "deep-it1-s2", "deep-it2", "deep-it2-s2", "deep-stage1", "deep+icp",
