@@ -169,6 +169,19 @@ def test_fine_tuning_starts_from_the_source_runs_weights(shards, tmp_path, capsy
         assert not out.exists()
 
 
+def test_fine_tuning_may_change_the_loss_mode(shards, tmp_path):
+    """``--loss indiv`` from a ``comp`` run: the network starts from the source, the loss weights
+    (one per output instead of two) from zero."""
+    src = tmp_path / "src"
+    train(shards, src, default_config("tiny", epochs=1, iterations=1, batch_size=2), show_progress=False)
+    cfg = default_config("tiny", epochs=1, iterations=1, batch_size=2, lr=1e-12, loss="indiv", init_from=str(src))
+    train(shards, tmp_path / "ft", cfg, show_progress=False)
+    a, b = _parameters(src / "iter_1" / "best.pt"), _parameters(tmp_path / "ft" / "iter_1" / "best.pt")
+    assert all(torch.allclose(a[n], b[n], atol=1e-6) for n in a)
+    weights = ckpt.load(tmp_path / "ft" / "iter_1" / "best.pt")["loss"]["w"]
+    assert weights.shape == (6,) and torch.allclose(weights, torch.zeros(6), atol=1e-6)
+
+
 def test_augment_later_augments_only_the_later_iterations(shards, tmp_path):
     """``augment_later`` changes what iterations 2+ train on and leaves iteration 1 bit-identical."""
     runs = {}

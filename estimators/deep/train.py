@@ -464,7 +464,8 @@ class Trainer:
                 raise InputError(f"--init-from: the checkpoint is of iteration {init.get('iteration')!r}, "
                                  f"not {k}", source)
             net.load_state_dict(init["model"])
-            if init.get("loss") is not None:
+            # loss weights of another loss mode (comp: 2, indiv: one per output) start afresh
+            if init.get("loss") is not None and (init.get("train_config") or {}).get("loss") == cfg.loss:
                 criterion.load_state_dict(init["loss"])
 
         from kittiodom.torch_data import TorchPairs
