@@ -3,9 +3,10 @@
     python bench/sim_to_real.py [--model deep:pretrained] [--unidentified ../shared/data/scans_unidentified/patchworkpp_hdl64]
 
 1. The two real KITTI 00 pairs of ``tests/data`` (94→95, 198→199), with ground truth: RTE / RRE
-   of the model, the model refined by ICP, ICP alone and constant velocity.
+   of the model, the model with the sampling ensemble (``samples=8``), the model refined by ICP,
+   ICP alone and constant velocity.
 2. Six real consecutive HDL-64E scans without ground truth (``scans_unidentified``, if present):
-   the model's estimate of each consecutive pair against ICP's (which is accurate to about a
+   the model's estimate (single and ensemble) of each consecutive pair against ICP's (which is accurate to about a
    centimetre on such pairs, see the README), as a difference.
 
 Prints Markdown tables; there is no pass mark (the shipped model never saw a real scan).

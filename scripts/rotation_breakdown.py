@@ -3,8 +3,9 @@
     python scripts/rotation_breakdown.py EVAL_DIR/LABEL --gt KITTI_ROOT/poses [--sequences 09 10] [--csv OUT.csv]
 
 For each sequence it reads the estimated poses ``SEQ.txt`` of an ``evaluate`` folder and the
-ground truth (both KITTI camera-frame poses), takes the frame-to-frame rotations
-``ΔR_i = R_i⁻¹ R_{i+1}`` of each and splits them into Euler angles about the camera's axes: yaw
+ground truth (both KITTI camera-frame poses; the estimate's frame indices, where it has them,
+pick the ground truth's poses), takes the frame-to-frame rotations ``ΔR_i = R_i⁻¹ R_{i+1}`` of each
+pair of consecutive frames and splits them into Euler angles about the camera's axes: yaw
 about y (down), pitch about x (right), roll about z (forward), in degrees. Per axis it prints the
 slope and correlation of a least-squares fit of estimated against true angle, the mean absolute
 error and the mean absolute true change (an axis whose error equals its true change is not
@@ -28,15 +29,17 @@ sys.path.insert(0, str(ROOT))
 
 from kittiodom.errors import InputError  # noqa: E402
 from kittiodom.kitti import read_poses  # noqa: E402
+from kittiodom.trajectory import Trajectory  # noqa: E402
 
 AXES = ("yaw", "pitch", "roll")
 ORDER = "YXZ"
 """Euler order of the camera frame: yaw about y first, then pitch about x, then roll about z."""
 
 
-def _angles(P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Frame-to-frame rotations (N-1, 3, 3) of poses (N, 4, 4) and their ``yaw pitch roll`` degrees."""
-    dR = np.swapaxes(P[:-1, :3, :3], -1, -2) @ P[1:, :3, :3]
+def _angles(P: np.ndarray, consecutive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotations (M, 3, 3) from each pose (N, 4, 4) to the next where ``consecutive`` (N-1,) holds,
+    and their ``yaw pitch roll`` degrees."""
+    dR = (np.swapaxes(P[:-1, :3, :3], -1, -2) @ P[1:, :3, :3])[consecutive]
     return dR, Rotation.from_matrix(dR).as_euler(ORDER, degrees=True)
 
 
@@ -45,12 +48,19 @@ def _rre(true: np.ndarray, angles: np.ndarray) -> float:
     return float(np.degrees((Rotation.from_matrix(true).inv() * R).magnitude()).mean())
 
 
-def breakdown(estimate: np.ndarray, truth: np.ndarray) -> dict[str, float]:
-    """The figures of one sequence from estimated and true camera-frame poses (N, 4, 4)."""
-    if len(estimate) != len(truth):
-        raise ValueError(f"{len(estimate)} estimated poses against {len(truth)} true ones")
-    true_R, true_a = _angles(truth)
-    est_R, est_a = _angles(estimate)
+def breakdown(estimate: Trajectory, truth: Trajectory) -> dict[str, float]:
+    """The figures of one sequence from estimated and true camera-frame trajectories, over the
+    estimate's pairs of consecutive frames."""
+    try:
+        truth_poses = truth.select(estimate.frames).poses
+    except KeyError:
+        raise ValueError(f"the estimate has frames up to {int(estimate.frames[-1])}, "
+                         f"the ground truth {len(truth)} poses") from None
+    consecutive = np.diff(estimate.frames) == 1
+    if not consecutive.any():
+        raise ValueError("the estimate has no two consecutive frames")
+    true_R, true_a = _angles(truth_poses, consecutive)
+    est_R, est_a = _angles(estimate.poses, consecutive)
     out: dict[str, float] = {"pairs": len(true_R)}
     out["rre_deg"] = float(np.degrees((Rotation.from_matrix(true_R).inv() * Rotation.from_matrix(est_R)).magnitude()).mean())
     for k, axis in enumerate(AXES):
@@ -82,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         rows = []
         for seq in sequences:
             est, gt = args.estimate / f"{seq}.txt", args.gt / f"{seq}.txt"
-            estimate, truth = read_poses(est).poses, read_poses(gt).poses
+            estimate, truth = read_poses(est), read_poses(gt)
             try:
                 rows.append({"sequence": seq, **breakdown(estimate, truth)})
             except ValueError as exc:
@@ -91,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"rotation_breakdown: {exc}", file=sys.stderr)
         return 2
     table = pd.DataFrame(rows).set_index("sequence")
-    print(table.T.to_string(float_format=lambda v: f"{v:.3f}"))
+    print(table.astype(object).T.to_string(formatters=None, float_format=lambda v: f"{v:.3f}"))
     if args.csv:
         table.to_csv(args.csv)
     return 0

@@ -52,12 +52,31 @@ def test_breakdown_finds_a_shrunk_yaw_and_unlearned_pitch_and_roll(tmp_path):
     assert row["rre_true_pitch_roll_deg"] > 0.01
 
 
+def test_an_estimate_with_gaps_is_scored_on_its_consecutive_frames(tmp_path):
+    truth = read_poses(POSES / "00.txt")
+    frames = np.r_[0:100, 200:300]
+    (tmp_path / "est").mkdir()
+    write_poses(tmp_path / "est" / "00.txt", truth.select(frames))
+    run = _run(str(tmp_path / "est"), "--gt", str(POSES), "--csv", str(tmp_path / "out.csv"))
+    assert run.returncode == 0, run.stderr
+    row = pd.read_csv(tmp_path / "out.csv", dtype={"sequence": str}).set_index("sequence").loc["00"]
+    # the frames 99 -> 200 jump is not a pair; the true poses make every error zero
+    assert row["pairs"] == 198 and row["rre_deg"] < 1e-6 and abs(row["yaw_slope"] - 1.0) < 1e-6
+
+
 def test_bad_input_is_one_line(tmp_path):
     truth = read_poses(POSES / "00.txt").poses[:FRAMES]
     (tmp_path / "est").mkdir()
-    write_poses(tmp_path / "est" / "00.txt", truth[:100])
-    run = _run(str(tmp_path / "est"), "--gt", str(POSES))
+    (tmp_path / "gt").mkdir()
+    write_poses(tmp_path / "est" / "00.txt", truth)
+    write_poses(tmp_path / "gt" / "00.txt", truth[:100])
+    run = _run(str(tmp_path / "est"), "--gt", str(tmp_path / "gt"))
     assert run.returncode == 2 and run.stderr.count("\n") == 1
-    assert "00.txt" in run.stderr and "100 estimated poses against" in run.stderr
+    assert "00.txt" in run.stderr and f"frames up to {FRAMES - 1}, the ground truth 100 poses" in run.stderr
     run = _run(str(tmp_path), "--gt", str(POSES))
     assert run.returncode == 2 and "no SEQ.txt poses" in run.stderr and run.stderr.count("\n") == 1
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "00.txt").write_text("1 0 0\n")
+    run = _run(str(tmp_path / "bad"), "--gt", str(POSES))
+    assert run.returncode == 2 and "00.txt:1: expected 12 or 13 values, found 3" in run.stderr
+    assert run.stderr.count("\n") == 1

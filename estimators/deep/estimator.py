@@ -178,11 +178,11 @@ class DeepEstimator(Estimator):
             for part in (cloud.nonground, cloud.ground):
                 if part.ndim not in (2, 3) or part.shape[-1] != 3:
                     raise InputError(f"sampled clouds must be (n, 3) or (K, n, 3) arrays, got shape {part.shape}")
-        samplings = [(len(c.nonground) if c.nonground.ndim == 3 else 1, len(c.ground) if c.ground.ndim == 3 else 1)
-                     for c in (source, target)]
-        if len(set(samplings)) > 1 or samplings[0][0] != samplings[0][1]:
+        samplings = [part.shape[0] if part.ndim == 3 else 1
+                     for c in (source, target) for part in (c.nonground, c.ground)]
+        if len(set(samplings)) > 1:
             raise InputError(f"source and target must hold the same number of samplings in both parts, got "
-                             f"{samplings[0]} and {samplings[1]} (non-ground, ground)")
+                             f"{samplings[:2]} and {samplings[2:]} (non-ground, ground)")
         for cloud in (source, target):
             counts = (cloud.nonground.shape[-2], cloud.ground.shape[-2])
             if counts != (self.sampling.nonground, self.sampling.ground):
