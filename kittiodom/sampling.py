@@ -138,6 +138,8 @@ class SampledFrame:
     n_raw: int
     n_cropped: int
     n_ground: int
+    ground_points: np.ndarray | None = None
+    """All the cropped scan's ground points (K, 3), when :func:`sample_frames` was asked for them."""
 
     @property
     def repeated(self) -> bool:
@@ -333,13 +335,15 @@ def sample_frame(
 
 def sample_frames(
     points: np.ndarray, config: SamplingConfig | None = None,
-    seeds: Sequence[int | list[int] | np.random.SeedSequence] = (0,),
+    seeds: Sequence[int | list[int] | np.random.SeedSequence] = (0,), keep_ground: bool = False,
 ) -> list[SampledFrame]:
     """:func:`sample_frame` of one scan for each of ``seeds``, cropping and splitting it once.
 
     Element ``k`` equals ``sample_frame(points, config, seeds[k])``: only the FPS start points
     differ between the samples. ``seeds`` is a list of seeds, so one :func:`frame_seed` seed is
     ``[frame_seed(seed, frame)]``, not ``frame_seed(seed, frame)`` (two samplings).
+    With ``keep_ground`` each frame's ``ground_points`` holds every ground point of the cropped
+    scan (split by Patchwork++ for this purpose when ``config`` has no split).
     """
     config = config or SamplingConfig()
     points = np.asarray(points)
@@ -367,6 +371,10 @@ def sample_frames(
         for rng in rngs:
             ng, ng_unique = _sample_part(xyz, config.nonground, rng, config.fps_height)
             frames.append(SampledFrame(ng, np.zeros((0, 3), np.float32), ng_unique, 0, len(points), n_cropped, 0))
+        if keep_ground:
+            ground = _split_points(cropped, config.ground_params)[0] if len(cropped) else np.zeros((0, 3), np.float32)
+            for f in frames:
+                f.ground_points = ground
         return frames
     if len(cropped):
         ground, nonground = _split_points(cropped, config.ground_params, noise_xyz)
@@ -382,5 +390,6 @@ def sample_frames(
                 filled, _ = _sample_part(other, n, rng, config.fps_height)
                 parts.append((filled, 0))
         (ng, ng_unique), (g, g_unique) = parts
-        frames.append(SampledFrame(ng, g, ng_unique, g_unique, len(points), n_cropped, len(ground)))
+        frames.append(SampledFrame(ng, g, ng_unique, g_unique, len(points), n_cropped, len(ground),
+                                   ground if keep_ground else None))
     return frames

@@ -127,6 +127,42 @@ def test_sampling_ensemble_averages_the_estimates_of_several_samplings(run):
     np.testing.assert_allclose(result.info["network_transformation"], T, atol=1e-5)
 
 
+def test_ground_levelling_takes_roll_and_pitch_from_the_road_planes(run):
+    """``level=ground``: the network's yaw and translation, the road planes' tilt (real scans 198→199)."""
+    from kittiodom.ground_plane import level_rotation, road_plane, with_ground_tilt
+    from kittiodom.sampling import sample_frames
+
+    _, run_dir = run
+    plain = create(f"deep:{run_dir}")
+    level = create(f"deep:{run_dir}", {"level": "ground"})
+    scans = [read_scan(SCANS / f"{f:06d}.bin") for f in (198, 199)]
+    src, tgt = (level.preprocess(p) for p in scans)
+    for prepared, points in zip((src, tgt), scans, strict=True):
+        full = sample_frames(points, level.sampling, [level.sampling_seed(0)], keep_ground=True)[0]
+        np.testing.assert_allclose(prepared.level, level_rotation(road_plane(full.ground_points)[0]))
+    network = plain.register(src, tgt)
+    result = level.register(src, tgt)
+    assert result.info == {"iterations": 2, "levelled": True} and "levelled" not in network.info
+    expected, _ = with_ground_tilt(network.transformation, src.level, tgt.level)
+    np.testing.assert_allclose(result.transformation, expected, atol=1e-12)
+    assert not np.allclose(result.transformation[:3, :3], network.transformation[:3, :3])
+    np.testing.assert_array_equal(result.transformation[:3, 3], network.transformation[:3, 3])
+    with pytest.raises(InputError, match="level=ground needs raw scans"):
+        level.register((src.nonground, src.ground), (tgt.nonground, tgt.ground))
+    # planes that tilt too much against each other leave the network's rotation
+    strict = create(f"deep:{run_dir}", {"level": "ground", "level_max_tilt": "1e-6"})
+    kept = strict.register(src, tgt)
+    assert kept.info["levelled"] is False
+    np.testing.assert_allclose(kept.transformation, network.transformation, atol=1e-12)
+    # deep+icp starts ICP from the levelled estimate
+    deep_icp = create(f"deep+icp:{run_dir}", {"level": "ground"})
+    refined = deep_icp.register(deep_icp.preprocess(scans[0]), deep_icp.preprocess(scans[1]))
+    np.testing.assert_allclose(refined.info["network_transformation"], expected, atol=1e-12)
+    assert refined.info["levelled"]
+    with pytest.raises(InputError, match="level"):
+        create(f"deep:{run_dir}", {"level": "imu"})
+
+
 def test_clouds_without_a_ground_split_reach_the_network(tmp_path):
     """An unsplit model (``6k``) gets (0, 3) ground clouds, one sampling or several."""
     from kittiodom.estimators.deep.config import preset

@@ -127,6 +127,17 @@ def test_several_samplings_of_one_scan_equal_separate_ones(scans, name):
     assert several[0].n_ground == several[1].n_ground
 
 
+def test_sampling_can_hand_back_all_ground_points_of_the_scan(scans, sampled):
+    """``keep_ground``: the cropped scan's Patchwork++ ground, with the split or without it."""
+    _, _, ground = sampled[198]
+    for name in ("8k4k", "6k"):
+        frames = sample_frames(scans[198], SamplingConfig.parse(name), [[0, 198], 3], keep_ground=True)
+        for frame in frames:
+            assert frame.ground_points.shape == ground.shape
+            np.testing.assert_array_equal(np.sort(frame.ground_points, axis=0), np.sort(ground, axis=0))
+    assert sample_frame(scans[198], SamplingConfig.parse("8k4k"), 0).ground_points is None
+
+
 def test_global_sampling_without_split(scans):
     s = sample_frame(scans[95], SamplingConfig.parse("6k"), 0)
     assert s.nonground.shape == (6000, 3) and s.ground.shape == (0, 3)

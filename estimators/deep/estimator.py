@@ -56,6 +56,18 @@ class DeepConfig:
     network's cost grows about linearly with it."""
     threads: int = Field(0, ge=0)
     """CPU threads for torch (0: torch's default)."""
+    level: Literal["none", "ground"] = "none"
+    """``ground``: take roll and pitch from the road planes of the two raw scans
+    (:mod:`kittiodom.ground_plane`, fitted to their Patchwork++ ground points) and only yaw and
+    translation from the network, as LeGO-LOAM does; ``none``: the network's whole estimate."""
+    level_max_tilt: float = Field(1.0, gt=0)
+    """With ``level=ground``: a tilt between the two planes above this (degrees) is not trusted
+    and the network's rotation is kept."""
+    level_max_range: float = Field(40.0, gt=0)
+    """With ``level=ground``: farthest ground point of the plane fit, metres."""
+    level_half_width: float = Field(5.0, gt=0)
+    """With ``level=ground``: half-width of the strip along the sensor's x axis that the plane is
+    fitted in, metres."""
 
 
 @configuration
@@ -83,6 +95,11 @@ class DeepInput:
     nonground: np.ndarray
     ground: np.ndarray
     icp: Any = None
+    level: np.ndarray | None = None
+    """With ``level=ground``: the rotation (3x3) that levels the scan's road plane, or None when
+    the scan has too few ground points to fit it."""
+    level_fitted: bool = False
+    """Whether :meth:`DeepEstimator.preprocess` looked for the road plane (``level=ground``)."""
 
 
 def _as_input(value: Any) -> DeepInput:
@@ -153,6 +170,10 @@ class DeepEstimator(Estimator):
         fields = {f.name for f in dataclasses.fields(SamplingConfig)}
         self.sampling = SamplingConfig.from_dict({k: v for k, v in first["sampling"].items() if k in fields})
         self.model_config = self.chain[0][0].config
+        from kittiodom.ground_plane import GroundPlaneConfig
+
+        self.ground_plane = GroundPlaneConfig(max_range=c.level_max_range, half_width=c.level_half_width,
+                                              max_tilt=c.level_max_tilt)
 
     def describe_config(self) -> dict[str, Any]:
         """The configuration, with ``iterations`` the number of iterations actually loaded."""
@@ -166,10 +187,21 @@ class DeepEstimator(Estimator):
         from kittiodom.sampling import sample_frames
 
         seeds = ensemble_seeds(self.sampling_seed(self.config.seed), self.config.samples)
-        frames = sample_frames(points, self.sampling, seeds)
+        level = self.config.level == "ground"
+        frames = sample_frames(points, self.sampling, seeds, keep_ground=level)
         if len(frames) == 1:
-            return DeepInput(frames[0].nonground, frames[0].ground)
-        return DeepInput(np.stack([f.nonground for f in frames]), np.stack([f.ground for f in frames]))
+            frame = DeepInput(frames[0].nonground, frames[0].ground)
+        else:
+            frame = DeepInput(np.stack([f.nonground for f in frames]), np.stack([f.ground for f in frames]))
+        if level:
+            frame.level, frame.level_fitted = self._level(frames[0].ground_points), True
+        return frame
+
+    def _level(self, ground: np.ndarray) -> np.ndarray | None:
+        from kittiodom.ground_plane import level_rotation, road_plane
+
+        plane = road_plane(ground, self.ground_plane)
+        return None if plane is None else level_rotation(plane[0])
 
     def _clouds(self, source: DeepInput, target: DeepInput):
         import torch
@@ -201,19 +233,37 @@ class DeepEstimator(Estimator):
 
     def estimate(self, source: Any, target: Any) -> np.ndarray:
         """The network's ``T̂_k ⋯ T̂_1`` (4x4 float64) for sampled clouds; for K samplings of each,
-        the mean of their K estimates (:func:`kittiodom.transforms.mean_transform`)."""
+        the mean of their K estimates (:func:`kittiodom.transforms.mean_transform`); with
+        ``level=ground``, with the road planes' tilt."""
+        return self._estimate(_as_input(source), _as_input(target))[0]
+
+    def _estimate(self, source: DeepInput, target: DeepInput) -> tuple[np.ndarray, dict[str, Any]]:
+        """The estimate and what the registration's ``info`` should say about it."""
         from kittiodom.estimators.deep.train import predict
         from kittiodom.transforms import mean_transform
 
-        estimates = predict(self.chain, self._clouds(_as_input(source), _as_input(target)))
-        return estimates[0] if len(estimates) == 1 else mean_transform(estimates)
+        if self.config.level == "ground" and not all(c.level_fitted for c in (source, target)):
+            raise InputError("level=ground needs raw scans: the road plane is fitted to all of a scan's ground "
+                             "points, which sampled clouds no longer hold")
+        estimates = predict(self.chain, self._clouds(source, target))
+        T = estimates[0] if len(estimates) == 1 else mean_transform(estimates)
+        info: dict[str, Any] = {"iterations": len(self.chain)}
+        if self.config.level == "ground":
+            levels = [c.level for c in (source, target)]
+            levelled = False
+            if levels[0] is not None and levels[1] is not None:
+                from kittiodom.ground_plane import with_ground_tilt
+
+                T, levelled = with_ground_tilt(T, levels[0], levels[1], self.config.level_max_tilt)
+            info["levelled"] = levelled
+        return T, info
 
     def register(self, source: Any, target: Any, init: np.ndarray | None = None) -> Registration:
         """``T`` mapping ``source`` onto ``target`` (velodyne frame). ``init`` is not used: every
         iteration was trained starting from the identity."""
         t0 = time.perf_counter()
-        T = self.estimate(source, target)
-        return Registration(T, seconds=time.perf_counter() - t0, info={"iterations": len(self.chain)})
+        T, info = self._estimate(_as_input(source), _as_input(target))
+        return Registration(T, seconds=time.perf_counter() - t0, info=info)
 
 
 class DeepICPEstimator(DeepEstimator):
@@ -249,7 +299,7 @@ class DeepICPEstimator(DeepEstimator):
         """ICP started from the network's estimate; the network's estimate where ICP finds too few correspondences."""
         t0 = time.perf_counter()
         src, tgt = _as_input(source), _as_input(target)
-        network = self.estimate(src, tgt)
+        network, network_info = self._estimate(src, tgt)
         clouds = []
         for item in (src, tgt):
             cloud = item.icp
@@ -258,7 +308,7 @@ class DeepICPEstimator(DeepEstimator):
                     raise ValueError("icp_input=voxel needs raw scans (use step / preprocess)")
                 cloud = self.icp.preprocess(np.concatenate([_first_sample(item.nonground), _first_sample(item.ground)]))
             clouds.append(cloud)
-        info: dict[str, Any] = {"iterations": len(self.chain), "network_transformation": network}
+        info: dict[str, Any] = {**network_info, "network_transformation": network}
         try:
             refined = self.icp.register(clouds[0], clouds[1], init=network)
         except ValueError as exc:  # ICP found too few correspondences: keep the network's estimate
