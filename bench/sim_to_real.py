@@ -3,11 +3,12 @@
     python bench/sim_to_real.py [--model deep:pretrained] [--unidentified ../shared/data/scans_unidentified/patchworkpp_hdl64]
 
 1. The two real KITTI 00 pairs of ``tests/data`` (94→95, 198→199), with ground truth: RTE / RRE
-   of the model, the model with the sampling ensemble (``samples=8``), the model refined by ICP,
-   ICP alone and constant velocity.
+   of the model, the model with the sampling ensemble (``samples=8``), both with the road planes'
+   roll and pitch (``level=ground``), the model refined by ICP, ICP alone and constant velocity.
 2. Six real consecutive HDL-64E scans without ground truth (``scans_unidentified``, if present):
-   the model's estimate (single and ensemble) of each consecutive pair against ICP's (which is accurate to about a
-   centimetre on such pairs, see the README), as a difference.
+   the model's estimate (single and ensemble, with and without the levelling) of each consecutive
+   pair against ICP's (which is accurate to about a centimetre on such pairs, see the README), as
+   a difference.
 
 Prints Markdown tables; there is no pass mark (the shipped model never saw a real scan).
 """
@@ -28,8 +29,15 @@ from kittiodom.kitti import read_scan  # noqa: E402
 from kittiodom.labels import relative_errors  # noqa: E402
 
 
+LEVELLED: dict[str, list[bool]] = {}
+"""Per levelling estimator: whether each of its registrations took the road planes' tilt."""
+
+
 def _register(est, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return est.register(est.preprocess(a), est.preprocess(b)).transformation
+    result = est.register(est.preprocess(a), est.preprocess(b))
+    if "levelled" in result.info:
+        LEVELLED.setdefault(f"{est.name} samples={est.config.samples}", []).append(bool(result.info["levelled"]))
+    return result.transformation
 
 
 def main() -> int:
@@ -42,6 +50,8 @@ def main() -> int:
     methods = {
         "deep": create(args.model, {"threads": "1"}),
         "deep samples=8": create(args.model, {"threads": "1", "samples": "8"}),
+        "deep level=ground": create(args.model, {"threads": "1", "level": "ground"}),
+        "deep samples=8 level=ground": create(args.model, {"threads": "1", "samples": "8", "level": "ground"}),
         "deep+icp": create(f"deep+icp:{arg}", {"threads": "1", "icp_input": "voxel"}),
         "icp": create("icp", {"init": "identity"}),
         "constant-velocity": create("constant-velocity"),
@@ -62,7 +72,7 @@ def main() -> int:
     scans = sorted(args.unidentified.glob("*.bin")) if args.unidentified.is_dir() else []
     if len(scans) >= 2:
         print(f"\n## Six real consecutive scans without ground truth ({args.unidentified.name}): against ICP\n")
-        compared = ("deep", "deep samples=8", "deep+icp")
+        compared = ("deep", "deep samples=8", "deep level=ground", "deep samples=8 level=ground", "deep+icp")
         print("| pair | ICP motion (m, °) | " + " | ".join(f"{m} − ICP (cm, °)" for m in compared) + " |")
         print("|---|---|" + "---|" * len(compared))
         for i in range(len(scans) - 1):
@@ -76,6 +86,8 @@ def main() -> int:
             print(f"| {scans[i].stem}→{scans[i + 1].stem} | " + " | ".join(row) + " |")
     else:
         print(f"\n(no unidentified scans at {args.unidentified})")
+    for spec, flags in LEVELLED.items():
+        print(f"\n{spec}: the road planes' tilt taken on {sum(flags)} of {len(flags)} pairs")
     return 0
 
 

@@ -2,18 +2,18 @@
 
 A scan's road plane is fitted to its ground points (Patchwork++'s, velodyne frame: x forward,
 y left, z up, metres) inside a strip along the sensor: ``min_range ≤ √(x² + y²) ≤ max_range``
-and ``|y| ≤ half_width``. Kerbs, pavements and sloping verges lie outside the strip, so the fit
-sees the road. :func:`level_rotation` is the smallest rotation that turns the plane's normal to
-+z; two scans' levelling rotations give the tilt between them, and :func:`with_ground_tilt`
+and ``|y| ≤ half_width``. Most kerbs, pavements and sloping verges lie outside the strip, and a
+first fit to the lane under the sensor decides which of the strip's points are road
+(:func:`road_plane`). :func:`level_rotation` is the smallest rotation that turns the plane's
+normal to +z; two scans' levelling rotations give the tilt between them, and :func:`with_ground_tilt`
 puts that tilt into an estimated frame-to-frame rotation in place of the estimate's own, keeping
 its yaw: the split of LeGO-LOAM (Shan and Englot, 2018), which takes roll and pitch from the
-ground and yaw from the rest of the scene.
+ground and yaw from the rest of the scene (here the translation is left to the estimate).
 
 The fit is written here, not taken from Open3D's ``segment_plane``: that is RANSAC, random
-from call to call and made to find one plane among clutter, whereas the strip holds one plane
-and the estimators must be reproducible. A least-squares plane (an SVD) refitted a few times
-to the points within three robust standard deviations of it is deterministic and exact for
-noise-free points.
+from call to call, whereas the estimators must be reproducible, and the lane under the sensor
+already says which plane is the road. Least-squares planes (SVDs) refitted to their inliers are
+deterministic and exact for noise-free points.
 """
 
 from __future__ import annotations
@@ -25,10 +25,15 @@ from scipy.spatial.transform import Rotation
 
 from kittiodom.errors import InputError
 
+DEFAULT_MAX_TILT = 1.0
+"""Largest tilt (degrees) between two scans' road planes taken as the sensor's (the ``deep``
+estimators' ``level_max_tilt`` default): a frame turns the sensor's roll and pitch by about 0.1°,
+so a larger tilt is a crest, a junction or a bad fit, and the estimate's own rotation stays."""
+
 
 @dataclass(frozen=True)
 class GroundPlaneConfig:
-    """Where the road plane is fitted and when its tilt is trusted."""
+    """Where the road plane is fitted (velodyne frame, metres) and what counts as a plane."""
 
     min_range: float = 3.0
     """Nearest ground point used, metres from the sensor (horizontally)."""
@@ -36,27 +41,38 @@ class GroundPlaneConfig:
     """Farthest ground point used, metres."""
     half_width: float = 5.0
     """Half-width of the strip along the sensor's x axis, metres (a lane and a half each side)."""
+    seed_half_width: float = 2.0
+    """Half-width of the lane under the sensor that the first fit uses, metres: the sensor drives
+    on the road, so these points are road, whatever lies beside it."""
+    band: float = 0.05
+    """Points of the strip within this distance (metres) of the lane's plane are the road."""
     min_points: int = 50
-    """Fewer ground points in the strip than this: no plane."""
+    """Fewer ground points in the lane or the strip than this: no plane."""
     refits: int = 3
-    """Refits to the inliers after the first fit."""
-    max_tilt: float = 1.0
-    """Largest tilt between two scans' planes (degrees) taken as the sensor's; a larger one (a
-    crest, a junction, a car on the road) leaves the estimate's own rotation in place."""
+    """Refits to the road points after the first fit."""
+    max_normal_angle: float = 10.0
+    """A plane whose normal is further than this from the sensor's z axis (degrees) is refused:
+    the sensor sits level on the road to a few degrees, so such a plane is a bad fit."""
 
     def __post_init__(self) -> None:
-        if not 0 <= self.min_range < self.max_range or self.half_width <= 0 or self.max_tilt <= 0:
-            raise InputError("ground plane: need 0 ≤ min_range < max_range and positive half_width and max_tilt")
+        if not 0 <= self.min_range < self.max_range:
+            raise InputError(f"ground plane: need 0 ≤ min_range < max_range, got {self.min_range} and {self.max_range}")
+        if not 0 < self.seed_half_width <= self.half_width:
+            raise InputError("ground plane: need 0 < seed_half_width ≤ half_width")
+        if self.band <= 0 or not 0 < self.max_normal_angle < 90:
+            raise InputError("ground plane: band must be positive and max_normal_angle within (0, 90) degrees")
         if self.min_points < 3 or self.refits < 0:
             raise InputError("ground plane: min_points must be at least 3 and refits non-negative")
 
 
-def fit_plane(points: np.ndarray, refits: int = 3) -> tuple[np.ndarray, float] | None:
-    """Unit normal ``n`` (pointing up, ``n_z > 0``) and offset ``d`` of the plane ``n·p = d``
-    through (N, 3) points, by least squares refitted ``refits`` times to the points within
-    ``max(5 cm, 3 MAD-standard-deviations)`` of it; None for fewer than 3 points or a
-    degenerate (collinear) set."""
+def fit_plane(points: np.ndarray, refits: int = 3, band: float | None = None) -> tuple[np.ndarray, float] | None:
+    """Unit normal ``n`` (``n_z ≥ 0``) and offset ``d`` (metres) of the plane ``n·p = d`` through
+    (N, 3) points, by least squares, refitted ``refits`` times to the points within ``band``
+    metres of the last fit (default: ``max(5 cm, 3 robust standard deviations)``). None for
+    fewer than 3 finite points or a set without a plane (collinear: the second direction's spread
+    below 1e-3 of the first's)."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    p = p[np.isfinite(p).all(axis=1)]
     inliers = np.ones(len(p), dtype=bool)
     normal, centre = None, None
     for _ in range(refits + 1):
@@ -65,33 +81,50 @@ def fit_plane(points: np.ndarray, refits: int = 3) -> tuple[np.ndarray, float] |
         q = p[inliers]
         centre = q.mean(axis=0)
         _, s, vt = np.linalg.svd(q - centre, full_matrices=False)
-        if s[1] <= 1e-9 * max(s[0], 1e-12):
+        if s[1] <= 1e-3 * s[0]:
             return None
         normal = vt[2] if vt[2, 2] >= 0 else -vt[2]
         distance = np.abs((p - centre) @ normal)
-        spread = 1.4826 * np.median(distance[inliers])
-        inliers = distance <= max(0.05, 3.0 * spread)
+        threshold = band if band is not None else max(0.05, 3.0 * 1.4826 * np.median(distance[inliers]))
+        inliers = distance <= threshold
     if normal is None:
         return None
     return normal, float(normal @ centre)
 
 
 def road_plane(ground: np.ndarray, config: GroundPlaneConfig | None = None) -> tuple[np.ndarray, float] | None:
-    """The plane (normal, offset) fitted to the (N, 3+) ground points inside the strip of
-    ``config``; None when the strip holds fewer than ``min_points``."""
+    """The road plane (normal, offset in metres; velodyne frame) of a scan's (N, 3+) ground points.
+
+    A first, trimmed fit to the lane under the sensor (``|y| ≤ seed_half_width``) picks the road;
+    the plane is then refitted to the strip's points within ``band`` of it, so that a pavement or
+    verge beside the road does not tilt it. None when the lane or the strip holds fewer than
+    ``min_points``, or the normal lies more than ``max_normal_angle`` from z.
+    """
     c = config or GroundPlaneConfig()
-    g = np.asarray(ground)[:, :3]
+    g = np.asarray(ground, dtype=np.float64)[:, :3]
+    g = g[np.isfinite(g).all(axis=1)]
     r = np.hypot(g[:, 0], g[:, 1])
     strip = g[(r >= c.min_range) & (r <= c.max_range) & (np.abs(g[:, 1]) <= c.half_width)]
-    if len(strip) < c.min_points:
+    lane = strip[np.abs(strip[:, 1]) <= c.seed_half_width]
+    if len(lane) < c.min_points:
         return None
-    return fit_plane(strip, c.refits)
+    seed = fit_plane(lane, c.refits)
+    if seed is None:
+        return None
+    road = strip[np.abs(strip @ seed[0] - seed[1]) <= c.band]
+    plane = fit_plane(road, c.refits, band=c.band) if len(road) >= c.min_points else None
+    if plane is None or np.degrees(np.arccos(min(1.0, plane[0][2]))) > c.max_normal_angle:
+        return None
+    return plane
 
 
 def level_rotation(normal: np.ndarray) -> np.ndarray:
-    """The smallest rotation (3x3) taking the unit ``normal`` to +z: it levels the scan."""
+    """The smallest rotation (3x3) taking the upward unit ``normal`` (``n_z > 0``) to +z: it levels the scan."""
     n = np.asarray(normal, dtype=np.float64)
-    n = n / np.linalg.norm(n)
+    length = np.linalg.norm(n)
+    if not np.isfinite(length) or length == 0 or n[2] <= 0:
+        raise ValueError(f"a road normal must point up, got {n}")
+    n = n / length
     axis = np.cross(n, [0.0, 0.0, 1.0])
     sin = np.linalg.norm(axis)
     if sin < 1e-12:
@@ -100,15 +133,16 @@ def level_rotation(normal: np.ndarray) -> np.ndarray:
 
 
 def with_ground_tilt(
-    T: np.ndarray, level_source: np.ndarray, level_target: np.ndarray, max_tilt: float = 1.0
+    T: np.ndarray, level_source: np.ndarray, level_target: np.ndarray, max_tilt: float = DEFAULT_MAX_TILT
 ) -> tuple[np.ndarray, bool]:
     """The frame-to-frame motion ``T`` (4x4, source → target, velodyne frame) with its roll and
     pitch replaced by the tilt between the two levelled scans.
 
-    In the levelled frames ``T``'s rotation becomes ``L_t R L_sᵀ``; its yaw ψ is kept and the
-    rotation rebuilt as ``L_tᵀ R_z(ψ) L_s``, whose tilt is the planes' own. The translation is
-    ``T``'s. Returns ``(T', True)``, or ``(T, False)`` when the planes tilt by more than
-    ``max_tilt`` degrees against each other.
+    ``level_source`` and ``level_target`` are the scans' :func:`level_rotation`. In the levelled
+    frames ``T``'s rotation becomes ``L_t R L_sᵀ``; its yaw ψ (about the levelled z) is kept and
+    the rotation rebuilt as ``L_tᵀ R_z(ψ) L_s``, which carries the source's road normal onto the
+    target's. The translation is ``T``'s. Returns ``(T', True)``, or ``(T, False)`` when the two
+    levelling rotations differ by more than ``max_tilt`` degrees.
     """
     Ls, Lt = np.asarray(level_source, np.float64), np.asarray(level_target, np.float64)
     tilt = np.degrees(Rotation.from_matrix(Lt.T @ Ls).magnitude())

@@ -1,5 +1,6 @@
 """The ``deep`` and ``deep+icp`` estimators on a trained tiny run."""
 
+import dataclasses
 import re
 from pathlib import Path
 
@@ -142,23 +143,38 @@ def test_ground_levelling_takes_roll_and_pitch_from_the_road_planes(run):
         np.testing.assert_allclose(prepared.level, level_rotation(road_plane(full.ground_points)[0]))
     network = plain.register(src, tgt)
     result = level.register(src, tgt)
-    assert result.info == {"iterations": 2, "levelled": True} and "levelled" not in network.info
+    assert result.info["levelled"] and "levelled" not in network.info
+    np.testing.assert_array_equal(result.info["network_transformation"], network.transformation)
     expected, _ = with_ground_tilt(network.transformation, src.level, tgt.level)
     np.testing.assert_allclose(result.transformation, expected, atol=1e-12)
     assert not np.allclose(result.transformation[:3, :3], network.transformation[:3, :3])
     np.testing.assert_array_equal(result.transformation[:3, 3], network.transformation[:3, 3])
     with pytest.raises(InputError, match="level=ground needs raw scans"):
         level.register((src.nonground, src.ground), (tgt.nonground, tgt.ground))
-    # planes that tilt too much against each other leave the network's rotation
+    # a scan without a road plane, or planes that tilt too much against each other, leave the network's rotation
+    no_plane = dataclasses.replace(tgt, level=None)
+    kept = level.register(src, no_plane)
+    assert kept.info["levelled"] is False and kept.info["level_skipped"] == "no road plane in the target"
+    np.testing.assert_allclose(kept.transformation, network.transformation, atol=1e-12)
     strict = create(f"deep:{run_dir}", {"level": "ground", "level_max_tilt": "1e-6"})
     kept = strict.register(src, tgt)
-    assert kept.info["levelled"] is False
+    assert kept.info["levelled"] is False and "tilt by more than" in kept.info["level_skipped"]
     np.testing.assert_allclose(kept.transformation, network.transformation, atol=1e-12)
+    # the sampling ensemble is levelled after averaging
+    ensemble, ensemble_level = (create(f"deep:{run_dir}", {"samples": "2", **extra}) for extra in ({}, {"level": "ground"}))
+    e_src, e_tgt = (ensemble_level.preprocess(p) for p in scans)
+    mean = ensemble.register(e_src, e_tgt).transformation
+    np.testing.assert_allclose(ensemble_level.register(e_src, e_tgt).transformation,
+                               with_ground_tilt(mean, e_src.level, e_tgt.level)[0], atol=1e-9)
     # deep+icp starts ICP from the levelled estimate
     deep_icp = create(f"deep+icp:{run_dir}", {"level": "ground"})
     refined = deep_icp.register(deep_icp.preprocess(scans[0]), deep_icp.preprocess(scans[1]))
-    np.testing.assert_allclose(refined.info["network_transformation"], expected, atol=1e-12)
+    np.testing.assert_allclose(refined.info["levelled_transformation"], expected, atol=1e-12)
+    np.testing.assert_allclose(refined.info["network_transformation"], network.transformation, atol=1e-12)
     assert refined.info["levelled"]
+    with pytest.raises(InputError, match="level_max_range"):
+        create(f"deep:{run_dir}", {"level": "ground", "level_max_range": "2"})
+    create(f"deep:{run_dir}", {"level_max_range": "2"})  # only checked when levelling
     with pytest.raises(InputError, match="level"):
         create(f"deep:{run_dir}", {"level": "imu"})
 

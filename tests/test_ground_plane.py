@@ -56,26 +56,46 @@ def test_level_rotation_turns_the_normal_up_by_the_smallest_rotation():
 def test_the_ground_tilt_replaces_the_estimates_roll_and_pitch_and_keeps_its_yaw():
     rng = np.random.default_rng(1)
     n_source = Rotation.from_euler("xy", [0.4, -0.9], degrees=True).apply([0.0, 0.0, 1.0])
-    R_true = Rotation.from_euler("zyx", [2.5, 0.3, -0.2], degrees=True).as_matrix()
+    # the true motion: a turn of 2.5° about the road's normal, then a tilt of the sensor
+    turn = Rotation.from_rotvec(np.radians(2.5) * n_source)
+    R_true = (Rotation.from_euler("xy", [0.2, -0.3], degrees=True) * turn).as_matrix()
     T_true = np.eye(4)
     T_true[:3, :3], T_true[:3, 3] = R_true, [0.95, 0.02, -0.01]
     n_target = R_true @ n_source  # the road is fixed in the world: its normal turns with the sensor
-    Ls = level_rotation(fit_plane(_plane_points(n_source, -1.73, 3000, rng))[0])
-    Lt = level_rotation(fit_plane(_plane_points(n_target, -1.73, 3000, rng))[0])
-    levelled_yaw = np.arctan2(*(Lt @ R_true @ Ls.T)[[1, 0], 0])
-    # an estimate with the right yaw in the levelled frames but a wrong tilt
-    wrong = Lt.T @ Rotation.from_euler("ZYX", [levelled_yaw, 0.004, -0.003]).as_matrix() @ Ls
+    Ls = level_rotation(road_plane(_plane_points(n_source, -1.73, 3000, rng))[0])
+    Lt = level_rotation(road_plane(_plane_points(n_target, -1.73, 3000, rng))[0])
+    # an estimate with the true turn about the road's normal but a wrong roll and pitch
+    wrong = Lt.T @ Rotation.from_euler("xy", [0.25, -0.2], degrees=True).as_matrix() @ Lt @ R_true
+    wrong = wrong @ (Ls.T @ Rotation.from_euler("y", 0.15, degrees=True).as_matrix() @ Ls)
     T_est = T_true.copy()
     T_est[:3, :3] = wrong
     assert _angle(R_true, wrong) > 0.2
     out, levelled = with_ground_tilt(T_est, Ls, Lt)
     assert levelled
-    assert _angle(R_true, out[:3, :3]) < 1e-6
+    assert _angle(R_true, out[:3, :3]) < 0.002, "the yaw of the tilted estimate differs to second order only"
+    assert np.linalg.det(out[:3, :3]) == pytest.approx(1.0)
     np.testing.assert_array_equal(out[:3, 3], T_est[:3, 3])
+    # a large yaw keeps a proper rotation and its yaw
+    big = T_true.copy()
+    big[:3, :3] = (Rotation.from_rotvec(np.radians(170.0) * n_target) * Rotation.from_matrix(R_true)).as_matrix()
+    out, levelled = with_ground_tilt(big, Ls, Lt)
+    assert levelled and _angle(big[:3, :3], out[:3, :3]) < 1e-6
     # planes that disagree by more than max_tilt are not trusted
     steep = level_rotation(Rotation.from_euler("y", 3.0, degrees=True).apply(n_target))
     same, levelled = with_ground_tilt(T_est, Ls, steep, max_tilt=1.0)
     assert not levelled and same is T_est
+
+
+def test_a_pavement_beside_the_road_does_not_tilt_the_plane():
+    """Points 15 cm above the road on one side of the strip (a pavement) are not road."""
+    rng = np.random.default_rng(3)
+    normal = Rotation.from_euler("x", 0.5, degrees=True).apply([0.0, 0.0, 1.0])
+    road = _plane_points(normal, -1.73, 6000, rng)
+    road[road[:, 1] < -3.0, 2] += 0.15
+    n, _ = road_plane(road)
+    assert np.degrees(np.arccos(min(1.0, n @ normal))) < 0.01
+    n_plain, _ = fit_plane(road)
+    assert np.degrees(np.arccos(min(1.0, n_plain @ normal))) > 0.3, "a fit to the whole strip is tilted"
 
 
 @pytest.mark.parametrize("frame", [94, 198])
@@ -97,12 +117,26 @@ def test_on_real_kitti_pairs_the_road_planes_give_the_true_roll_and_pitch(frame)
     assert after < 0.5 * before and after < 0.05, (before, after)
 
 
-def test_a_strip_without_enough_ground_has_no_plane_and_bad_settings_are_refused():
+def test_bad_ground_gives_no_plane_and_bad_settings_are_refused():
     rng = np.random.default_rng(2)
     far = _plane_points(np.array([0.0, 0.0, 1.0]), -1.73, 500, rng) + [0.0, 20.0, 0.0]
     assert road_plane(far) is None, "every point lies outside the ±5 m strip"
     assert road_plane(np.zeros((0, 3))) is None
-    with pytest.raises(InputError, match="ground plane"):
-        GroundPlaneConfig(min_range=50.0, max_range=40.0)
-    with pytest.raises(InputError, match="ground plane"):
-        GroundPlaneConfig(min_points=2)
+    # a thin line of points has no plane; nor has a steep one (a wall taken for ground)
+    line = np.column_stack([np.linspace(5, 30, 400), rng.normal(0, 1e-6, 400), np.full(400, -1.73)])
+    assert road_plane(line.astype(np.float32)) is None
+    wall = _plane_points(Rotation.from_euler("x", 30.0, degrees=True).apply([0.0, 0.0, 1.0]), -1.73, 2000, rng)
+    assert road_plane(wall) is None
+    # points that are not finite are left out
+    flat = _plane_points(np.array([0.0, 0.0, 1.0]), -1.73, 2000, rng)
+    flat[::10, 2] = np.nan
+    flat[1::10, 0] = np.inf
+    n, d = road_plane(flat)
+    np.testing.assert_allclose(n, [0, 0, 1], atol=1e-9)
+    assert d == pytest.approx(-1.73)
+    with pytest.raises(ValueError, match="point up"):
+        level_rotation(np.array([0.0, 0.0, -1.0]))
+    for bad in ({"min_range": 50.0, "max_range": 40.0}, {"min_points": 2}, {"seed_half_width": 6.0},
+                {"band": 0.0}, {"max_normal_angle": 95.0}):
+        with pytest.raises(InputError, match="ground plane"):
+            GroundPlaneConfig(**bad)

@@ -58,8 +58,10 @@ class DeepConfig:
     """CPU threads for torch (0: torch's default)."""
     level: Literal["none", "ground"] = "none"
     """``ground``: take roll and pitch from the road planes of the two raw scans
-    (:mod:`kittiodom.ground_plane`, fitted to their Patchwork++ ground points) and only yaw and
-    translation from the network, as LeGO-LOAM does; ``none``: the network's whole estimate."""
+    (:mod:`kittiodom.ground_plane`, fitted to the Patchwork++ ground points of the cropped scans)
+    and only yaw and translation from the network, as LeGO-LOAM does; ``none``: the network's
+    whole estimate. ``deep+icp`` starts ICP from the levelled estimate (ICP then refines all six
+    degrees of freedom)."""
     level_max_tilt: float = Field(1.0, gt=0)
     """With ``level=ground``: a tilt between the two planes above this (degrees) is not trusted
     and the network's rotation is kept."""
@@ -89,8 +91,8 @@ class DeepICPConfig(DeepConfig):
 @dataclass
 class DeepInput:
     """A preprocessed scan: sampled clouds (float32 (n, 3) / (m, 3), velodyne frame; (K, n, 3) /
-    (K, m, 3) for K samplings of one scan) and, for ``deep+icp``, the ICP estimator's own
-    preprocessed cloud."""
+    (K, m, 3) for K samplings of one scan), for ``deep+icp`` the ICP estimator's own
+    preprocessed cloud, and with ``level=ground`` the scan's levelling rotation."""
 
     nonground: np.ndarray
     ground: np.ndarray
@@ -170,10 +172,15 @@ class DeepEstimator(Estimator):
         fields = {f.name for f in dataclasses.fields(SamplingConfig)}
         self.sampling = SamplingConfig.from_dict({k: v for k, v in first["sampling"].items() if k in fields})
         self.model_config = self.chain[0][0].config
-        from kittiodom.ground_plane import GroundPlaneConfig
+        self.ground_plane = None
+        if c.level == "ground":
+            from kittiodom.ground_plane import GroundPlaneConfig
 
-        self.ground_plane = GroundPlaneConfig(max_range=c.level_max_range, half_width=c.level_half_width,
-                                              max_tilt=c.level_max_tilt)
+            try:
+                self.ground_plane = GroundPlaneConfig(max_range=c.level_max_range, half_width=c.level_half_width,
+                                                      seed_half_width=min(2.0, c.level_half_width))
+            except InputError as exc:
+                raise InputError(f"level_max_range / level_half_width: {exc}") from None
 
     def describe_config(self) -> dict[str, Any]:
         """The configuration, with ``iterations`` the number of iterations actually loaded."""
@@ -251,10 +258,17 @@ class DeepEstimator(Estimator):
         if self.config.level == "ground":
             levels = [c.level for c in (source, target)]
             levelled = False
-            if levels[0] is not None and levels[1] is not None:
+            if levels[0] is None or levels[1] is None:
+                info["level_skipped"] = "no road plane in the " + ("source" if levels[0] is None else "target")
+            else:
                 from kittiodom.ground_plane import with_ground_tilt
 
+                network = T
                 T, levelled = with_ground_tilt(T, levels[0], levels[1], self.config.level_max_tilt)
+                if levelled:
+                    info["network_transformation"] = network
+                else:
+                    info["level_skipped"] = f"the road planes tilt by more than {self.config.level_max_tilt:g}°"
             info["levelled"] = levelled
         return T, info
 
@@ -296,10 +310,12 @@ class DeepICPEstimator(DeepEstimator):
         return frame
 
     def register(self, source: Any, target: Any, init: np.ndarray | None = None) -> Registration:
-        """ICP started from the network's estimate; the network's estimate where ICP finds too few correspondences."""
+        """ICP started from the network's estimate (levelled with ``level=ground``); that estimate
+        where ICP finds too few correspondences."""
         t0 = time.perf_counter()
         src, tgt = _as_input(source), _as_input(target)
-        network, network_info = self._estimate(src, tgt)
+        start, start_info = self._estimate(src, tgt)
+        network = start_info.pop("network_transformation", start)
         clouds = []
         for item in (src, tgt):
             cloud = item.icp
@@ -308,11 +324,13 @@ class DeepICPEstimator(DeepEstimator):
                     raise ValueError("icp_input=voxel needs raw scans (use step / preprocess)")
                 cloud = self.icp.preprocess(np.concatenate([_first_sample(item.nonground), _first_sample(item.ground)]))
             clouds.append(cloud)
-        info: dict[str, Any] = {**network_info, "network_transformation": network}
+        info: dict[str, Any] = {**start_info, "network_transformation": network}
+        if start_info.get("levelled"):
+            info["levelled_transformation"] = start
         try:
-            refined = self.icp.register(clouds[0], clouds[1], init=network)
+            refined = self.icp.register(clouds[0], clouds[1], init=start)
         except ValueError as exc:  # ICP found too few correspondences: keep the network's estimate
             self.icp_failures += 1
-            return Registration(network, seconds=time.perf_counter() - t0, info={**info, "icp_failed": str(exc)})
+            return Registration(start, seconds=time.perf_counter() - t0, info={**info, "icp_failed": str(exc)})
         return Registration(refined.transformation, refined.fitness, refined.inlier_rmse,
                             seconds=time.perf_counter() - t0, info={**info, **refined.info})
