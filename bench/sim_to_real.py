@@ -28,7 +28,6 @@ from kittiodom.estimators.registry import create  # noqa: E402
 from kittiodom.kitti import read_scan  # noqa: E402
 from kittiodom.labels import relative_errors  # noqa: E402
 
-
 LEVELLED: dict[str, list[bool]] = {}
 """Per levelling estimator: whether each of its registrations took the road planes' tilt."""
 
