@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The shipped model's recipe, end to end on a 2-core CPU machine (about 3 h 20 min, estimated from its stages):
+# The shipped model's recipe, end to end on a 2-core CPU machine (about 3 h 35 min, estimated from its stages):
 #   SimKITTI-v1 (simulate) -> shards (prepare) -> the `small` model, 2 hierarchical iterations with
 #   motion augmentation (train, stage 1; the baselines are evaluated beside it) -> 2 more epochs of each iteration at a quarter of the learning
 #   rate, without augmentation (train --init-from, stage 2: the shipped model), beside it the temporal model over stage 1's
@@ -90,7 +90,12 @@ for k in $(seq 1 "$ITERATIONS"); do
   DEEP+=(--estimator "deep:$FINAL" --param "iterations=$k" --param "threads=$THREADS" --label "deep-it$k")
   DEEP+=(--estimator "deep:$FINAL" --param "iterations=$k" --param "samples=$SAMPLES" --param "threads=$THREADS"
          --label "deep-it$k-s$SAMPLES")
+  # roll and pitch from the road planes (deep --param level=ground)
+  DEEP+=(--estimator "deep:$FINAL" --param "iterations=$k" --param level=ground --param "threads=$THREADS"
+         --label "deep-it$k-level")
 done
+DEEP+=(--estimator "deep:$FINAL" --param level=ground --param "samples=$SAMPLES" --param "threads=$THREADS"
+       --label "deep-it$ITERATIONS-s$SAMPLES-level")
 $K evaluate "${DEEP[@]}" --estimator "deep:$RUN" --param "threads=$THREADS" --label deep-stage1 \
   --estimator "deep+icp:$FINAL" --param "threads=$THREADS" --label deep+icp \
   --estimator "deep+icp:$FINAL" --param "threads=$THREADS" --param icp_input=voxel --label deep+icp-voxel \

@@ -27,7 +27,8 @@ def test_recipe_runs_end_to_end_at_toy_size(tmp_path):
                  "done"):
         assert f"== {step}" in out.stdout
     deep = json.loads((work / "eval" / "deep" / "comparison.json").read_text())
-    assert deep["estimators"] == ["deep-it1", "deep-it1-s2", "deep-it2", "deep-it2-s2", "deep-stage1", "deep+icp",
+    assert deep["estimators"] == ["deep-it1", "deep-it1-s2", "deep-it1-level", "deep-it2", "deep-it2-s2",
+                                  "deep-it2-level", "deep-it2-s2-level", "deep-stage1", "deep+icp",
                                   "deep+icp-voxel", "deep+icp-gate0.3"]
     # the shipped stage is stage 1 fine-tuned: it starts from stage 1's weights and trains on
     final = json.loads((work / "model-finetuned" / "run.json").read_text())
