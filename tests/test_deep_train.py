@@ -196,6 +196,34 @@ def test_augment_later_augments_only_the_later_iterations(shards, tmp_path):
     assert ckpt.load(tmp_path / "later" / "iter_2" / "best.pt")["train_config"]["augment_later"] == 1.0
 
 
+def test_later_iterations_can_learn_from_the_truth_moved_by_random_motions(shards, tmp_path, monkeypatch):
+    """``later_prior=truth``: iteration 2's training pairs start from the true motion moved by a
+    random motion, so its residual labels are those motions; iteration 1 and validation unchanged."""
+    from kittiodom.estimators.deep import train as train_module
+    from kittiodom.labels import residual
+    from kittiodom.shards import ShardDataset
+
+    seen = {}
+    original = train_module.Trainer._train_epoch
+
+    def spy(self, net, criterion, optimizer, scaler, loader, codec, labels, priors, *args, **kwargs):
+        seen.setdefault(len(seen) + 1, (np.array(labels), np.array(priors)))
+        return original(self, net, criterion, optimizer, scaler, loader, codec, labels, priors, *args, **kwargs)
+
+    monkeypatch.setattr(train_module.Trainer, "_train_epoch", spy)
+    cfg = default_config("tiny", epochs=1, iterations=2, batch_size=2, later_prior="truth", augment_later=1.0)
+    train(shards, tmp_path / "truth", cfg, val_shards=shards, show_progress=False)
+    (labels1, priors1), (labels2, priors2) = seen[1], seen[2]
+    np.testing.assert_array_equal(priors1, np.broadcast_to(np.eye(4), priors1.shape))
+    np.testing.assert_allclose(priors2, labels2)
+    np.testing.assert_allclose(residual(labels2, [priors2]), np.broadcast_to(np.eye(4), priors2.shape), atol=1e-9)
+    assert len(labels2) == len(ShardDataset(shards).labels)
+    saved = ckpt.load(tmp_path / "truth" / "iter_2" / "best.pt")
+    assert saved["train_config"]["later_prior"] == "truth"
+    with pytest.raises(InputError, match="later_prior=truth needs augment_later"):
+        default_config("tiny", later_prior="truth")
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_mixed_precision_training_and_resume(shards, tmp_path):
     cfg = default_config("tiny", epochs=2, iterations=2, batch_size=2, device="cuda")

@@ -231,6 +231,13 @@ class TrainConfig:
     iterations (σ their spread); None: ``augment``. Residuals on the training pairs are smaller
     than on unseen ones, so augmenting only the later iterations widens what they learn to
     correct without changing iteration 1."""
+    later_prior: Literal["chain", "truth"] = "chain"
+    """What iterations 2 and later start from on the training pairs. ``chain``: the earlier
+    iterations' estimates (the paper's). ``truth``: the true motion moved by a random motion of
+    ``augment_later`` (or ``augment``) times the spread of the chain's residuals, so the residual
+    to learn is that random motion. The earlier iterations fit the training worlds better than
+    unseen ones, and a later iteration trained on their in-sample residuals learns their bias.
+    Validation keeps the chain's estimates."""
     seed: int = Field(0, ge=0, le=2**32 - 1)
     """Random seed."""
     init_from: str | None = None
@@ -246,6 +253,11 @@ class TrainConfig:
     """DataLoader worker processes."""
     device: str = Field("cpu", pattern=DEVICE_PATTERN)
     """``cpu``, ``cuda`` or ``cuda:N``."""
+
+    def __post_init__(self) -> None:
+        later = self.augment if self.augment_later is None else self.augment_later
+        if self.later_prior == "truth" and later <= 0:
+            raise InputError("later_prior=truth needs augment_later > 0 (the random residuals to learn)")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

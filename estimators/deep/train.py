@@ -430,6 +430,8 @@ class Trainer:
             stats = LabelStats.from_dict(self.ds.label_stats)
         else:
             stats = LabelStats.of(residual(labels, [train_priors]))
+            if cfg.later_prior == "truth":
+                train_priors = np.array(labels, dtype=np.float64)
         codec = LabelCodec(cfg.labels, stats)
 
         torch.manual_seed(cfg.seed * 1000 + k)
