@@ -213,7 +213,7 @@ def test_later_iterations_can_learn_from_the_truth_moved_by_random_motions(shard
     monkeypatch.setattr(train_module.Trainer, "_train_epoch", spy)
     cfg = default_config("tiny", epochs=1, iterations=2, batch_size=2, later_prior="truth", augment_later=1.0)
     train(shards, tmp_path / "truth", cfg, val_shards=shards, show_progress=False)
-    (labels1, priors1), (labels2, priors2) = seen[1], seen[2]
+    (_, priors1), (labels2, priors2) = seen[1], seen[2]
     np.testing.assert_array_equal(priors1, np.broadcast_to(np.eye(4), priors1.shape))
     np.testing.assert_allclose(priors2, labels2)
     np.testing.assert_allclose(residual(labels2, [priors2]), np.broadcast_to(np.eye(4), priors2.shape), atol=1e-9)
