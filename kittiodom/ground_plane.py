@@ -25,11 +25,6 @@ from scipy.spatial.transform import Rotation
 
 from kittiodom.errors import InputError
 
-DEFAULT_MAX_TILT = 1.0
-"""Largest tilt (degrees) between two scans' road planes taken as the sensor's (the ``deep``
-estimators' ``level_max_tilt`` default): a frame turns the sensor's roll and pitch by about 0.1°,
-so a larger tilt is a crest, a junction or a bad fit, and the estimate's own rotation stays."""
-
 
 @dataclass(frozen=True)
 class GroundPlaneConfig:
@@ -133,7 +128,7 @@ def level_rotation(normal: np.ndarray) -> np.ndarray:
 
 
 def with_ground_tilt(
-    T: np.ndarray, level_source: np.ndarray, level_target: np.ndarray, max_tilt: float = DEFAULT_MAX_TILT
+    T: np.ndarray, level_source: np.ndarray, level_target: np.ndarray, max_tilt: float
 ) -> tuple[np.ndarray, bool]:
     """The frame-to-frame motion ``T`` (4x4, source → target, velodyne frame) with its roll and
     pitch replaced by the tilt between the two levelled scans.

@@ -145,7 +145,7 @@ def test_ground_levelling_takes_roll_and_pitch_from_the_road_planes(run):
     result = level.register(src, tgt)
     assert result.info["levelled"] and "levelled" not in network.info
     np.testing.assert_array_equal(result.info["network_transformation"], network.transformation)
-    expected, _ = with_ground_tilt(network.transformation, src.level, tgt.level)
+    expected, _ = with_ground_tilt(network.transformation, src.level, tgt.level, level.config.level_max_tilt)
     np.testing.assert_allclose(result.transformation, expected, atol=1e-12)
     assert not np.allclose(result.transformation[:3, :3], network.transformation[:3, :3])
     np.testing.assert_array_equal(result.transformation[:3, 3], network.transformation[:3, 3])
@@ -164,8 +164,8 @@ def test_ground_levelling_takes_roll_and_pitch_from_the_road_planes(run):
     ensemble, ensemble_level = (create(f"deep:{run_dir}", {"samples": "2", **extra}) for extra in ({}, {"level": "ground"}))
     e_src, e_tgt = (ensemble_level.preprocess(p) for p in scans)
     mean = ensemble.register(e_src, e_tgt).transformation
-    np.testing.assert_allclose(ensemble_level.register(e_src, e_tgt).transformation,
-                               with_ground_tilt(mean, e_src.level, e_tgt.level)[0], atol=1e-9)
+    levelled_mean, _ = with_ground_tilt(mean, e_src.level, e_tgt.level, ensemble_level.config.level_max_tilt)
+    np.testing.assert_allclose(ensemble_level.register(e_src, e_tgt).transformation, levelled_mean, atol=1e-9)
     # deep+icp starts ICP from the levelled estimate
     deep_icp = create(f"deep+icp:{run_dir}", {"level": "ground"})
     refined = deep_icp.register(deep_icp.preprocess(scans[0]), deep_icp.preprocess(scans[1]))

@@ -70,7 +70,7 @@ def test_the_ground_tilt_replaces_the_estimates_roll_and_pitch_and_keeps_its_yaw
     T_est = T_true.copy()
     T_est[:3, :3] = wrong
     assert _angle(R_true, wrong) > 0.2
-    out, levelled = with_ground_tilt(T_est, Ls, Lt)
+    out, levelled = with_ground_tilt(T_est, Ls, Lt, max_tilt=1.0)
     assert levelled
     assert _angle(R_true, out[:3, :3]) < 0.002, "the yaw of the tilted estimate differs to second order only"
     assert np.linalg.det(out[:3, :3]) == pytest.approx(1.0)
@@ -78,7 +78,7 @@ def test_the_ground_tilt_replaces_the_estimates_roll_and_pitch_and_keeps_its_yaw
     # a large yaw keeps a proper rotation and its yaw
     big = T_true.copy()
     big[:3, :3] = (Rotation.from_rotvec(np.radians(170.0) * n_target) * Rotation.from_matrix(R_true)).as_matrix()
-    out, levelled = with_ground_tilt(big, Ls, Lt)
+    out, levelled = with_ground_tilt(big, Ls, Lt, max_tilt=1.0)
     assert levelled and _angle(big[:3, :3], out[:3, :3]) < 1e-6
     # planes that disagree by more than max_tilt are not trusted
     steep = level_rotation(Rotation.from_euler("y", 3.0, degrees=True).apply(n_target))
@@ -111,7 +111,7 @@ def test_on_real_kitti_pairs_the_road_planes_give_the_true_roll_and_pitch(frame)
     yaw = Rotation.from_matrix(T_true[:3, :3]).as_euler("zyx")[0]
     yaw_only = T_true.copy()
     yaw_only[:3, :3] = Rotation.from_euler("z", yaw).as_matrix()
-    out, levelled = with_ground_tilt(yaw_only, *levels)
+    out, levelled = with_ground_tilt(yaw_only, *levels, max_tilt=1.0)
     assert levelled
     before, after = _angle(T_true[:3, :3], yaw_only[:3, :3]), _angle(T_true[:3, :3], out[:3, :3])
     assert after < 0.5 * before and after < 0.05, (before, after)

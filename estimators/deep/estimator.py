@@ -64,7 +64,8 @@ class DeepConfig:
     degrees of freedom)."""
     level_max_tilt: float = Field(1.0, gt=0)
     """With ``level=ground``: a tilt between the two planes above this (degrees) is not trusted
-    and the network's rotation is kept."""
+    and the network's rotation is kept. A frame turns the sensor's roll and pitch by about 0.1°,
+    so a larger tilt is a crest, a junction or a bad fit."""
     level_max_range: float = Field(40.0, gt=0)
     """With ``level=ground``: farthest ground point of the plane fit, metres."""
     level_half_width: float = Field(5.0, gt=0)
@@ -178,7 +179,7 @@ class DeepEstimator(Estimator):
 
             try:
                 self.ground_plane = GroundPlaneConfig(max_range=c.level_max_range, half_width=c.level_half_width,
-                                                      seed_half_width=min(2.0, c.level_half_width))
+                                                      seed_half_width=min(GroundPlaneConfig.seed_half_width, c.level_half_width))
             except InputError as exc:
                 raise InputError(f"level_max_range / level_half_width: {exc}") from None
 
