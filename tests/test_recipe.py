@@ -14,31 +14,74 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.slow
-@pytest.mark.skipif(importlib.util.find_spec("torch") is None, reason="the deep model needs PyTorch")
-def test_recipe_runs_end_to_end_at_toy_size(tmp_path):
-    work, report = tmp_path / "work", tmp_path / "report"
+def _run_recipe(work: Path, report: Path, **extra: str) -> subprocess.CompletedProcess:
     env = {**os.environ, "TOY": "1", "KITTIODOM_NO_PROGRESS": "1", "MPLBACKEND": "Agg",
-           "KITTIODOM": str(Path(sys.executable).with_name("kittiodom"))}
+           "KITTIODOM": str(Path(sys.executable).with_name("kittiodom")), **extra}
     out = subprocess.run(["bash", str(ROOT / "scripts" / "simkitti_recipe.sh"), str(work), str(report)], env=env,
                          capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    for step in ("simulate", "prepare", "evaluate-baselines", "train", "finetune", "train-temporal", "evaluate", "report",
-                 "done"):
-        assert f"== {step}" in out.stdout
-    deep = json.loads((work / "eval" / "deep" / "comparison.json").read_text())
-    assert deep["estimators"] == ["deep-it1", "deep-it1-s2", "deep-it1-level", "deep-it2", "deep-it2-s2",
-                                  "deep-it2-level", "deep-it2-s2-level", "deep-stage1", "deep+icp",
-                                  "deep+icp-voxel", "deep+icp-gate0.3"]
-    # the shipped stage is stage 1 fine-tuned: it starts from stage 1's weights and trains on
+    return out
+
+
+def _estimators(folder: Path) -> list[str]:
+    return json.loads((folder / "comparison.json").read_text())["estimators"]
+
+
+BASELINES = ["identity", "constant-velocity", "icp", "icp-from-identity", "icp-gate0.3", "icp-gate0.3-from-identity",
+             "icp-sampled", "icp-sampled-from-identity", "kiss-icp"]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(importlib.util.find_spec("torch") is None, reason="the deep model needs PyTorch")
+def test_recipe_runs_end_to_end_at_toy_size_and_its_split_training_equals_one_run(tmp_path):
+    work, report = tmp_path / "work", tmp_path / "report"
+    out = _run_recipe(work, report)
+    steps = ["simulate", "prepare", "stage1-iteration1", "stage1-iteration2", "stage2-iteration2", "evaluate",
+             "report", "done"]
+    positions = [out.stdout.find(f"== {step} (") for step in steps]
+    assert -1 not in positions and positions == sorted(positions), out.stdout
+    assert "== train-temporal" not in out.stdout  # FULL=1 only
+    assert _estimators(work / "eval" / "baselines") == BASELINES
+    assert _estimators(work / "eval" / "deep-it1") == ["deep-it1", "deep-it1-level", "deep-stage1"]
+    assert _estimators(work / "eval" / "deep") == ["deep-it2", "deep-it2-level", "deep+icp", "deep+icp-voxel",
+                                                   "deep+icp-gate0.3"]
+    # the shipped stage is stage 1 fine-tuned: it starts from stage 1's weights
     final = json.loads((work / "model-finetuned" / "run.json").read_text())
     assert final["complete"] and final["train_config"]["init_from"] == str(work / "model")
-    baselines = json.loads((work / "eval" / "baselines" / "comparison.json").read_text())
-    assert baselines["estimators"] == ["identity", "constant-velocity", "icp", "icp-from-identity", "icp-gate0.3",
-                                       "icp-gate0.3-from-identity", "icp-sampled", "icp-sampled-from-identity",
-                                       "kiss-icp"]
-    temporal = json.loads((work / "eval" / "temporal" / "comparison.json").read_text())
-    assert temporal["estimators"] == ["deep-temporal-fclf", "deep-temporal-posf", "deep-temporal-pref"]
+    assert [it["iteration"] for it in final["iterations"]] == [1, 2]
+    md = (report / "report.md").read_text()
+    assert "deep-it1" in md and "deep-it2" in md and "deep+icp-gate0.3" in md and "kiss-icp" in md
+    assert "[quoted]" in md and "09" in md and "10" in md
+
+    # stage 2 trained as the recipe does it (iteration 1 beside stage 1's iteration 2, then resumed
+    # for iteration 2) holds the same weights as one uninterrupted `train --iterations 2`
+    import torch
+
+    from kittiodom.estimators.deep import checkpoint as ckpt
+
+    one = tmp_path / "one-run"
+    subprocess.run([str(Path(sys.executable).with_name("kittiodom")), "train", "--shards", str(work / "shards" / "train"),
+                    "--val-shards", str(work / "shards" / "val"), "--out", str(one), "--preset", "tiny",
+                    "--iterations", "2", "--epochs", "1", "--lr", "2.5e-4", "--lr-step", "1", "--init-from",
+                    str(work / "model"), "--param", "augment=0", "--param", "ohem_start=1.0", "--threads", "1",
+                    "--seed", "0"], check=True, capture_output=True, env={**os.environ, "KITTIODOM_NO_PROGRESS": "1"})
+    for k in (1, 2):
+        a = ckpt.load(ckpt.iteration_dir(work / "model-finetuned", k) / "best.pt")["model"]
+        b = ckpt.load(ckpt.iteration_dir(one, k) / "best.pt")["model"]
+        assert a.keys() == b.keys()
+        assert all(torch.equal(a[key], b[key]) for key in a), f"iteration {k} differs"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(importlib.util.find_spec("torch") is None, reason="the deep model needs PyTorch")
+def test_full_recipe_adds_the_sampling_ensemble_and_the_temporal_models(tmp_path):
+    work, report = tmp_path / "work", tmp_path / "report"
+    out = _run_recipe(work, report, FULL="1")
+    assert "== train-temporal" in out.stdout
+    assert _estimators(work / "eval" / "deep-it1") == ["deep-it1", "deep-it1-s2", "deep-it1-level", "deep-stage1"]
+    assert _estimators(work / "eval" / "deep") == ["deep-it2", "deep-it2-s2", "deep-it2-level", "deep-it2-s2-level",
+                                                   "deep+icp", "deep+icp-voxel", "deep+icp-gate0.3"]
+    assert _estimators(work / "eval" / "temporal") == ["deep-temporal-fclf", "deep-temporal-posf",
+                                                       "deep-temporal-pref"]
     md = (report / "report.md").read_text()
     assert "## Temporal model" in md and "temporal, PREF, window 5" in md
-    assert "deep-it2" in md and "[quoted]" in md and "09" in md and "10" in md
