@@ -16,7 +16,8 @@
 # `train --iterations 2` would.)
 # FULL=1 adds the sampling ensemble's rows (deep --param samples=8) and the temporal models over
 # stage 1 (train-temporal): the committed report/simkitti holds them.
-# Every step resumes when rerun (finished steps are skipped by the commands themselves).
+# Every step resumes when rerun: finished trainings and evaluations are skipped (FULL=1 after the
+# default recipe trains only the temporal models and evaluates only what changed).
 # Set TOY=1 for the same pipeline at toy size in a minute (what CI runs: tests/test_recipe.py).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -43,6 +44,16 @@ step() { echo "== $* ($(date +%H:%M:%S))"; }
 # a background step's exit status; its log is printed when it failed
 finish() { if ! wait "$1"; then cat "$2"; exit 1; fi; }
 resume_flag() { if [ -f "$1/run.json" ]; then echo --resume; fi; }
+# evaluate_once OUT ARGS...: `evaluate ARGS --out OUT`, unless OUT was already written by the same
+# arguments (an interrupted evaluation resumes by itself; a finished one is not redone)
+evaluate_once() {
+  local out=$1; shift
+  if [ -f "$out.args" ] && [ "$(cat "$out.args")" = "$*" ] && [ -f "$out/comparison.json" ]; then
+    echo "$out: already evaluated with these arguments"; return 0
+  fi
+  $K evaluate "$@" --out "$out"
+  printf '%s' "$*" > "$out.args"
+}
 stage1() {   # stage1 ITERATIONS
   # shellcheck disable=SC2046
   $K train --shards "$SHARDS/train" --val-shards "$SHARDS/val" --out "$RUN" --preset "$PRESET" \
@@ -75,9 +86,8 @@ for v in "icp:" "icp-gate0.3:--param max_correspondence_distance=0.3" \
   # shellcheck disable=SC2206
   ICP+=(--estimator icp $OPTS --label "$NAME" --estimator icp $OPTS --param init=identity --label "$NAME-from-identity")
 done
-$K evaluate --estimator identity --estimator constant-velocity "${ICP[@]}" \
-  --estimator kiss-icp --dataset "$DATA" --sequences 09 10 --out "$EVAL/baselines" --workers 1 \
-  > "$WORK/baselines.log" 2>&1 &
+evaluate_once "$EVAL/baselines" --estimator identity --estimator constant-velocity "${ICP[@]}" \
+  --estimator kiss-icp --dataset "$DATA" --sequences 09 10 --workers 1 > "$WORK/baselines.log" 2>&1 &
 BASE_PID=$!
 
 stage1 1
@@ -100,7 +110,7 @@ fi
 # roll and pitch from the road planes (deep --param level=ground)
 IT1+=(--estimator "deep:$FINAL" --param iterations=1 --param level=ground --param "threads=$THREADS" --label deep-it1-level
       --estimator "deep:$RUN" --param "threads=$THREADS" --label deep-stage1)
-$K evaluate "${IT1[@]}" --dataset "$DATA" --sequences 09 10 --out "$EVAL/deep-it1" --workers 1 \
+evaluate_once "$EVAL/deep-it1" "${IT1[@]}" --dataset "$DATA" --sequences 09 10 --workers 1 \
   > "$WORK/evaluate-iteration1.log" 2>&1 &
 EVAL1_PID=$!
 stage2 2
@@ -116,12 +126,12 @@ if [ "$FULL" = "1" ]; then
   DEEP+=(--estimator "deep:$FINAL" --param level=ground --param "samples=$SAMPLES" --param "threads=$THREADS"
          --label "deep-it2-s$SAMPLES-level")
 fi
-$K evaluate "${DEEP[@]}" \
+evaluate_once "$EVAL/deep" "${DEEP[@]}" \
   --estimator "deep+icp:$FINAL" --param "threads=$THREADS" --label deep+icp \
   --estimator "deep+icp:$FINAL" --param "threads=$THREADS" --param icp_input=voxel --label deep+icp-voxel \
   --estimator "deep+icp:$FINAL" --param "threads=$THREADS" --param icp_input=voxel \
   --param icp_max_correspondence_distance=0.3 --label deep+icp-gate0.3 \
-  --dataset "$DATA" --sequences 09 10 --out "$EVAL/deep" --workers "$WORKERS"
+  --dataset "$DATA" --sequences 09 10 --workers "$WORKERS"
 EVALS=("$EVAL/baselines" "$EVAL/deep-it1" "$EVAL/deep")
 
 if [ "$FULL" = "1" ]; then
@@ -137,7 +147,7 @@ if [ "$FULL" = "1" ]; then
       --threads "$THREADS" $T_EXTRA $T_RESUME
     TEMPORAL_EST+=(--estimator "deep-temporal:$WORK/temporal-$LEVEL" --param "threads=$THREADS" --label "deep-temporal-$LEVEL")
   done
-  $K evaluate "${TEMPORAL_EST[@]}" --dataset "$DATA" --sequences 09 10 --out "$EVAL/temporal" --workers "$WORKERS"
+  evaluate_once "$EVAL/temporal" "${TEMPORAL_EST[@]}" --dataset "$DATA" --sequences 09 10 --workers "$WORKERS"
   EVALS+=("$EVAL/temporal")
 fi
 

@@ -33,7 +33,7 @@ BASELINES = ["identity", "constant-velocity", "icp", "icp-from-identity", "icp-g
 
 @pytest.mark.slow
 @pytest.mark.skipif(importlib.util.find_spec("torch") is None, reason="the deep model needs PyTorch")
-def test_recipe_runs_end_to_end_at_toy_size_and_its_split_training_equals_one_run(tmp_path):
+def test_recipe_runs_end_to_end_at_toy_size_split_training_equals_one_run_and_full_reruns_only_what_changed(tmp_path):
     work, report = tmp_path / "work", tmp_path / "report"
     out = _run_recipe(work, report)
     steps = ["simulate", "prepare", "stage1-iteration1", "stage1-iteration2", "stage2-iteration2", "evaluate",
@@ -71,17 +71,22 @@ def test_recipe_runs_end_to_end_at_toy_size_and_its_split_training_equals_one_ru
         assert a.keys() == b.keys()
         assert all(torch.equal(a[key], b[key]) for key in a), f"iteration {k} differs"
 
-
-@pytest.mark.slow
-@pytest.mark.skipif(importlib.util.find_spec("torch") is None, reason="the deep model needs PyTorch")
-def test_full_recipe_adds_the_sampling_ensemble_and_the_temporal_models(tmp_path):
-    work, report = tmp_path / "work", tmp_path / "report"
+    # FULL=1 over the finished default run: no training or evaluation is redone but those whose rows
+    # change; it adds the sampling ensemble's rows and the temporal models to the report
+    trained = {run: _weights_mtimes(work / run) for run in ("model", "model-finetuned")}
     out = _run_recipe(work, report, FULL="1")
+    assert f"{work / 'eval' / 'baselines'}: already evaluated" in (work / "baselines.log").read_text()
+    assert {run: _weights_mtimes(work / run) for run in trained} == trained
     assert "== train-temporal" in out.stdout
+    assert _estimators(work / "eval" / "baselines") == BASELINES
     assert _estimators(work / "eval" / "deep-it1") == ["deep-it1", "deep-it1-s2", "deep-it1-level", "deep-stage1"]
     assert _estimators(work / "eval" / "deep") == ["deep-it2", "deep-it2-s2", "deep-it2-level", "deep-it2-s2-level",
                                                    "deep+icp", "deep+icp-voxel", "deep+icp-gate0.3"]
     assert _estimators(work / "eval" / "temporal") == ["deep-temporal-fclf", "deep-temporal-posf",
                                                        "deep-temporal-pref"]
     md = (report / "report.md").read_text()
-    assert "## Temporal model" in md and "temporal, PREF, window 5" in md
+    assert "## Temporal model" in md and "temporal, PREF, window 5" in md and "deep-it2-s2-level" in md
+
+
+def _weights_mtimes(run: Path) -> list[int]:
+    return [p.stat().st_mtime_ns for p in sorted(run.glob("iter_*/*.pt"))]
