@@ -18,8 +18,9 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-PACKAGES = ("kittiodom", "numpy", "scipy", "pandas", "matplotlib", "open3d", "kiss-icp", "torch")
-"""The packages whose versions a result depends on."""
+PACKAGES = ("kittiodom", "numpy", "scipy", "pandas", "matplotlib", "open3d", "kiss-icp", "torch", "fpsample",
+            "pypatchworkpp", "h5py")
+"""The packages whose versions a result depends on (the sampled clouds on fpsample and Patchwork++)."""
 
 _PROGRAM_NAMES = ("__main__.py", "kittiodom", "cli.py")
 

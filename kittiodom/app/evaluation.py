@@ -45,7 +45,7 @@ KIND = "evaluate"
 """The output-folder kind of this command (:func:`kittiodom.atomic.claim_output_dir`)."""
 RUN_KIND = "kittiodom-evaluate"
 COMPARISON_KIND = "kittiodom-comparison"
-VERSION_PACKAGES = ("kittiodom", "numpy", "scipy", "open3d", "kiss-icp", "torch")
+VERSION_PACKAGES = ("kittiodom", "numpy", "scipy", "open3d", "kiss-icp", "torch", "fpsample", "pypatchworkpp")
 
 
 @dataclass
