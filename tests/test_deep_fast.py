@@ -244,7 +244,9 @@ def test_set_abstraction_fast_equals_reference(train, with_features):
     if with_features:
         (g1,) = torch.autograd.grad(out1.square().sum(), feats)
         (g2,) = torch.autograd.grad(out2.square().sum(), feats)
-        torch.testing.assert_close(g1, g2, rtol=1e-4, atol=1e-5)
+        # each feature's gradient sums its neighbourhoods' terms in another order on each path:
+        # float32 rounding relative to the gradients' scale (up to about 15 here), not to each entry
+        torch.testing.assert_close(g1, g2, rtol=1e-4, atol=1e-5 * float(g2.abs().max()))
     if train:
         for a, b in zip(fast.buffers(), ref.buffers(), strict=True):
             torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
