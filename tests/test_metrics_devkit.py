@@ -54,7 +54,8 @@ def test_drift_matches_devkit(traj, seq, alignment):
     np.testing.assert_array_equal(seg.length, [e[3] for e in err])
     np.testing.assert_allclose(seg.speed, [e[4] for e in err], rtol=RTOL)
     np.testing.assert_allclose(seg.t_err, [e[2] for e in err], rtol=RTOL)
-    np.testing.assert_allclose(seg.r_err, [e[1] for e in err], rtol=RTOL)
+    # the rotation error is an arccos near 1: tiny angles carry about 1e-15 rad/m of rounding
+    np.testing.assert_allclose(seg.r_err, [e[1] for e in err], rtol=RTOL, atol=1e-14)
     np.testing.assert_allclose(ours.values["t_rel_pct"], port["t_rel_pct"], rtol=RTOL)
     np.testing.assert_allclose(ours.values["r_rel_deg_per_100m"], port["r_rel_deg_per_100m"], rtol=RTOL)
 

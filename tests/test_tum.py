@@ -157,7 +157,7 @@ def test_jittered_missing_unsorted_and_stray_poses(tmp_path, root_00, capsys):
     ref = _metrics(tmp_path / "ref")
     assert got["frames"] == ref["frames"] == 3000
     for key in KEYS:
-        np.testing.assert_allclose(got[key], ref[key], rtol=1e-9, err_msg=key)
+        np.testing.assert_allclose(got[key], ref[key], rtol=1e-8, err_msg=key)  # summation order of the shuffled file
 
 
 def test_tolerance_and_too_few_matches(tmp_path, root_00, capsys):
