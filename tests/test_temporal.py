@@ -105,7 +105,7 @@ def test_a_tiny_configuration_overfits_a_few_windows(setup, tmp_path):
     summary = _train(setup, tmp_path / "t", epochs=60, dropout=0.0, run_length=1)
     errors = [r["val_error"] for r in summary["history"]]
     assert summary["complete"] and len(errors) == 60
-    assert min(errors[-5:]) < errors[0] / 3, (errors[0], errors[-5:])  # 3.7× in a fresh venv, 4× before
+    assert min(errors[-5:]) < errors[0] / 4, (errors[0], errors[-5:])
 
 
 def test_resume_is_exact_and_the_checkpoint_round_trips(setup, tmp_path):
