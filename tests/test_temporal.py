@@ -28,10 +28,10 @@ def setup(tmp_path_factory):
     return shards, base
 
 
-def _train(setup, out, level="fclf", epochs=2, run_length=4, **model):
+def _train(setup, out, level="fclf", epochs=2, run_length=4, batch_size=4, **model):
     shards, base = setup
     cfg = TemporalConfig(level=level, **model)
-    tc = TemporalTrainConfig(epochs=epochs, batch_size=4, lr_step=100, run_length=run_length)
+    tc = TemporalTrainConfig(epochs=epochs, batch_size=batch_size, lr_step=100, run_length=run_length)
     return train_temporal(str(base), shards, out, cfg, tc, val_shards=shards, show_progress=False)
 
 
@@ -102,10 +102,14 @@ def test_gradients_reach_the_temporal_layers_and_not_the_frozen_base(setup, tmp_
 
 
 def test_a_tiny_configuration_overfits_a_few_windows(setup, tmp_path):
-    summary = _train(setup, tmp_path / "t", epochs=60, dropout=0.0, run_length=1)
+    # All 9 windows in one batch: with batches of 4 the batch-norm statistics and the shuffle make
+    # the curve noisy (3.3–5.9× over bases and seeds); full batches give 4.9–5.2× in eval mode.
+    summary = _train(setup, tmp_path / "t", epochs=100, dropout=0.0, run_length=1, batch_size=9)
+    train_errors = [r["train_error"] for r in summary["history"]]
     errors = [r["val_error"] for r in summary["history"]]
-    assert summary["complete"] and len(errors) == 60
-    assert min(errors[-5:]) < errors[0] / 4, (errors[0], errors[-5:])
+    assert summary["complete"] and len(errors) == 100
+    assert min(train_errors[-5:]) < train_errors[0] / 20, (train_errors[0], train_errors[-5:])  # ≥ 62× measured
+    assert min(errors[-5:]) < errors[0] / 4, (errors[0], errors[-5:])  # the running statistics lag the fit
 
 
 def test_resume_is_exact_and_the_checkpoint_round_trips(setup, tmp_path):
