@@ -29,14 +29,11 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def run(tmp_path_factory, one_torch_thread_module):
     root = tmp_path_factory.mktemp("deep_est")
     shards = make_shards(root / "shards", frames=5, nonground=1024, ground=256)
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
     cfg = default_config("tiny", epochs=25, iterations=2, lr=3e-3, lr_step=15, ohem_start=1.0)
     train(shards, root / "run", cfg, val_shards=shards, show_progress=False)
-    torch.set_num_threads(before)
     return shards, root / "run"
 
 

@@ -24,13 +24,10 @@ SCANS = Path(__file__).resolve().parent / "data" / "kitti" / "sequences" / "00" 
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def run(tmp_path_factory, one_torch_thread_module):
     root = tmp_path_factory.mktemp("pretrained")
     shards = make_shards(root / "shards", frames=4, nonground=384, ground=128)
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
     train(shards, root / "run", default_config("tiny", epochs=2, iterations=2, batch_size=2), show_progress=False)
-    torch.set_num_threads(before)
     return shards, root / "run"
 
 

@@ -20,7 +20,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
+def setup(tmp_path_factory, one_torch_thread_module):
     root = tmp_path_factory.mktemp("temporal")
     shards = make_shards(root / "shards", frames=10, nonground=384, ground=128)
     base = root / "base"
