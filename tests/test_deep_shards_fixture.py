@@ -52,39 +52,48 @@ def _frame(rng, world, Q, n, crop=50.0):
 
 def make_shards(
     out: str | Path, frames: int = 6, nonground: int = 512, ground: int = 256, seed: int = 0, sequence: str = "00",
-    labelled: bool = True,
+    labelled: bool = True, sequences: tuple[str, ...] | None = None,
 ) -> Path:
-    """Write a shards folder of ``frames`` frames (``frames − 1`` consecutive pairs) into ``out``."""
+    """Write a shards folder of ``frames`` frames (``frames − 1`` consecutive pairs) into ``out``;
+    with ``sequences``, that many frames of each, each sequence in a world and on a drive of its own."""
     out = Path(out)
     rng = np.random.default_rng(seed)
-    world_ng, world_g = _world(rng)
-    Q = _poses(rng, frames)
-    ng = np.stack([_frame(rng, world_ng, q, nonground) for q in Q])
-    g = np.stack([_frame(rng, world_g, q, ground) for q in Q])
-    name = shard_name(sequence, 0)
     (out / "frames").mkdir(parents=True, exist_ok=True)
-    counts = np.tile([nonground + ground, nonground + ground, ground, nonground, ground], (frames, 1))
-    zeros = np.zeros(frames, np.int64)
-    write_frame_shard(out / "frames" / name, sequence, np.arange(frames), ng, g, counts, zeros, zeros, "test")
-    T = frame_to_frame(Q)
-    if not labelled:
-        T = np.full_like(T, np.nan)
-    P = len(T)
-    vec = to_vector(T) if labelled else np.full((P, 6), np.nan)
-    frames_table = {
-        "sequence": np.array([sequence] * frames, "S2"), "frame": np.arange(frames, dtype=np.int32),
-        "shard": np.zeros(frames, np.int32), "row": np.arange(frames, dtype=np.int32),
-        "repeated": np.zeros(frames, bool),
-    }
-    pairs = {
-        "sequence": np.array([sequence] * P, "S2"), "source_frame": np.arange(P, dtype=np.int32),
-        "target_frame": np.arange(1, P + 1, dtype=np.int32), "source": np.arange(P, dtype=np.int64),
-        "target": np.arange(1, P + 1, dtype=np.int64), "T": T, "vector": vec,
-        "has_label": np.full(P, labelled), "identity": np.zeros(P, bool), "both": np.zeros(P, bool),
-        "rotation_copies": np.zeros(P, np.int32), "translation_copies": np.zeros(P, np.int32),
-        "repeats": np.ones(P, np.int64),
-    }
-    write_index(out / "index.h5", [name], frames_table, pairs)
+    names, frame_tables, pair_tables, vectors = [], [], [], []
+    for shard, seq in enumerate(sequences or (sequence,)):
+        world_ng, world_g = _world(rng)
+        Q = _poses(rng, frames)
+        ng = np.stack([_frame(rng, world_ng, q, nonground) for q in Q])
+        g = np.stack([_frame(rng, world_g, q, ground) for q in Q])
+        name = shard_name(seq, 0)
+        counts = np.tile([nonground + ground, nonground + ground, ground, nonground, ground], (frames, 1))
+        zeros = np.zeros(frames, np.int64)
+        write_frame_shard(out / "frames" / name, seq, np.arange(frames), ng, g, counts, zeros, zeros, "test")
+        T = frame_to_frame(Q)
+        if not labelled:
+            T = np.full_like(T, np.nan)
+        P = len(T)
+        vec = to_vector(T) if labelled else np.full((P, 6), np.nan)
+        first = shard * frames
+        frame_tables.append({
+            "sequence": np.array([seq] * frames, "S2"), "frame": np.arange(frames, dtype=np.int32),
+            "shard": np.full(frames, shard, np.int32), "row": np.arange(frames, dtype=np.int32),
+            "repeated": np.zeros(frames, bool),
+        })
+        pair_tables.append({
+            "sequence": np.array([seq] * P, "S2"), "source_frame": np.arange(P, dtype=np.int32),
+            "target_frame": np.arange(1, P + 1, dtype=np.int32), "source": np.arange(P, dtype=np.int64) + first,
+            "target": np.arange(1, P + 1, dtype=np.int64) + first, "T": T, "vector": vec,
+            "has_label": np.full(P, labelled), "identity": np.zeros(P, bool), "both": np.zeros(P, bool),
+            "rotation_copies": np.zeros(P, np.int32), "translation_copies": np.zeros(P, np.int32),
+            "repeats": np.ones(P, np.int64),
+        })
+        names.append(name)
+        vectors.append(vec)
+    frames_table = {k: np.concatenate([t[k] for t in frame_tables]) for k in frame_tables[0]}
+    pairs = {k: np.concatenate([t[k] for t in pair_tables]) for k in pair_tables[0]}
+    write_index(out / "index.h5", names, frames_table, pairs)
+    vec = np.concatenate(vectors)
     stats = {"mean": vec.mean(0).tolist(), "std": vec.std(0).tolist()} if labelled else \
         {"mean": [0.0] * 6, "std": [1.0] * 6}
     write_manifest(out, {
@@ -92,7 +101,7 @@ def make_shards(
         "sampling": {"name": f"{nonground}+{ground}", "nonground": nonground, "ground": ground, "split": True,
                      "crop": 50.0, "fps_height": 6, "ground_params": {}},
         "label_stats": stats,
-        "sequences": {sequence: {"Tr": np.eye(4).tolist(), "has_poses": labelled}},
+        "sequences": {seq: {"Tr": np.eye(4).tolist(), "has_poses": labelled} for seq in (sequences or (sequence,))},
     })
     return out
 
@@ -109,3 +118,11 @@ def test_fixture_shards_read_back(tmp_path):
     moved = p.source_nonground @ p.T[:3, :3].T + p.T[:3, 3]
     assert np.median(tree.query(moved)[0]) < 0.7 * np.median(tree.query(p.source_nonground)[0])
     assert p.T[0, 3] < -0.5  # the sensor moves forward about 1 m, so points move backwards
+
+
+def test_fixture_shards_of_several_sequences(tmp_path):
+    ds = ShardDataset(make_shards(tmp_path / "s", frames=4, nonground=256, ground=64, sequences=("00", "01")))
+    assert len(ds) == 6 and list(ds.pair_table["sequence"].astype(str)) == ["00"] * 3 + ["01"] * 3
+    a, b = ds.pair(2), ds.pair(3)
+    assert (a.sequence, a.target_frame, b.sequence, b.source_frame) == ("00", 3, "01", 0)
+    assert not np.allclose(a.target_nonground, b.source_nonground)

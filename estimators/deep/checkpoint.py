@@ -160,11 +160,16 @@ def trained_iterations(run_dir: str | os.PathLike) -> int:
     while True:
         folder = iteration_dir(run_dir, k + 1)
         last = folder / "last.pt"
-        if not last.is_file():  # an exported (inference-only) run keeps best.pt alone, marked complete
-            last = folder / "best.pt"
-            if not last.is_file() or not load(last).get("exported"):
+        if not last.is_file():  # an exported (inference-only) run, or an iteration kept from another run,
+            last = folder / "best.pt"  # keeps best.pt alone, marked complete
+            if not last.is_file():
                 return k
-        if not load(last).get("complete"):
+            payload = load(last)
+            if not (payload.get("exported") or payload.get("kept_from")):
+                return k
+        else:
+            payload = load(last)
+        if not payload.get("complete"):
             return k
         k += 1
 

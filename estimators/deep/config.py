@@ -238,6 +238,13 @@ class TrainConfig:
     to learn is that random motion. The earlier iterations fit the training worlds better than
     unseen ones, and a later iteration trained on their in-sample residuals learns their bias.
     Validation keeps the chain's estimates."""
+    crossfit: tuple[str, ...] = ()
+    """Cross-fitting (not in the paper; ``--crossfit RUN …``): run folders whose iterations
+    1..k−1 give the training pairs' priors of iteration k ≥ 2 instead of this run's own earlier
+    iterations. Each pair takes the prior of the first run that did not train on the pair's
+    sequence, so iteration k learns residuals like those on unseen worlds rather than the
+    in-sample ones, whose bias it would otherwise learn. Validation keeps this run's chain.
+    Empty: the paper's in-sample chain."""
     seed: int = Field(0, ge=0, le=2**32 - 1)
     """Random seed."""
     init_from: str | None = None
@@ -247,6 +254,10 @@ class TrainConfig:
     init_iterations: int = Field(0, ge=0, le=20)
     """With ``init_from``: start only iterations 1..N from it (later ones from scratch); 0: every
     iteration the source has finished."""
+    keep_iterations: int = Field(0, ge=0, le=20)
+    """With ``init_from``: iterations 1..N *are* the source run's best networks, copied as they
+    are and not trained again; this run trains iterations N+1 and later on top of them (e.g. a
+    new iteration 2 over the shipped iteration 1). 0: none kept."""
     amp: bool = True
     """Mixed precision (float16 autocast + gradient scaling); only used on CUDA."""
     num_workers: int = Field(0, ge=0, le=256)
@@ -258,6 +269,13 @@ class TrainConfig:
         later = self.augment if self.augment_later is None else self.augment_later
         if self.later_prior == "truth" and later <= 0:
             raise InputError("later_prior=truth needs augment_later > 0 (the random residuals to learn)")
+        if self.keep_iterations and self.init_from is None:
+            raise InputError("keep_iterations needs --init-from (the run whose iterations are kept)")
+        if self.keep_iterations >= self.iterations:
+            raise InputError(f"keep_iterations={self.keep_iterations} leaves nothing to train with "
+                             f"--iterations {self.iterations}")
+        if self.crossfit and self.later_prior == "truth":
+            raise InputError("crossfit and later_prior=truth both set the later iterations' priors; give one")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -107,12 +107,15 @@ RESUME_IGNORED = ("device", "num_workers", "iterations")
 """Training settings that may change on ``--resume`` (where it runs, and how many iterations in all)."""
 
 
+def _plain(value: Any) -> Any:
+    """``value`` as JSON reads it back: tuples (a checkpoint, a fresh config) and lists (run.json) alike."""
+    return json.loads(json.dumps(value, default=str))
+
+
 def check_checkpoint(payload: dict, k: int, run: dict, path: Path) -> None:
     """Refuse a checkpoint in ``iter_K`` of a run folder that is not this run's iteration ``k``: one of
     another iteration, preset, sampling or training configuration (a file copied in from elsewhere)."""
-    def norm(value):  # tuples (checkpoint) and lists (run.json) alike
-        return json.loads(json.dumps(value, default=str))
-
+    norm = _plain
     payload = {key: norm(payload.get(key)) for key in ("iteration", "model_config", "sampling", "train_config")}
     run = {key: norm(run.get(key)) for key in ("model_config", "sampling", "train_config")}
     if payload.get("iteration") != k:
@@ -185,18 +188,43 @@ def _loader(dataset, batch_size: int, shuffle_seed: int | None, workers: int) ->
 
 
 def chain_priors(
-    chain: Chain, ds, batch_size: int, device: torch.device, workers: int, desc: str, show: bool = True
+    chain: Chain, ds, batch_size: int, device: torch.device, workers: int, desc: str, show: bool = True,
+    indices: np.ndarray | None = None, out: np.ndarray | None = None,
 ) -> np.ndarray:
-    """``T̂_K ⋯ T̂_1`` for every pair of ``ds`` (len, 4, 4); identities for an empty chain."""
+    """``T̂_K ⋯ T̂_1`` for every pair of ``ds`` (len, 4, 4); identities for an empty chain.
+
+    With ``indices`` only those pairs are estimated, written into ``out`` (identities elsewhere
+    when ``out`` is None)."""
+    from torch.utils.data import Subset
+
     from kittiodom.torch_data import TorchPairs
 
-    out = np.broadcast_to(np.eye(4), (len(ds), 4, 4)).copy()
+    if out is None:
+        out = np.broadcast_to(np.eye(4), (len(ds), 4, 4)).copy()
     if not chain:
         return out
-    loader = _loader(TorchPairs(ds, expand_repeats=False), batch_size, None, workers)
+    pairs = TorchPairs(ds, expand_repeats=False)
+    if indices is not None:
+        pairs = Subset(pairs, [int(i) for i in indices])
+    loader = _loader(pairs, batch_size, None, workers)
     for batch in progress(loader, desc, unit="batch") if show else loader:
         out[batch["index"].numpy()] = predict(chain, _batch_clouds(batch, device, None))
     return out
+
+
+def run_sequences(run_dir: Path, run: dict) -> set[str]:
+    """The sequences a training run learned from: ``train_sequences`` of its ``run.json``, or for
+    a run written before that field the sequences of the shards folder it names."""
+    if run.get("train_sequences") is not None:
+        return {str(s) for s in run["train_sequences"]}
+    from kittiodom.shards import read_manifest
+
+    if not run.get("shards"):
+        raise InputError("the run records neither its training sequences nor its shards", run_dir / ckpt.RUN_FILE)
+    try:
+        return set(read_manifest(run["shards"])["sequences"])
+    except InputError as exc:
+        raise InputError(f"cannot tell which sequences the run trained on: {exc}", run_dir / ckpt.RUN_FILE) from None
 
 
 def _rng_state(device: torch.device) -> dict:
@@ -235,7 +263,7 @@ def _compare_configs(saved: dict, wanted: dict, where: Path) -> None:
     for key in sorted(set(saved) | set(wanted)):
         if key in ignore:
             continue
-        if saved.get(key) != wanted.get(key):
+        if _plain(saved.get(key)) != _plain(wanted.get(key)):
             raise InputError(
                 f"cannot resume: {key} is {saved.get(key)!r} in the run but {wanted.get(key)!r} was asked", where
             )
@@ -292,6 +320,7 @@ class Trainer:
         self.epochs_run = 0
         self.show_progress = show_progress and self.main
         self.init_dir, self.init_iterations = self._init_source()
+        self.crossfit = self._crossfit_sources()
         self._prepare_out(resume)
 
     def _init_source(self) -> tuple[Path | None, int]:
@@ -322,7 +351,47 @@ class Trainer:
         if wanted > finished:
             raise InputError(f"--param init_iterations={wanted}, but the run has {finished} finished "
                              "iteration(s)", src)
+        if self.config.keep_iterations > finished:
+            raise InputError(f"--param keep_iterations={self.config.keep_iterations}, but the run has "
+                             f"{finished} finished iteration(s)", src)
         return src, wanted
+
+    def _crossfit_sources(self) -> list[tuple[Path, np.ndarray]]:
+        """``crossfit``'s run folders, each with the training pairs it gives priors for (those of
+        sequences it did not train on, and not claimed by an earlier run), checked before anything
+        is written."""
+        if not self.config.crossfit:
+            return []
+        from kittiodom.estimators.deep import pretrained
+
+        sequences = self.ds.pair_table["sequence"].astype(str)
+        unclaimed = np.ones(len(sequences), dtype=bool)
+        sources = []
+        need = self.config.iterations - 1
+        for spec in self.config.crossfit:
+            src = pretrained.run_dir(spec)
+            run = ckpt.read_run(src)
+            where = src / ckpt.RUN_FILE
+            if ModelConfig.from_dict(run["model_config"]) != self.model_config:
+                raise InputError(f"--crossfit: the run is of preset {run['model_config'].get('name')!r}, "
+                                 f"this one of {self.model_config.name!r}", where)
+            if run.get("sampling") != self.sampling:
+                raise InputError(f"--crossfit: the run was trained on sampling "
+                                 f"{(run.get('sampling') or {}).get('name')!r}, these shards are "
+                                 f"{self.sampling.get('name')!r}", where)
+            finished = ckpt.trained_iterations(src)
+            if finished < need:
+                raise InputError(f"--crossfit: the run has {finished} finished iteration(s); the priors of "
+                                 f"iteration {self.config.iterations} need {need}", src)
+            held_out = ~np.isin(sequences, sorted(run_sequences(src, run)))
+            mine = held_out & unclaimed
+            unclaimed &= ~held_out
+            sources.append((src, np.flatnonzero(mine)))
+        if unclaimed.any():
+            missing = ", ".join(sorted(set(sequences[unclaimed])))
+            raise InputError(f"--crossfit: every run trained on sequence(s) {missing}, so no run can give "
+                             "their pairs an out-of-sample prior")
+        return sources
 
     # --- run folder -----------------------------------------------------------------------------
 
@@ -367,6 +436,7 @@ class Trainer:
                 "sampling": self.sampling,
                 "shards": self.shards_path,
                 "val_shards": self.val_path,
+                "train_sequences": sorted({str(s) for s in self.ds.pair_table["sequence"].astype(str)}),
                 "iterations": [],
                 "complete": False,
             }
@@ -393,18 +463,65 @@ class Trainer:
         """Train every iteration (skipping finished ones); returns the run summary."""
         chain: Chain = []
         for k in range(1, self.config.iterations + 1):
-            finished = self._train_iteration(k, chain)
-            if not finished:
-                return self.summary
+            if k <= self.config.keep_iterations:
+                self._keep_iteration(k)
+            else:
+                finished = self._train_iteration(k, chain)
+                if not finished:
+                    return self.summary
             if self.ddp is not None:
                 self.ddp.barrier()  # rank 0 has written best.pt
             best_path = ckpt.iteration_dir(self.out, k) / "best.pt"
             payload = ckpt.load(best_path)
-            check_checkpoint(payload, k, self.summary, best_path)
+            if k <= self.config.keep_iterations:
+                if payload.get("iteration") != k or not payload.get("kept_from"):
+                    raise InputError(f"not iteration {k} kept from --init-from (a file copied in?)", best_path)
+            else:
+                check_checkpoint(payload, k, self.summary, best_path)
             chain.append(ckpt.build_model(payload, self.device))
         self.summary["complete"] = True
         self._write_summary()
         return self.summary
+
+    def _keep_iteration(self, k: int) -> None:
+        """Copy the ``init_from`` run's best network of iteration ``k`` into this run, as it is
+        (``keep_iterations``); its figures are the source's."""
+        it_dir = ckpt.iteration_dir(self.out, k)
+        if (it_dir / "best.pt").is_file() or not self.main:
+            return
+        source = ckpt.iteration_dir(self.init_dir, k) / "best.pt"
+        payload = ckpt.load(source)
+        if payload.get("iteration") != k:
+            raise InputError(f"--init-from: the checkpoint is of iteration {payload.get('iteration')!r}, not {k}",
+                             source)
+        for key in ("optimizer", "scheduler", "scaler", "rng", "rng_ranks"):
+            payload.pop(key, None)
+        payload.update(complete=True, kept_from=str(source.resolve()))
+        it_dir.mkdir(parents=True, exist_ok=True)
+        if (source.parent / "metrics.csv").is_file():
+            write_text(it_dir / "metrics.csv", (source.parent / "metrics.csv").read_text())
+        ckpt.save(it_dir / "best.pt", payload)
+        entries = [e for e in ckpt.read_run(self.init_dir).get("iterations", []) if e.get("iteration") == k]
+        entry = dict(entries[0]) if entries else {"iteration": k, "stats": payload.get("stats")}
+        entry["kept_from"] = str(source.resolve())
+        its = [e for e in self.summary["iterations"] if e["iteration"] != k] + [entry]
+        self.summary["iterations"] = sorted(its, key=lambda e: e["iteration"])
+        self._write_summary()
+
+    def _train_priors(self, k: int, chain: Chain, show: bool) -> np.ndarray:
+        """The priors of iteration ``k``'s training pairs: this run's chain, or with ``crossfit``
+        each pair's held-out run's iterations 1..k−1."""
+        bs, workers = self.config.batch_size, self.config.num_workers
+        if k == 1 or not self.crossfit:
+            return chain_priors(chain, self.ds, bs, self.device, workers, f"iter {k}: earlier estimates", show)
+        out = np.broadcast_to(np.eye(4), (len(self.ds), 4, 4)).copy()
+        for src, indices in self.crossfit:
+            if len(indices) == 0:
+                continue
+            other, _ = ckpt.load_chain(src, k - 1, self.device)
+            chain_priors(other, self.ds, bs, self.device, workers, f"iter {k}: held-out estimates ({src.name})",
+                         show, indices=indices, out=out)
+        return out
 
     def _train_iteration(self, k: int, chain: Chain) -> bool:
         cfg = self.config
@@ -421,7 +538,7 @@ class Trainer:
                 return True
         bs, workers = cfg.batch_size, cfg.num_workers
         show = self.show_progress
-        train_priors = chain_priors(chain, self.ds, bs, self.device, workers, f"iter {k}: earlier estimates", show)
+        train_priors = self._train_priors(k, chain, show)
         val_priors = None
         if self.val is not None:
             val_priors = chain_priors(chain, self.val, bs, self.device, workers, f"iter {k}: earlier (val)", show)
