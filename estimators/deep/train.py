@@ -487,20 +487,21 @@ class Trainer:
         """Copy the ``init_from`` run's best network of iteration ``k`` into this run, as it is
         (``keep_iterations``); its figures are the source's."""
         it_dir = ckpt.iteration_dir(self.out, k)
-        if (it_dir / "best.pt").is_file() or not self.main:
+        if not self.main:
             return
         source = ckpt.iteration_dir(self.init_dir, k) / "best.pt"
         payload = ckpt.load(source)
         if payload.get("iteration") != k:
             raise InputError(f"--init-from: the checkpoint is of iteration {payload.get('iteration')!r}, not {k}",
                              source)
-        for key in ("optimizer", "scheduler", "scaler", "rng", "rng_ranks"):
-            payload.pop(key, None)
-        payload.update(complete=True, kept_from=str(source.resolve()))
-        it_dir.mkdir(parents=True, exist_ok=True)
-        if (source.parent / "metrics.csv").is_file():
-            write_text(it_dir / "metrics.csv", (source.parent / "metrics.csv").read_text())
-        ckpt.save(it_dir / "best.pt", payload)
+        if not (it_dir / "best.pt").is_file():
+            for key in ("optimizer", "scheduler", "scaler", "rng", "rng_ranks"):
+                payload.pop(key, None)
+            payload.update(complete=True, kept_from=str(source.resolve()))
+            it_dir.mkdir(parents=True, exist_ok=True)
+            if (source.parent / "metrics.csv").is_file():
+                write_text(it_dir / "metrics.csv", (source.parent / "metrics.csv").read_text())
+            ckpt.save(it_dir / "best.pt", payload)
         entries = [e for e in ckpt.read_run(self.init_dir).get("iterations", []) if e.get("iteration") == k]
         entry = dict(entries[0]) if entries else {"iteration": k, "stats": payload.get("stats")}
         entry["kept_from"] = str(source.resolve())
