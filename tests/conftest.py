@@ -62,3 +62,18 @@ def one_torch_thread_module():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture
+def cli_refuses(capsys):
+    """``cli_refuses(argv, message, out)``: ``kittiodom ARGV`` exits 2 with one line of error that
+    contains ``message``, and writes nothing at ``out``."""
+    from kittiodom.app.cli import main
+
+    def check(argv: list[str], message: str, out: Path) -> None:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err
+        assert not out.exists(), out
+
+    return check

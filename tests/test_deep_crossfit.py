@@ -7,7 +7,6 @@ torch = pytest.importorskip("torch")
 
 from test_deep_shards_fixture import make_shards  # noqa: E402
 
-from kittiodom.app.cli import main  # noqa: E402
 from kittiodom.errors import InputError  # noqa: E402
 from kittiodom.estimators.deep import checkpoint as ckpt  # noqa: E402
 from kittiodom.estimators.deep import train as train_module  # noqa: E402
@@ -75,7 +74,7 @@ def test_crossfit_gives_each_pair_the_prior_of_the_run_that_never_saw_its_world(
     assert again["complete"]
 
 
-def test_crossfit_refuses_runs_that_leave_a_world_without_a_held_out_prior(data, tmp_path, capsys):
+def test_crossfit_refuses_runs_that_leave_a_world_without_a_held_out_prior(data, tmp_path, cli_refuses):
     both, runs = data
     with pytest.raises(InputError, match=r"every run trained on sequence\(s\) 01"):
         train(both, tmp_path / "a", default_config("tiny", epochs=1, iterations=2, crossfit=(str(runs["01"]),)),
@@ -91,10 +90,7 @@ def test_crossfit_refuses_runs_that_leave_a_world_without_a_held_out_prior(data,
     ]
     for i, (extra, message) in enumerate(cases):
         out = tmp_path / f"bad{i}"
-        assert main(base + ["--out", str(out)] + extra) == 2, extra
-        err = capsys.readouterr().err
-        assert message in err and err.count("\n") == 1, err
-        assert not out.exists()
+        cli_refuses(base + ["--out", str(out)] + extra, message, out)
 
 
 def test_keep_iterations_builds_a_new_iteration_on_a_finished_runs_first(data, tmp_path, spy):

@@ -132,7 +132,7 @@ def _parameters(path):
     return {k: v for k, v in model.items() if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))}
 
 
-def test_fine_tuning_starts_from_the_source_runs_weights(shards, tmp_path, capsys):
+def test_fine_tuning_starts_from_the_source_runs_weights(shards, tmp_path, cli_refuses):
     """``init_from``: each iteration starts from the source run's best weights of that iteration, so a
     fine-tune at a vanishing learning rate keeps them, and a run from scratch does not."""
     src = tmp_path / "src"
@@ -163,10 +163,7 @@ def test_fine_tuning_starts_from_the_source_runs_weights(shards, tmp_path, capsy
     ]
     for i, (extra, message) in enumerate(cases):
         out = tmp_path / f"bad{i}"
-        assert main(base + ["--out", str(out)] + extra) == 2, extra
-        err = capsys.readouterr().err
-        assert message in err and err.count("\n") == 1, err
-        assert not out.exists()
+        cli_refuses(base + ["--out", str(out)] + extra, message, out)
 
 
 def test_fine_tuning_may_change_the_loss_mode(shards, tmp_path):

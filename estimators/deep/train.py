@@ -329,18 +329,8 @@ class Trainer:
         spec = self.config.init_from
         if spec is None:
             return None, 0
-        from kittiodom.estimators.deep import pretrained
-
-        src = pretrained.run_dir(spec)
-        run = ckpt.read_run(src)
+        src, run = self._source_run(spec, "--init-from")
         where = src / ckpt.RUN_FILE
-        if ModelConfig.from_dict(run["model_config"]) != self.model_config:
-            raise InputError(f"--init-from: the run is of preset {run['model_config'].get('name')!r}, "
-                             f"this one of {self.model_config.name!r}", where)
-        if run.get("sampling") != self.sampling:
-            raise InputError(f"--init-from: the run was trained on sampling "
-                             f"{(run.get('sampling') or {}).get('name')!r}, these shards are "
-                             f"{self.sampling.get('name')!r}", where)
         if run["train_config"].get("labels") != self.config.labels:
             raise InputError(f"--init-from: the run's labels are {run['train_config'].get('labels')!r}, "
                              f"this run's {self.config.labels!r}", where)
@@ -356,29 +346,35 @@ class Trainer:
                              f"{finished} finished iteration(s)", src)
         return src, wanted
 
+    def _source_run(self, spec: str, option: str) -> tuple[Path, dict]:
+        """The run folder ``spec`` names (a path or ``pretrained[:NAME]``) and its ``run.json``,
+        refused in one line naming ``option`` unless it is of this run's preset and sampling."""
+        from kittiodom.estimators.deep import pretrained
+
+        src = pretrained.run_dir(spec)
+        run = ckpt.read_run(src)
+        where = src / ckpt.RUN_FILE
+        if ModelConfig.from_dict(run["model_config"]) != self.model_config:
+            raise InputError(f"{option}: the run is of preset {run['model_config'].get('name')!r}, "
+                             f"this one of {self.model_config.name!r}", where)
+        if run.get("sampling") != self.sampling:
+            raise InputError(f"{option}: the run was trained on sampling "
+                             f"{(run.get('sampling') or {}).get('name')!r}, these shards are "
+                             f"{self.sampling.get('name')!r}", where)
+        return src, run
+
     def _crossfit_sources(self) -> list[tuple[Path, np.ndarray]]:
         """``crossfit``'s run folders, each with the training pairs it gives priors for (those of
         sequences it did not train on, and not claimed by an earlier run), checked before anything
         is written."""
         if not self.config.crossfit:
             return []
-        from kittiodom.estimators.deep import pretrained
-
         sequences = self.ds.pair_table["sequence"].astype(str)
         unclaimed = np.ones(len(sequences), dtype=bool)
         sources = []
         need = self.config.iterations - 1
         for spec in self.config.crossfit:
-            src = pretrained.run_dir(spec)
-            run = ckpt.read_run(src)
-            where = src / ckpt.RUN_FILE
-            if ModelConfig.from_dict(run["model_config"]) != self.model_config:
-                raise InputError(f"--crossfit: the run is of preset {run['model_config'].get('name')!r}, "
-                                 f"this one of {self.model_config.name!r}", where)
-            if run.get("sampling") != self.sampling:
-                raise InputError(f"--crossfit: the run was trained on sampling "
-                                 f"{(run.get('sampling') or {}).get('name')!r}, these shards are "
-                                 f"{self.sampling.get('name')!r}", where)
+            src, run = self._source_run(spec, "--crossfit")
             finished = ckpt.trained_iterations(src)
             if finished < need:
                 raise InputError(f"--crossfit: the run has {finished} finished iteration(s); the priors of "
