@@ -122,3 +122,27 @@ def test_keep_iterations_builds_a_new_iteration_on_a_finished_runs_first(data, t
         train(both, tmp_path / "bad", default_config("tiny", iterations=4, keep_iterations=3, init_from=str(src)),
               show_progress=False)
     assert not (tmp_path / "bad").exists()
+
+
+def test_a_run_written_before_these_settings_existed_still_resumes(data, tmp_path):
+    """Its run.json and checkpoints lack ``crossfit`` and ``keep_iterations``: they count as the
+    defaults it trained with, so ``--resume`` continues it, and a changed setting is still refused."""
+    import json
+
+    both, _ = data
+    run = tmp_path / "old"
+    cfg = default_config("tiny", epochs=2, iterations=1, batch_size=2)
+    train(both, run, cfg, show_progress=False, stop_after=1)
+    summary = json.loads((run / "run.json").read_text())
+    for key in ("crossfit", "keep_iterations"):
+        del summary["train_config"][key]
+    (run / "run.json").write_text(json.dumps(summary))
+    for name in ("last.pt", "best.pt"):
+        payload = ckpt.load(run / "iter_1" / name)
+        for key in ("crossfit", "keep_iterations"):
+            del payload["train_config"][key]
+        ckpt.save(run / "iter_1" / name, payload)
+    with pytest.raises(InputError, match="cannot resume: batch_size is 2 in the run but 4 was asked"):
+        train(both, run, default_config("tiny", epochs=2, iterations=1, batch_size=4), resume=True,
+              show_progress=False)
+    assert train(both, run, cfg, resume=True, show_progress=False)["complete"]

@@ -112,6 +112,22 @@ def _plain(value: Any) -> Any:
     return json.loads(json.dumps(value, default=str))
 
 
+def _differing(saved: dict, wanted: dict) -> list[str]:
+    """Training settings that differ between a saved configuration and a wanted one, but for
+    :data:`RESUME_IGNORED`. A setting either lacks (a run or checkpoint written before the setting
+    existed) counts as its default, which is what that run trained with."""
+    defaults = TrainConfig().to_dict()
+    out = []
+    for key in sorted(set(saved) | set(wanted)):
+        if key in RESUME_IGNORED:
+            continue
+        old = saved[key] if key in saved else defaults.get(key)
+        new = wanted[key] if key in wanted else defaults.get(key)
+        if _plain(old) != _plain(new):
+            out.append(key)
+    return out
+
+
 def check_checkpoint(payload: dict, k: int, run: dict, path: Path) -> None:
     """Refuse a checkpoint in ``iter_K`` of a run folder that is not this run's iteration ``k``: one of
     another iteration, preset, sampling or training configuration (a file copied in from elsewhere)."""
@@ -130,10 +146,11 @@ def check_checkpoint(payload: dict, k: int, run: dict, path: Path) -> None:
                          f"{(payload.get('sampling') or {}).get('name')!r}, the run on "
                          f"{run['sampling'].get('name')!r} (a checkpoint of another run?)", path)
     saved, wanted = payload.get("train_config") or {}, run["train_config"]
-    for key in sorted(set(saved) | set(wanted)):
-        if key not in RESUME_IGNORED and saved.get(key) != wanted.get(key):
-            raise InputError(f"cannot resume: the checkpoint has {key} = {saved.get(key)!r}, the run "
-                             f"{wanted.get(key)!r} (a checkpoint of another run?)", path)
+    differing = _differing(saved, wanted)
+    if differing:
+        key = differing[0]
+        raise InputError(f"cannot resume: the checkpoint has {key} = {saved.get(key)!r}, the run "
+                         f"{wanted.get(key)!r} (a checkpoint of another run?)", path)
 
 
 def diverged(desc: str, loss: torch.Tensor, names: Sequence[str], lr: float, what: str, hint: str = "") -> KittiodomError:
@@ -259,14 +276,12 @@ def _tensorboard(log_dir: Path):
 
 
 def _compare_configs(saved: dict, wanted: dict, where: Path) -> None:
-    ignore = set(RESUME_IGNORED)  # more (or fewer) iterations may be asked on resume
-    for key in sorted(set(saved) | set(wanted)):
-        if key in ignore:
-            continue
-        if _plain(saved.get(key)) != _plain(wanted.get(key)):
-            raise InputError(
-                f"cannot resume: {key} is {saved.get(key)!r} in the run but {wanted.get(key)!r} was asked", where
-            )
+    differing = _differing(saved, wanted)  # more (or fewer) iterations may be asked on resume
+    if differing:
+        key = differing[0]
+        raise InputError(
+            f"cannot resume: {key} is {saved.get(key)!r} in the run but {wanted.get(key)!r} was asked", where
+        )
 
 
 def _summary_row(history: list[dict], best_epoch: int | None) -> dict:
