@@ -114,8 +114,23 @@ def test_keep_iterations_builds_a_new_iteration_on_a_finished_runs_first(data, t
     assert weights and all(torch.allclose(new2[n], src2[n], atol=1e-6) for n in weights)
     chain, payloads = ckpt.load_chain(tmp_path / "new")  # what `deep:RUN` loads
     assert len(chain) == 2 and [p["iteration"] for p in payloads] == [1, 2]
-    with pytest.raises(InputError, match="keep_iterations needs --init-from"):
+    # keep_from: iteration 1 kept from one run, iteration 2 started from another's
+    other = tmp_path / "other"
+    train(both, other, default_config("tiny", epochs=1, iterations=2, batch_size=2, seed=7), show_progress=False)
+    spy.clear()
+    mixed = default_config("tiny", epochs=1, iterations=2, batch_size=2, lr=1e-12, init_from=str(other),
+                           keep_from=str(src), keep_iterations=1)
+    train(both, tmp_path / "mixed", mixed, show_progress=False)
+    kept = ckpt.load(tmp_path / "mixed" / "iter_1" / "best.pt")
+    assert all(torch.equal(kept["model"][n], original["model"][n]) for n in original["model"])
+    np.testing.assert_allclose(spy[0][1], _priors_of(src, ShardDataset(both)), atol=1e-9)
+    mixed2, other2 = (ckpt.load(r / "iter_2" / "best.pt")["model"] for r in (tmp_path / "mixed", other))
+    assert all(torch.allclose(mixed2[n], other2[n], atol=1e-6) for n in weights)
+    assert not all(torch.allclose(mixed2[n], src2[n], atol=1e-3) for n in weights)
+    with pytest.raises(InputError, match="keep_iterations needs --init-from or keep_from"):
         default_config("tiny", iterations=2, keep_iterations=1)
+    with pytest.raises(InputError, match="keep_from names the run whose iterations keep_iterations keeps"):
+        default_config("tiny", iterations=2, keep_from=str(src))
     with pytest.raises(InputError, match="keep_iterations=2 leaves nothing to train"):
         default_config("tiny", iterations=2, keep_iterations=2, init_from=str(src))
     with pytest.raises(InputError, match="keep_iterations=3, but the run has 2 finished"):

@@ -258,6 +258,10 @@ class TrainConfig:
     """With ``init_from``: iterations 1..N *are* the source run's best networks, copied as they
     are and not trained again; this run trains iterations N+1 and later on top of them (e.g. a
     new iteration 2 over the shipped iteration 1). 0: none kept."""
+    keep_from: str | None = None
+    """The run folder (or ``pretrained[:NAME]``) whose iterations ``keep_iterations`` keeps, when
+    it is not ``init_from`` (e.g. keep one run's iteration 1 and start iteration 2 from another
+    run's iteration 2). None: ``init_from``."""
     amp: bool = True
     """Mixed precision (float16 autocast + gradient scaling); only used on CUDA."""
     num_workers: int = Field(0, ge=0, le=256)
@@ -269,8 +273,10 @@ class TrainConfig:
         later = self.augment if self.augment_later is None else self.augment_later
         if self.later_prior == "truth" and later <= 0:
             raise InputError("later_prior=truth needs augment_later > 0 (the random residuals to learn)")
-        if self.keep_iterations and self.init_from is None:
-            raise InputError("keep_iterations needs --init-from (the run whose iterations are kept)")
+        if self.keep_iterations and self.init_from is None and self.keep_from is None:
+            raise InputError("keep_iterations needs --init-from or keep_from (the run whose iterations are kept)")
+        if self.keep_from is not None and not self.keep_iterations:
+            raise InputError("keep_from names the run whose iterations keep_iterations keeps; set keep_iterations")
         if self.keep_iterations >= self.iterations:
             raise InputError(f"keep_iterations={self.keep_iterations} leaves nothing to train with "
                              f"--iterations {self.iterations}")

@@ -335,6 +335,7 @@ class Trainer:
         self.epochs_run = 0
         self.show_progress = show_progress and self.main
         self.init_dir, self.init_iterations = self._init_source()
+        self.keep_dir = self._keep_source()
         self.crossfit = self._crossfit_sources()
         self._prepare_out(resume)
 
@@ -356,10 +357,20 @@ class Trainer:
         if wanted > finished:
             raise InputError(f"--param init_iterations={wanted}, but the run has {finished} finished "
                              "iteration(s)", src)
-        if self.config.keep_iterations > finished:
-            raise InputError(f"--param keep_iterations={self.config.keep_iterations}, but the run has "
-                             f"{finished} finished iteration(s)", src)
         return src, wanted
+
+    def _keep_source(self) -> Path | None:
+        """The run folder whose iterations 1..``keep_iterations`` this run keeps (``keep_from``, or
+        ``init_from``), checked before anything is written; None when none are kept."""
+        keep = self.config.keep_iterations
+        if not keep:
+            return None
+        spec = self.config.keep_from or self.config.init_from
+        src, _ = self._source_run(spec, "--param keep_from" if self.config.keep_from else "--init-from")
+        finished = ckpt.trained_iterations(src)
+        if keep > finished:
+            raise InputError(f"--param keep_iterations={keep}, but the run has {finished} finished iteration(s)", src)
+        return src
 
     def _source_run(self, spec: str, option: str) -> tuple[Path, dict]:
         """The run folder ``spec`` names (a path or ``pretrained[:NAME]``) and its ``run.json``,
@@ -495,15 +506,15 @@ class Trainer:
         return self.summary
 
     def _keep_iteration(self, k: int) -> None:
-        """Copy the ``init_from`` run's best network of iteration ``k`` into this run, as it is
-        (``keep_iterations``); its figures are the source's."""
+        """Copy the best network of iteration ``k`` of the kept run (``keep_from`` or ``init_from``)
+        into this run, as it is (``keep_iterations``); its figures are the source's."""
         it_dir = ckpt.iteration_dir(self.out, k)
         if not self.main:
             return
-        source = ckpt.iteration_dir(self.init_dir, k) / "best.pt"
+        source = ckpt.iteration_dir(self.keep_dir, k) / "best.pt"
         payload = ckpt.load(source)
         if payload.get("iteration") != k:
-            raise InputError(f"--init-from: the checkpoint is of iteration {payload.get('iteration')!r}, not {k}",
+            raise InputError(f"the kept checkpoint is of iteration {payload.get('iteration')!r}, not {k}",
                              source)
         if not (it_dir / "best.pt").is_file():
             for key in ("optimizer", "scheduler", "scaler", "rng", "rng_ranks"):
@@ -513,7 +524,7 @@ class Trainer:
             if (source.parent / "metrics.csv").is_file():
                 write_text(it_dir / "metrics.csv", (source.parent / "metrics.csv").read_text())
             ckpt.save(it_dir / "best.pt", payload)
-        entries = [e for e in ckpt.read_run(self.init_dir).get("iterations", []) if e.get("iteration") == k]
+        entries = [e for e in ckpt.read_run(self.keep_dir).get("iterations", []) if e.get("iteration") == k]
         entry = dict(entries[0]) if entries else {"iteration": k, "stats": payload.get("stats")}
         entry["kept_from"] = str(source.resolve())
         its = [e for e in self.summary["iterations"] if e["iteration"] != k] + [entry]
