@@ -255,8 +255,8 @@ class TrainConfig:
     """With ``init_from``: start only iterations 1..N from it (later ones from scratch); 0: every
     iteration the source has finished."""
     keep_iterations: int = Field(0, ge=0, le=20)
-    """With ``init_from``: iterations 1..N *are* the source run's best networks, copied as they
-    are and not trained again; this run trains iterations N+1 and later on top of them (e.g. a
+    """With ``init_from`` (or ``keep_from``): iterations 1..N *are* that run's best networks,
+    copied as they are and not trained again; this run trains iterations N+1 and later on top of them (e.g. a
     new iteration 2 over the shipped iteration 1). 0: none kept."""
     keep_from: str | None = None
     """The run folder (or ``pretrained[:NAME]``) whose iterations ``keep_iterations`` keeps, when

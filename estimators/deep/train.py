@@ -131,9 +131,8 @@ def _differing(saved: dict, wanted: dict) -> list[str]:
 def check_checkpoint(payload: dict, k: int, run: dict, path: Path) -> None:
     """Refuse a checkpoint in ``iter_K`` of a run folder that is not this run's iteration ``k``: one of
     another iteration, preset, sampling or training configuration (a file copied in from elsewhere)."""
-    norm = _plain
-    payload = {key: norm(payload.get(key)) for key in ("iteration", "model_config", "sampling", "train_config")}
-    run = {key: norm(run.get(key)) for key in ("model_config", "sampling", "train_config")}
+    payload = {key: _plain(payload.get(key)) for key in ("iteration", "model_config", "sampling", "train_config")}
+    run = {key: _plain(run.get(key)) for key in ("model_config", "sampling", "train_config")}
     if payload.get("iteration") != k:
         raise InputError(f"cannot resume: the checkpoint is of iteration {payload.get('iteration')!r}, "
                          f"but it lies in the folder of iteration {k}", path)
@@ -458,7 +457,7 @@ class Trainer:
                 "sampling": self.sampling,
                 "shards": self.shards_path,
                 "val_shards": self.val_path,
-                "train_sequences": sorted({str(s) for s in self.ds.pair_table["sequence"].astype(str)}),
+                "train_sequences": sorted(set(self.ds.pair_table["sequence"].astype(str))),
                 "iterations": [],
                 "complete": False,
             }
@@ -497,7 +496,7 @@ class Trainer:
             payload = ckpt.load(best_path)
             if k <= self.config.keep_iterations:
                 if payload.get("iteration") != k or not payload.get("kept_from"):
-                    raise InputError(f"not iteration {k} kept from --init-from (a file copied in?)", best_path)
+                    raise InputError(f"not iteration {k} kept from the kept run (a file copied in?)", best_path)
             else:
                 check_checkpoint(payload, k, self.summary, best_path)
             chain.append(ckpt.build_model(payload, self.device))
