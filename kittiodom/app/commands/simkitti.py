@@ -44,9 +44,11 @@ def run(args: argparse.Namespace) -> int:
     proto = protocol(args.protocol)
     if args.list:
         print(f"{proto.name}: {proto.description}")
-        for seq, (a, b) in proto.frames.items():
-            role = "train" if seq in proto.train else "test"
-            print(f"  {seq}  frames {a}:{b}  ({b - a} scans, {role})")
+        for piece in proto.pieces():
+            a, b = piece.frames
+            role = "train" if piece.trajectory in proto.train else "test"
+            where = f"frames {a}:{b}" if piece.id == piece.trajectory else f"frames {a}:{b} of {piece.trajectory}"
+            print(f"  {piece.id}  {where}  ({b - a} scans, {role}, world seed {piece.seed})")
         if proto.validation is not None:
             seq, (a, b), seed = proto.validation
             print(f"  OUT-validation/{seq}  frames {a}:{b} of {seq}'s trajectory, world seed {seed}")
@@ -64,10 +66,21 @@ def run(args: argparse.Namespace) -> int:
     for config in configs:
         seq_dir = simulate(args.out, config, workers=args.workers, progress=not args.no_progress)
         print(f"wrote {seq_dir} ({config.frames[1] - config.frames[0]} scans, seed {config.seed})")
-    val = proto.validation_config(poses_root) if seqs is None else None
-    if val is not None:
+    val = proto.validation_config(poses_root)
+    if val is not None and (seqs is None or val.sequence_id in seqs):
         val_root = args.validation_out or args.out.with_name(args.out.name + "-validation")
         seq_dir = simulate(val_root, val, workers=args.workers, progress=not args.no_progress)
         print(f"wrote {seq_dir} (validation, {val.frames[1] - val.frames[0]} scans, seed {val.seed})")
-    print(f"{proto.name}: {args.out} ready (train {' '.join(proto.train)}, test {' '.join(proto.test)})")
+    written = {c.sequence_id for c in configs}
+    train = [i for i in proto.train_ids() if i in written]
+    test = [i for i in proto.test if i in written]
+    print(f"{proto.name}: {args.out} ready (train {_ranges(train) or 'none'}, test {' '.join(test) or 'none'})")
     return 0
+
+
+def _ranges(ids: list[str]) -> str:
+    """``11-77`` for consecutive ids, else the ids: the form ``prepare --sequences`` takes."""
+    nums = [int(i) for i in ids]
+    if len(nums) > 2 and nums == list(range(nums[0], nums[-1] + 1)):
+        return f"{ids[0]}-{ids[-1]}"
+    return ",".join(ids)
