@@ -19,6 +19,8 @@
 # Every step resumes when rerun: finished trainings and evaluations are skipped (FULL=1 after the
 # default recipe trains only the temporal models and evaluates only what changed).
 # Set TOY=1 for the same pipeline at toy size in a minute (what CI runs: tests/test_recipe.py).
+# PROTOCOL=simkitti-v1-mw trains on the same frames cut into 100-frame pieces with a world each
+# (docs/simulate.md); the report's title still names SimKITTI-v1, whose test sequences it shares.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK="${1:-runs/simkitti-v1}"
@@ -27,7 +29,7 @@ K="${KITTIODOM:-.venv/bin/kittiodom}"
 FULL="${FULL:-0}"
 export KITTIODOM_NO_PROGRESS="${KITTIODOM_NO_PROGRESS:-0}"
 
-PROTOCOL=simkitti-v1 SAMPLING=2k+1k PRESET=small EPOCHS=2 LR_STEP=1 THREADS=1 WORKERS=2
+PROTOCOL="${PROTOCOL:-simkitti-v1}" SAMPLING=2k+1k PRESET=small EPOCHS=2 LR_STEP=1 THREADS=1 WORKERS=2
 SAMPLES=8   # the test-time sampling ensemble's size (deep --param samples=K), FULL=1
 FT_EPOCHS=2 FT_LR=2.5e-4   # stage 2: where stage 1's schedule (1e-3 halved each epoch) would go on
 # temporal model (FULL=1), per level: epochs, lr step, extra options (each level within about 45 min on one core)
@@ -71,7 +73,8 @@ step simulate
 $K simkitti --out "$DATA" --validation-out "$VAL" --protocol "$PROTOCOL" --workers "$WORKERS"
 
 step prepare
-$K prepare --dataset "$DATA" --sequences 00-08 --train-sequences 00-08 --sampling "$SAMPLING" --augment \
+TRAIN_IDS=$($K simkitti --protocol "$PROTOCOL" --train-ids)   # 00-08 (simkitti-v1-mw: its pieces, 11-77)
+$K prepare --dataset "$DATA" --sequences "$TRAIN_IDS" --train-sequences "$TRAIN_IDS" --sampling "$SAMPLING" --augment \
   --out "$SHARDS/train" --workers "$WORKERS"
 $K prepare --dataset "$VAL" --sequences 08 --train-sequences 08 --sampling "$SAMPLING" --out "$SHARDS/val"
 

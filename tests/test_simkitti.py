@@ -77,6 +77,12 @@ def test_out_is_required_without_list(capsys):
     assert "--out KITTI_ROOT is required" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("name, ids", [("simkitti-v1", "00-08"), ("simkitti-v1-mw", "11-77")])
+def test_train_ids_print_what_prepare_takes(capsys, name, ids):
+    assert main(["simkitti", "--protocol", name, "--train-ids"]) == 0
+    assert capsys.readouterr().out.strip() == ids
+
+
 def test_list_prints_the_frames(capsys):
     assert main(["simkitti", "--list"]) == 0
     out = capsys.readouterr().out

@@ -33,6 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                         help="worker processes (default: min(2, CPUs))")
     parser.add_argument("--list", action="store_true", help="print the protocol's frames and exit")
+    parser.add_argument("--train-ids", action="store_true",
+                        help="print the protocol's training sequence ids as prepare --sequences takes them "
+                             "(00-08, or the pieces' 11-77) and exit")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -42,6 +45,9 @@ def run(args: argparse.Namespace) -> int:
     from kittiodom.sim.protocol import protocol
 
     proto = protocol(args.protocol)
+    if args.train_ids:
+        print(_ranges(proto.train_ids()))
+        return 0
     if args.list:
         print(f"{proto.name}: {proto.description}")
         for piece in proto.pieces():
@@ -55,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"  {proto.frame_count()} scans, {proto.azimuth_steps} columns a revolution")
         return 0
     if args.out is None:
-        raise InputError("--out KITTI_ROOT is required (or --list to print the protocol)")
+        raise InputError("--out KITTI_ROOT is required (or --list / --train-ids to print the protocol)")
     if args.workers < 1:
         raise InputError(f"--workers must be at least 1, not {args.workers}")
     seqs = parse_sequences(args.sequences) if args.sequences else None
