@@ -47,6 +47,16 @@ def test_toy_root_follows_the_real_trajectories(tmp_path, capsys):
     assert "seed 9" in capsys.readouterr().out
 
 
+def test_validation_root_comes_with_its_sequence(tmp_path):
+    out = tmp_path / "sim"
+    assert main(["simkitti", "--out", str(out), "--protocol", "simkitti-toy", "--sequences", "04",
+                 "--workers", "1", "--no-progress"]) == 0
+    assert not (tmp_path / "sim-validation").exists()
+    assert main(["simkitti", "--out", str(out), "--protocol", "simkitti-toy", "--sequences", "08",
+                 "--workers", "1", "--no-progress"]) == 0
+    assert len(kitti.read_poses(tmp_path / "sim-validation" / "poses" / "08.txt")) == 12
+
+
 def test_whole_toy_protocol_writes_validation_root(tmp_path):
     out = tmp_path / "sim"
     assert main(["simkitti", "--out", str(out), "--protocol", "simkitti-toy", "--workers", "1", "--no-progress"]) == 0

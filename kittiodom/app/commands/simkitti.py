@@ -29,7 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="KITTI_ROOT holding poses/NN.txt and sequences/NN/calib.txt "
                              "(default: the checkout's tests/data/kitti)")
     parser.add_argument("--validation-out", type=Path, default=None,
-                        help="KITTI_ROOT of the protocol's validation piece (default: OUT-validation beside OUT)")
+                        help="KITTI_ROOT of the protocol's validation piece, written with the whole protocol or when "
+                             "--sequences includes its sequence (default: OUT-validation beside OUT)")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                         help="worker processes (default: min(2, CPUs))")
     parser.add_argument("--list", action="store_true", help="print the protocol's frames and exit")
