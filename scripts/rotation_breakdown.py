@@ -12,6 +12,11 @@ error and the mean absolute true change (an axis whose error equals its true cha
 learned). It also prints the RRE (mean rotation angle of ``ΔR_gt⁻¹ ΔR̂``, degrees, as
 ``evaluate``) and what it would be with the true yaw, or the true pitch and roll, put in place of
 the estimated ones.
+
+Where the estimate holds every frame of the sequence, it also splits the drift: the devkit's
+t_rel (%) and r_rel (°/100 m) of the estimate re-chained from its own frame-to-frame motions, and
+the t_rel it would have with the true yaw, the true rotation, or the true translation put in
+(the rest of each motion kept). A drift that falls most with the true yaw comes from the turns.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from kittiodom.errors import InputError  # noqa: E402
+from kittiodom.eval.drift import segment_errors  # noqa: E402
 from kittiodom.kitti import read_poses  # noqa: E402
 from kittiodom.trajectory import Trajectory  # noqa: E402
 
@@ -46,6 +52,49 @@ def _angles(P: np.ndarray, consecutive: np.ndarray) -> tuple[np.ndarray, np.ndar
 def _rre(true: np.ndarray, angles: np.ndarray) -> float:
     R = Rotation.from_euler(ORDER, angles, degrees=True)
     return float(np.degrees((Rotation.from_matrix(true).inv() * R).magnitude()).mean())
+
+
+def _chain(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Poses (M+1, 4, 4) from the identity through frame-to-frame motions ``[R | t]`` (M, 3, 3),
+    (M, 3), each in the frame of the pose before it."""
+    poses = np.empty((len(R) + 1, 4, 4))
+    poses[0] = np.eye(4)
+    step = np.zeros((4, 4))
+    step[3, 3] = 1.0
+    for i in range(len(R)):
+        step[:3, :3], step[:3, 3] = R[i], t[i]
+        poses[i + 1] = poses[i] @ step
+    return poses
+
+
+def drift_breakdown(estimate: Trajectory, truth: Trajectory) -> dict[str, float]:
+    """Devkit t_rel (%) and r_rel (°/100 m) of the estimate's frame-to-frame motions chained, and
+    its t_rel with the true yaw, the true rotation or the true translation of each motion put in.
+
+    Needs an estimate of every frame of the sequence, in order (a ``ValueError`` otherwise).
+    """
+    if len(estimate) != len(truth) or not np.array_equal(estimate.frames, np.arange(len(truth))):
+        raise ValueError("the drift breakdown needs an estimate of every frame")
+    true_step = np.linalg.inv(truth.poses[:-1]) @ truth.poses[1:]
+    est_step = np.linalg.inv(estimate.poses[:-1]) @ estimate.poses[1:]
+    true_R, true_t = true_step[:, :3, :3], true_step[:, :3, 3]
+    est_R, est_t = est_step[:, :3, :3], est_step[:, :3, 3]
+    with_yaw = Rotation.from_matrix(est_R).as_euler(ORDER)
+    with_yaw[:, 0] = Rotation.from_matrix(true_R).as_euler(ORDER)[:, 0]
+    yaw_R = Rotation.from_euler(ORDER, with_yaw).as_matrix()
+    gt0 = _chain(true_R, true_t)
+
+    def t_rel(R: np.ndarray, t: np.ndarray) -> float:
+        return segment_errors(gt0, _chain(R, t)).t_rel_pct
+
+    mine = segment_errors(gt0, _chain(est_R, est_t))
+    return {
+        "t_rel_pct": mine.t_rel_pct,
+        "r_rel_deg_per_100m": mine.r_rel_deg_per_100m,
+        "t_rel_true_yaw_pct": t_rel(yaw_R, est_t),
+        "t_rel_true_rotation_pct": t_rel(true_R, est_t),
+        "t_rel_true_translation_pct": t_rel(est_R, true_t),
+    }
 
 
 def breakdown(estimate: Trajectory, truth: Trajectory) -> dict[str, float]:
@@ -75,6 +124,10 @@ def breakdown(estimate: Trajectory, truth: Trajectory) -> dict[str, float]:
     with_pitch_roll[:, 1:] = true_a[:, 1:]
     out["rre_true_yaw_deg"] = _rre(true_R, with_yaw)
     out["rre_true_pitch_roll_deg"] = _rre(true_R, with_pitch_roll)
+    try:
+        out.update(drift_breakdown(estimate, truth))
+    except ValueError:
+        pass
     return out
 
 

@@ -80,3 +80,26 @@ def test_bad_input_is_one_line(tmp_path):
     run = _run(str(tmp_path / "bad"), "--gt", str(POSES))
     assert run.returncode == 2 and "00.txt:1: expected 12 or 13 values, found 3" in run.stderr
     assert run.stderr.count("\n") == 1
+
+
+def test_drift_is_split_between_the_turns_and_the_translation():
+    """The estimate's under-turning is all of its drift: with the true yaw put in only the dropped
+    pitch and roll are left, with the true rotation nothing; the true translation cures nothing."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    from rotation_breakdown import drift_breakdown
+
+    from kittiodom.eval.metrics import evaluate_sequence
+    from kittiodom.trajectory import Trajectory
+
+    truth = read_poses(POSES / "00.txt").poses[:1200]
+    estimate = Trajectory.dense(_estimate(truth, 0.8))
+    out = drift_breakdown(estimate, Trajectory.dense(truth))
+    scored = evaluate_sequence(Trajectory.dense(truth), estimate).values
+    assert abs(out["t_rel_pct"] - scored["t_rel_pct"]) < 1e-6 * scored["t_rel_pct"]
+    assert abs(out["r_rel_deg_per_100m"] - scored["r_rel_deg_per_100m"]) < 1e-6 * scored["r_rel_deg_per_100m"]
+    assert out["t_rel_pct"] > 5.0
+    assert out["t_rel_true_rotation_pct"] < 1e-6
+    assert 0 < out["t_rel_true_yaw_pct"] < 0.2 * out["t_rel_pct"]
+    assert abs(out["t_rel_true_translation_pct"] - out["t_rel_pct"]) < 0.1 * out["t_rel_pct"]
+    with np.testing.assert_raises(ValueError):
+        drift_breakdown(Trajectory(estimate.poses[::2], np.arange(0, 1200, 2)), Trajectory.dense(truth))
