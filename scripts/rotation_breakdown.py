@@ -16,7 +16,9 @@ the estimated ones.
 Where the estimate holds every frame of the sequence, it also splits the drift: the devkit's
 t_rel (%) and r_rel (°/100 m) of the estimate re-chained from its own frame-to-frame motions, and
 the t_rel it would have with the true yaw, the true rotation, or the true translation put in
-(the rest of each motion kept). A drift that falls most with the true yaw comes from the turns.
+(the rest of each motion kept). A drift that falls most with the true yaw comes from the turns;
+the yaw's share is split again into what the shrinking of the turns alone (the slope of a line
+through the origin) and the scatter around that line alone would drift.
 """
 
 from __future__ import annotations
@@ -71,6 +73,11 @@ def drift_breakdown(estimate: Trajectory, truth: Trajectory) -> dict[str, float]
     """Devkit t_rel (%) and r_rel (°/100 m) of the estimate's frame-to-frame motions chained, and
     its t_rel with the true yaw, the true rotation or the true translation of each motion put in.
 
+    The yaw's error is also split along the least-squares line through the origin of estimated
+    against true yaw: ``yaw_shrink_only`` puts in the true yaw times the line's slope (the turns
+    shrunk, nothing else), ``yaw_scatter_only`` the true yaw plus the residuals around the line
+    (scatter and any constant offset, the turns not shrunk).
+
     Needs an estimate of every frame of the sequence, in order (a ``ValueError`` otherwise).
     """
     if len(estimate) != len(truth) or not np.array_equal(estimate.frames, np.arange(len(truth))):
@@ -79,10 +86,15 @@ def drift_breakdown(estimate: Trajectory, truth: Trajectory) -> dict[str, float]
     est_step = np.linalg.inv(estimate.poses[:-1]) @ estimate.poses[1:]
     true_R, true_t = true_step[:, :3, :3], true_step[:, :3, 3]
     est_R, est_t = est_step[:, :3, :3], est_step[:, :3, 3]
-    with_yaw = Rotation.from_matrix(est_R).as_euler(ORDER)
-    with_yaw[:, 0] = Rotation.from_matrix(true_R).as_euler(ORDER)[:, 0]
-    yaw_R = Rotation.from_euler(ORDER, with_yaw).as_matrix()
+    est_a = Rotation.from_matrix(est_R).as_euler(ORDER)
+    true_yaw = Rotation.from_matrix(true_R).as_euler(ORDER)[:, 0]
+    slope = float(true_yaw @ est_a[:, 0] / (true_yaw @ true_yaw)) if true_yaw.any() else 1.0
     gt0 = _chain(true_R, true_t)
+
+    def with_yaw(yaw: np.ndarray) -> np.ndarray:
+        angles = est_a.copy()
+        angles[:, 0] = yaw
+        return Rotation.from_euler(ORDER, angles).as_matrix()
 
     def t_rel(R: np.ndarray, t: np.ndarray) -> float:
         return segment_errors(gt0, _chain(R, t)).t_rel_pct
@@ -91,7 +103,9 @@ def drift_breakdown(estimate: Trajectory, truth: Trajectory) -> dict[str, float]
     return {
         "t_rel_pct": mine.t_rel_pct,
         "r_rel_deg_per_100m": mine.r_rel_deg_per_100m,
-        "t_rel_true_yaw_pct": t_rel(yaw_R, est_t),
+        "t_rel_true_yaw_pct": t_rel(with_yaw(true_yaw), est_t),
+        "t_rel_yaw_shrink_only_pct": t_rel(with_yaw(slope * true_yaw), est_t),
+        "t_rel_yaw_scatter_only_pct": t_rel(with_yaw(true_yaw + est_a[:, 0] - slope * true_yaw), est_t),
         "t_rel_true_rotation_pct": t_rel(true_R, est_t),
         "t_rel_true_translation_pct": t_rel(est_R, true_t),
     }

@@ -22,11 +22,13 @@ def _run(*args: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=120)
 
 
-def _estimate(P: np.ndarray, yaw_scale: float) -> np.ndarray:
-    """Poses whose frame-to-frame yaw is scaled and whose pitch and roll changes are dropped."""
+def _estimate(P: np.ndarray, yaw_scale: float, yaw_noise_deg: float = 0.0) -> np.ndarray:
+    """Poses whose frame-to-frame yaw is scaled (and given white noise of that standard deviation,
+    seeded) and whose pitch and roll changes are dropped."""
     dT = np.linalg.inv(P[:-1]) @ P[1:]
     angles = Rotation.from_matrix(dT[:, :3, :3]).as_euler("YXZ")
-    dT[:, :3, :3] = Rotation.from_euler("YXZ", np.c_[yaw_scale * angles[:, 0], np.zeros((len(dT), 2))]).as_matrix()
+    yaw = yaw_scale * angles[:, 0] + np.radians(yaw_noise_deg) * np.random.default_rng(0).standard_normal(len(dT))
+    dT[:, :3, :3] = Rotation.from_euler("YXZ", np.c_[yaw, np.zeros((len(dT), 2))]).as_matrix()
     out = [P[0]]
     for step in dT:
         out.append(out[-1] @ step)
@@ -101,5 +103,14 @@ def test_drift_is_split_between_the_turns_and_the_translation():
     assert out["t_rel_true_rotation_pct"] < 1e-6
     assert 0 < out["t_rel_true_yaw_pct"] < 0.2 * out["t_rel_pct"]
     assert abs(out["t_rel_true_translation_pct"] - out["t_rel_pct"]) < 0.1 * out["t_rel_pct"]
+    # the shrunk yaw has no scatter: the line alone is all of the yaw's drift, the scatter none of it
+    assert abs(out["t_rel_yaw_shrink_only_pct"] - out["t_rel_pct"]) < 0.05 * out["t_rel_pct"]
+    assert abs(out["t_rel_yaw_scatter_only_pct"] - out["t_rel_true_yaw_pct"]) < 0.05 * out["t_rel_true_yaw_pct"]
+    # and the other way round: an unbiased yaw with scatter drifts by its scatter only
+    noisy = _estimate(truth, 1.0, yaw_noise_deg=0.3)
+    out = drift_breakdown(Trajectory.dense(noisy), Trajectory.dense(truth))
+    assert out["t_rel_pct"] > 2 * out["t_rel_true_yaw_pct"]
+    assert abs(out["t_rel_yaw_scatter_only_pct"] - out["t_rel_pct"]) < 0.1 * out["t_rel_pct"]
+    assert abs(out["t_rel_yaw_shrink_only_pct"] - out["t_rel_true_yaw_pct"]) < 0.2 * out["t_rel_true_yaw_pct"]
     with np.testing.assert_raises(ValueError):
         drift_breakdown(Trajectory(estimate.poses[::2], np.arange(0, 1200, 2)), Trajectory.dense(truth))
