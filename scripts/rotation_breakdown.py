@@ -31,13 +31,10 @@ import numpy as np
 import pandas as pd
 from scipy.spatial.transform import Rotation
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from kittiodom.errors import InputError  # noqa: E402
-from kittiodom.eval.drift import segment_errors  # noqa: E402
-from kittiodom.kitti import read_poses  # noqa: E402
-from kittiodom.trajectory import Trajectory  # noqa: E402
+from kittiodom.errors import InputError
+from kittiodom.eval.drift import segment_errors
+from kittiodom.kitti import read_poses
+from kittiodom.trajectory import Trajectory
 
 AXES = ("yaw", "pitch", "roll")
 ORDER = "YXZ"

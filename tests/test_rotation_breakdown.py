@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -87,9 +88,10 @@ def test_bad_input_is_one_line(tmp_path):
 def test_drift_is_split_between_the_turns_and_the_translation():
     """The estimate's under-turning is all of its drift: with the true yaw put in only the dropped
     pitch and roll are left, with the true rotation nothing; the true translation cures nothing."""
-    sys.path.insert(0, str(ROOT / "scripts"))
-    from rotation_breakdown import drift_breakdown
-
+    spec = importlib.util.spec_from_file_location("rotation_breakdown", ROOT / "scripts" / "rotation_breakdown.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    drift_breakdown = script.drift_breakdown
     from kittiodom.eval.metrics import evaluate_sequence
     from kittiodom.trajectory import Trajectory
 
