@@ -26,14 +26,13 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from kittiodom.dataset import KittiOdometry
+from kittiodom.estimators.base import Frame, TrajectorySource
+from kittiodom.estimators.kiss import KissICPEstimator, correct_kitti_scan
+from kittiodom.estimators.registry import available, create
+from kittiodom.estimators.runner import run_sequence
 
-from kittiodom.dataset import KittiOdometry  # noqa: E402
-from kittiodom.estimators.base import Frame, TrajectorySource  # noqa: E402
-from kittiodom.estimators.kiss import KissICPEstimator, correct_kitti_scan  # noqa: E402
-from kittiodom.estimators.registry import available, create  # noqa: E402
-from kittiodom.estimators.runner import run_sequence  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def lockstep(scans: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, float]:
