@@ -34,6 +34,7 @@ from scipy.spatial.transform import Rotation
 from kittiodom.errors import InputError
 from kittiodom.eval.drift import segment_errors
 from kittiodom.kitti import read_poses
+from kittiodom.labels import ego_motion, integrate
 from kittiodom.trajectory import Trajectory
 
 AXES = ("yaw", "pitch", "roll")
@@ -54,16 +55,10 @@ def _rre(true: np.ndarray, angles: np.ndarray) -> float:
 
 
 def _chain(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Poses (M+1, 4, 4) from the identity through frame-to-frame motions ``[R | t]`` (M, 3, 3),
-    (M, 3), each in the frame of the pose before it."""
-    poses = np.empty((len(R) + 1, 4, 4))
-    poses[0] = np.eye(4)
-    step = np.zeros((4, 4))
-    step[3, 3] = 1.0
-    for i in range(len(R)):
-        step[:3, :3], step[:3, 3] = R[i], t[i]
-        poses[i + 1] = poses[i] @ step
-    return poses
+    """Poses (M+1, 4, 4) from the identity through ego-motions ``[R | t]`` (M, 3, 3), (M, 3)."""
+    M = np.tile(np.eye(4), (len(R), 1, 1))
+    M[:, :3, :3], M[:, :3, 3] = R, t
+    return integrate(np.linalg.inv(M))
 
 
 def drift_breakdown(estimate: Trajectory, truth: Trajectory) -> dict[str, float]:
@@ -79,8 +74,7 @@ def drift_breakdown(estimate: Trajectory, truth: Trajectory) -> dict[str, float]
     """
     if len(estimate) != len(truth) or not np.array_equal(estimate.frames, np.arange(len(truth))):
         raise ValueError("the drift breakdown needs an estimate of every frame")
-    true_step = np.linalg.inv(truth.poses[:-1]) @ truth.poses[1:]
-    est_step = np.linalg.inv(estimate.poses[:-1]) @ estimate.poses[1:]
+    true_step, est_step = ego_motion(truth.poses), ego_motion(estimate.poses)
     true_R, true_t = true_step[:, :3, :3], true_step[:, :3, 3]
     est_R, est_t = est_step[:, :3, :3], est_step[:, :3, 3]
     est_a = Rotation.from_matrix(est_R).as_euler(ORDER)
