@@ -1,6 +1,7 @@
 """Where an estimator's frame-to-frame rotation error comes from: yaw, pitch and roll separately.
 
-    python scripts/rotation_breakdown.py EVAL_DIR/LABEL --gt KITTI_ROOT/poses [--sequences 09 10] [--csv OUT.csv]
+    python scripts/rotation_breakdown.py EVAL_DIR/LABEL --gt KITTI_ROOT/poses [--sequences 09 10]
+        [--compare OTHER_EVAL_DIR] [--csv OUT.csv]
 
 For each sequence it reads the estimated poses ``SEQ.txt`` of an ``evaluate`` folder and the
 ground truth (both KITTI camera-frame poses; the estimate's frame indices, where it has them,
@@ -19,6 +20,11 @@ the t_rel it would have with the true yaw, the true rotation, or the true transl
 (the rest of each motion kept). A drift that falls most with the true yaw comes from the turns;
 the yaw's share is split again into what the shrinking of the turns alone (the slope of a line
 through the origin) and the scatter around that line alone would drift.
+
+With ``--compare OTHER_EVAL_DIR`` (another estimate of every frame, e.g. the same model after one
+iteration, ``--param iterations=1``), it also scores the two mixed: this estimate's rotations with
+the other's translations and the other's rotations with this estimate's translations, which says
+whether the difference between two estimates' drift lies in their turns or in their translations.
 """
 
 from __future__ import annotations
@@ -102,6 +108,27 @@ def drift_breakdown(estimate: Trajectory, truth: Trajectory) -> dict[str, float]
     }
 
 
+def mixed_drift(estimate: Trajectory, other: Trajectory, truth: Trajectory) -> dict[str, float]:
+    """Devkit t_rel (%) of ``other``, and of the frame-to-frame motions of the two estimates
+    mixed: ``estimate``'s rotations with ``other``'s translations, and ``other``'s rotations with
+    ``estimate``'s translations. Both estimates need every frame (a ``ValueError`` otherwise)."""
+    frames = np.arange(len(truth))
+    for e in (estimate, other):
+        if len(e) != len(truth) or not np.array_equal(e.frames, frames):
+            raise ValueError("mixing two estimates needs an estimate of every frame in both")
+    true_step, mine, theirs = ego_motion(truth.poses), ego_motion(estimate.poses), ego_motion(other.poses)
+    gt0 = _chain(true_step[:, :3, :3], true_step[:, :3, 3])
+
+    def t_rel(R: np.ndarray, t: np.ndarray) -> float:
+        return segment_errors(gt0, _chain(R, t)).t_rel_pct
+
+    return {
+        "other_t_rel_pct": t_rel(theirs[:, :3, :3], theirs[:, :3, 3]),
+        "t_rel_other_translation_pct": t_rel(mine[:, :3, :3], theirs[:, :3, 3]),
+        "t_rel_other_rotation_pct": t_rel(theirs[:, :3, :3], mine[:, :3, 3]),
+    }
+
+
 def breakdown(estimate: Trajectory, truth: Trajectory) -> dict[str, float]:
     """The figures of one sequence from estimated and true camera-frame trajectories, over the
     estimate's pairs of consecutive frames."""
@@ -141,6 +168,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("estimate", type=Path, help="an evaluate folder of one estimator (holds SEQ.txt)")
     ap.add_argument("--gt", type=Path, required=True, help="folder of the true poses SEQ.txt (KITTI_ROOT/poses)")
     ap.add_argument("--sequences", nargs="+", help="default: every SEQ.txt of the estimate folder")
+    ap.add_argument("--compare", type=Path, metavar="OTHER_EVAL_DIR",
+                    help="another evaluate folder of the same sequences: also score the two estimates' rotations and "
+                         "translations mixed")
     ap.add_argument("--csv", type=Path, help="also write the table here")
     args = ap.parse_args(argv)
     try:
@@ -155,6 +185,12 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append({"sequence": seq, **breakdown(estimate, truth)})
             except ValueError as exc:
                 raise InputError(str(exc), est) from None
+            if args.compare:
+                other = args.compare / f"{seq}.txt"
+                try:
+                    rows[-1].update(mixed_drift(estimate, read_poses(other), truth))
+                except ValueError as exc:
+                    raise InputError(str(exc), other) from None
     except InputError as exc:
         print(f"rotation_breakdown: {exc}", file=sys.stderr)
         return 2

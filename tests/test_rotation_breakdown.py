@@ -12,6 +12,7 @@ import pandas as pd
 from scipy.spatial.transform import Rotation
 
 from kittiodom.kitti import read_poses, write_poses
+from kittiodom.trajectory import Trajectory
 
 ROOT = Path(__file__).resolve().parents[1]
 POSES = ROOT / "tests" / "data" / "kitti" / "poses"
@@ -116,3 +117,32 @@ def test_drift_is_split_between_the_turns_and_the_translation():
     assert abs(out["t_rel_yaw_shrink_only_pct"] - out["t_rel_true_yaw_pct"]) < 0.2 * out["t_rel_true_yaw_pct"]
     with np.testing.assert_raises(ValueError):
         drift_breakdown(Trajectory(estimate.poses[::2], np.arange(0, 1200, 2)), Trajectory.dense(truth))
+
+
+def test_two_estimates_mixed_put_each_drift_where_it_comes_from(tmp_path):
+    truth = read_poses(POSES / "00.txt").poses[:FRAMES]
+    slow = truth.copy()  # the true turns, every frame-to-frame translation 10 % short
+    steps = np.linalg.inv(truth[:-1]) @ truth[1:]
+    steps[:, :3, 3] *= 0.9
+    for i, step in enumerate(steps):
+        slow[i + 1] = slow[i] @ step
+    for name, poses in (("gt", truth), ("turns", _estimate(truth, 0.8)), ("slow", slow)):
+        (tmp_path / name).mkdir()
+        write_poses(tmp_path / name / "00.txt", poses)
+    run = _run(str(tmp_path / "turns"), "--gt", str(tmp_path / "gt"), "--compare", str(tmp_path / "slow"),
+               "--csv", str(tmp_path / "out.csv"))
+    assert run.returncode == 0, run.stderr
+    row = pd.read_csv(tmp_path / "out.csv", dtype={"sequence": str}).set_index("sequence").loc["00"]
+    # 10 % short steps with the true turns: each segment's end misses by 10 % of the straight line
+    # between its ends, which is shorter than the path on a road with corners
+    assert 5.0 < row["other_t_rel_pct"] < 10.0
+    # the other's true turns with this estimate's true translations: no drift at all
+    assert row["t_rel_other_rotation_pct"] < 1e-6
+    # the shrunk turns drift whatever the translation; short steps change that drift
+    assert row["t_rel_pct"] > 5 and abs(row["t_rel_other_translation_pct"] - row["t_rel_pct"]) > 0.5
+
+    (tmp_path / "gappy").mkdir()
+    write_poses(tmp_path / "gappy" / "00.txt", Trajectory(truth[:300], np.r_[0:150, 200:350]))
+    run = _run(str(tmp_path / "turns"), "--gt", str(tmp_path / "gt"), "--compare", str(tmp_path / "gappy"))
+    assert run.returncode == 2 and run.stderr.count("\n") == 1
+    assert "gappy/00.txt" in run.stderr and "every frame in both" in run.stderr
