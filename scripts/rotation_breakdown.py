@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +39,7 @@ import pandas as pd
 from scipy.spatial.transform import Rotation
 
 from kittiodom.errors import InputError
-from kittiodom.eval.drift import segment_errors
+from kittiodom.eval.drift import Segments, segment_errors
 from kittiodom.kitti import read_poses
 from kittiodom.labels import ego_motion, integrate
 from kittiodom.trajectory import Trajectory
@@ -67,6 +68,22 @@ def _chain(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return integrate(np.linalg.inv(M))
 
 
+def _every_frame_steps(truth: Trajectory, estimates: tuple[Trajectory, ...], message: str) -> list[np.ndarray]:
+    """Ego-motions (N-1, 4, 4) of the truth and of each estimate, which must hold every frame of
+    the sequence in order (a ``ValueError`` with ``message`` otherwise)."""
+    frames = np.arange(len(truth))
+    if any(len(e) != len(truth) or not np.array_equal(e.frames, frames) for e in estimates):
+        raise ValueError(message)
+    return [ego_motion(trajectory.poses) for trajectory in (truth, *estimates)]
+
+
+def _segments_of(true_step: np.ndarray) -> Callable[[np.ndarray, np.ndarray], Segments]:
+    """Devkit segment errors, against the truth of these ego-motions, of the poses chained from
+    ego-motions ``[R | t]``."""
+    gt0 = _chain(true_step[:, :3, :3], true_step[:, :3, 3])
+    return lambda R, t: segment_errors(gt0, _chain(R, t))
+
+
 def drift_breakdown(estimate: Trajectory, truth: Trajectory) -> dict[str, float]:
     """Devkit t_rel (%) and r_rel (°/100 m) of the estimate's frame-to-frame motions chained, and
     its t_rel with the true yaw, the true rotation or the true translation of each motion put in.
@@ -78,15 +95,13 @@ def drift_breakdown(estimate: Trajectory, truth: Trajectory) -> dict[str, float]
 
     Needs an estimate of every frame of the sequence, in order (a ``ValueError`` otherwise).
     """
-    if len(estimate) != len(truth) or not np.array_equal(estimate.frames, np.arange(len(truth))):
-        raise ValueError("the drift breakdown needs an estimate of every frame")
-    true_step, est_step = ego_motion(truth.poses), ego_motion(estimate.poses)
+    true_step, est_step = _every_frame_steps(truth, (estimate,), "the drift breakdown needs an estimate of every frame")
     true_R, true_t = true_step[:, :3, :3], true_step[:, :3, 3]
     est_R, est_t = est_step[:, :3, :3], est_step[:, :3, 3]
     est_a = Rotation.from_matrix(est_R).as_euler(ORDER)
     true_yaw = Rotation.from_matrix(true_R).as_euler(ORDER)[:, 0]
     slope = float(true_yaw @ est_a[:, 0] / (true_yaw @ true_yaw)) if true_yaw.any() else 1.0
-    gt0 = _chain(true_R, true_t)
+    segments = _segments_of(true_step)
 
     def with_yaw(yaw: np.ndarray) -> np.ndarray:
         angles = est_a.copy()
@@ -94,9 +109,9 @@ def drift_breakdown(estimate: Trajectory, truth: Trajectory) -> dict[str, float]
         return Rotation.from_euler(ORDER, angles).as_matrix()
 
     def t_rel(R: np.ndarray, t: np.ndarray) -> float:
-        return segment_errors(gt0, _chain(R, t)).t_rel_pct
+        return segments(R, t).t_rel_pct
 
-    mine = segment_errors(gt0, _chain(est_R, est_t))
+    mine = segments(est_R, est_t)
     return {
         "t_rel_pct": mine.t_rel_pct,
         "r_rel_deg_per_100m": mine.r_rel_deg_per_100m,
@@ -112,20 +127,13 @@ def mixed_drift(estimate: Trajectory, other: Trajectory, truth: Trajectory) -> d
     """Devkit t_rel (%) of ``other``, and of the frame-to-frame motions of the two estimates
     mixed: ``estimate``'s rotations with ``other``'s translations, and ``other``'s rotations with
     ``estimate``'s translations. Both estimates need every frame (a ``ValueError`` otherwise)."""
-    frames = np.arange(len(truth))
-    for e in (estimate, other):
-        if len(e) != len(truth) or not np.array_equal(e.frames, frames):
-            raise ValueError("mixing two estimates needs an estimate of every frame in both")
-    true_step, mine, theirs = ego_motion(truth.poses), ego_motion(estimate.poses), ego_motion(other.poses)
-    gt0 = _chain(true_step[:, :3, :3], true_step[:, :3, 3])
-
-    def t_rel(R: np.ndarray, t: np.ndarray) -> float:
-        return segment_errors(gt0, _chain(R, t)).t_rel_pct
-
+    true_step, mine, theirs = _every_frame_steps(truth, (estimate, other),
+                                                 "mixing two estimates needs an estimate of every frame in both")
+    segments = _segments_of(true_step)
     return {
-        "other_t_rel_pct": t_rel(theirs[:, :3, :3], theirs[:, :3, 3]),
-        "t_rel_other_translation_pct": t_rel(mine[:, :3, :3], theirs[:, :3, 3]),
-        "t_rel_other_rotation_pct": t_rel(theirs[:, :3, :3], mine[:, :3, 3]),
+        "other_t_rel_pct": segments(theirs[:, :3, :3], theirs[:, :3, 3]).t_rel_pct,
+        "t_rel_other_translation_pct": segments(mine[:, :3, :3], theirs[:, :3, 3]).t_rel_pct,
+        "t_rel_other_rotation_pct": segments(theirs[:, :3, :3], mine[:, :3, 3]).t_rel_pct,
     }
 
 
