@@ -266,8 +266,12 @@ def _results(tasks: list[tuple[str, list[int]]], config: SamplingConfig, request
         # instead of being respawned forever
         pool = ProcessPoolExecutor(request.workers, mp_context=multiprocessing.get_context("spawn"),
                                    initializer=_init_worker, initargs=(config.to_dict(),))
-        with workers_ignore_interrupts():  # the workers start here; Ctrl-C is the main process's to handle
-            results = pool.map(_process_frame, tasks, chunksize=4)
+        try:
+            with workers_ignore_interrupts():  # the workers start here; Ctrl-C is the main process's to handle
+                results = pool.map(_process_frame, tasks, chunksize=4)
+        except BaseException:  # a Ctrl-C held back while they started: no queued frame may start now
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
     else:
         _init_worker(config.to_dict())
         results = map(_process_frame, tasks)

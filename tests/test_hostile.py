@@ -488,6 +488,47 @@ def test_ctrl_c_with_workers_prints_no_traceback(base, tmp_path, command):
     assert "Traceback" not in err and err.strip() == "interrupted", err
 
 
+_CTRL_C_AS_WORKERS_START = """
+import concurrent.futures as cf, os, signal, sys
+original = cf.ProcessPoolExecutor.map
+def map_then_ctrl_c(self, *args, **kwargs):
+    results = original(self, *args, **kwargs)  # the workers start and every task is queued
+    os.kill(os.getpid(), signal.SIGINT)  # held back until they are registered with the pool
+    return results
+cf.ProcessPoolExecutor.map = map_then_ctrl_c
+from kittiodom.app.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.parametrize("command", ["simulate", "prepare"])
+def test_ctrl_c_while_workers_start_ends_the_run_without_doing_the_queued_work(base, tmp_path, command):
+    """The Ctrl-C lands while the workers start, every time (the test above hits that moment only
+    sometimes): the run ends at once, not after its workers have done every queued frame (minutes)."""
+    out = tmp_path / "out"
+    argv = {"simulate": ["simulate", "--out", str(out), "--frames", "0:4000", "--azimuth-steps", "2000",
+                         "--workers", "2", "--no-progress"],
+            "prepare": ["prepare", "--dataset", str(tmp_path / "many"), "--sequences", "00", "--sampling", "4000+2000",
+                        "--workers", "2", "--out", str(out)]}[command]
+    if command == "prepare":  # 20000 frames without poses, hard links to the five scans
+        velo = tmp_path / "many" / "sequences" / "00" / "velodyne"
+        velo.mkdir(parents=True)
+        shutil.copy(base / "sim" / "sequences" / "00" / "calib.txt", velo.parent / "calib.txt")
+        for i in range(20000):
+            os.link(base / "sim" / "sequences" / "00" / "velodyne" / f"{i % 5:06d}.bin", velo / f"{i:06d}.bin")
+    proc = subprocess.Popen([sys.executable, "-c", _CTRL_C_AS_WORKERS_START, *argv], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            env={**os.environ, "KITTIODOM_NO_PROGRESS": "1"})
+    try:
+        _, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        pytest.fail(f"{command}: still running 60 s after a Ctrl-C while its workers started")
+    assert proc.returncode == 130, err
+    assert err.strip() == "interrupted", err
+
+
 def test_evaluate_and_report_remove_the_staging_folders_of_a_killed_run(base, tmp_path):
     for name in (".ev.tmp-killed1", ".rep.tmp-killed2"):
         (tmp_path / name / "plots").mkdir(parents=True)
