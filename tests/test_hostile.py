@@ -460,19 +460,26 @@ def _children(pid: int) -> list[int]:
     return out
 
 
+def _long_job_with_workers(base: Path, tmp_path: Path, command: str, frames: int) -> list[str]:
+    """Arguments of a ``simulate`` or ``prepare`` run on 2 workers long enough to interrupt:
+    ``frames`` simulated frames, or ``frames`` frames to prepare (hard links to the five scans,
+    without poses)."""
+    out = tmp_path / "out"
+    if command == "simulate":
+        return ["simulate", "--out", str(out), "--frames", f"0:{frames}", "--azimuth-steps", "2000",
+                "--workers", "2", "--no-progress"]
+    velo = tmp_path / "many" / "sequences" / "00" / "velodyne"
+    velo.mkdir(parents=True)
+    shutil.copy(base / "sim" / "sequences" / "00" / "calib.txt", velo.parent / "calib.txt")
+    for i in range(frames):
+        os.link(base / "sim" / "sequences" / "00" / "velodyne" / f"{i % 5:06d}.bin", velo / f"{i:06d}.bin")
+    return ["prepare", "--dataset", str(tmp_path / "many"), "--sequences", "00", "--sampling", "4000+2000",
+            "--workers", "2", "--out", str(out)]
+
+
 @pytest.mark.parametrize("command", ["simulate", "prepare"])
 def test_ctrl_c_with_workers_prints_no_traceback(base, tmp_path, command):
-    out = tmp_path / "out"
-    argv = {"simulate": ["simulate", "--out", str(out), "--frames", "0:400", "--azimuth-steps", "2000",
-                         "--workers", "2", "--no-progress"],
-            "prepare": ["prepare", "--dataset", str(tmp_path / "many"), "--sequences", "00", "--sampling", "4000+2000",
-                        "--workers", "2", "--out", str(out)]}[command]
-    if command == "prepare":  # 2000 frames without poses, hard links to the five scans
-        velo = tmp_path / "many" / "sequences" / "00" / "velodyne"
-        velo.mkdir(parents=True)
-        shutil.copy(base / "sim" / "sequences" / "00" / "calib.txt", velo.parent / "calib.txt")
-        for i in range(2000):
-            os.link(base / "sim" / "sequences" / "00" / "velodyne" / f"{i % 5:06d}.bin", velo / f"{i:06d}.bin")
+    argv = _long_job_with_workers(base, tmp_path, command, {"simulate": 400, "prepare": 2000}[command])
     proc = subprocess.Popen([sys.executable, "-m", "kittiodom", *argv], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True, start_new_session=True, preexec_fn=_as_from_a_terminal,
                             env={**os.environ, "KITTIODOM_NO_PROGRESS": "1"})
@@ -505,17 +512,7 @@ sys.exit(main(sys.argv[1:]))
 def test_ctrl_c_while_workers_start_ends_the_run_without_doing_the_queued_work(base, tmp_path, command):
     """The Ctrl-C lands while the workers start, every time (the test above hits that moment only
     sometimes): the run ends at once, not after its workers have done every queued frame (minutes)."""
-    out = tmp_path / "out"
-    argv = {"simulate": ["simulate", "--out", str(out), "--frames", "0:4000", "--azimuth-steps", "2000",
-                         "--workers", "2", "--no-progress"],
-            "prepare": ["prepare", "--dataset", str(tmp_path / "many"), "--sequences", "00", "--sampling", "4000+2000",
-                        "--workers", "2", "--out", str(out)]}[command]
-    if command == "prepare":  # 20000 frames without poses, hard links to the five scans
-        velo = tmp_path / "many" / "sequences" / "00" / "velodyne"
-        velo.mkdir(parents=True)
-        shutil.copy(base / "sim" / "sequences" / "00" / "calib.txt", velo.parent / "calib.txt")
-        for i in range(20000):
-            os.link(base / "sim" / "sequences" / "00" / "velodyne" / f"{i % 5:06d}.bin", velo / f"{i:06d}.bin")
+    argv = _long_job_with_workers(base, tmp_path, command, {"simulate": 4000, "prepare": 20000}[command])
     proc = subprocess.Popen([sys.executable, "-c", _CTRL_C_AS_WORKERS_START, *argv], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True, start_new_session=True,
                             env={**os.environ, "KITTIODOM_NO_PROGRESS": "1"})
