@@ -11,12 +11,13 @@ and, last, the manifest. h5py, Patchwork++ and fpsample are imported only where 
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import hashlib
 import itertools
 import json
 import sys
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -251,17 +252,25 @@ class _Unit:
     header: dict | None  # of the complete shard: {"frame", "counts", "skipped"}; None while to do
 
 
-def _results(tasks: list[tuple[str, list[int]]], config: SamplingConfig, request: PrepareRequest):
-    """Iterator of :func:`_process_frame` results in task order, and the pool to close (or None)."""
+@contextlib.contextmanager
+def _results(tasks: list[tuple[str, list[int]]], config: SamplingConfig, request: PrepareRequest) -> Iterator:
+    """Iterator of :func:`_process_frame` results in task order. With workers, the pool lives
+    exactly as long as the block: leaving it (done, an error, a Ctrl-C, also one held back while
+    the workers start) shuts the pool down with its queued frames cancelled."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
     from kittiodom.progress import progress
 
+    def shown(results: Iterator) -> Iterator:
+        return iter(progress(results, desc="prepare", total=len(tasks), unit="frame")) if request.progress else results
+
     if not tasks:
-        return iter(()), None
-    pool = None
-    if request.workers > 1:
+        yield iter(())
+    elif request.workers <= 1:
+        _init_worker(config.to_dict())
+        yield shown(map(_process_frame, tasks))
+    else:
         # an executor, not multiprocessing.Pool: a worker that dies raises BrokenProcessPool
         # instead of being respawned forever
         pool = ProcessPoolExecutor(request.workers, mp_context=multiprocessing.get_context("spawn"),
@@ -269,15 +278,9 @@ def _results(tasks: list[tuple[str, list[int]]], config: SamplingConfig, request
         try:
             with workers_ignore_interrupts():  # the workers start here; Ctrl-C is the main process's to handle
                 results = pool.map(_process_frame, tasks, chunksize=4)
-        except BaseException:  # a Ctrl-C held back while they started: no queued frame may start now
+            yield shown(results)
+        finally:
             pool.shutdown(wait=True, cancel_futures=True)
-            raise
-    else:
-        _init_worker(config.to_dict())
-        results = map(_process_frame, tasks)
-    if request.progress:
-        results = iter(progress(results, desc="prepare", total=len(tasks), unit="frame"))
-    return results, pool
 
 
 @dataclass
@@ -375,14 +378,10 @@ def sample_frames(plans: list[SequencePlan], config: SamplingConfig, request: Pr
         for stale in frames_dir.glob(".*.tmp-*"):  # left by a task whose worker died while writing
             stale.unlink(missing_ok=True)
         todo = jobs = []
-    results, pool = _results(tasks if jobs else [], config, request)
-    try:
+    with _results(tasks if jobs else [], config, request) as results:
         for unit, job in zip(todo, jobs, strict=True):
             unit.header = write_shard(job, itertools.islice(results, len(job.frames)), config, storage,
                                       request.skip_bad)
-    finally:
-        if pool is not None:
-            pool.shutdown(wait=True, cancel_futures=True)
 
     names = [u.name for u in units]
     for old in frames_dir.glob("*.h5"):
