@@ -62,6 +62,48 @@ def package_versions(packages: tuple[str, ...] = PACKAGES) -> dict[str, str]:
     return out
 
 
+HEADER_KEYS = ("kind", "program", "version", "created", "command", "versions")
+"""The keys of :func:`header`, the one provenance record every command writes."""
+
+
+def header(kind: str, command: list[str] | None = None) -> dict[str, Any]:
+    """The provenance header of an output, the same keys with the same meaning for every command.
+
+    ``kind`` names the output (``kittiodom-evaluate``, ``kittiodom-shards``, …); ``version`` is
+    kittiodom's; ``created`` the UTC time in ISO 8601 (seconds); ``command`` the argv that made
+    it, its program shown as ``kittiodom`` (default: this process's, :func:`current_command`);
+    ``versions`` those of Python and of :data:`PACKAGES`. Outputs store it under ``"provenance"``.
+    """
+    import datetime
+
+    from kittiodom import __version__
+
+    return {
+        "kind": kind,
+        "program": "kittiodom",
+        "version": __version__,
+        "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "command": [str(a) for a in (command if command is not None else current_command())],
+        "versions": package_versions(),
+    }
+
+
+def read_header(record: Any, path: str | os.PathLike) -> dict[str, Any]:
+    """The provenance header stored in ``record`` (an output's parsed JSON) read from ``path``.
+
+    Raises :class:`~kittiodom.errors.InputError` naming ``path`` when it has none or it lacks a key.
+    """
+    from kittiodom.errors import InputError
+
+    head = record.get("provenance") if isinstance(record, dict) else None
+    if not isinstance(head, dict):
+        raise InputError("no provenance header (written by another program, or by an older kittiodom)", path)
+    missing = [k for k in HEADER_KEYS if k not in head]
+    if missing:
+        raise InputError(f"provenance header lacks {', '.join(missing)}", path)
+    return head
+
+
 def sha256_file(path: str | os.PathLike) -> str:
     """Hex SHA-256 of a file's bytes, read in 1 MiB blocks."""
     h = hashlib.sha256()

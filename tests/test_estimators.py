@@ -189,7 +189,7 @@ def test_non_finite_parameters_are_refused_in_one_line(name, key, value, valid):
 
 
 def test_one_configuration_from_strings_files_and_code(tmp_path):
-    from kittiodom.estimators.base import build_config, read_params
+    from kittiodom.config import build_config, read_params
     from kittiodom.estimators.icp import ICPConfig, ICPEstimator
 
     from_code = ICPConfig(voxel_size=0.5, method="point-to-point", max_iterations=30)

@@ -1,12 +1,11 @@
 """Configuration of the deep odometry model and its training, with presets.
 
 The ``paper`` preset is the architecture of the paper's Section 4.1 (``docs/deep.md`` lists the
-choices the paper leaves open). ``8k4k`` is the same as ``paper``; ``4k2k`` expects the smaller
-sampling; ``6k`` has no ground branch (its second non-ground layer keeps 1200 points so the
+choices the paper leaves open). ``4k2k`` expects the smaller sampling; ``6k`` has no ground branch (its second non-ground layer keeps 1200 points so the
 layers after it are unchanged). ``small`` trains on a CPU in about half an hour; ``tiny`` in
 seconds (tests, demos). No torch import here: configurations travel as plain dicts.
 
-Both are configurations (:func:`kittiodom.estimators.base.configuration`), validated the same
+Both are configurations (:func:`kittiodom.config.configuration`), validated the same
 way whether built in code, read back from a run's JSON (:meth:`ModelConfig.from_dict`,
 :meth:`TrainConfig.from_dict`) or given as strings (:func:`train_config`, ``kittiodom train``).
 """
@@ -20,13 +19,13 @@ from typing import Any, Literal, get_args
 from pydantic import PositiveInt
 
 from kittiodom.errors import InputError
-from kittiodom.estimators.base import Field, build_config, configuration
+from kittiodom.config import Field, build_config, configuration
 
 GROUP_SIZE = 32
 """Points per ball-query group; the paper does not say, PointNet++ uses 32."""
 
 
-PresetName = Literal["paper", "8k4k", "4k2k", "6k", "small", "small-pool", "tiny"]
+PresetName = Literal["paper", "4k2k", "6k", "small", "tiny"]
 """The model presets (:data:`PRESETS`)."""
 
 
@@ -42,7 +41,7 @@ class SAConfig:
 
 @configuration
 class ModelConfig:
-    """Sizes of the registration network. Defaults: the paper's ``8k4k`` model."""
+    """Sizes of the registration network. Defaults: the paper's model (``8k4k`` sampling)."""
 
     name: str = "paper"
     ground: SAConfig | None = field(default_factory=lambda: SAConfig(400, 4.0, GROUP_SIZE, (64, 96, 128)))
@@ -57,10 +56,6 @@ class ModelConfig:
     """Append the source point's coordinates to the embedding's input (not in the paper; without
     them rotation is not observable by the later layers, see ``docs/deep.md``)."""
     post: SAConfig = field(default_factory=lambda: SAConfig(300, 1.0, GROUP_SIZE, (128, 96, 64)))
-    head: Literal["flatten", "pool"] = "flatten"
-    """What the heads see: ``flatten`` (the paper: the post-SA features of all its points in FPS
-    order, ``npoint × C``) or ``pool`` (their max and mean over the points, ``2C``: independent of
-    the order, far fewer weights; not in the paper)."""
     fc: int = Field(128, ge=1)
     keep_prob: float = Field(0.6, gt=0, le=1)
     """Dropout keep probability on the flattened features."""
@@ -86,9 +81,8 @@ class ModelConfig:
 
     @property
     def flat_features(self) -> int:
-        """Length of the feature vector the heads see (19200 for the paper)."""
-        if self.head == "pool":
-            return 2 * self.post.mlp[-1]
+        """Length of the feature vector the heads see: the post-SA features of all its points in FPS
+        order, ``npoint × C`` (19200 for the paper)."""
         return self.post.npoint * self.post.mlp[-1]
 
     def to_dict(self) -> dict[str, Any]:
@@ -163,7 +157,6 @@ def _tiny() -> ModelConfig:
 
 PRESETS = {
     "paper": lambda: _paper(),
-    "8k4k": lambda: _paper(name="8k4k"),
     "4k2k": lambda: _paper(name="4k2k", input_nonground=4000, input_ground=2000),
     "6k": lambda: _paper(
         name="6k",
@@ -173,7 +166,6 @@ PRESETS = {
         input_ground=None,
     ),
     "small": _small,
-    "small-pool": lambda: dataclasses.replace(_small(), name="small-pool", head="pool"),
     "tiny": _tiny,
 }
 
@@ -226,25 +218,6 @@ class TrainConfig:
     """Scale of the on-the-fly motion augmentation (:mod:`kittiodom.estimators.deep.augment`): each
     pair's source is moved by a random rigid motion of up to ``√3 · augment · σ`` per component
     (σ: the labels' spread); 0: none."""
-    augment_later: float | None = Field(None, ge=0, le=10)
-    """``augment`` for iterations 2 and later, whose labels are the residuals of the earlier
-    iterations (σ their spread); None: ``augment``. Residuals on the training pairs are smaller
-    than on unseen ones, so augmenting only the later iterations widens what they learn to
-    correct without changing iteration 1."""
-    later_prior: Literal["chain", "truth"] = "chain"
-    """What iterations 2 and later start from on the training pairs. ``chain``: the earlier
-    iterations' estimates (the paper's). ``truth``: the true motion moved by a random motion of
-    ``augment_later`` (or ``augment``) times the spread of the chain's residuals, so the residual
-    to learn is that random motion. The earlier iterations fit the training worlds better than
-    unseen ones, and a later iteration trained on their in-sample residuals learns their bias.
-    Validation keeps the chain's estimates."""
-    crossfit: tuple[str, ...] = ()
-    """Cross-fitting (not in the paper; ``--crossfit RUN …``): run folders whose iterations
-    1..k−1 give the training pairs' priors of iteration k ≥ 2 instead of this run's own earlier
-    iterations. Each pair takes the prior of the first run that did not train on the pair's
-    sequence, so iteration k learns residuals like those on unseen worlds rather than the
-    in-sample ones, whose bias it would otherwise learn. Validation keeps this run's chain.
-    Empty: the paper's in-sample chain."""
     seed: int = Field(0, ge=0, le=2**32 - 1)
     """Random seed."""
     init_from: str | None = None
@@ -255,13 +228,9 @@ class TrainConfig:
     """With ``init_from``: start only iterations 1..N from it (later ones from scratch); 0: every
     iteration the source has finished."""
     keep_iterations: int = Field(0, ge=0, le=20)
-    """With ``init_from`` (or ``keep_from``): iterations 1..N *are* that run's best networks,
+    """With ``init_from``: iterations 1..N *are* that run's best networks,
     copied as they are and not trained again; this run trains iterations N+1 and later on top of them (e.g. a
     new iteration 2 over the shipped iteration 1). 0: none kept."""
-    keep_from: str | None = None
-    """The run folder (or ``pretrained[:NAME]``) whose iterations ``keep_iterations`` keeps, when
-    it is not ``init_from`` (e.g. keep one run's iteration 1 and start iteration 2 from another
-    run's iteration 2). None: ``init_from``."""
     amp: bool = True
     """Mixed precision (float16 autocast + gradient scaling); only used on CUDA."""
     num_workers: int = Field(0, ge=0, le=256)
@@ -270,18 +239,11 @@ class TrainConfig:
     """``cpu``, ``cuda`` or ``cuda:N``."""
 
     def __post_init__(self) -> None:
-        later = self.augment if self.augment_later is None else self.augment_later
-        if self.later_prior == "truth" and later <= 0:
-            raise InputError("later_prior=truth needs augment_later > 0 (the random residuals to learn)")
-        if self.keep_iterations and self.init_from is None and self.keep_from is None:
-            raise InputError("keep_iterations needs --init-from or keep_from (the run whose iterations are kept)")
-        if self.keep_from is not None and not self.keep_iterations:
-            raise InputError("keep_from names the run whose iterations keep_iterations keeps; set keep_iterations")
+        if self.keep_iterations and self.init_from is None:
+            raise InputError("keep_iterations needs --init-from (the run whose iterations are kept)")
         if self.keep_iterations >= self.iterations:
             raise InputError(f"keep_iterations={self.keep_iterations} leaves nothing to train with "
                              f"--iterations {self.iterations}")
-        if self.crossfit and self.later_prior == "truth":
-            raise InputError("crossfit and later_prior=truth both set the later iterations' priors; give one")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -294,11 +256,9 @@ class TrainConfig:
 
 TRAIN_DEFAULTS: dict[str, dict[str, Any]] = {
     "paper": {"epochs": 40, "batch_size": 8, "lr_step": 10},
-    "8k4k": {"epochs": 40, "batch_size": 8, "lr_step": 10},
     "4k2k": {"epochs": 40, "batch_size": 8, "lr_step": 10},
     "6k": {"epochs": 40, "batch_size": 8, "lr_step": 10},
     "small": {"epochs": 12, "batch_size": 8, "lr_step": 5},
-    "small-pool": {"epochs": 12, "batch_size": 8, "lr_step": 5},
     "tiny": {"epochs": 4, "batch_size": 4, "lr_step": 3},
 }
 """Per-preset defaults for options the user does not give."""

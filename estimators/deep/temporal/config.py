@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import asdict
 from typing import Any, Literal
 
-from kittiodom.estimators.base import Field, build_config, configuration
+from kittiodom.config import Field, build_config, configuration
 
 Level = Literal["fclf", "posf", "pref"]
 """Feature levels of the frozen registration model (paper Section 4.3):
@@ -95,7 +95,7 @@ class TemporalTrainConfig:
 
 def temporal_configs(values: dict[str, Any]) -> tuple[TemporalConfig, TemporalTrainConfig]:
     """Split ``values`` (strings from ``--param`` or Python values) between the two configurations."""
-    from kittiodom.estimators.base import parameters
+    from kittiodom.config import parameters
 
     model_keys = set(parameters(TemporalConfig))
     model = {k: v for k, v in values.items() if k in model_keys}

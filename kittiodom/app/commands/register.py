@@ -113,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from kittiodom.errors import KittiodomError
-    from kittiodom.estimators.base import read_params
+    from kittiodom.config import read_params
     from kittiodom.estimators.runner import check_transform
     from kittiodom.parsing import parse_key_values
     from kittiodom.provenance import jsonable

@@ -60,7 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace):
     """The validated :class:`TrainConfig` of the command line (:class:`InputError` naming a bad value)."""
-    from kittiodom.estimators.base import read_params
+    from kittiodom.config import read_params
     from kittiodom.estimators.deep.config import train_config
     from kittiodom.parsing import parse_key_values
 
