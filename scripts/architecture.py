@@ -20,7 +20,9 @@ DOC = ROOT / "docs" / "architecture.md"
 BEGIN, END = "<!-- generated:begin -->", "<!-- generated:end -->"
 FOLDERS = {"kittiodom": "kittiodom", "estimators": "kittiodom.estimators", "eval": "kittiodom.eval"}
 LAYER_OF_GROUP = {"core": "core", "sim": "core", "estimators": "estimators", "deep": "estimators", "eval": "eval",
-                  "report": "eval", "app": "app", "commands": "app"}
+                  "app": "app", "commands": "app", "report": "app"}
+SUB_GROUPS = {"app": ("commands", "report"), "estimators": ("deep",)}
+"""Sub-packages drawn as their own node."""
 
 
 def modules(root: Path = ROOT) -> dict[str, Path]:
@@ -38,9 +40,7 @@ def modules(root: Path = ROOT) -> dict[str, Path]:
 def group(name: str) -> str:
     """The diagram node of a module: a sub-package, or ``core`` for the core's own modules."""
     parts = name.split(".")
-    if len(parts) >= 3 and parts[1] == "app" and parts[2] == "commands":
-        return "commands"
-    if len(parts) >= 3 and parts[1] in ("estimators", "eval") and parts[2] in ("deep", "report"):
+    if len(parts) >= 3 and parts[2] in SUB_GROUPS.get(parts[1], ()):
         return parts[2]
     if len(parts) >= 2 and parts[1] in ("estimators", "eval", "app", "sim"):
         return parts[1]
