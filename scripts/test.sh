@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Set up (scripts/setup.sh, with the test browser) and run the whole test suite.
 # KITTIODOM_TEST_WORKERS=N: test processes (pytest-xdist; default one a core, at most 4; 0 runs in
-# this process). KITTIODOM_TEST_SETUP=0: skip the set-up and test what .venv holds (CI's wheel pass).
+# this process). KITTIODOM_TEST_SETUP=0: skip the set-up and test what .venv holds.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ "${KITTIODOM_TEST_SETUP:-1}" != "0" ]; then

@@ -33,14 +33,15 @@ def unpacked(wheel, tmp_path_factory) -> Path:
     return target
 
 
-def _isolated(site: Path, code: str, cwd: Path) -> subprocess.CompletedProcess:
-    """Run ``code`` with the unpacked wheel first on the path and the editable install switched off:
-    site-packages is added without processing its .pth files (the editable finder is one)."""
+def _isolated(site: Path, code: str, cwd: Path, *args: str) -> subprocess.CompletedProcess:
+    """Run ``code`` (with ``args``) with the unpacked wheel first on the path and the editable install
+    switched off: site-packages is added without processing its .pth files (the editable finder is one)."""
     import sysconfig
 
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     env["PYTHONPATH"] = os.pathsep.join([str(site), sysconfig.get_paths()["purelib"]])
-    return subprocess.run([sys.executable, "-S", "-P", "-c", code], cwd=cwd, env=env, capture_output=True, text=True)
+    return subprocess.run([sys.executable, "-S", "-P", "-c", code, *args], cwd=cwd, env=env, capture_output=True,
+                          text=True)
 
 
 def test_the_wheel_installs_one_top_level_name(wheel):
@@ -88,3 +89,50 @@ def test_the_editable_install_hides_the_old_names(tmp_path):
     code = "import importlib.util as u; print(u.find_spec('estimators') is None, u.find_spec('eval') is None)"
     out = subprocess.run([sys.executable, "-P", "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["True", "True"]
+
+
+SMOKE = '''
+import json, sys
+from pathlib import Path
+from kittiodom.app.cli import COMMANDS, main
+w = Path(sys.argv[1])
+scans = sorted((Path(sys.argv[2]) / "sequences" / "00" / "velodyne").glob("*.bin"))
+steps = [
+    ["simulate", "--out", w / "sim", "--frames", "0:6", "--azimuth-steps", "300", "--workers", "1", "--no-progress"],
+    ["simkitti", "--protocol", "simkitti-toy", "--list"],
+    ["prepare", "--dataset", w / "sim", "--sequences", "00", "--train-sequences", "00", "--sampling", "300+150",
+     "--out", w / "shards"],
+    ["train", "--shards", w / "shards", "--out", w / "run", "--preset", "tiny", "--iterations", "1", "--epochs", "1"],
+    ["train-temporal", "--from", w / "run", "--features", "fclf", "--shards", w / "shards", "--out", w / "temporal",
+     "--window", "3", "--epochs", "1"],
+    ["evaluate", "--estimator", "identity", "--estimator", f"deep:{w / 'run'}", "--dataset", w / "sim",
+     "--sequences", "00", "--out", w / "eval", "--quiet"],
+    ["report", w / "eval", "--out", w / "report"],
+    ["register", "--estimator", "icp", scans[0], scans[1]],
+    ["estimators", "--json"],
+    ["demo", "--help"],
+]
+done = {}
+for argv in steps:
+    name = argv[0].replace("-", "_")
+    try:
+        code = main([str(a) for a in argv])
+    except SystemExit as exc:  # --help
+        code = exc.code
+    done[name] = code
+missing = sorted(set(COMMANDS) - set(done))
+print(json.dumps({"codes": done, "missing": missing}))
+'''
+
+
+@pytest.mark.slow
+def test_the_wheel_runs_every_command(unpacked, tmp_path):
+    """A smoke test of every command from the wheel alone: a tiny simulate → prepare → train → train-temporal →
+    evaluate → report chain, register on real scans, the listings, and the demo's --help."""
+    out = _isolated(unpacked, SMOKE, tmp_path, str(tmp_path), str(DATA / "kitti"))
+    assert out.returncode == 0, out.stderr[-3000:]
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["missing"] == []
+    assert all(code == 0 for code in result["codes"].values()), result["codes"]
+    assert (tmp_path / "report" / "report.html").is_file()
+    assert json.loads((tmp_path / "eval" / "comparison.json").read_text())
