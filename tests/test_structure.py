@@ -11,22 +11,22 @@ an imported kittiodom module, is refused.
 from __future__ import annotations
 
 import ast
+import importlib.util
 import shutil
 from pathlib import Path
 
 from test_layers import FOLDERS, ROOT
 
 
-def modules(root: Path) -> dict[str, Path]:
-    """``{installed module name: file}`` of every module of the package folders under ``root``."""
-    out = {}
-    for folder, package in FOLDERS.items():
-        for path in sorted((root / folder).rglob("*.py")):
-            rel = path.relative_to(root / folder).with_suffix("").parts
-            if rel[-1] == "__init__":
-                rel = rel[:-1]
-            out[".".join([package, *rel])] = path
-    return out
+def _architecture():
+    """scripts/architecture.py, the drawing of the house, loaded as a module."""
+    spec = importlib.util.spec_from_file_location("architecture", ROOT / "scripts" / "architecture.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+ARCHITECTURE = _architecture()
 
 
 def _private(name: str) -> bool:
@@ -73,7 +73,7 @@ def _targets(tree: ast.AST, known: set[str]) -> tuple[list[tuple[int, str]], lis
 
 def graph(root: Path) -> tuple[dict[str, set[str]], list[str]]:
     """The module graph under ``root`` and the private-name uses it holds (``file:line: …``)."""
-    mods = modules(root)
+    mods = ARCHITECTURE.modules(root)
     known = set(mods)
     edges: dict[str, set[str]] = {m: set() for m in mods}
     problems = []
@@ -152,3 +152,11 @@ def test_the_checks_catch_a_circle_and_a_private_name_in_a_copy(tmp_path):
     assert any({"kittiodom.labels", "kittiodom.trajectory"} <= set(c) for c in cycles(edges))
     assert any(p.startswith("kittiodom/trajectory.py") and "_hidden of kittiodom.labels" in p for p in problems)
     assert any(p.startswith("kittiodom/atomic.py") and "_secret of kittiodom.parsing" in p for p in problems)
+
+
+def test_the_structure_drawing_has_no_circle():
+    """The groups of docs/architecture.md's drawing (sub-packages, the core) import one way too."""
+    drawn: dict[str, set[str]] = {}
+    for a, b in ARCHITECTURE.edges(ARCHITECTURE.modules(ROOT)):
+        drawn.setdefault(a, set()).add(b)
+    assert cycles(drawn) == []
