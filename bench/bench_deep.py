@@ -36,7 +36,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 SCANS = ROOT / "tests" / "data" / "kitti" / "sequences" / "00" / "velodyne"
-SAMPLING_OF = {"paper": "8k4k", "8k4k": "8k4k", "4k2k": "4k2k", "6k": "6k", "small": "2k+1k", "tiny": "400+200"}
+SAMPLING_OF = {"paper": "8k4k", "4k2k": "4k2k", "6k": "6k", "small": "2k+1k", "tiny": "400+200"}
 BACKENDS = {"torch": "old", "auto": "new"}
 
 

@@ -15,14 +15,14 @@ def main() -> int:
     import torch
 
     torch.set_num_threads(1)
-    from kittiodom.estimators.deep.config import preset
+    from kittiodom.estimators.deep.config import preset, train_config
     from kittiodom.estimators.deep.distributed import from_environment
-    from kittiodom.estimators.deep.train import default_config, train
+    from kittiodom.estimators.deep.train import train
 
     ddp = from_environment(sync_batchnorm=True)
     ddp.start(torch.device("cpu"))
     model = dataclasses.replace(preset("tiny"), keep_prob=spec["keep_prob"])
-    config = default_config("tiny", **spec["config"])
+    config = train_config("tiny", **spec["config"])
     try:
         for run in spec["runs"]:
             train(spec["shards"], run["out"], config, model_config=model, stop_after=run.get("stop_after"),

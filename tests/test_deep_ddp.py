@@ -16,8 +16,8 @@ from test_deep_shards_fixture import make_shards  # noqa: E402
 
 from kittiodom.app.cli import main  # noqa: E402
 from kittiodom.estimators.deep import checkpoint as ckpt  # noqa: E402
-from kittiodom.estimators.deep.config import preset  # noqa: E402
-from kittiodom.estimators.deep.train import default_config, train  # noqa: E402
+from kittiodom.estimators.deep.config import preset, train_config  # noqa: E402
+from kittiodom.estimators.deep.train import train  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 HERE = Path(__file__).parent
@@ -51,7 +51,7 @@ def test_two_processes_match_one_with_the_double_batch_and_resume_exactly(shards
                      {"out": str(tmp_path / "part"), "resume": True}]}
     torchrun([str(HERE / "ddp_job.py"), json.dumps(spec)], tmp_path)
     model = dataclasses.replace(preset("tiny"), keep_prob=1.0)
-    train(shards, tmp_path / "one", default_config("tiny", **CONFIG, batch_size=4), model_config=model,
+    train(shards, tmp_path / "one", train_config("tiny", **CONFIG, batch_size=4), model_config=model,
           show_progress=False)
     one = ckpt.load(tmp_path / "one" / "iter_1" / "last.pt")
     ddp = ckpt.load(tmp_path / "ddp" / "iter_1" / "last.pt")

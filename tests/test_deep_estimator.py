@@ -14,8 +14,9 @@ from test_deep_shards_fixture import make_shards  # noqa: E402
 from kittiodom.errors import InputError  # noqa: E402
 from kittiodom.estimators.base import Frame  # noqa: E402
 from kittiodom.estimators.deep import checkpoint as ckpt  # noqa: E402
+from kittiodom.estimators.deep.config import train_config  # noqa: E402
 from kittiodom.estimators.deep.estimator import _as_input  # noqa: E402
-from kittiodom.estimators.deep.train import default_config, predict, train  # noqa: E402
+from kittiodom.estimators.deep.train import predict, train  # noqa: E402
 from kittiodom.estimators.registry import create  # noqa: E402
 from kittiodom.kitti import read_scan  # noqa: E402
 from kittiodom.labels import relative_errors as rte_rre  # noqa: E402
@@ -32,7 +33,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 def run(tmp_path_factory, one_torch_thread_module):
     root = tmp_path_factory.mktemp("deep_est")
     shards = make_shards(root / "shards", frames=5, nonground=1024, ground=256)
-    cfg = default_config("tiny", epochs=25, iterations=2, lr=3e-3, lr_step=15, ohem_start=1.0)
+    cfg = train_config("tiny", epochs=25, iterations=2, lr=3e-3, lr_step=15, ohem_start=1.0)
     train(shards, root / "run", cfg, val_shards=shards, show_progress=False)
     return shards, root / "run"
 
@@ -238,7 +239,7 @@ def test_deep_parameters_are_validated_before_loading(tmp_path):
     for params, message in [
         ({"iterations": "0"}, "invalid iterations='0': iterations must be an integer >= 1 or none"),
         ({"device": "gpu"}, "invalid device='gpu': device must be a string matching"),
-        ({"preset": "huge"}, "invalid preset='huge': choose one of paper, 8k4k, 4k2k, 6k, small, small-pool, tiny"),
+        ({"preset": "huge"}, "invalid preset='huge': choose one of paper, 4k2k, 6k, small, tiny"),
         ({"icp_voxel_size": "inf"}, "invalid icp_voxel_size='inf': icp_voxel_size must be a finite number > 0"),
     ]:
         with pytest.raises(InputError, match=re.escape(message)):

@@ -13,7 +13,8 @@ from test_deep_shards_fixture import make_shards  # noqa: E402
 from kittiodom.app.cli import main  # noqa: E402
 from kittiodom.errors import InputError  # noqa: E402
 from kittiodom.estimators.deep import checkpoint as ckpt  # noqa: E402
-from kittiodom.estimators.deep.train import default_config, train  # noqa: E402
+from kittiodom.estimators.deep.config import train_config  # noqa: E402
+from kittiodom.estimators.deep.train import train  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -29,7 +30,7 @@ def _metrics(run, k):
 
 
 def test_tiny_overfits_a_handful_of_pairs(shards, tmp_path):
-    cfg = default_config("tiny", epochs=60, iterations=1, lr=3e-3, lr_step=30, ohem_start=1.0, batch_size=4)
+    cfg = train_config("tiny", epochs=60, iterations=1, lr=3e-3, lr_step=30, ohem_start=1.0, batch_size=4)
     summary = train(shards, tmp_path / "run", cfg, val_shards=shards, show_progress=False)
     rows = _metrics(tmp_path / "run", 1)
     assert len(rows) == 60 and summary["complete"]
@@ -46,9 +47,9 @@ def _tensors(state):
 
 def test_resume_is_exact_and_checkpoints_round_trip(shards, tmp_path):
     """With motion augmentation on: a resumed run draws exactly the motions of an uninterrupted one."""
-    cfg = default_config("tiny", epochs=3, iterations=2, batch_size=2, augment=1.0)
+    cfg = train_config("tiny", epochs=3, iterations=2, batch_size=2, augment=1.0)
     full = train(shards, tmp_path / "full", cfg, val_shards=shards, show_progress=False)
-    train(shards, tmp_path / "plain", default_config("tiny", epochs=3, iterations=2, batch_size=2), show_progress=False,
+    train(shards, tmp_path / "plain", train_config("tiny", epochs=3, iterations=2, batch_size=2), show_progress=False,
           stop_after=1)
     assert _metrics(tmp_path / "plain", 1)[0]["train_loss"] != _metrics(tmp_path / "full", 1)[0]["train_loss"]
     part = train(shards, tmp_path / "part", cfg, val_shards=shards, show_progress=False, stop_after=4)
@@ -136,10 +137,10 @@ def test_fine_tuning_starts_from_the_source_runs_weights(shards, tmp_path, cli_r
     """``init_from``: each iteration starts from the source run's best weights of that iteration, so a
     fine-tune at a vanishing learning rate keeps them, and a run from scratch does not."""
     src = tmp_path / "src"
-    train(shards, src, default_config("tiny", epochs=2, iterations=2, batch_size=2), show_progress=False)
-    cfg = default_config("tiny", epochs=1, iterations=2, batch_size=2, lr=1e-12, init_from=str(src))
+    train(shards, src, train_config("tiny", epochs=2, iterations=2, batch_size=2), show_progress=False)
+    cfg = train_config("tiny", epochs=1, iterations=2, batch_size=2, lr=1e-12, init_from=str(src))
     train(shards, tmp_path / "ft", cfg, show_progress=False)
-    scratch = default_config("tiny", epochs=1, iterations=2, batch_size=2, lr=1e-12, seed=5)
+    scratch = train_config("tiny", epochs=1, iterations=2, batch_size=2, lr=1e-12, seed=5)
     train(shards, tmp_path / "scratch", scratch, show_progress=False)
     for k in (1, 2):
         a, b = _parameters(src / f"iter_{k}" / "best.pt"), _parameters(tmp_path / "ft" / f"iter_{k}" / "best.pt")
@@ -147,7 +148,7 @@ def test_fine_tuning_starts_from_the_source_runs_weights(shards, tmp_path, cli_r
         assert all(torch.allclose(a[n], b[n], atol=1e-6) for n in a), k
         assert not all(torch.allclose(a[n], c[n], atol=1e-3) for n in a), k
     # init_iterations=1: iteration 2 starts from scratch
-    one = default_config("tiny", epochs=1, iterations=2, batch_size=2, lr=1e-12, init_from=str(src), init_iterations=1)
+    one = train_config("tiny", epochs=1, iterations=2, batch_size=2, lr=1e-12, init_from=str(src), init_iterations=1)
     train(shards, tmp_path / "one", one, show_progress=False)
     for k, same in ((1, True), (2, False)):
         a, b = _parameters(src / f"iter_{k}" / "best.pt"), _parameters(tmp_path / "one" / f"iter_{k}" / "best.pt")
@@ -170,8 +171,8 @@ def test_fine_tuning_may_change_the_loss_mode(shards, tmp_path):
     """``--loss indiv`` from a ``comp`` run: the network starts from the source, the loss weights
     (one per output instead of two) from zero."""
     src = tmp_path / "src"
-    train(shards, src, default_config("tiny", epochs=1, iterations=1, batch_size=2), show_progress=False)
-    cfg = default_config("tiny", epochs=1, iterations=1, batch_size=2, lr=1e-12, loss="indiv", init_from=str(src))
+    train(shards, src, train_config("tiny", epochs=1, iterations=1, batch_size=2), show_progress=False)
+    cfg = train_config("tiny", epochs=1, iterations=1, batch_size=2, lr=1e-12, loss="indiv", init_from=str(src))
     train(shards, tmp_path / "ft", cfg, show_progress=False)
     a, b = _parameters(src / "iter_1" / "best.pt"), _parameters(tmp_path / "ft" / "iter_1" / "best.pt")
     assert all(torch.allclose(a[n], b[n], atol=1e-6) for n in a)
@@ -179,51 +180,87 @@ def test_fine_tuning_may_change_the_loss_mode(shards, tmp_path):
     assert weights.shape == (6,) and torch.allclose(weights, torch.zeros(6), atol=1e-6)
 
 
-def test_augment_later_augments_only_the_later_iterations(shards, tmp_path):
-    """``augment_later`` changes what iterations 2+ train on and leaves iteration 1 bit-identical."""
-    runs = {}
-    for name, extra in (("plain", {}), ("later", {"augment_later": 1.0}), ("both", {"augment": 1.0})):
-        cfg = default_config("tiny", epochs=1, iterations=2, batch_size=2, **extra)
-        train(shards, tmp_path / name, cfg, show_progress=False)
-        runs[name] = [_parameters(tmp_path / name / f"iter_{k}" / "best.pt") for k in (1, 2)]
-    plain, later, both = runs["plain"], runs["later"], runs["both"]
-    assert all(torch.equal(plain[0][n], later[0][n]) for n in plain[0])
-    assert not all(torch.allclose(plain[1][n], later[1][n], atol=1e-4) for n in plain[1])
-    assert not all(torch.allclose(plain[0][n], both[0][n], atol=1e-4) for n in plain[0])
-    assert ckpt.load(tmp_path / "later" / "iter_2" / "best.pt")["train_config"]["augment_later"] == 1.0
-
-
-def test_later_iterations_can_learn_from_the_truth_moved_by_random_motions(shards, tmp_path, monkeypatch):
-    """``later_prior=truth``: iteration 2's training pairs start from the true motion moved by a
-    random motion, so its residual labels are those motions; iteration 1 and validation unchanged."""
+def test_keep_iterations_builds_a_new_iteration_on_a_finished_runs_first(shards, tmp_path, monkeypatch):
     from kittiodom.estimators.deep import train as train_module
-    from kittiodom.labels import residual
     from kittiodom.shards import ShardDataset
 
-    seen = {}
+    seen = []
     original = train_module.Trainer._train_epoch
 
     def spy(self, net, criterion, optimizer, scaler, loader, codec, labels, priors, *args, **kwargs):
-        seen.setdefault(len(seen) + 1, (np.array(labels), np.array(priors)))
+        seen.append(np.array(priors))
         return original(self, net, criterion, optimizer, scaler, loader, codec, labels, priors, *args, **kwargs)
 
+    src = tmp_path / "src"
+    train(shards, src, train_config("tiny", epochs=1, iterations=2, batch_size=2), show_progress=False)
     monkeypatch.setattr(train_module.Trainer, "_train_epoch", spy)
-    cfg = default_config("tiny", epochs=1, iterations=2, batch_size=2, later_prior="truth", augment_later=1.0)
-    train(shards, tmp_path / "truth", cfg, val_shards=shards, show_progress=False)
-    (_, priors1), (labels2, priors2) = seen[1], seen[2]
-    np.testing.assert_array_equal(priors1, np.broadcast_to(np.eye(4), priors1.shape))
-    np.testing.assert_allclose(priors2, labels2)
-    np.testing.assert_allclose(residual(labels2, [priors2]), np.broadcast_to(np.eye(4), priors2.shape), atol=1e-9)
-    assert len(labels2) == len(ShardDataset(shards).labels)
-    saved = ckpt.load(tmp_path / "truth" / "iter_2" / "best.pt")
-    assert saved["train_config"]["later_prior"] == "truth"
-    with pytest.raises(InputError, match="later_prior=truth needs augment_later"):
-        default_config("tiny", later_prior="truth")
+    cfg = train_config("tiny", epochs=1, iterations=2, batch_size=2, lr=1e-12, init_from=str(src), keep_iterations=1)
+    summary = train(shards, tmp_path / "new", cfg, show_progress=False)
+    assert summary["complete"] and ckpt.trained_iterations(tmp_path / "new") == 2
+    kept, original_1 = (ckpt.load(r / "iter_1" / "best.pt") for r in (tmp_path / "new", src))
+    assert all(torch.equal(kept["model"][n], original_1["model"][n]) for n in original_1["model"])
+    assert kept["kept_from"] == str((src / "iter_1" / "best.pt").resolve())
+    assert not (tmp_path / "new" / "iter_1" / "last.pt").exists()
+    assert summary["iterations"][0]["kept_from"] and summary["iterations"][0]["best_epoch"] == 1
+    # only iteration 2 trained, on the kept iteration's estimates, from the source's iteration 2 (init_from)
+    assert len(seen) == 1
+    chain, _ = ckpt.load_chain(src, 1)
+    expected = train_module.chain_priors(chain, ShardDataset(shards), 4, torch.device("cpu"), 0, "", show=False)
+    np.testing.assert_allclose(seen[0], expected, atol=1e-9)
+    new2, src2 = (ckpt.load(r / "iter_2" / "best.pt")["model"] for r in (tmp_path / "new", src))
+    weights = [n for n in src2 if "running_" not in n and "num_batches" not in n]  # batch norm's statistics move
+    assert weights and all(torch.allclose(new2[n], src2[n], atol=1e-6) for n in weights)
+    chain, payloads = ckpt.load_chain(tmp_path / "new")  # what `deep:RUN` loads
+    assert len(chain) == 2 and [p["iteration"] for p in payloads] == [1, 2]
+    with pytest.raises(InputError, match="keep_iterations needs --init-from"):
+        train_config("tiny", iterations=2, keep_iterations=1)
+    with pytest.raises(InputError, match="keep_iterations=2 leaves nothing to train"):
+        train_config("tiny", iterations=2, keep_iterations=2, init_from=str(src))
+    with pytest.raises(InputError, match="keep_iterations=3, but the run has 2 finished"):
+        train(shards, tmp_path / "bad", train_config("tiny", iterations=4, keep_iterations=3, init_from=str(src)),
+              show_progress=False)
+    assert not (tmp_path / "bad").exists()
+
+
+RETIRED = {"crossfit": [], "later_prior": "chain", "augment_later": None, "keep_from": None}
+"""Training settings kittiodom no longer has, at their no-op values."""
+
+
+def test_a_run_holding_removed_settings_at_their_no_op_values_still_resumes(shards, tmp_path):
+    """Its run.json and checkpoints hold removed settings (and the model's ``head``) at the values
+    that did nothing: they are ignored; any other value is refused in one line."""
+    run = tmp_path / "old"
+    cfg = train_config("tiny", epochs=2, iterations=1, batch_size=2)
+    train(shards, run, cfg, show_progress=False, stop_after=1)
+    summary = json.loads((run / "run.json").read_text())
+    summary["train_config"].update(RETIRED)
+    summary["model_config"]["head"] = "flatten"
+    (run / "run.json").write_text(json.dumps(summary))
+    for name in ("last.pt", "best.pt"):
+        payload = ckpt.load(run / "iter_1" / name)
+        payload["train_config"].update(RETIRED)
+        payload["model_config"]["head"] = "flatten"
+        ckpt.save(run / "iter_1" / name, payload)
+    with pytest.raises(InputError, match="cannot resume: batch_size is 2 in the run but 4 was asked"):
+        train(shards, run, train_config("tiny", epochs=2, iterations=1, batch_size=4), resume=True,
+              show_progress=False)
+    assert train(shards, run, cfg, resume=True, show_progress=False)["complete"]
+    assert len(ckpt.load_chain(run)[0]) == 1
+    summary = json.loads((run / "run.json").read_text())
+    summary["train_config"]["later_prior"] = "truth"
+    (run / "run.json").write_text(json.dumps(summary))
+    with pytest.raises(InputError, match=r"later_prior = 'truth' is a setting kittiodom no longer has"):
+        train(shards, run, cfg, resume=True, show_progress=False)
+    payload = ckpt.load(run / "iter_1" / "best.pt")
+    payload["model_config"]["head"] = "pool"
+    ckpt.save(run / "iter_1" / "best.pt", payload)
+    with pytest.raises(InputError, match=r"head = 'pool' is a setting kittiodom no longer has"):
+        ckpt.load_chain(run)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_mixed_precision_training_and_resume(shards, tmp_path):
-    cfg = default_config("tiny", epochs=2, iterations=2, batch_size=2, device="cuda")
+    cfg = train_config("tiny", epochs=2, iterations=2, batch_size=2, device="cuda")
     full = train(shards, tmp_path / "full", cfg, val_shards=shards, show_progress=False)
     assert full["complete"] and ckpt.load(tmp_path / "full" / "iter_1" / "last.pt")["train_config"]["amp"]
     train(shards, tmp_path / "part", cfg, val_shards=shards, show_progress=False, stop_after=3)

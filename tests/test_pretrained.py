@@ -15,7 +15,8 @@ from test_deep_shards_fixture import make_shards  # noqa: E402
 from kittiodom.app.cli import main  # noqa: E402
 from kittiodom.errors import InputError  # noqa: E402
 from kittiodom.estimators.deep import pretrained  # noqa: E402
-from kittiodom.estimators.deep.train import default_config, train  # noqa: E402
+from kittiodom.estimators.deep.config import train_config  # noqa: E402
+from kittiodom.estimators.deep.train import train  # noqa: E402
 from kittiodom.estimators.registry import create  # noqa: E402
 from kittiodom.kitti import read_scan  # noqa: E402
 from kittiodom.shards import ShardDataset  # noqa: E402
@@ -27,7 +28,7 @@ SCANS = Path(__file__).resolve().parent / "data" / "kitti" / "sequences" / "00" 
 def run(tmp_path_factory, one_torch_thread_module):
     root = tmp_path_factory.mktemp("pretrained")
     shards = make_shards(root / "shards", frames=4, nonground=384, ground=128)
-    train(shards, root / "run", default_config("tiny", epochs=2, iterations=2, batch_size=2), show_progress=False)
+    train(shards, root / "run", train_config("tiny", epochs=2, iterations=2, batch_size=2), show_progress=False)
     return shards, root / "run"
 
 

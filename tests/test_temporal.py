@@ -10,11 +10,12 @@ torch = pytest.importorskip("torch")
 from test_deep_shards_fixture import make_shards  # noqa: E402
 
 from kittiodom.app.cli import main  # noqa: E402
+from kittiodom.estimators.deep.config import train_config  # noqa: E402
 from kittiodom.estimators.deep.temporal import features as tf  # noqa: E402
 from kittiodom.estimators.deep.temporal.config import LEVELS, TemporalConfig, TemporalTrainConfig  # noqa: E402
 from kittiodom.estimators.deep.temporal.model import TemporalNet  # noqa: E402
 from kittiodom.estimators.deep.temporal.train import load_temporal, train_temporal  # noqa: E402
-from kittiodom.estimators.deep.train import default_config, open_shards, train  # noqa: E402
+from kittiodom.estimators.deep.train import open_shards, train  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -24,7 +25,7 @@ def setup(tmp_path_factory, one_torch_thread_module):
     root = tmp_path_factory.mktemp("temporal")
     shards = make_shards(root / "shards", frames=10, nonground=384, ground=128)
     base = root / "base"
-    train(shards, base, default_config("tiny", epochs=1, iterations=1), show_progress=False)
+    train(shards, base, train_config("tiny", epochs=1, iterations=1), show_progress=False)
     return shards, base
 
 

@@ -124,7 +124,7 @@ def build_model(
     the same outputs, faster, but the copy cannot be trained and its state dict differs; pass
     ``fold=False`` for the network as trained."""
     codec = LabelCodec(payload["labels"], LabelStats.from_dict(payload["stats"]))
-    net = OdometryNet(ModelConfig.from_dict(payload["model_config"]), codec.rotation_outputs)
+    net = OdometryNet(ModelConfig.from_dict(payload["model_config"], where), codec.rotation_outputs)
     try:
         net.load_state_dict(payload["model"])
     except RuntimeError as exc:

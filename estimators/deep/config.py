@@ -1,9 +1,10 @@
 """Configuration of the deep odometry model and its training, with presets.
 
 The ``paper`` preset is the architecture of the paper's Section 4.1 (``docs/deep.md`` lists the
-choices the paper leaves open). ``4k2k`` expects the smaller sampling; ``6k`` has no ground branch (its second non-ground layer keeps 1200 points so the
-layers after it are unchanged). ``small`` trains on a CPU in about half an hour; ``tiny`` in
-seconds (tests, demos). No torch import here: configurations travel as plain dicts.
+choices the paper leaves open). ``4k2k`` expects the smaller sampling; ``6k`` has no ground
+branch (its second non-ground layer keeps 1200 points so the layers after it are unchanged).
+``small`` trains on a CPU in about half an hour; ``tiny`` in seconds (tests, demos).
+No torch import here: configurations travel as plain dicts.
 
 Both are configurations (:func:`kittiodom.config.configuration`), validated the same
 way whether built in code, read back from a run's JSON (:meth:`ModelConfig.from_dict`,
@@ -13,13 +14,14 @@ way whether built in code, read back from a run's JSON (:meth:`ModelConfig.from_
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import asdict, field
 from typing import Any, Literal, get_args
 
 from pydantic import PositiveInt
 
-from kittiodom.errors import InputError
 from kittiodom.config import Field, build_config, configuration
+from kittiodom.errors import InputError
 
 GROUP_SIZE = 32
 """Points per ball-query group; the paper does not say, PointNet++ uses 32."""
@@ -89,9 +91,9 @@ class ModelConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
+    def from_dict(cls, d: dict[str, Any], where: object = None) -> ModelConfig:
         """The configuration saved by :meth:`to_dict` (a checkpoint, ``run.json``), validated."""
-        return build_config(cls, d, "model configuration")
+        return build_config(cls, without_retired(d, "model configuration", where), "model configuration")
 
     def check_sampling(self, sampling: dict[str, Any], where: object = None) -> None:
         """Raise :class:`InputError` unless clouds sampled as ``sampling`` (the shards' manifest
@@ -118,6 +120,29 @@ class ModelConfig:
                     f"{got} ({label!r})",
                     where,
                 )
+
+
+RETIRED: dict[str, dict[str, Any]] = {
+    "model configuration": {"head": "flatten"},
+    "training configuration": {"crossfit": [], "later_prior": "chain", "augment_later": None, "keep_from": None},
+}
+"""Settings removed from kittiodom, with the value that made each a no-op: a saved configuration
+(a run's ``run.json``, a checkpoint) that holds one at that value reads as without it."""
+
+
+def without_retired(values: dict[str, Any], owner: str, where: object = None) -> dict[str, Any]:
+    """``values`` (a saved ``owner`` configuration, ``owner`` a key of :data:`RETIRED`) without its
+    retired settings; :class:`InputError` when one is set to anything but its no-op value (the
+    run used an experiment kittiodom no longer has)."""
+    retired = RETIRED[owner]
+    out = {}
+    for key, value in values.items():
+        if key not in retired:
+            out[key] = value
+        elif json.loads(json.dumps(value)) != retired[key]:
+            raise InputError(f"{owner}: {key} = {value!r} is a setting kittiodom no longer has "
+                             f"(only its no-op value {retired[key]!r} is read)", where)
+    return out
 
 
 def _paper(**changes: Any) -> ModelConfig:
@@ -249,9 +274,9 @@ class TrainConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+    def from_dict(cls, d: dict[str, Any], where: object = None) -> TrainConfig:
         """The configuration saved by :meth:`to_dict` (``run.json``), validated."""
-        return build_config(cls, d, "training configuration")
+        return build_config(cls, without_retired(d, "training configuration", where), "training configuration")
 
 
 TRAIN_DEFAULTS: dict[str, dict[str, Any]] = {

@@ -133,10 +133,7 @@ class OdometryNet(nn.Module):
         src, tgt = self._encode_both(source_nonground, source_ground, target_nonground, target_ground)
         embedded = self.flow(src.xyz, src.features, tgt.xyz, tgt.features)
         _, reduced = self.post(src.xyz, embedded)
-        if self.config.head == "pool":
-            flat = torch.cat([reduced.max(dim=1).values, reduced.mean(dim=1)], dim=1)
-        else:
-            flat = reduced.flatten(1)
+        flat = reduced.flatten(1)
         x = self.dropout(flat)
         rotation, translation = self.rotation_head(x), self.translation_head(x)
         if return_features:

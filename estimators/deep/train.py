@@ -32,7 +32,7 @@ from kittiodom.atomic import claim_output_dir, discard_if_unused, mark_output_di
 from kittiodom.errors import InputError, KittiodomError
 from kittiodom.estimators.deep import checkpoint as ckpt
 from kittiodom.estimators.deep.augment import augmentation_rng, random_motions
-from kittiodom.estimators.deep.config import ModelConfig, TrainConfig, preset
+from kittiodom.estimators.deep.config import ModelConfig, TrainConfig, preset, without_retired
 from kittiodom.estimators.deep.loss import LabelCodec, LabelStats, UncertaintyLoss, ohem_fraction
 from kittiodom.estimators.deep.model import OdometryNet
 from kittiodom.labels import relative_errors, residual
@@ -112,11 +112,12 @@ def _plain(value: Any) -> Any:
     return json.loads(json.dumps(value, default=str))
 
 
-def _differing(saved: dict, wanted: dict) -> list[str]:
+def _differing(saved: dict, wanted: dict, where: Path) -> list[str]:
     """Training settings that differ between a saved configuration and a wanted one, but for
     :data:`RESUME_IGNORED`. A setting either lacks (a run or checkpoint written before the setting
     existed) counts as its default, which is what that run trained with."""
     defaults = TrainConfig().to_dict()
+    saved = without_retired(saved, "training configuration", where)
     out = []
     for key in sorted(set(saved) | set(wanted)):
         if key in RESUME_IGNORED:
@@ -133,6 +134,8 @@ def check_checkpoint(payload: dict, k: int, run: dict, path: Path) -> None:
     another iteration, preset, sampling or training configuration (a file copied in from elsewhere)."""
     payload = {key: _plain(payload.get(key)) for key in ("iteration", "model_config", "sampling", "train_config")}
     run = {key: _plain(run.get(key)) for key in ("model_config", "sampling", "train_config")}
+    for record, where in ((payload, path), (run, path.parent.parent / ckpt.RUN_FILE)):
+        record["model_config"] = without_retired(record["model_config"] or {}, "model configuration", where)
     if payload.get("iteration") != k:
         raise InputError(f"cannot resume: the checkpoint is of iteration {payload.get('iteration')!r}, "
                          f"but it lies in the folder of iteration {k}", path)
@@ -145,7 +148,7 @@ def check_checkpoint(payload: dict, k: int, run: dict, path: Path) -> None:
                          f"{(payload.get('sampling') or {}).get('name')!r}, the run on "
                          f"{run['sampling'].get('name')!r} (a checkpoint of another run?)", path)
     saved, wanted = payload.get("train_config") or {}, run["train_config"]
-    differing = _differing(saved, wanted)
+    differing = _differing(saved, wanted, path)
     if differing:
         key = differing[0]
         raise InputError(f"cannot resume: the checkpoint has {key} = {saved.get(key)!r}, the run "
@@ -204,43 +207,19 @@ def _loader(dataset, batch_size: int, shuffle_seed: int | None, workers: int) ->
 
 
 def chain_priors(
-    chain: Chain, ds, batch_size: int, device: torch.device, workers: int, desc: str, show: bool = True,
-    indices: np.ndarray | None = None, out: np.ndarray | None = None,
+    chain: Chain, ds, batch_size: int, device: torch.device, workers: int, desc: str, show: bool = True
 ) -> np.ndarray:
-    """``T̂_K ⋯ T̂_1`` for every pair of ``ds`` (len, 4, 4); identities for an empty chain.
-
-    With ``indices`` only those pairs are estimated, written into ``out`` (identities elsewhere
-    when ``out`` is None)."""
-    from torch.utils.data import Subset
-
+    """``T̂_K ⋯ T̂_1`` for every pair of ``ds`` (len, 4, 4); identities for an empty chain."""
     from kittiodom.torch_data import TorchPairs
 
-    if out is None:
-        out = np.broadcast_to(np.eye(4), (len(ds), 4, 4)).copy()
+    out = np.broadcast_to(np.eye(4), (len(ds), 4, 4)).copy()
     if not chain:
         return out
     pairs = TorchPairs(ds, expand_repeats=False)
-    if indices is not None:
-        pairs = Subset(pairs, [int(i) for i in indices])
     loader = _loader(pairs, batch_size, None, workers)
     for batch in progress(loader, desc, unit="batch") if show else loader:
         out[batch["index"].numpy()] = predict(chain, _batch_clouds(batch, device, None))
     return out
-
-
-def run_sequences(run_dir: Path, run: dict) -> set[str]:
-    """The sequences a training run learned from: ``train_sequences`` of its ``run.json``, or for
-    a run written before that field the sequences of the shards folder it names."""
-    if run.get("train_sequences") is not None:
-        return {str(s) for s in run["train_sequences"]}
-    from kittiodom.shards import read_manifest
-
-    if not run.get("shards"):
-        raise InputError("the run records neither its training sequences nor its shards", run_dir / ckpt.RUN_FILE)
-    try:
-        return set(read_manifest(run["shards"])["sequences"])
-    except InputError as exc:
-        raise InputError(f"cannot tell which sequences the run trained on: {exc}", run_dir / ckpt.RUN_FILE) from None
 
 
 def _rng_state(device: torch.device) -> dict:
@@ -275,7 +254,7 @@ def _tensorboard(log_dir: Path):
 
 
 def _compare_configs(saved: dict, wanted: dict, where: Path) -> None:
-    differing = _differing(saved, wanted)  # more (or fewer) iterations may be asked on resume
+    differing = _differing(saved, wanted, where)  # more (or fewer) iterations may be asked on resume
     if differing:
         key = differing[0]
         raise InputError(
@@ -335,7 +314,6 @@ class Trainer:
         self.show_progress = show_progress and self.main
         self.init_dir, self.init_iterations = self._init_source()
         self.keep_dir = self._keep_source()
-        self.crossfit = self._crossfit_sources()
         self._prepare_out(resume)
 
     def _init_source(self) -> tuple[Path | None, int]:
@@ -359,13 +337,12 @@ class Trainer:
         return src, wanted
 
     def _keep_source(self) -> Path | None:
-        """The run folder whose iterations 1..``keep_iterations`` this run keeps (``keep_from``, or
-        ``init_from``), checked before anything is written; None when none are kept."""
+        """The run folder whose iterations 1..``keep_iterations`` this run keeps (``init_from``),
+        checked before anything is written; None when none are kept."""
         keep = self.config.keep_iterations
         if not keep:
             return None
-        spec = self.config.keep_from or self.config.init_from
-        src, _ = self._source_run(spec, "--param keep_from" if self.config.keep_from else "--init-from")
+        src, _ = self._source_run(self.config.init_from, "--init-from")
         finished = ckpt.trained_iterations(src)
         if keep > finished:
             raise InputError(f"--param keep_iterations={keep}, but the run has {finished} finished iteration(s)", src)
@@ -379,7 +356,7 @@ class Trainer:
         src = pretrained.run_dir(spec)
         run = ckpt.read_run(src)
         where = src / ckpt.RUN_FILE
-        if ModelConfig.from_dict(run["model_config"]) != self.model_config:
+        if ModelConfig.from_dict(run["model_config"], where) != self.model_config:
             raise InputError(f"{option}: the run is of preset {run['model_config'].get('name')!r}, "
                              f"this one of {self.model_config.name!r}", where)
         if run.get("sampling") != self.sampling:
@@ -387,32 +364,6 @@ class Trainer:
                              f"{(run.get('sampling') or {}).get('name')!r}, these shards are "
                              f"{self.sampling.get('name')!r}", where)
         return src, run
-
-    def _crossfit_sources(self) -> list[tuple[Path, np.ndarray]]:
-        """``crossfit``'s run folders, each with the training pairs it gives priors for (those of
-        sequences it did not train on, and not claimed by an earlier run), checked before anything
-        is written."""
-        if not self.config.crossfit:
-            return []
-        sequences = self.ds.pair_table["sequence"].astype(str)
-        unclaimed = np.ones(len(sequences), dtype=bool)
-        sources = []
-        need = self.config.iterations - 1
-        for spec in self.config.crossfit:
-            src, run = self._source_run(spec, "--crossfit")
-            finished = ckpt.trained_iterations(src)
-            if finished < need:
-                raise InputError(f"--crossfit: the run has {finished} finished iteration(s); the priors of "
-                                 f"iteration {self.config.iterations} need {need}", src)
-            held_out = ~np.isin(sequences, sorted(run_sequences(src, run)))
-            mine = held_out & unclaimed
-            unclaimed &= ~held_out
-            sources.append((src, np.flatnonzero(mine)))
-        if unclaimed.any():
-            missing = ", ".join(sorted(set(sequences[unclaimed])))
-            raise InputError(f"--crossfit: every run trained on sequence(s) {missing}, so no run can give "
-                             "their pairs an out-of-sample prior")
-        return sources
 
     # --- run folder -----------------------------------------------------------------------------
 
@@ -428,7 +379,7 @@ class Trainer:
                 raise InputError("a training run already exists here; pass --resume to continue it", self.out)
             run = ckpt.read_run(self.out)
             _compare_configs(run["train_config"], self.config.to_dict(), run_file)
-            if ModelConfig.from_dict(run["model_config"]) != self.model_config:
+            if ModelConfig.from_dict(run["model_config"], run_file) != self.model_config:
                 raise InputError(
                     f"cannot resume: the run's model configuration ({run['model_config']['name']!r}) differs from the "
                     f"requested preset {self.model_config.name!r}",
@@ -444,6 +395,8 @@ class Trainer:
             if run.get("world_size", 1) != world:
                 raise InputError(f"cannot resume exactly: the run was trained by {run.get('world_size', 1)} "
                                  f"processes, this launch has {world} (the batches would differ)", run_file)
+            run["train_config"] = without_retired(run["train_config"], "training configuration", run_file)
+            run["model_config"] = without_retired(run["model_config"], "model configuration", run_file)
             if run["train_config"]["iterations"] != self.config.iterations:
                 run["train_config"]["iterations"] = self.config.iterations
                 run["complete"] = False
@@ -505,7 +458,7 @@ class Trainer:
         return self.summary
 
     def _keep_iteration(self, k: int) -> None:
-        """Copy the best network of iteration ``k`` of the kept run (``keep_from`` or ``init_from``)
+        """Copy the best network of iteration ``k`` of the kept run (``init_from``)
         into this run, as it is (``keep_iterations``); its figures are the source's."""
         it_dir = ckpt.iteration_dir(self.out, k)
         if not self.main:
@@ -530,21 +483,6 @@ class Trainer:
         self.summary["iterations"] = sorted(its, key=lambda e: e["iteration"])
         self._write_summary()
 
-    def _train_priors(self, k: int, chain: Chain, show: bool) -> np.ndarray:
-        """The priors of iteration ``k``'s training pairs: this run's chain, or with ``crossfit``
-        each pair's held-out run's iterations 1..k−1."""
-        bs, workers = self.config.batch_size, self.config.num_workers
-        if k == 1 or not self.crossfit:
-            return chain_priors(chain, self.ds, bs, self.device, workers, f"iter {k}: earlier estimates", show)
-        out = np.broadcast_to(np.eye(4), (len(self.ds), 4, 4)).copy()
-        for src, indices in self.crossfit:
-            if len(indices) == 0:
-                continue
-            other, _ = ckpt.load_chain(src, k - 1, self.device)
-            chain_priors(other, self.ds, bs, self.device, workers, f"iter {k}: held-out estimates ({src.name})",
-                         show, indices=indices, out=out)
-        return out
-
     def _train_iteration(self, k: int, chain: Chain) -> bool:
         cfg = self.config
         it_dir = ckpt.iteration_dir(self.out, k)
@@ -560,7 +498,7 @@ class Trainer:
                 return True
         bs, workers = cfg.batch_size, cfg.num_workers
         show = self.show_progress
-        train_priors = self._train_priors(k, chain, show)
+        train_priors = chain_priors(chain, self.ds, bs, self.device, workers, f"iter {k}: earlier estimates", show)
         val_priors = None
         if self.val is not None:
             val_priors = chain_priors(chain, self.val, bs, self.device, workers, f"iter {k}: earlier (val)", show)
@@ -569,8 +507,6 @@ class Trainer:
             stats = LabelStats.from_dict(self.ds.label_stats)
         else:
             stats = LabelStats.of(residual(labels, [train_priors]))
-            if cfg.later_prior == "truth":
-                train_priors = np.array(labels, dtype=np.float64)
         codec = LabelCodec(cfg.labels, stats)
 
         torch.manual_seed(cfg.seed * 1000 + k)
@@ -632,9 +568,8 @@ class Trainer:
                 else:
                     loader = _loader(train_set, bs, shuffle_seed, workers)
                 motions = None
-                scale = cfg.augment if k == 1 or cfg.augment_later is None else cfg.augment_later
-                if scale > 0.0:
-                    motions = (augmentation_rng(cfg.seed, k, epoch), stats.std, scale)
+                if cfg.augment > 0.0:
+                    motions = (augmentation_rng(cfg.seed, k, epoch), stats.std, cfg.augment)
                 train_loss, train_error = self._train_epoch(
                     model, criterion, optimizer, scaler, loader, codec, labels, train_priors, keep, use_amp,
                     f"iter {k} epoch {epoch + 1}/{cfg.epochs}", motions,
@@ -789,13 +724,3 @@ def train(
             on_start(trainer)
         return trainer.run()
 
-
-def default_config(preset_name: str, **overrides: Any) -> TrainConfig:
-    """A :class:`TrainConfig` with the preset's defaults, then ``overrides`` (None values ignored)."""
-    from kittiodom.estimators.deep.config import TRAIN_DEFAULTS
-    from kittiodom.estimators.deep.config import preset as _preset
-
-    _preset(preset_name)  # validates the name
-    values = dict(TRAIN_DEFAULTS.get(preset_name, {}))
-    values.update({k: v for k, v in overrides.items() if v is not None})
-    return TrainConfig(preset=preset_name, **values)

@@ -42,7 +42,6 @@ from kittiodom.errors import InputError
 from kittiodom.estimators.deep import checkpoint as ckpt
 from kittiodom.estimators.deep.loss import LabelCodec, LabelStats
 from kittiodom.estimators.deep.model import Encoded, OdometryNet
-from kittiodom.estimators.deep.temporal.model import flatten_reduced
 from kittiodom.progress import progress
 
 CACHE_FORMAT = "kittiodom-temporal-features/1"
@@ -123,7 +122,7 @@ def pair_level(net: OdometryNet, level: str, src: Encoded, tgt: Encoded) -> dict
     if level == "posf":
         return {"xyz": src.xyz, "features": embedded}
     _, reduced = net.post(src.xyz, embedded)
-    return {"fclf": flatten_reduced(reduced, net.config.head)}
+    return {"fclf": reduced.flatten(1)}  # what the base's heads see
 
 
 def level_shapes(model_config, level: str) -> dict[str, tuple[int, ...]]:

@@ -25,13 +25,6 @@ from kittiodom.estimators.deep.model import OdometryNet
 from kittiodom.estimators.deep.temporal.config import TemporalConfig
 
 
-def flatten_reduced(reduced: torch.Tensor, head: str) -> torch.Tensor:
-    """What the registration heads see of the post set abstraction's output (B, S, C), as the base does."""
-    if head == "pool":
-        return torch.cat([reduced.max(dim=1).values, reduced.mean(dim=1)], dim=1)
-    return reduced.flatten(1)
-
-
 class SoftsignLSTM(nn.Module):
     """A (bidirectional, multi-layer) LSTM whose candidate and output activations are softsign.
 
@@ -137,7 +130,7 @@ class TemporalNet(nn.Module):
             else:
                 embedded = self.flow(xyz, inputs["src_features"], inputs["tgt_xyz"], inputs["tgt_features"])
             _, reduced = self.post(xyz, embedded)
-            vectors = flatten_reduced(reduced, self.base_config.head)
+            vectors = reduced.flatten(1)  # what the base's heads see
         return vectors
 
     def forward(self, inputs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:

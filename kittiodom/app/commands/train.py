@@ -14,7 +14,7 @@ import json
 HELP = "train the hierarchical deep odometry model (PointNet++/FlowNet3D) on prepared shards (needs torch)"
 
 OPTIONS: dict[str, str] = {
-    "preset": "model size: paper, 8k4k, 4k2k, 6k, small, small-pool or tiny (default paper)",
+    "preset": "model size: paper, 4k2k, 6k, small or tiny (default paper)",
     "iterations": "hierarchical iterations (default 3)",
     "loss": "uncertainty weights: comp or indiv (default comp)",
     "labels": "label encoding: euler or tmat (default euler)",
@@ -45,10 +45,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="any training parameter (e.g. weight_decay=1e-4, grad_clip=0), repeatable")
     parser.add_argument("--params", metavar="FILE", help="training parameters from a JSON object or TOML table")
     parser.add_argument("--val-shards", default=None, metavar="DIR", help="validation shards (RTE/RRE per epoch)")
-    parser.add_argument("--crossfit", nargs="+", default=None, metavar="RUN_DIR",
-                        help="cross-fitting: iterations 2 and later learn from the priors of these runs' "
-                             "earlier iterations, each training pair from a run that did not train on its "
-                             "sequence (e.g. two runs on halves of the worlds)")
     parser.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR exactly where it stopped")
     parser.add_argument("--threads", default="1", metavar="N",
                         help="CPU threads for torch (default 1: two runs with the same settings give bit-identical "
@@ -68,8 +64,6 @@ def config_from_args(args: argparse.Namespace):
     values.update({k: getattr(args, k) for k in (*OPTIONS, "num_workers") if getattr(args, k) is not None})
     if args.no_amp:
         values["amp"] = False
-    if args.crossfit:
-        values["crossfit"] = tuple(args.crossfit)
     preset = values.pop("preset", "paper")
     return train_config(preset, **values)
 
