@@ -53,7 +53,8 @@ def main() -> None:
     os.environ["KITTIODOM_NO_PROGRESS"] = "1"
     import distributed
 
-    from kittiodom.cluster import FRAMES_PER_TASK, task_overhead
+    from kittiodom.executor import task_overhead
+    from kittiodom.prepare import FRAMES_PER_TASK
 
     n = args.workers
     with tempfile.TemporaryDirectory() as tmp, distributed.LocalCluster(

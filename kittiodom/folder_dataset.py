@@ -245,6 +245,11 @@ class FolderDataset:
         return self.sequence(sequence_id)
 
 
+def dataset_root(spec: str | os.PathLike) -> Path:
+    """The folder a ``--dataset`` spec names (a KITTI_ROOT, or the scans of ``folder:PATH``)."""
+    return Path(str(spec)[len(PREFIX):] if str(spec).startswith(PREFIX) else spec)
+
+
 def open_dataset(spec: str | os.PathLike) -> KittiOdometry | FolderDataset:
     """``folder:PATH`` → :class:`FolderDataset`; anything else a KITTI_ROOT (:class:`KittiOdometry`)."""
     text = os.fspath(spec)

@@ -11,13 +11,12 @@ and, last, the manifest. h5py, Patchwork++ and fpsample are imported only where 
 
 from __future__ import annotations
 
-import contextlib
 import datetime
 import hashlib
 import itertools
 import json
 import sys
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,14 +25,14 @@ import numpy as np
 from kittiodom.atomic import claim_output_dir, discard_if_unused, mark_output_dir, output_kind, output_lock
 from kittiodom.dataset import Sequence, parse_sequences
 from kittiodom.errors import InputError, KittiodomError
-from kittiodom.folder_dataset import PREFIX, FolderDataset, open_dataset, scan_size_problem, select_sequences
-from kittiodom.interrupts import workers_ignore_interrupts
+from kittiodom.executor import Work, as_completed_results, check_workers, results, scheduled, submit_chunks
+from kittiodom.folder_dataset import PREFIX, FolderDataset, dataset_root, open_dataset, scan_size_problem, select_sequences
 from kittiodom.labels import camera_to_lidar, frame_to_frame
 from kittiodom.provenance import current_command, invoked_as_kittiodom, sha256_file, sha256_json
 from kittiodom.rebalance import PAPER_COUNTS, RebalanceConfig, Rebalancing, rebalance
 from kittiodom.sampling import SamplingConfig, frame_seed
 from kittiodom.shards import FORMAT, FRAMES_DIR, INDEX, MANIFEST, Storage, write_index, write_manifest
-from kittiodom.validate import MAX_SEED, MAX_WORKERS, check_number
+from kittiodom.validate import MAX_SEED, check_number
 
 FPS_SEED = "numpy.random.default_rng(kittiodom.sampling.frame_seed(seed, frame)) = ([seed, frame])"
 """How a frame's FPS start points are seeded (recorded in the manifest and in each shard's key)."""
@@ -74,7 +73,7 @@ class PrepareRequest:
     """``None``, ``"lzf"`` or ``"gzip"``."""
     progress: bool = True
     scheduler: str | None = None
-    """Dask scheduler address or ``local:N`` (:mod:`kittiodom.cluster`) instead of ``workers``."""
+    """Dask scheduler address or ``local:N`` (:mod:`kittiodom.executor`) instead of ``workers``."""
 
 
 @dataclass
@@ -206,13 +205,15 @@ def plan_sequence(seq: Sequence, request: PrepareRequest, skipped: list[dict]) -
 _WORKER_CONFIG: SamplingConfig | None = None
 
 
-def _init_worker(config_dict: dict) -> None:
+def init_worker(config_dict: dict) -> None:
+    """Worker initializer: the sampling configuration (:meth:`SamplingConfig.to_dict`) of every frame."""
     global _WORKER_CONFIG
     _WORKER_CONFIG = SamplingConfig.from_dict(config_dict)
 
 
-def _process_frame(task: tuple[str, list[int]]):
-    """Read and sample one scan; returns ``("ok", nonground, ground, counts)`` or ``("error", message)``."""
+def sample_one(task: tuple[str, list[int]]):
+    """Worker task: read and sample one scan ``(path, seed)``; returns ``("ok", nonground, ground,
+    counts)`` or ``("error", message)``."""
     from kittiodom.folder_dataset import read_points
     from kittiodom.sampling import sample_frame
 
@@ -252,39 +253,8 @@ class _Unit:
     header: dict | None  # of the complete shard: {"frame", "counts", "skipped"}; None while to do
 
 
-@contextlib.contextmanager
-def _results(tasks: list[tuple[str, list[int]]], config: SamplingConfig, request: PrepareRequest) -> Iterator:
-    """Iterator of :func:`_process_frame` results in task order. With workers, the pool lives
-    exactly as long as the block: leaving it (done, an error, a Ctrl-C, also one held back while
-    the workers start) shuts the pool down with its queued frames cancelled."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    from kittiodom.progress import progress
-
-    def shown(results: Iterator) -> Iterator:
-        return iter(progress(results, desc="prepare", total=len(tasks), unit="frame")) if request.progress else results
-
-    if not tasks:
-        yield iter(())
-    elif request.workers <= 1:
-        _init_worker(config.to_dict())
-        yield shown(map(_process_frame, tasks))
-    else:
-        # an executor, not multiprocessing.Pool: a worker that dies raises BrokenProcessPool
-        # instead of being respawned forever
-        pool = ProcessPoolExecutor(request.workers, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_init_worker, initargs=(config.to_dict(),))
-        try:
-            with workers_ignore_interrupts():  # the workers start here; Ctrl-C is the main process's to handle
-                results = pool.map(_process_frame, tasks, chunksize=4)
-            yield shown(results)
-        finally:
-            pool.shutdown(wait=True, cancel_futures=True)
-
-
 @dataclass
-class _ShardJob:
+class ShardJob:
     """What writing one frame shard needs, as plain values (it travels to Dask workers)."""
 
     path: str
@@ -296,9 +266,9 @@ class _ShardJob:
     key: str
 
 
-def write_shard(job: _ShardJob, results: Iterable, config: SamplingConfig, storage: Storage,
+def write_shard(job: ShardJob, results: Iterable, config: SamplingConfig, storage: Storage,
                 skip_bad: bool) -> dict:
-    """Write the frame shard of ``job`` from its frames' :func:`_process_frame` results (in frame
+    """Write the frame shard of ``job`` from its frames' :func:`sample_one` results (in frame
     order); returns its header ``{"frame", "counts", "skipped"}``. A frame that failed raises
     :class:`InputError`, or is recorded as skipped with ``skip_bad``."""
     from kittiodom.shards import write_frame_shard
@@ -329,12 +299,59 @@ def write_shard(job: _ShardJob, results: Iterable, config: SamplingConfig, stora
     return {"frame": np.array(kept), "counts": counts[:k], "skipped": unit_skipped}
 
 
+FRAMES_PER_TASK = 8
+"""Frames sampled by one Dask task of ``prepare`` (a shard is assembled from its frames' tasks)."""
+
+
+def write_shard_task(job: ShardJob, config_dict: dict, storage: Storage, skip_bad: bool, *chunks: list):
+    """Dask worker: write the frame shard of ``job`` (atomically) from its frames' sampled chunks;
+    returns its header, or ``("error", message, path)`` for a bad frame without ``skip_bad``."""
+    try:
+        return write_shard(job, itertools.chain.from_iterable(chunks), SamplingConfig.from_dict(config_dict),
+                           storage, skip_bad)
+    except InputError as exc:
+        return ("error", str(exc), job.path)
+
+
+def _sample_on_dask(client, jobs: list[ShardJob], tasks: list[tuple[str, list[int]]], config: SamplingConfig,
+                    storage: Storage, request: PrepareRequest) -> list[dict]:
+    """Sample the frames of ``jobs`` (their ``tasks``, in order) on the cluster and write one shard
+    per job on the workers; returns the shard headers in job order (see :func:`write_shard_task`)."""
+    import uuid
+
+    config_dict = config.to_dict()
+    work, token = Work(sample_one, init_worker), uuid.uuid4().hex
+    initargs = tuple(client.scatter([config_dict], broadcast=True))
+    futures, writers, parts = [], [], {}
+    at = 0
+    for job in jobs:
+        chunks = submit_chunks(client, work, tasks[at : at + len(job.frames)], FRAMES_PER_TASK, token, initargs)
+        at += len(job.frames)
+        futures += chunks
+        writers.append(len(futures))
+        parts[len(futures)] = chunks
+        futures.append(client.submit(write_shard_task, job, config_dict, storage, request.skip_bad, *chunks,
+                                     pure=False))
+    headers: dict[int, dict] = {}
+    position = {f: i for i, f in enumerate(writers)}
+    for i, future in as_completed_results(futures, "prepare", "task", show=request.progress):
+        if i not in position:
+            continue
+        result = future.result()
+        if isinstance(result, tuple):
+            raise KittiodomError(result[1])  # the InputError's message, which names the scan
+        headers[position[i]] = result
+        for f in parts.pop(i):  # the sampled frames are in the shard now: free the workers' memory
+            f.release()
+    return [headers[i] for i in range(len(jobs))]
+
+
 def sample_frames(plans: list[SequencePlan], config: SamplingConfig, request: PrepareRequest,
                   skipped: list[dict], client=None) -> tuple[list[str], dict, Storage]:
     """Write (or reuse, when complete and unchanged) the frame shards.
 
     With a ``distributed.Client`` the frames are sampled and the shards written by its workers
-    (:func:`kittiodom.cluster.prepare_on_dask`); otherwise in ``request.workers`` processes.
+    (:func:`_sample_on_dask`); otherwise in ``request.workers`` processes.
 
     Returns the shard names, the frame table (columns ``sequence, frame, shard, row, repeated,
     counts``) and the storage settings; frames that fail to sample are added to ``skipped``
@@ -367,20 +384,20 @@ def sample_frames(plans: list[SequencePlan], config: SamplingConfig, request: Pr
     if reused:
         print(f"resuming: {reused} frames already prepared, {len(tasks)} to go", file=sys.stderr)
 
-    jobs = [_ShardJob(str((frames_dir / u.name).resolve()), u.plan.id, u.frames,
+    jobs = [ShardJob(str((frames_dir / u.name).resolve()), u.plan.id, u.frames,
                       [str(u.plan.seq.scan_file(f)) for f in u.frames], [u.plan.sizes[f] for f in u.frames],
                       [u.plan.mtimes[f] for f in u.frames], u.key) for u in todo]
     if client is not None:
-        from kittiodom.cluster import prepare_on_dask
-
-        for unit, header in zip(todo, prepare_on_dask(client, jobs, tasks, config, storage, request), strict=True):
+        for unit, header in zip(todo, _sample_on_dask(client, jobs, tasks, config, storage, request), strict=True):
             unit.header = header
         for stale in frames_dir.glob(".*.tmp-*"):  # left by a task whose worker died while writing
             stale.unlink(missing_ok=True)
         todo = jobs = []
-    with _results(tasks if jobs else [], config, request) as results:
+    work = Work(sample_one, init_worker, (config_dict,))
+    with results(work, tasks if jobs else [], request.workers, desc="prepare", unit="frame",
+                 progress=request.progress, chunksize=4) as sampled:
         for unit, job in zip(todo, jobs, strict=True):
-            unit.header = write_shard(job, itertools.islice(results, len(job.frames)), config, storage,
+            unit.header = write_shard(job, itertools.islice(sampled, len(job.frames)), config, storage,
                                       request.skip_bad)
 
     names = [u.name for u in units]
@@ -457,15 +474,13 @@ def _label_stats(vectors: np.ndarray, rows: np.ndarray, seqs: list[str]) -> dict
 def prepare(request: PrepareRequest) -> dict:
     """Prepare shards as ``request`` says (see :func:`_prepare`), one run at a time per ``--out``."""
     with output_lock(Path(request.out), "--out"), discard_if_unused(request.out):
-        if request.scheduler is None or request.dry_run:
+        check_workers(request.workers, request.scheduler)
+        if request.dry_run:
             return _prepare(request)
-        from kittiodom.cluster import check_workers_flag, connect, dataset_path
-
-        check_workers_flag(request.scheduler, request.workers)
         out = Path(request.out).resolve()
-        shared = {"--dataset": (dataset_path(request.dataset), "dir"),
+        shared = {"--dataset": (dataset_root(request.dataset), "dir"),
                   "--out (write)": (out if out.is_dir() else out.parent, "dir")}
-        with connect(request.scheduler, shared) as client:
+        with scheduled(request.scheduler, shared) as client:
             return _prepare(request, client)
 
 
@@ -483,9 +498,6 @@ def _prepare(request: PrepareRequest, client=None) -> dict:
     check_number("--crop", request.crop, 0.01, 1000.0)
     config = SamplingConfig.parse(request.sampling, crop=request.crop)
     rebalance_config = RebalanceConfig(request.a, request.D, request.identity_probability, request.rule)
-    if request.workers < 1:
-        raise InputError(f"--workers must be at least 1, not {request.workers}")
-    check_number("--workers", request.workers, 1, MAX_WORKERS, integer=True)
     check_number("--seed", request.seed, 0, MAX_SEED, integer=True)
     check_number("--max-shard-mb", request.max_shard_mb, 0.001, 65536.0)
     for name, value in (("--a", request.a), ("--D", request.D), ("--identity-probability", request.identity_probability)):

@@ -103,7 +103,7 @@ class KillOnce(distributed.WorkerPlugin):
         import threading
 
         name = key[0] if isinstance(key, tuple) else str(key)
-        if finish != "executing" or not name.startswith("_sample_chunk"):
+        if finish != "executing" or not name.startswith("run_chunk"):
             return
         self.started += 1
         if self.started == 2:

@@ -397,3 +397,16 @@ def test_python_m_kittiodom_evaluate_sequence_00_stays_light(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr
     assert "0.700" in proc.stdout
+
+
+def test_workers_are_bounded_like_the_other_commands(tmp_path, capsys):
+    """``--workers`` ≤ 256 for evaluate as for prepare and simulate: the same one-line error."""
+    errors = []
+    for argv in (["evaluate", "--estimator", f"file:{TRAJECTORIES / 'example_1'}", "--dataset", str(KITTI),
+                  "--sequences", "09", "--out", str(tmp_path / "e"), "--quiet"],
+                 ["prepare", "--dataset", str(KITTI), "--sequences", "09", "--out", str(tmp_path / "p")],
+                 ["simulate", "--out", str(tmp_path / "s"), "--frames", "0:3", "--no-progress"]):
+        assert main([*argv, "--workers", "1000"]) == 2
+        errors.append(capsys.readouterr().err.strip())
+    assert errors == ["error: --workers must be an integer >= 1 and <= 256, not 1000"] * 3, errors
+    assert not any((tmp_path / name).exists() for name in "eps")

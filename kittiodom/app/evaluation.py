@@ -14,6 +14,7 @@ interrupted run resumes; the results are written into a temporary folder that re
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import re
 import shutil
@@ -36,6 +37,7 @@ from kittiodom.atomic import (
 )
 from kittiodom.dataset import Sequence
 from kittiodom.errors import InputError, KittiodomError
+from kittiodom.executor import Work, check_workers, results, scheduled
 from kittiodom.parsing import parse_frame_range
 from kittiodom.provenance import current_command, package_versions, sha256_file, sha256_json
 from kittiodom.trajectory import Trajectory
@@ -70,9 +72,9 @@ class EvaluateRequest:
     save_format: tuple[str, ...] = ("kitti",)
     """Formats of the trajectory files written: ``kitti`` (``NN.txt``) and/or ``tum`` (``NN.tum``)."""
     workers: int = 1
-    """Processes running the (estimator, sequence) estimates (:mod:`kittiodom.app.evaluation_tasks`)."""
+    """Processes running the (estimator, sequence) estimates (:func:`estimate_task`)."""
     scheduler: str | None = None
-    """Dask scheduler address or ``local:N`` running them instead (:mod:`kittiodom.cluster`)."""
+    """Dask scheduler address or ``local:N`` running them instead (:mod:`kittiodom.executor`)."""
 
 
 @dataclass
@@ -477,14 +479,11 @@ def _remove_empty_caches(out: Path) -> None:
 def _evaluate(request: EvaluateRequest) -> dict[str, dict]:
     from kittiodom.eval.results import format_table
 
-    if request.workers < 1:
-        raise InputError(f"--workers must be at least 1, not {request.workers}")
+    check_workers(request.workers, request.scheduler)
     plan_ = plan(request)
     cache = EstimateCache(plan_.out, plan_.state_key())
     if request.workers > 1 or request.scheduler is not None:
-        from kittiodom.app.evaluation_tasks import estimate_in_parallel
-
-        estimate_in_parallel(plan_, cache)  # into the cache, read back below as a resumed run would
+        _estimate_in_parallel(plan_, cache)  # into the cache, read back below as a resumed run would
     scored = {m.label: [score(estimate(m, seq, plan_, cache), seq, request.align, request.devkit)
                         for seq in plan_.sequences]
               for m in plan_.methods}
@@ -500,6 +499,46 @@ def _evaluate(request: EvaluateRequest) -> dict[str, dict]:
     print(f"results written to {plan_.out}")
     return docs
 
+
+
+def estimate_task(task: tuple[EvaluateRequest, str, int, str, str, str]) -> str:
+    """Worker task ``(request, label, index, sequence id, out, cache key)``: the estimate of
+    estimator ``index`` (``label``) on one sequence over ``--frames``, written to the job's cache
+    (an odometry estimator is a chain over consecutive frames, so a sequence is not cut further)."""
+    from kittiodom.estimators import registry
+    from kittiodom.folder_dataset import open_dataset
+
+    request, label, index, seq_id, out, key = task
+    spec, params = request.estimators[index]
+    method = Method(label, spec, dict(params), registry.create(spec, params))
+    seq = open_dataset(request.dataset).sequence(seq_id)
+    frames = None
+    if request.frames is not None:
+        frames = parse_frame_range(request.frames, "--frames", open_ended=True, min_frames=2)
+    quiet = dataclasses.replace(request, progress=False)
+    estimate(method, seq, Plan(quiet, Path(out), [seq], [method], frames), EstimateCache(Path(out), key))
+    return f"{label} {seq_id}"
+
+
+def _estimate_in_parallel(plan_: Plan, cache: EstimateCache) -> None:
+    """Run every estimate of ``plan_`` that is neither a trajectory file nor cached yet in
+    ``--workers`` processes or on ``--scheduler``'s Dask workers; the client then scores them from
+    the cache and writes the metrics last, exactly as a serial run does."""
+    from kittiodom.folder_dataset import dataset_root
+
+    request = plan_.request
+    todo = [(i, m.label, seq) for i, m in enumerate(plan_.methods) if not m.reads_files
+            for seq in plan_.sequences if cache.get(m.label, seq.id) is None]
+    for _, label, seq in todo:
+        if not seq.has_scans:  # the serial run's error, before any task starts
+            raise InputError(f"sequence {seq.id} has no scans for estimator {label!r}", seq.velodyne_dir)
+    tasks = [(request, label, i, seq.id, str(plan_.out), plan_.state_key()) for i, label, seq in todo]
+    shared = {"--dataset": (dataset_root(request.dataset), "dir"), "--out (write)": (plan_.out.parent, "dir")}
+    with scheduled(request.scheduler if tasks else None, shared) as client, \
+            results(Work(estimate_task), tasks, request.workers, desc="evaluate", unit="run",
+                    progress=request.progress, ordered=False, client=client) as done:
+        for _ in done:
+            pass
 
 __all__ = ["EvaluateRequest", "Estimate", "Method", "Plan", "Scored", "evaluate", "estimate", "plan", "score",
            "write_comparison", "write_results", "KittiodomError"]

@@ -15,10 +15,8 @@ same number of points, so an interrupted run resumes where it stopped.
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import dataclasses
 import json
-import multiprocessing as mp
 import re
 from pathlib import Path
 
@@ -36,12 +34,12 @@ from kittiodom.atomic import (
 )
 from kittiodom.calibration import DEFAULT_TR
 from kittiodom.errors import InputError
-from kittiodom.interrupts import workers_ignore_interrupts
+from kittiodom.executor import Work, check_workers, results, scheduled
 from kittiodom.labels import camera_to_lidar, lidar_to_camera
 from kittiodom.sim.config import SimConfig
 from kittiodom.sim.drive import procedural_drive
 from kittiodom.sim.world import World, build_world
-from kittiodom.validate import MAX_AZIMUTH_STEPS, MAX_FRAMES, MAX_SEED, MAX_WORKERS, check_number
+from kittiodom.validate import MAX_AZIMUTH_STEPS, MAX_FRAMES, MAX_SEED, check_number
 
 MANIFEST = "simulation.json"
 OUTPUT_KIND = "simulate"
@@ -178,17 +176,22 @@ def _done(seq_dir: Path, k: int) -> bool:
     return nb % 16 == 0 and nb // 16 == nl // 4 and nl % 4 == 0
 
 
-_WORKER: dict = {}
+SCANS_PER_TASK = 4
+"""Scans written by one Dask task of ``simulate``."""
+_WORKER: dict = {}  # per worker process: what init_worker set up
 
 
-def _init_worker(world: World, config: SimConfig, seq_dir: Path, Q: np.ndarray) -> None:
+def init_worker(world: World, config: SimConfig, seq_dir: str | Path, Q: np.ndarray) -> None:
+    """Worker initializer: the scanner of ``world`` and where and when the scans of ``Q`` go."""
     from kittiodom.sim.scanner import Scanner
 
-    _WORKER.update(scanner=Scanner(world, config.sensor, config.seed), seq_dir=seq_dir, Q=Q,
+    _WORKER.clear()
+    _WORKER.update(scanner=Scanner(world, config.sensor, config.seed), seq_dir=Path(seq_dir), Q=Q,
                    rate=config.sensor.rate_hz)
 
 
-def _write_frame(k: int) -> int:
+def write_scan(k: int) -> int:
+    """Worker task: write the scan and labels of frame ``k`` (each file atomically); returns its point count."""
     w = _WORKER
     points, labels = w["scanner"].scan(k, w["Q"][k], k / w["rate"])
     kitti.write_label(w["seq_dir"] / "labels" / f"{k:06d}.label", labels)
@@ -210,20 +213,16 @@ def simulate(out_root: str | Path, config: SimConfig, workers: int = 1, progress
     Resumes an interrupted run, does nothing for a complete one, and raises :class:`InputError`
     (before writing anything) for bad input or a folder holding something else. One run at a
     time writes ``out_root`` (:func:`kittiodom.atomic.output_lock`). ``scheduler`` (a Dask
-    scheduler address or ``local:N``, :mod:`kittiodom.cluster`) writes the scans on its workers
+    scheduler address or ``local:N``, :mod:`kittiodom.executor`) writes the scans on its workers
     instead of ``workers`` local processes.
     """
     check_number("--seed", config.seed, 0, MAX_SEED, integer=True)
-    check_number("--workers", workers, 1, MAX_WORKERS, integer=True)
+    check_workers(workers)
     check_number("--azimuth-steps", config.sensor.azimuth_steps, 16, MAX_AZIMUTH_STEPS, integer=True)
     with output_lock(Path(out_root), "--out"), discard_if_unused(out_root, _is_bookkeeping):
-        if scheduler is None:
-            return _simulate(Path(out_root), config, workers, progress, None)
-        from kittiodom.cluster import connect
-
         full = Path(out_root).resolve()
         seen = next(p for p in (full, *full.parents) if p.is_dir())
-        with connect(scheduler, {"--out (write)": (seen, "dir")}) as client:
+        with scheduled(scheduler, {"--out (write)": (seen, "dir")}) as client:
             return _simulate(Path(out_root), config, workers, progress, client)
 
 
@@ -266,50 +265,16 @@ def _simulate(out_root: Path, config: SimConfig, workers: int, progress: bool, c
     todo = [k for k in range(len(Q)) if not _done(seq_dir, k)]
     if todo:
         world = build_world(Q, len(Q) / config.sensor.rate_hz, config.seed, config.world, config.sensor)
-        if client is not None:
-            from kittiodom.cluster import simulate_on_dask
-
-            simulate_on_dask(client, todo, world, config, seq_dir.resolve(), Q, progress)
-        else:
-            _run(todo, world, config, seq_dir, Q, workers, progress)
+        # forkserver: workers fork from a clean server process (forking a process whose Embree/TBB
+        # threads already run is unsafe); the server imports the scanner once
+        work = Work(write_scan, init_worker, (world, config, seq_dir.resolve() if client else seq_dir, Q))
+        try:
+            with results(work, todo, workers, desc=f"simulate {seq_dir.name}", unit="scan", progress=progress,
+                         client=client, per_task=SCANS_PER_TASK, start="forkserver",
+                         preload=["kittiodom.sim.scanner"]) as written:
+                for _ in written:
+                    pass
+        finally:
+            _WORKER.clear()  # the serial run's scanner
     write_json(seq_dir / MANIFEST, {**manifest, "complete": True})
     return seq_dir
-
-
-def _run(todo: list[int], world: World, config: SimConfig, seq_dir: Path, Q: np.ndarray, workers: int,
-         progress: bool) -> None:
-    from kittiodom.progress import progress as bar
-
-    workers = max(1, min(int(workers), len(todo)))
-    wrap = (lambda it: bar(it, desc=f"simulate {seq_dir.name}", total=len(todo), unit="scan")) if progress else iter
-    if workers == 1:
-        _init_worker(world, config, seq_dir, Q)
-        try:
-            for k in wrap(todo):
-                _write_frame(k)
-        finally:
-            _WORKER.clear()
-        return
-    # forkserver: workers fork from a clean server process (forking a process whose Embree/TBB
-    # threads already run is unsafe); the server imports the scanner once.
-    if "forkserver" in mp.get_all_start_methods():
-        ctx = mp.get_context("forkserver")
-        ctx.set_forkserver_preload(["kittiodom.sim.scanner"])
-        from multiprocessing import forkserver
-
-        with workers_ignore_interrupts():  # the server (and every worker it forks) ignores Ctrl-C from the start
-            forkserver.ensure_running()
-    else:
-        ctx = mp.get_context("spawn")
-    # the workers start in pool.map: a Ctrl-C meanwhile waits until every one is registered with the
-    # pool (so that shutdown joins it, instead of leaving one half-started behind)
-    starting = workers_ignore_interrupts()
-    pool = cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                                  initargs=(world, config, seq_dir, Q))
-    try:
-        with starting:
-            results = pool.map(_write_frame, todo)
-        for _ in wrap(results):
-            pass
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)  # on Ctrl-C or an error: no queued scan starts

@@ -83,7 +83,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="formats of the trajectories written: kitti (NN.txt), tum (NN.tum), or both (default kitti)")
     p.add_argument("--workers", type=int, default=1, help="processes running the estimates, one "
                    "(estimator, sequence) each (default 1)")
-    from kittiodom.cluster import SCHEDULER_HELP
+    from kittiodom.executor import SCHEDULER_HELP
 
     p.add_argument("--scheduler", metavar="ADDRESS|local:N", help=SCHEDULER_HELP)
     p.epilog = ("Reproducibility: a rerun gives the same files except timestamps (created) and measured speed "

@@ -31,7 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--crop", type=float, default=50.0, help="crop half-width in metres, |x|,|y| <= crop (50)")
     parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
-    from kittiodom.cluster import SCHEDULER_HELP
+    from kittiodom.executor import SCHEDULER_HELP
 
     parser.add_argument("--scheduler", metavar="ADDRESS|local:N", help=SCHEDULER_HELP)
     parser.add_argument("--seed", type=int, default=0, help="seed of FPS start points and identity pairs (0)")

@@ -20,7 +20,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="world and noise seed (default 0)")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                         help="worker processes (default: min(2, CPUs))")
-    from kittiodom.cluster import SCHEDULER_HELP
+    from kittiodom.executor import SCHEDULER_HELP
 
     parser.add_argument("--scheduler", metavar="ADDRESS|local:N", help=SCHEDULER_HELP)
     parser.add_argument("--azimuth-steps", type=int, default=None, help="columns per revolution (default 2000)")
@@ -39,8 +39,6 @@ def run(args: argparse.Namespace) -> int:
 
     if args.calib is not None and args.trajectory is None:
         raise InputError("--calib needs --trajectory (the procedural drive has no calibration file)", args.calib)
-    if args.workers < 1:
-        raise InputError(f"--workers must be at least 1, not {args.workers}")
     frames = parse_frame_range(args.frames, "--frames")
     sensor = SensorConfig()
     if args.azimuth_steps is not None:
