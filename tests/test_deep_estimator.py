@@ -128,7 +128,7 @@ def test_sampling_ensemble_averages_the_estimates_of_several_samplings(run):
 
 def test_ground_levelling_takes_roll_and_pitch_from_the_road_planes(run):
     """``level=ground``: the network's yaw and translation, the road planes' tilt (real scans 198→199)."""
-    from kittiodom.ground_plane import level_rotation, road_plane, with_ground_tilt
+    from kittiodom.estimators.deep.ground_plane import level_rotation, road_plane, with_ground_tilt
     from kittiodom.sampling import sample_frames
 
     _, run_dir = run

@@ -1,4 +1,4 @@
-"""The road plane fit and the ground tilt of kittiodom.ground_plane, on made-up planes and on the
+"""The road plane fit and the ground tilt of kittiodom.estimators.deep.ground_plane, on made-up planes and on the
 real KITTI 00 pairs 94→95 and 198→199 (ground truth in tests/data)."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from kittiodom.dataset import KittiOdometry
 from kittiodom.errors import InputError
-from kittiodom.ground_plane import GroundPlaneConfig, fit_plane, level_rotation, road_plane, with_ground_tilt
+from kittiodom.estimators.deep.ground_plane import GroundPlaneConfig, fit_plane, level_rotation, road_plane, with_ground_tilt
 from kittiodom.sampling import SamplingConfig, sample_frames
 
 KITTI = Path(__file__).parent / "data" / "kitti"

@@ -246,8 +246,8 @@ def test_sequence_without_poses_prepares_frames_only(tmp_path):
 
 def test_simulated_sequence_to_torch(tmp_path):
     pytest.importorskip("torch", reason="the PyTorch adapter needs torch (optional 'deep' extra)")
+    from kittiodom.estimators.deep.torch_pairs import TorchPairs
     from kittiodom.sim import SimConfig, simulate
-    from kittiodom.torch_data import TorchPairs
 
     sim = tmp_path / "sim"
     simulate(sim, SimConfig(sequence_id="00", frames=(0, 6), seed=0), progress=False)

@@ -58,7 +58,7 @@ class DeepConfig:
     """CPU threads for torch (0: torch's default)."""
     level: Literal["none", "ground"] = "none"
     """``ground``: take roll and pitch from the road planes of the two raw scans
-    (:mod:`kittiodom.ground_plane`, fitted to the Patchwork++ ground points of the cropped scans)
+    (:mod:`kittiodom.estimators.deep.ground_plane`, fitted to the Patchwork++ ground points of the cropped scans)
     and only yaw and translation from the network, as LeGO-LOAM does; ``none``: the network's
     whole estimate. ``deep+icp`` starts ICP from the levelled estimate (ICP then refines all six
     degrees of freedom)."""
@@ -175,7 +175,7 @@ class DeepEstimator(Estimator):
         self.model_config = self.chain[0][0].config
         self.ground_plane = None
         if c.level == "ground":
-            from kittiodom.ground_plane import GroundPlaneConfig
+            from kittiodom.estimators.deep.ground_plane import GroundPlaneConfig
 
             try:
                 self.ground_plane = GroundPlaneConfig(max_range=c.level_max_range, half_width=c.level_half_width,
@@ -206,7 +206,7 @@ class DeepEstimator(Estimator):
         return frame
 
     def _level(self, ground: np.ndarray) -> np.ndarray | None:
-        from kittiodom.ground_plane import level_rotation, road_plane
+        from kittiodom.estimators.deep.ground_plane import level_rotation, road_plane
 
         plane = road_plane(ground, self.ground_plane)
         return None if plane is None else level_rotation(plane[0])
@@ -262,7 +262,7 @@ class DeepEstimator(Estimator):
             if levels[0] is None or levels[1] is None:
                 info["level_skipped"] = "no road plane in the " + ("source" if levels[0] is None else "target")
             else:
-                from kittiodom.ground_plane import with_ground_tilt
+                from kittiodom.estimators.deep.ground_plane import with_ground_tilt
 
                 network = T
                 T, levelled = with_ground_tilt(T, levels[0], levels[1], self.config.level_max_tilt)

@@ -13,10 +13,10 @@ import os
 import shutil
 from pathlib import Path
 
-from kittiodom import shipped
 from kittiodom.atomic import atomic_dir, write_json
 from kittiodom.errors import InputError
-from kittiodom.shipped import DEFAULT, PREFIX  # noqa: F401 (re-exported: the names deep:pretrained resolves)
+from kittiodom.estimators.deep import shipped
+from kittiodom.estimators.deep.shipped import DEFAULT, PREFIX  # noqa: F401 (re-exported: the names deep:pretrained resolves)
 
 INFERENCE_KEYS = ("format", "version", "iteration", "model_config", "train_config", "sampling", "labels", "stats",
                   "model", "loss", "epoch", "best", "history")

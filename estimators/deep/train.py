@@ -210,7 +210,7 @@ def chain_priors(
     chain: Chain, ds, batch_size: int, device: torch.device, workers: int, desc: str, show: bool = True
 ) -> np.ndarray:
     """``T̂_K ⋯ T̂_1`` for every pair of ``ds`` (len, 4, 4); identities for an empty chain."""
-    from kittiodom.torch_data import TorchPairs
+    from kittiodom.estimators.deep.torch_pairs import TorchPairs
 
     out = np.broadcast_to(np.eye(4), (len(ds), 4, 4)).copy()
     if not chain:
@@ -545,7 +545,7 @@ class Trainer:
             if init.get("loss") is not None and (init.get("train_config") or {}).get("loss") == cfg.loss:
                 criterion.load_state_dict(init["loss"])
 
-        from kittiodom.torch_data import TorchPairs
+        from kittiodom.estimators.deep.torch_pairs import TorchPairs
 
         train_set = TorchPairs(self.ds, expand_repeats=True)
         val_set = TorchPairs(self.val, expand_repeats=False) if self.val is not None else None

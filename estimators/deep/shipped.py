@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import kittiodom
+
 DEFAULT = "simkitti-v1-small"
 """The model ``pretrained`` names."""
 PREFIX = "pretrained"
@@ -16,7 +18,7 @@ PREFIX = "pretrained"
 
 def root() -> Path:
     """The shipped models' folder of the installed package (a wheel or a checkout)."""
-    return Path(__file__).resolve().parent / "data" / "pretrained"
+    return Path(kittiodom.__file__).resolve().parent / "data" / "pretrained"
 
 
 def is_shipped(spec: str) -> bool:

@@ -1,6 +1,6 @@
 """PyTorch ``Dataset`` over prepared shards (torch is imported when this module is).
 
-Import it only where torch is wanted: ``from kittiodom.torch_data import TorchPairs``.
+Import it only where torch is wanted: ``from kittiodom.estimators.deep.torch_pairs import TorchPairs``.
 """
 
 from __future__ import annotations
