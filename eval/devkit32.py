@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kittiodom.eval.drift import LENGTHS, MIN_SEGMENTS, STEP, Segments
+from kittiodom.eval.drift import LENGTHS, MIN_SEGMENTS, STEP, Segments, segment_ends, segment_error_motions
 
 F32 = np.float32
 
@@ -110,23 +110,9 @@ def segment_errors32(
     ``gt``): pass the poses as read from the file to measure exactly what the binary measures
     (re-anchoring moves the float32 rounding of the differences).
     """
-    n = len(gt)
     dist = path_distances32(gt if distance_poses is None else distance_poses)
-    firsts = np.arange(0, n, step)
-    L = np.asarray(lengths, dtype=F32)
-    first = np.repeat(firsts, len(L))
-    length = np.tile(L, len(firsts))
-    last = np.searchsorted(dist, dist[first] + length, side="right")
-    ok = last < n
-    if available is not None:
-        ok &= available[first] & available[np.minimum(last, n - 1)]
-    first, last, length = first[ok], last[ok], length[ok]
-    if inv_gt is None:
-        inv_gt = np.linalg.inv(gt)
-    if inv_est is None:
-        inv_est = np.linalg.inv(est)
-    delta_gt = inv_gt[first] @ gt[last]
-    E = (inv_est[last] @ est[first]) @ delta_gt
+    first, last, length = segment_ends(dist, lengths, step, available, F32)
+    E = segment_error_motions(gt, est, first, last, inv_gt, inv_est)
     t_err = translation_error32(E) / length
     r_err = rotation_error32(E) / length
     frames = (last - first + 1).astype(F32)

@@ -84,6 +84,41 @@ def path_distances(poses: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(steps)])
 
 
+def segment_ends(
+    dist: np.ndarray, lengths: tuple[float, ...], step: int, available: np.ndarray | None, dtype: type
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """First frames, last frames and lengths (m, in ``dtype``) of the devkit's segments.
+
+    A segment starts every ``step`` frames and ends at the first frame whose path distance
+    ``dist`` exceeds its start's by the length; it counts when that frame exists and, with
+    ``available``, when both its ends have an estimate.
+    """
+    n = len(dist)
+    firsts = np.arange(0, n, step)
+    L = np.asarray(lengths, dtype=dtype)
+    first = np.repeat(firsts, len(L))
+    length = np.tile(L, len(firsts))
+    last = np.searchsorted(dist, dist[first] + length, side="right")
+    ok = last < n
+    if available is not None:
+        ok &= available[first] & available[np.minimum(last, n - 1)]
+    return first[ok], last[ok], length[ok]
+
+
+def segment_error_motions(
+    gt: np.ndarray, est: np.ndarray, first: np.ndarray, last: np.ndarray,
+    inv_gt: np.ndarray | None = None, inv_est: np.ndarray | None = None,
+) -> np.ndarray:
+    """The devkit's error motion of each segment, ``(est_first⁻¹ est_last)⁻¹ (gt_first⁻¹ gt_last)``,
+    computed as the devkit orders its products (``inv_*`` are the poses' inverses, if known)."""
+    if inv_gt is None:
+        inv_gt = np.linalg.inv(gt)
+    if inv_est is None:
+        inv_est = np.linalg.inv(est)
+    delta_gt = inv_gt[first] @ gt[last]
+    return (inv_est[last] @ est[first]) @ delta_gt
+
+
 def segment_errors(
     gt: np.ndarray,
     est: np.ndarray,
@@ -98,23 +133,8 @@ def segment_errors(
     ``available`` marks the frames that have an estimate (all by default): a segment counts
     only when both its ends have one, as in the kitti-odom-eval toolbox for sparse results.
     """
-    n = len(gt)
-    dist = path_distances(gt)
-    firsts = np.arange(0, n, step)
-    L = np.asarray(lengths, dtype=np.float64)
-    first = np.repeat(firsts, len(L))
-    length = np.tile(L, len(firsts))
-    last = np.searchsorted(dist, dist[first] + length, side="right")
-    ok = last < n
-    if available is not None:
-        ok &= available[first] & available[np.minimum(last, n - 1)]
-    first, last, length = first[ok], last[ok], length[ok]
-    if inv_gt is None:
-        inv_gt = np.linalg.inv(gt)
-    if inv_est is None:
-        inv_est = np.linalg.inv(est)
-    delta_gt = inv_gt[first] @ gt[last]
-    E = (inv_est[last] @ est[first]) @ delta_gt
+    first, last, length = segment_ends(path_distances(gt), lengths, step, available, np.float64)
+    E = segment_error_motions(gt, est, first, last, inv_gt, inv_est)
     t_err = translation_norm(E) / length
     r_err = rotation_angle(E) / length
     speed = length / (0.1 * (last - first + 1))

@@ -21,18 +21,8 @@ from kittiodom.trajectory import Trajectory
 DEVKIT_MODES: tuple[str, ...] = ("float64", "float32")
 """Drift arithmetic: the devkit's definition in float64, or the official binary's float32."""
 
-METRIC_KEYS = (
-    "t_rel_pct",
-    "r_rel_deg_per_100m",
-    "ate_m",
-    "rte_m",
-    "rte_rmse_m",
-    "rre_deg",
-    "rre_rmse_deg",
-    "frames",
-    "segments",
-    "path_length_m",
-)
+METRIC_KEYS = ("t_rel_pct", "r_rel_deg_per_100m", "ate_m", "rte_m", "rte_rmse_m", "rre_deg", "rre_rmse_deg", "frames",
+               "segments", "path_length_m")
 
 
 @dataclass
