@@ -54,7 +54,7 @@ def main() -> None:
     import distributed
 
     from kittiodom.executor import task_overhead
-    from kittiodom.prepare import FRAMES_PER_TASK
+    from kittiodom.prepare.frames import FRAMES_PER_TASK
 
     n = args.workers
     with tempfile.TemporaryDirectory() as tmp, distributed.LocalCluster(

@@ -169,6 +169,52 @@ def write_index(path: str | os.PathLike, shards: list[str], frames: dict, pairs:
                 g.create_dataset(name, data=column)
 
 
+def index_columns(frame_table: dict[str, list], pairs, vectors: np.ndarray,
+                  rebalanced: dict[str, np.ndarray]) -> tuple[dict, dict]:
+    """The ``frames`` and ``pairs`` columns of ``index.h5`` (see the module docstring).
+
+    ``frame_table``: lists ``sequence, frame, shard, row, repeated, counts``, one entry per stored
+    frame; ``pairs``: the consecutive pairs (``sequence``, ``source``, ``target``, ``T``,
+    ``labelled``, P rows, :class:`kittiodom.prepare.pairs.Pairs`) with their ``vectors`` (P, 6)
+    and ``rebalanced`` columns (P,) ``identity_of`` (bool), ``both``, ``rotation_copies``,
+    ``translation_copies``, ``repeats``. The identity pairs follow the consecutive ones.
+    """
+    id_idx = np.flatnonzero(rebalanced["identity_of"])
+    n, n_identity = len(pairs.T), len(id_idx)
+    pair_seq = list(pairs.sequence) + [pairs.sequence[i] for i in id_idx]
+    pair_src = np.concatenate([pairs.source, pairs.source[id_idx]])
+    pair_dst = np.concatenate([pairs.target, pairs.source[id_idx]])
+    row_of = {(s, f): k for k, (s, f) in enumerate(zip(frame_table["sequence"], frame_table["frame"], strict=True))}
+
+    def extra(values: np.ndarray, fill, dtype) -> np.ndarray:  # consecutive pairs' column + the identity pairs'
+        return np.concatenate([values, np.full(n_identity, fill)]).astype(dtype)
+
+    pair_columns = {
+        "sequence": np.array(pair_seq, dtype="S2"),
+        "source_frame": pair_src.astype(np.int32),
+        "target_frame": pair_dst.astype(np.int32),
+        "source": np.array([row_of[(s, int(f))] for s, f in zip(pair_seq, pair_src, strict=True)], np.int64),
+        "target": np.array([row_of[(s, int(f))] for s, f in zip(pair_seq, pair_dst, strict=True)], np.int64),
+        "T": np.concatenate([pairs.T, np.broadcast_to(np.eye(4), (n_identity, 4, 4))]),
+        "vector": np.concatenate([vectors, np.zeros((n_identity, 6))]),
+        "has_label": extra(pairs.labelled, True, bool),
+        "identity": np.concatenate([np.zeros(n, bool), np.ones(n_identity, bool)]),
+        "both": extra(rebalanced["both"], False, bool),
+        "rotation_copies": extra(rebalanced["rotation_copies"], 0, np.int32),
+        "translation_copies": extra(rebalanced["translation_copies"], 0, np.int32),
+        "repeats": extra(rebalanced["repeats"], 1, np.int64),
+    }
+    frame_columns = {
+        "sequence": np.array(frame_table["sequence"], dtype="S2"),
+        "frame": np.array(frame_table["frame"], np.int32),
+        "shard": np.array(frame_table["shard"], np.int32),
+        "row": np.array(frame_table["row"], np.int32),
+        "repeated": np.array(frame_table["repeated"], bool),
+        "counts": np.array(frame_table["counts"], np.int32).reshape(-1, 5),
+    }
+    return frame_columns, pair_columns
+
+
 def _first_line(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()
     return f"{exc.__class__.__name__}: {text[0][:200] if text else ''}"
@@ -181,6 +227,28 @@ def write_manifest(out_dir: str | os.PathLike, manifest: dict) -> Path:
     path = Path(out_dir) / MANIFEST
     write_json(path, manifest)
     return path
+
+
+LABELS = {
+    "label_frame": "velodyne",
+    "label_convention": "T_{i,i+1} = Q_{i+1}^-1 Q_i maps frame-i points into frame i+1; camera: Tr T Tr^-1",
+    "vector": ["alpha", "beta", "gamma", "tx", "ty", "tz"],
+}
+"""The manifest's description of the labels (``T`` and ``vector`` of ``index.h5``)."""
+SAMPLING_METHODS = {
+    "fps": "fpsample.bucket_fps_kdline_sampling",
+    "ground_segmentation": "pypatchworkpp.patchworkpp (fresh instance per frame)",
+    "too_few_points": "all points in FPS order, repeated cyclically; counts in frames/counts",
+}
+"""The manifest's description of how the frames were sampled, beside the sampling configuration."""
+
+
+def manifest_record(head: dict, sampling: dict, body: dict) -> dict:
+    """A shards folder's manifest: ``format``, then ``head`` (provenance, ``dry_run``, ``dataset``),
+    the label description, ``sampling`` (the configuration and its seeding) with the sampling
+    methods, then ``body`` (seed, rebalancing, label statistics, counts, skipped frames, sequences,
+    storage, shards)."""
+    return {"format": FORMAT, **head, **LABELS, "sampling": {**sampling, **SAMPLING_METHODS}, **body}
 
 
 def read_manifest(shards_dir: str | os.PathLike) -> dict:

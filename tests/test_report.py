@@ -19,8 +19,8 @@ import pandas as pd
 import pytest
 
 from kittiodom.app.cli import main
+from kittiodom.app.report.runs import mean_sequences
 from kittiodom.errors import InputError
-from kittiodom.eval.report.runs import mean_sequences
 
 DATA = Path(__file__).resolve().parent / "data"
 LITERATURE = Path(__file__).resolve().parents[1] / "kittiodom" / "data" / "literature.json"
@@ -235,16 +235,19 @@ def test_plots_use_one_colour_per_estimator(tmp_path, evaluated):
 
 
 def test_report_folder_ownership(tmp_path, evaluated, capsys):
-    """The report folder is marked as a report's; one written before the marker (report.md /
-    report.html, no marker) is still replaced; another command's output or a foreign folder is not."""
+    """The report folder is marked as a report's and replaced only while its marker says so: a
+    folder without the marker (even one holding report.md), another command's output or a foreign
+    folder is not."""
     from kittiodom.atomic import OUTPUT_MARKER, mark_output_dir, output_kind
 
     out, _ = report(tmp_path, evaluated, name="owned")
     assert output_kind(out) == "report"
-    (out / OUTPUT_MARKER).unlink()  # as written before
     (out / "stale.txt").write_text("old")
     report(tmp_path, evaluated, name="owned")
     assert output_kind(out) == "report" and not (out / "stale.txt").exists()
+    (out / OUTPUT_MARKER).unlink()
+    _fails(["report", str(evaluated), "--out", str(out)], capsys, "not a kittiodom report")
+    assert (out / "report.md").is_file()
     shards = tmp_path / "shards"
     shards.mkdir()
     (shards / "index.h5").write_bytes(b"shards")
@@ -403,7 +406,7 @@ def test_own_literature_file_and_unknown_set(tmp_path, evaluated, capsys):
 
 
 def test_empty_set(tmp_path, capsys):
-    from kittiodom.eval.report import ReportRequest, build_report
+    from kittiodom.app.report import ReportRequest, build_report
 
     with pytest.raises(InputError, match="no result folders"):
         build_report(ReportRequest(inputs=[], out=str(tmp_path / "out")))

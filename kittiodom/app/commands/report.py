@@ -19,7 +19,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from kittiodom.eval.report import ReportRequest, build_report
+    from kittiodom.app.report import ReportRequest, build_report
 
     argv = ["kittiodom", "report", *args.results, "--out", args.out]
     if args.title:

@@ -1,19 +1,20 @@
 """Ablations: estimators of the same kind whose settings differ (the paper's Figures 5–9).
 
-Settings are the estimator's ``config`` and ``params`` from run.json plus, for the deep model,
-the training run's configuration (sampling ``8k4k``/``4k2k``/``6k``, loss ``comp``/``indiv``,
-labels ``euler``/``tmat``, iterations). Paths, devices and bookkeeping fields are ignored: they
-differ between any two runs without being a setting.
+Settings are the estimator's ``config`` and ``params`` from its run record plus, for the deep
+model, the training run's (:meth:`~kittiodom.estimators.deep.runfolder.RunFolder.settings`:
+sampling ``8k4k``/``4k2k``/``6k``, loss ``comp``/``indiv``, labels ``euler``/``tmat``,
+iterations). Paths, devices and bookkeeping fields are ignored: they differ between any two runs
+without being a setting.
 """
 
 from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from pathlib import Path
 
-from kittiodom.eval.report.runs import EstimatorResult
-from kittiodom.eval.report.training import TrainingRun, checkpoint_of
+from kittiodom.app.report.runs import EstimatorResult
+from kittiodom.app.report.training import run_of
+from kittiodom.estimators.deep.runfolder import RunFolder
 
 _IGNORED = ("checkpoint", "dir", "path", "shards", "out", "device", "created", "version", "workers", "resume",
             "best", "history", "command", "format", "complete", "elapsed", "progress", "quiet", "num_workers",
@@ -56,30 +57,22 @@ def _ignored(key: str) -> bool:
     return leaf in _IGNORED or bool(words & set(_IGNORED))
 
 
-def settings(result: EstimatorResult, training: dict[Path, TrainingRun] | None = None) -> dict[str, str]:
+def settings(result: EstimatorResult, training: list[RunFolder] = ()) -> dict[str, str]:
     """Flat ``{setting: value}`` of an estimator (training settings prefixed ``train.``)."""
-    est = result.run.get("estimator") or {}
+    est = result.estimator
     flat: dict[str, str] = {}
     _flatten(est.get("config") or {}, "", flat)
     _flatten(est.get("params") or {}, "", flat)
-    ckpt = checkpoint_of(result)
-    if training and ckpt:
-        for run in training.values():
-            if result.label in run.used_by:
-                summary = {k: v for k, v in run.summary.items() if k in ("config", "train_config", "sampling")}
-                _flatten(summary, "train", flat)
-                model = run.summary.get("model_config")
-                if isinstance(model, dict) and "name" in model:
-                    flat["train.model.name"] = str(model["name"])
-                break
+    run = run_of(result, list(training))
+    if run is not None:
+        _flatten(run.settings(), "train", flat)
     if "iterations" in flat:  # what the estimator used, not how many the run holds
         flat.pop("train.train_config.iterations", None)
     return {k: v for k, v in flat.items() if not _ignored(k)}
 
 
-def find_ablations(results: list[EstimatorResult], training_runs: list[TrainingRun]) -> list[Ablation]:
+def find_ablations(results: list[EstimatorResult], training: list[RunFolder]) -> list[Ablation]:
     """One :class:`Ablation` per estimator name with at least two variants that differ in settings."""
-    training = {run.folder: run for run in training_runs}
     groups: dict[str, list[EstimatorResult]] = {}
     for r in results:
         groups.setdefault(r.name, []).append(r)

@@ -10,7 +10,6 @@ Layout of the report folder::
 
 from __future__ import annotations
 
-import datetime as _dt
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,11 +17,9 @@ from pathlib import Path
 import matplotlib.colors
 import pandas as pd
 
-from kittiodom.atomic import atomic_dir, claim_output_dir, mark_output_dir, output_lock, write_text
-from kittiodom.errors import InputError
-from kittiodom.eval.report import plots
-from kittiodom.eval.report.ablation import find_ablations
-from kittiodom.eval.report.document import (
+from kittiodom.app.report import plots
+from kittiodom.app.report.ablation import find_ablations
+from kittiodom.app.report.document import (
     Bullets,
     Document,
     Heading,
@@ -33,15 +30,17 @@ from kittiodom.eval.report.document import (
     to_html,
     to_markdown,
 )
-from kittiodom.eval.report.literature import Literature, load_literature
-from kittiodom.eval.report.provenance import provenance_blocks
-from kittiodom.eval.report.runs import EstimatorResult, load_results, mean_sequences, summary_value
-from kittiodom.eval.report.tables import QUOTED_SUFFIX, drift_table, errors_table, fmt, pooled_row, runtime_table
-from kittiodom.eval.report.temporal import temporal_table
-from kittiodom.eval.report.training import TrainingRun, find_training_runs
-from kittiodom.provenance import command_line
+from kittiodom.app.report.literature import Literature, load_literature
+from kittiodom.app.report.provenance import display_path, provenance_blocks
+from kittiodom.app.report.runs import EstimatorResult, load_results, mean_sequences, summary_value
+from kittiodom.app.report.tables import QUOTED_SUFFIX, drift_table, errors_table, fmt, pooled_row, runtime_table
+from kittiodom.app.report.temporal import temporal_table
+from kittiodom.app.report.training import find_training_runs
+from kittiodom.atomic import atomic_dir, claim_output_dir, mark_output_dir, output_lock, write_text
+from kittiodom.errors import InputError
+from kittiodom.estimators.deep.runfolder import RunFolder
+from kittiodom.provenance import header
 
-REPORT_FILES = ("report.md", "report.html")
 OUTPUT_KIND = "report"
 """The ``kind`` of a report folder (:func:`kittiodom.atomic.claim_output_dir`)."""
 
@@ -55,14 +54,9 @@ class ReportRequest:
     command: list[str] = field(default_factory=list)
 
 
-def _is_report(folder: Path) -> bool:
-    """A report written before output folders were marked: it holds report.md or report.html."""
-    return any((folder / f).is_file() for f in REPORT_FILES)
-
-
 def _check_out(out: Path, inputs: list[str]) -> None:
     """Refuse to replace a folder that is not an earlier report (or one that holds the inputs)."""
-    claim_output_dir(out, OUTPUT_KIND, legacy=_is_report)
+    claim_output_dir(out, OUTPUT_KIND)
     for i in inputs:
         if Path(i).resolve().is_relative_to(out.resolve()):
             raise InputError("the report folder must not contain its inputs", i)
@@ -77,7 +71,7 @@ def build_report(request: ReportRequest) -> Path:
 def _build_report(request: ReportRequest) -> Path:
     """Write the report folder (atomically: complete or not at all); returns its ``report.html``."""
     results, sequences = load_results(request.inputs)
-    aligns = {str(r.run.get("align", r.metrics.get("align"))) for r in results}
+    aligns = {r.align for r in results}
     if len(aligns) > 1:
         raise InputError(f"results were aligned differently ({', '.join(sorted(aligns))}); "
                          "ATE figures would not compare — evaluate them with the same --align")
@@ -85,7 +79,7 @@ def _build_report(request: ReportRequest) -> Path:
     out = Path(request.out)
     _check_out(out, request.inputs)
     with atomic_dir(out, remove_stale=True) as tmp:  # under the output lock
-        write_report(tmp, results, sequences, literature, request.title, command_line(request.command))
+        write_report(tmp, results, sequences, literature, request.title, header("kittiodom-report", request.command))
         mark_output_dir(tmp, OUTPUT_KIND)
     return out / "report.html"
 
@@ -139,7 +133,7 @@ def _errors_section(doc, root, results, sequences) -> None:
     table, frame = errors_table(results, sequences)
     csv = _csv(root, "errors.csv", frame)
     doc.add(Heading("Absolute and frame-to-frame errors"))
-    align = results[0].run.get("align", results[0].metrics.get("align", "none"))
+    align = results[0].align
     doc.add(Paragraph(
         f"ATE: RMSE of positions after alignment `{align}`. RTE / RRE: error of each frame-to-frame motion "
         "(translation in m, rotation in degrees), mean and RMSE. Best per row group in **bold**."
@@ -176,17 +170,17 @@ def _plot_sections(doc, root, results, sequences, colours) -> None:
             doc.add(Heading(title), *images)
 
 
-def _training_section(doc, root, runs: list[TrainingRun]) -> None:
+def _training_section(doc, root, runs: list[RunFolder]) -> None:
     blocks = []
     for i, run in enumerate(runs, start=1):
         rel = f"plots/training_{i}.png"
         name = run.folder.name
-        if plots.training_plot(run.logs, f"Training run {name} (used by {', '.join(run.used_by)})", root / rel):
+        if plots.training_plot(run.curves, f"Training run {name} (used by {', '.join(run.used_by)})", root / rel):
             blocks.append(Image(rel, f"training curves of {name}",
                                 "Training loss and validation RTE / RRE per epoch, one line per hierarchical "
                                 "iteration."))
         rows = []
-        for k, df in sorted(run.logs.items()):
+        for k, df in sorted(run.curves.items()):
             last = df.iloc[-1]
             best_rte = df["val_rte_m"].min() if df["val_rte_m"].notna().any() else None
             best_rre = df["val_rre_deg"].min() if df["val_rre_deg"].notna().any() else None
@@ -248,10 +242,11 @@ def write_report(
     sequences: list[str],
     literature: Literature | None,
     title: str | None,
-    report_command: str,
+    provenance: dict,
 ) -> None:
-    """Write report.md, report.html, plots/ and tables/ into ``root``."""
-    created = _dt.datetime.now(_dt.UTC).replace(microsecond=0).isoformat()
+    """Write report.md, report.html, plots/ and tables/ into ``root``; ``provenance`` is the report's
+    header (:func:`kittiodom.provenance.header`)."""
+    created = provenance["created"]
     colours = plots.colour_map([r.label for r in results])
     doc = Document(title or "Odometry report")
     doc.add(Paragraph(
@@ -264,7 +259,7 @@ def write_report(
         sim = results[0].simulation(s)
         if sim:
             frames = sim.get("frames") or ["?", "?"]
-            drive = f"along `{sim['trajectory']}`" if sim.get("trajectory") else "of the built-in procedural drive"
+            drive = f"along `{display_path(sim['trajectory'])}`" if sim.get("trajectory") else "of the built-in procedural drive"
             simulated.append(f"{s} (seed {sim.get('seed')}, frames {frames[0]}:{frames[1]} {drive})")
     if simulated:
         doc.add(Paragraph("Simulated by `kittiodom simulate`, not recorded: sequence " + "; ".join(simulated)
@@ -276,7 +271,7 @@ def write_report(
     _training_section(doc, root, runs)
     _ablation_section(doc, root, results, sequences, runs, colours)
     _temporal_section(doc, root, results, sequences, runs)
-    doc.add(*provenance_blocks(results, sequences, runs, report_command, created))
+    doc.add(*provenance_blocks(results, sequences, runs, provenance))
     write_text(root / "report.md", to_markdown(doc))
     write_text(root / "report.html", to_html(doc, root))
     hexes = {label: matplotlib.colors.to_hex(c) for label, c in colours.items()}

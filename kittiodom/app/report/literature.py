@@ -7,7 +7,7 @@ from importlib import resources
 from pathlib import Path
 
 from kittiodom.errors import InputError
-from kittiodom.eval.report.runs import read_json
+from kittiodom.eval.results import read_json
 
 SETS = {"paper": "literature.json"}
 

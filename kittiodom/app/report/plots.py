@@ -14,11 +14,11 @@ import numpy as np
 import pandas as pd
 from matplotlib import colormaps
 
+from kittiodom.app.report.runs import EstimatorResult
 from kittiodom.errors import InputError
 from kittiodom.eval import style
 from kittiodom.eval.align import align
 from kittiodom.eval.drift import LENGTHS
-from kittiodom.eval.report.runs import EstimatorResult
 from kittiodom.kitti import read_poses
 
 GT_COLOUR = style.GT_COLOUR
@@ -39,16 +39,6 @@ def _save(fig, path: Path) -> None:
     style.save_figure(fig, path)
 
 
-def _read_csv(path: Path | None) -> pd.DataFrame | None:
-    if path is None:
-        return None
-    try:
-        df = pd.read_csv(path)
-    except (pd.errors.EmptyDataError, pd.errors.ParserError) as exc:
-        raise InputError(f"cannot read CSV: {exc}", path) from None
-    return df if len(df) else None
-
-
 def _aligned_positions(gt: np.ndarray, result: EstimatorResult, est_file: Path) -> np.ndarray:
     """Estimated positions as scored: aligned to the ground truth the way ``evaluate`` did it
     (re-anchored at the first common frame, then ``--align``), in the frame of ``gt[0]``."""
@@ -56,8 +46,7 @@ def _aligned_positions(gt: np.ndarray, result: EstimatorResult, est_file: Path) 
     frames = np.asarray(est.frames, dtype=int)
     if len(frames) == 0 or frames[-1] >= len(gt):
         raise InputError(f"estimate has frames beyond the ground truth ({len(gt)} poses)", est_file)
-    method = str(result.run.get("align") or result.metrics.get("align") or "none")
-    _, aligned, _ = align(gt[frames], est.poses, method)
+    _, aligned, _ = align(gt[frames], est.poses, result.align)
     anchor = np.linalg.inv(gt[0]) @ gt[frames[0]]
     return (anchor @ aligned)[:, :3, 3]
 
@@ -68,8 +57,8 @@ def trajectory_plot(results: list[EstimatorResult], sequence: str, colours: dict
     Both start at the origin (the ground truth re-anchored at its first pose, ``P_0⁻¹ P_i``), as
     they were scored.
     """
-    gt_file = next((f for r in results if (f := r.file(f"gt/{sequence}.txt"))), None)
-    estimates = [(r, f) for r in results if (f := r.file(f"{sequence}.txt"))]
+    gt_file = next((f for r in results if (f := r.ground_truth_file(sequence))), None)
+    estimates = [(r, f) for r in results if (f := r.trajectory_file(sequence))]
     if not estimates:
         return False
     fig = style.new_figure((6.4, 5.6))
@@ -103,8 +92,7 @@ def drift_plot(results: list[EstimatorResult], sequence: str, colours: dict, pat
     """The devkit's four curves: t and r drift against segment length and against speed."""
     curves = []
     for r in results:
-        by_len = _read_csv(r.file(f"{sequence}_drift_length.csv"))
-        by_speed = _read_csv(r.file(f"{sequence}_drift_speed.csv"))
+        by_len, by_speed = r.table(sequence, "drift_length"), r.table(sequence, "drift_speed")
         if by_len is not None or by_speed is not None:
             curves.append((r, by_len, by_speed))
     if not curves:
@@ -140,7 +128,7 @@ def drift_plot(results: list[EstimatorResult], sequence: str, colours: dict, pat
 
 def error_histogram(results: list[EstimatorResult], sequence: str, colours: dict, path: Path) -> bool:
     """Histograms of the frame-to-frame translation (m) and rotation (deg) errors."""
-    data = [(r, df) for r in results if (df := _read_csv(r.file(f"{sequence}_errors.csv"))) is not None]
+    data = [(r, df) for r in results if (df := r.table(sequence, "errors")) is not None]
     if not data:
         return False
     fig = style.new_figure((11, 4.2))

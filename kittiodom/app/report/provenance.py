@@ -1,61 +1,81 @@
-"""Provenance: how every figure of a report was made (commands, configurations, versions, data)."""
+"""Provenance: how every figure of a report was made (commands, configurations, versions, data).
+
+Each producer's record is read for its provenance header (:func:`kittiodom.provenance.read_header`);
+paths are shown as the user gave them (a RESULT_DIR as typed, a model folder as the estimator
+named it) and recorded absolute paths below the working directory relative to it.
+"""
 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
-from kittiodom.eval.report.document import Bullets, Code, Heading, Paragraph, Table
-from kittiodom.eval.report.runs import EstimatorResult
-from kittiodom.eval.report.training import TrainingRun
-from kittiodom.provenance import command_line, package_versions
+from kittiodom.app.report.document import Bullets, Code, Heading, Paragraph, Table
+from kittiodom.app.report.runs import EstimatorResult
+from kittiodom.errors import InputError
+from kittiodom.estimators.deep.runfolder import RunFolder
+from kittiodom.provenance import command_line, read_header
+from kittiodom.shards import read_manifest
 
 
-def display_path(path: Path) -> str:
-    """``path`` relative to the working directory where it lies below it, else absolute."""
-    p, cwd = path.resolve(), Path.cwd().resolve()
+def display_path(path: str | os.PathLike) -> str:
+    """A recorded path as shown: relative ones as they are, absolute ones below the working
+    directory relative to it, others as recorded."""
+    p = Path(path)
+    if not p.is_absolute():
+        return str(path)
+    cwd = Path.cwd().resolve()
     return str(p.relative_to(cwd)) if p.is_relative_to(cwd) else str(p)
 
 
+def recorded_header(record: dict, path: Path) -> dict:
+    """The provenance header of a producer's record; empty when it has none (an older output)."""
+    try:
+        return read_header(record, path)
+    except InputError:
+        return {}
+
+
 def provenance_blocks(
-    results: list[EstimatorResult], sequences: list[str], training: list[TrainingRun], report_command: str,
-    created: str,
+    results: list[EstimatorResult], sequences: list[str], training: list[RunFolder], header: dict,
 ) -> list:
+    """The report's Provenance section; ``header`` is the report's own provenance header."""
     blocks: list = [Heading("Provenance")]
-    versions = package_versions()
-    blocks.append(Paragraph(f"Report written {created} by `{report_command}`."))
-    blocks.append(Table(header=["package", "version (report)"], rows=[[k, v] for k, v in versions.items()],
+    blocks.append(Paragraph(f"Report written {header['created']} by `{command_line(header['command'])}`."))
+    blocks.append(Table(header=["package", "version (report)"], rows=[[k, v] for k, v in header["versions"].items()],
                         align=["l", "l"]))
 
     first = results[0]
-    root = (first.run.get("dataset") or {}).get("root", "—")
-    seq_info = (first.run.get("dataset") or {}).get("sequences") or {}
+    root = first.dataset.get("root")
+    seq_info = first.dataset.get("sequences") or {}
     rows = []
     for s in sequences:
         info = seq_info.get(s) or {}
         sha = first.ground_truth_sha256(s)
         rows.append([s, str(info.get("frames", first.value(s, "frames") or "—")), f"`{sha}`" if sha else "—"])
-    shown = display_path(Path(root)) if root != "—" else root
+    shown = display_path(root) if root else "—"
     blocks.append(Paragraph(f"Dataset `{shown}` (every result was checked to use the same ground truth):"))
     blocks.append(Table(header=["sequence", "frames", "ground truth sha256"], rows=rows, align=["l", "r", "l"]))
 
-    groups: dict[Path, list[EstimatorResult]] = {}
+    groups: dict[str, list[EstimatorResult]] = {}
     for r in results:
         groups.setdefault(r.source, []).append(r)
     for source, members in groups.items():
         first = members[0]
-        blocks.append(Heading(f"Evaluation `{display_path(source)}`", 3))
-        items = [f"evaluated {first.run.get('created', '—')} with kittiodom {first.run.get('version', '—')}, "
-                 f"alignment `{first.run.get('align', first.metrics.get('align', '—'))}`"
-                 + (f", frames `{first.run['frames']}`" if first.run.get("frames") else "")]
-        if first.run.get("versions"):
-            items.append("versions: " + ", ".join(f"{k} {v}" for k, v in first.run["versions"].items()))
+        head = recorded_header(first.run, first.run_path)
+        blocks.append(Heading(f"Evaluation `{source}`", 3))
+        items = [f"evaluated {head.get('created', '—')} with kittiodom {head.get('version', '—')}, "
+                 f"alignment `{first.align}`" + (f", frames `{first.run['frames']}`" if first.run.get("frames") else "")]
+        if head.get("versions"):
+            items.append("versions: " + ", ".join(f"{k} {v}" for k, v in head["versions"].items()))
         blocks.append(Bullets(items))
-        commands = list(dict.fromkeys(command_line(r.run.get("command")) for r in members))
+        commands = list(dict.fromkeys(command_line(recorded_header(r.run, r.run_path).get("command"))
+                                      for r in members))
         blocks.append(Code("\n".join("$ " + c for c in commands), "console"))
         rows = []
         for r in members:
-            est = r.run.get("estimator") or {}
+            est = r.estimator
             params = json.dumps(est.get("params") or {}, default=str)
             config = json.dumps(est.get("config") or {}, default=str)
             rows.append([r.label, f"`{est.get('spec', r.name)}`", f"`{params}`", f"`{config}`"])
@@ -63,39 +83,35 @@ def provenance_blocks(
                             align=["l", "l", "l", "l"]))
 
     for run in training:
-        blocks.append(Heading(f"Training run {display_path(run.folder)}", 3))
-        summary = {k: v for k, v in run.summary.items() if k not in ("history",)}
-        if summary.get("command"):
-            blocks.append(Code("$ " + command_line(summary.get("command")), "console"))
-        compact = {k: summary[k] for k in ("version", "train_config", "sampling", "complete") if k in summary}
-        if isinstance(summary.get("model_config"), dict):
-            compact["model"] = summary["model_config"].get("name")
-        if isinstance(summary.get("iterations"), list):
-            compact["iterations"] = [{k: it.get(k) for k in ("iteration", "best_epoch", "epochs_done")}
-                                     for it in summary["iterations"] if isinstance(it, dict)]
-        blocks.append(Paragraph(f"Full record: `{display_path(run.folder / 'run.json')}`."))
-        blocks.append(Code(json.dumps(compact, indent=2, default=str), "json"))
-        for key in ("shards", "val_shards"):
-            if isinstance(summary.get(key), str):
-                blocks += _manifest_blocks(key, Path(summary[key]))
+        blocks.append(Heading(f"Training run {run.shown}", 3))
+        command = recorded_header(run.summary, run.record).get("command")
+        if command:
+            blocks.append(Code("$ " + command_line(command), "console"))
+        blocks.append(Paragraph(f"Full record: `{run.shown}/{run.record.name}`."))
+        blocks.append(Code(json.dumps(run.compact(), indent=2, default=str), "json"))
+        for role, shards in run.shards().items():
+            blocks += _manifest_blocks(role, shards)
     return blocks
 
 
-def _manifest_blocks(role: str, shards: Path) -> list:
+def _manifest_blocks(role: str, shards: str) -> list:
     """What a training run's shards were made from: the prepare command and source checksums."""
+    shown = display_path(shards)
     try:
-        manifest = json.loads((shards / "manifest.json").read_text())
-    except (OSError, json.JSONDecodeError):
-        return [Paragraph(f"{role}: `{shards}` (manifest not readable)")]
+        manifest = read_manifest(shards)
+    except InputError:
+        return [Paragraph(f"{role}: `{shown}` (manifest not readable)")]
+    head = recorded_header(manifest, Path(shards))
     counts = manifest.get("counts") or {}
     sampling = (manifest.get("sampling") or {}).get("name", "—")
+    dataset = manifest.get("dataset")
     items = [
-        f"{role}: `{shards}`, prepared {manifest.get('created', '—')} from `{manifest.get('dataset', '—')}`",
+        f"{role}: `{shown}`, prepared {head.get('created', '—')} from `{display_path(dataset) if dataset else '—'}`",
         f"sampling `{sampling}`, {counts.get('frames', '—')} frames, {counts.get('pairs', '—')} pairs, "
         f"augmentation {json.dumps(manifest.get('augmentation', {}))}",
     ]
-    if manifest.get("command"):
-        items.append(f"command: `{command_line(['kittiodom', *manifest['command']])}`")
+    if head.get("command"):
+        items.append(f"command: `{command_line(head['command'])}`")
     rows = []
     for seq, info in sorted((manifest.get("sequences") or {}).items()):
         for kind, src in sorted(((info or {}).get("sources") or {}).items()):

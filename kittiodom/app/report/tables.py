@@ -11,9 +11,9 @@ import math
 
 import pandas as pd
 
-from kittiodom.eval.report.document import Table
-from kittiodom.eval.report.literature import Literature
-from kittiodom.eval.report.runs import EstimatorResult, mean_sequences, summary_value
+from kittiodom.app.report.document import Table
+from kittiodom.app.report.literature import Literature
+from kittiodom.app.report.runs import EstimatorResult, mean_sequences, summary_value
 
 T_KEY, R_KEY = "t_rel_pct", "r_rel_deg_per_100m"
 DASH = "—"
