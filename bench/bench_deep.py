@@ -6,9 +6,8 @@
 For every preset, mode (``forward``, ``step`` = one training step) and batch it times two
 implementations of the same network (``kittiodom.estimators.deep.layers``):
 
-- ``torch`` (old): the previous tensor path, ``backend="torch"`` (ball query and kNN by float32
-  distance matrices, concatenated group features; FPS by fpsample on CPU as before) with batch
-  norm as trained;
+- ``torch`` (old): the layers' direct definitions, ``tests/deep_reference.py`` (ball query and
+  kNN by float32 distance matrices, concatenated group features) with batch norm as trained;
 - ``auto`` (new): the CPU index selection (KD-tree ball query / kNN, bucket FPS), first MLP
   layer per point, both frames in one pass; for ``forward`` the network as a loaded checkpoint
   is used for inference (batch norm folded, ``fold_batchnorm``).
@@ -99,15 +98,20 @@ def measure(
     if threads:
         torch.set_num_threads(threads)
     from kittiodom.estimators.deep.config import preset as get_preset
-    from kittiodom.estimators.deep.layers import fold_batchnorm
     from kittiodom.estimators.deep.loss import UncertaintyLoss
     from kittiodom.estimators.deep.model import OdometryNet
+    from kittiodom.estimators.deep.runtime import fold_batchnorm
 
     device = torch.device(device_name)
     clouds = [c.to(device) for c in _clouds(preset, batch)]
     a, b = torch.randn(2048, 2048, device=device), torch.randn(2048, 2048, device=device)
     torch.manual_seed(0)
-    net = OdometryNet(get_preset(preset), backend=backend).to(device)
+    net = OdometryNet(get_preset(preset)).to(device)
+    if backend == "torch":
+        sys.path.insert(0, str(ROOT / "tests"))
+        from deep_reference import use_reference
+
+        use_reference(net)
     crit = UncertaintyLoss("comp").to(device)
     opt = torch.optim.Adam(list(net.parameters()) + list(crit.parameters()), lr=1e-3)
     use_amp = amp and device.type == "cuda"

@@ -14,7 +14,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from kittiodom.estimators.deep import layers  # noqa: E402
+from deep_reference import use_reference  # noqa: E402
+
+from kittiodom.estimators.deep import kernels, layers, runtime  # noqa: E402
 from kittiodom.estimators.deep.config import preset  # noqa: E402
 from kittiodom.estimators.deep.model import OdometryNet  # noqa: E402
 
@@ -70,9 +72,9 @@ def test_ball_query_kdtree_is_exact_and_tensor_path_differs_only_at_borders(case
     # half the centres are cloud points, half anywhere (some balls are empty: nearest point)
     far = _cloud(B, S - S // 2, 2, scale * 1.5) if kind == "uniform" else _kitti_like(B, S - S // 2, 2) * 1.2
     centres = torch.cat([xyz[:, : S // 2], far], 1)
-    fast = layers.ball_query(xyz, centres, r, k)
-    assert torch.equal(fast, layers.ball_query(xyz, centres, r, k, backend="kdtree"))
-    tensor = layers.ball_query(xyz, centres, r, k, backend="torch")
+    fast = kernels.ball_query(xyz, centres, r, k)
+    assert torch.equal(fast, kernels.ball_query(xyz, centres, r, k, backend="kdtree"))
+    tensor = kernels.ball_query(xyz, centres, r, k, backend="torch")
     assert fast.shape == tensor.shape == (B, S, k) and fast.dtype == torch.long
     differing = 0
     for b in range(B):
@@ -96,8 +98,8 @@ def test_knn_kdtree_is_exact_and_tensor_path_differs_only_at_near_ties(case, kin
     xyz = _cloud(B, N, 3, scale) if kind == "uniform" else _kitti_like(B, N, 3)
     queries = _cloud(B, S, 4, scale) if kind == "uniform" else _kitti_like(B, S, 4)
     k = 10
-    d2, idx = layers.knn(xyz, queries, k)
-    t_d2, t_idx = layers.knn(xyz, queries, k, backend="torch")
+    d2, idx = kernels.knn(xyz, queries, k)
+    t_d2, t_idx = kernels.knn(xyz, queries, k, backend="torch")
     assert idx.shape == d2.shape == (B, S, k) and d2.dtype == torch.float32
     for b in range(B):
         pts = xyz[b].double().numpy()
@@ -129,20 +131,20 @@ def test_points_on_the_border_at_50_m():
     want, d2 = _ball_ref(p64, c64, 1.0, 64)
     assert 0 < int((d2 < 1.0).sum()) < 400  # both sides of the border are there
     assert (np.abs(d2 - 1.0) <= _tol(p64, c64)).all()
-    assert layers.ball_query(pts, c, 1.0, 64)[0, 0].tolist() == want
-    tensor = layers.ball_query(pts, c, 1.0, 64, backend="torch")[0, 0].tolist()
+    assert kernels.ball_query(pts, c, 1.0, 64)[0, 0].tolist() == want
+    tensor = kernels.ball_query(pts, c, 1.0, 64, backend="torch")[0, 0].tolist()
     assert set(tensor) <= set(range(400))  # whatever it decided, it is among the border points
 
 
 def test_exact_ties_take_the_lower_index():
     pts = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [1, 0, 0], [5, 5, 5]]])
     # kNN: distances 1 (indices 1, 2, 3, 4), 0 (0)
-    _, idx = layers.knn(pts, pts[:, :1], 4)
+    _, idx = kernels.knn(pts, pts[:, :1], 4)
     assert idx[0, 0].tolist() == [0, 1, 2, 3]
     # an empty ball at equal distance from 1 and 4 (the same point twice) and 2: nearest = 1
     far = torch.tensor([[[3.0, 0, 0]]])
-    assert layers.ball_query(pts, far, 0.5, 3)[0, 0].tolist() == [1, 1, 1]
-    assert layers.ball_query(pts, far, 0.5, 3, backend="torch")[0, 0].tolist() == [1, 1, 1]
+    assert kernels.ball_query(pts, far, 0.5, 3)[0, 0].tolist() == [1, 1, 1]
+    assert kernels.ball_query(pts, far, 0.5, 3, backend="torch")[0, 0].tolist() == [1, 1, 1]
 
 
 def test_clouds_of_a_batch_do_not_mix():
@@ -152,8 +154,8 @@ def test_clouds_of_a_batch_do_not_mix():
     b = _cloud(1, 500, 6, 2.0) + 1000.0
     xyz = torch.cat([a, b])
     centres = torch.cat([a[:, :20], b[:, :20] - 2000.0], 1).expand(2, -1, -1).contiguous()
-    got = layers.ball_query(xyz, centres, 0.3, 8)
-    _, knn_idx = layers.knn(xyz, centres, 5)
+    got = kernels.ball_query(xyz, centres, 0.3, 8)
+    _, knn_idx = kernels.knn(xyz, centres, 5)
     for i in range(2):
         pts = xyz[i].double().numpy()
         for s in range(40):
@@ -183,16 +185,16 @@ def test_fps_backends_are_exact_with_ties(backend):
     """A grid has many exactly tied distances: every backend takes the first index (fpsample alone
     would take the last one)."""
     clouds = torch.from_numpy(np.stack([_grid(0), _grid(1)]))
-    idx = layers.farthest_point_sample(clouds, 150, start=3, backend=backend)
+    idx = kernels.farthest_point_sample(clouds, 150, start=3, backend=backend)
     for b in range(2):
         assert idx[b].tolist() == _fps_ref32(clouds[b].numpy(), 150, start=3)
 
 
 def test_bucket_fps_equals_fpsample_on_kitti_scale_clouds():
     xyz = _kitti_like(4, 5000, 7)
-    a = layers.farthest_point_sample(xyz, 900, backend="bucket")
-    assert torch.equal(a, layers.farthest_point_sample(xyz, 900, backend="fpsample"))
-    assert torch.equal(a[:1, :200], layers.farthest_point_sample(xyz[:1], 200, backend="torch"))
+    a = kernels.farthest_point_sample(xyz, 900, backend="bucket")
+    assert torch.equal(a, kernels.farthest_point_sample(xyz, 900, backend="fpsample"))
+    assert torch.equal(a[:1, :200], kernels.farthest_point_sample(xyz[:1], 200, backend="torch"))
 
 
 def test_auto_fps_uses_the_cpu_backends(monkeypatch):
@@ -202,20 +204,20 @@ def test_auto_fps_uses_the_cpu_backends(monkeypatch):
     real = fpsample.fps_sampling
     monkeypatch.setattr(fpsample, "fps_sampling", lambda *a, **k: calls.append(1) or real(*a, **k))
     small = _cloud(2, 200, 8, 2.0)
-    layers.farthest_point_sample(small, 20)
+    kernels.farthest_point_sample(small, 20)
     assert len(calls) == 2  # fpsample, one call per cloud
     big = _cloud(8, 4096, 9, 20.0)
-    bucket = layers.farthest_point_sample(big, 50)
+    bucket = kernels.farthest_point_sample(big, 50)
     assert len(calls) == 2  # the bucket loop
-    assert torch.equal(bucket, layers.farthest_point_sample(big, 50, backend="fpsample"))
+    assert torch.equal(bucket, kernels.farthest_point_sample(big, 50, backend="fpsample"))
 
 
 @pytest.mark.parametrize("cloud", ["uniform", "grid"])
 def test_fps_of_an_fps_sequence_is_its_prefix(cloud):
     """Why ``fps_ordered`` may skip FPS: sampling an FPS sequence again gives its prefix, ties included."""
     xyz = _cloud(2, 3000, 10, 30.0) if cloud == "uniform" else torch.from_numpy(np.stack([_grid(2), _grid(3)]))
-    first = layers.index_points(xyz, layers.farthest_point_sample(xyz, 400))
-    again = layers.farthest_point_sample(first, 200)
+    first = kernels.index_points(xyz, kernels.farthest_point_sample(xyz, 400))
+    again = kernels.farthest_point_sample(first, 200)
     assert torch.equal(again, torch.arange(200).expand(2, -1))
     sa = layers.SetAbstraction(200, 2.0, 8, 0, (8,))
     assert torch.equal(sa.select(first, fps_ordered=True)[0], sa.select(first)[0])
@@ -224,7 +226,7 @@ def test_fps_of_an_fps_sequence_is_its_prefix(cloud):
 def _same_indices(*args):
     """Guard: these inputs select the same indices on both paths (no float32 border case)."""
     xyz, centres, r, k = args
-    assert torch.equal(layers.ball_query(xyz, centres, r, k), layers.ball_query(xyz, centres, r, k, backend="torch"))
+    assert torch.equal(kernels.ball_query(xyz, centres, r, k), kernels.ball_query(xyz, centres, r, k, backend="torch"))
 
 
 @pytest.mark.parametrize("train", [True, False])
@@ -234,7 +236,7 @@ def test_set_abstraction_fast_equals_reference(train, with_features):
     xyz = _cloud(2, 600, 11, 3.0)
     feats = torch.randn(2, 600, 5, requires_grad=True) if with_features else None
     fast = layers.SetAbstraction(64, 0.6, 16, 5 if with_features else 0, (8, 12, 10)).train(train)
-    ref = layers.SetAbstraction(64, 0.6, 16, 5 if with_features else 0, (8, 12, 10), backend="torch").train(train)
+    ref = use_reference(layers.SetAbstraction(64, 0.6, 16, 5 if with_features else 0, (8, 12, 10))).train(train)
     ref.load_state_dict(fast.state_dict())
     _same_indices(xyz, fast.select(xyz)[0], 0.6, 16)
     c1, out1 = fast(xyz, feats)
@@ -261,7 +263,7 @@ def test_flow_embedding_fast_equals_reference(corr, position):
     f2 = torch.relu(torch.randn(2, 110, 6))
     f2[0, :3] = 0.0  # zero features: cosine's eps
     fast = layers.FlowEmbedding(8, 6, (16, 12), corr=corr, position=position).train()
-    ref = layers.FlowEmbedding(8, 6, (16, 12), corr=corr, position=position, backend="torch").train()
+    ref = use_reference(layers.FlowEmbedding(8, 6, (16, 12), corr=corr, position=position)).train()
     ref.load_state_dict(fast.state_dict())
     out1, out2 = fast(xyz1, f1, xyz2, f2), ref(xyz1, f1, xyz2, f2)
     torch.testing.assert_close(out1, out2, rtol=1e-5, atol=1e-5)
@@ -295,7 +297,7 @@ def _net(name="tiny", seed=0):
 def test_network_fast_equals_reference_in_training_and_inference():
     clouds = _pair(2, 300, 100)
     fast = _net()
-    ref = _net().set_backend("torch")
+    ref = use_reference(_net())
     torch.manual_seed(5)
     r1 = fast.train()(*clouds)
     torch.manual_seed(5)
@@ -317,13 +319,13 @@ def test_fold_batchnorm_gives_the_same_outputs():
     net = _net("small").eval()
     clouds = _pair(2, 600, 200, seed=1)
     before = {k: v.clone() for k, v in net.state_dict().items()}
-    folded = layers.fold_batchnorm(net)
+    folded = runtime.fold_batchnorm(net)
     assert not folded.training
     assert not any(isinstance(m, torch.nn.BatchNorm1d) for m in folded.modules())
     assert any(isinstance(m, torch.nn.BatchNorm1d) for m in net.modules())
     with torch.no_grad():
         want, got = net(*clouds), folded(*clouds)
-        ref = layers.set_backend(layers.fold_batchnorm(net), "torch")(*clouds)
+        ref = use_reference(runtime.fold_batchnorm(net))(*clouds)
     for a, b, c in zip(want, got, ref, strict=True):
         torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(c, a, rtol=1e-5, atol=1e-6)
@@ -332,11 +334,11 @@ def test_fold_batchnorm_gives_the_same_outputs():
     net.train()
     with pytest.raises(RuntimeError, match="folded"):
         folded.train()
-    assert layers.fold_batchnorm(folded) is not folded  # folding twice is harmless
+    assert runtime.fold_batchnorm(folded) is not folded  # folding twice is harmless
 
 
 def test_inference_in_blocks_equals_one_block(monkeypatch):
-    net = layers.fold_batchnorm(_net())
+    net = runtime.fold_batchnorm(_net())
     clouds = _pair(2, 300, 100, seed=2)
     with torch.no_grad():
         whole = net(*clouds)
@@ -347,7 +349,7 @@ def test_inference_in_blocks_equals_one_block(monkeypatch):
 
 
 def test_blocks_on_worker_threads_equal_one_thread(monkeypatch):
-    net = layers.fold_batchnorm(_net())
+    net = runtime.fold_batchnorm(_net())
     clouds = _pair(2, 300, 100, seed=4)
     monkeypatch.setattr(layers.SharedMLP, "POOL_ROWS", 64)
     with torch.no_grad():
@@ -369,7 +371,7 @@ def test_frames_of_other_shapes_are_encoded_apart():
     c2 = torch.cat([c, c[:, :50] + 0.1], 1)
     with torch.no_grad():
         fast = net(a, b, c2, d)
-        ref = net.set_backend("torch")(a, b, c2, d)
+        ref = use_reference(net)(a, b, c2, d)
     for x, y in zip(fast, ref, strict=True):
         torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-6)
 
@@ -379,40 +381,38 @@ def test_thread_settings(monkeypatch):
     try:
         monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
         monkeypatch.delenv("MKL_NUM_THREADS", raising=False)
-        monkeypatch.setattr(layers, "available_cpus", lambda: 1)
+        monkeypatch.setattr(runtime, "available_cpus", lambda: 1)
         # torch still has its count from import time, more than the CPUs available: lowered
-        monkeypatch.setattr(layers, "_threads_configured", False)
+        monkeypatch.setattr(runtime, "_threads_configured", False)
         torch.set_num_threads(2)
-        monkeypatch.setattr(layers, "_THREADS_AT_IMPORT", 2)
-        assert layers.configure_threads() == 1
+        monkeypatch.setattr(runtime, "_THREADS_AT_IMPORT", 2)
+        assert runtime.configure_threads() == 1
         # ... but never raised
-        monkeypatch.setattr(layers, "_threads_configured", False)
-        monkeypatch.setattr(layers, "_THREADS_AT_IMPORT", 1)
-        monkeypatch.setattr(layers, "available_cpus", lambda: 4)
-        assert layers.configure_threads() == 1
-        monkeypatch.setattr(layers, "available_cpus", lambda: 1)
+        monkeypatch.setattr(runtime, "_threads_configured", False)
+        monkeypatch.setattr(runtime, "_THREADS_AT_IMPORT", 1)
+        monkeypatch.setattr(runtime, "available_cpus", lambda: 4)
+        assert runtime.configure_threads() == 1
+        monkeypatch.setattr(runtime, "available_cpus", lambda: 1)
         # once per process
         torch.set_num_threads(2)
-        assert layers.configure_threads() == 2
+        assert runtime.configure_threads() == 2
         # the user changed it after import: left alone
-        monkeypatch.setattr(layers, "_threads_configured", False)
-        monkeypatch.setattr(layers, "_THREADS_AT_IMPORT", 3)
-        assert layers.configure_threads() == 2
+        monkeypatch.setattr(runtime, "_threads_configured", False)
+        monkeypatch.setattr(runtime, "_THREADS_AT_IMPORT", 3)
+        assert runtime.configure_threads() == 2
         # an environment variable chose it: left alone
-        monkeypatch.setattr(layers, "_threads_configured", False)
-        monkeypatch.setattr(layers, "_THREADS_AT_IMPORT", 2)
+        monkeypatch.setattr(runtime, "_threads_configured", False)
+        monkeypatch.setattr(runtime, "_THREADS_AT_IMPORT", 2)
         monkeypatch.setenv("OMP_NUM_THREADS", "2")
-        assert layers.configure_threads() == 2
+        assert runtime.configure_threads() == 2
     finally:
         torch.set_num_threads(before)
-    assert layers.available_cpus() >= 1
+    assert runtime.available_cpus() >= 1
 
 
 def test_unknown_backends_are_refused():
     xyz = _cloud(1, 50, 0, 1.0)
     with pytest.raises(ValueError, match="index backend"):
-        layers.ball_query(xyz, xyz, 0.5, 4, backend="grid")
+        kernels.ball_query(xyz, xyz, 0.5, 4, backend="grid")
     with pytest.raises(ValueError, match="FPS backend"):
-        layers.farthest_point_sample(xyz, 4, backend="grid")
-    with pytest.raises(ValueError, match="layer backend"):
-        layers.SetAbstraction(4, 0.5, 4, 0, (4,), backend="kdtree")
+        kernels.farthest_point_sample(xyz, 4, backend="grid")

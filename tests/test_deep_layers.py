@@ -5,7 +5,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from kittiodom.estimators.deep import layers  # noqa: E402
+from kittiodom.estimators.deep import kernels, layers  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -45,7 +45,7 @@ def _ball_reference(pts: np.ndarray, centre: np.ndarray, r: float, k: int) -> li
 @pytest.mark.parametrize("backend", ["torch", "fpsample", "bucket"])
 def test_fps_equals_brute_force(backend):
     xyz = _cloud(2, 150, 0)
-    idx = layers.farthest_point_sample(xyz, 40, backend=backend)
+    idx = kernels.farthest_point_sample(xyz, 40, backend=backend)
     assert idx.shape == (2, 40) and idx.dtype == torch.long
     for b in range(2):
         assert idx[b].tolist() == _fps_reference(xyz[b].double().numpy(), 40)
@@ -54,21 +54,21 @@ def test_fps_equals_brute_force(backend):
 
 def test_fps_backends_agree_on_a_large_cloud():
     xyz = _cloud(1, 3000, 12, scale=80.0)
-    a = layers.farthest_point_sample(xyz, 500, backend="torch")
-    assert torch.equal(a, layers.farthest_point_sample(xyz, 500, backend="fpsample"))
-    assert torch.equal(a, layers.farthest_point_sample(xyz, 500, backend="bucket"))
+    a = kernels.farthest_point_sample(xyz, 500, backend="torch")
+    assert torch.equal(a, kernels.farthest_point_sample(xyz, 500, backend="fpsample"))
+    assert torch.equal(a, kernels.farthest_point_sample(xyz, 500, backend="bucket"))
 
 
 def test_fps_rejects_too_many_points():
     with pytest.raises(ValueError):
-        layers.farthest_point_sample(_cloud(1, 5, 0), 6)
+        kernels.farthest_point_sample(_cloud(1, 5, 0), 6)
 
 
 @pytest.mark.parametrize("backend", ["torch", "kdtree"])
 def test_ball_query_equals_brute_force(backend):
     xyz = _cloud(2, 200, 1)
     centres = torch.cat([xyz[:, :30], _cloud(2, 10, 2, scale=6.0) + 3.0], dim=1)  # the last ones are empty balls
-    idx = layers.ball_query(xyz, centres, radius=0.4, nsample=8, backend=backend)
+    idx = kernels.ball_query(xyz, centres, radius=0.4, nsample=8, backend=backend)
     assert idx.shape == (2, 40, 8)
     for b in range(2):
         pts = xyz[b].double().numpy()
@@ -78,16 +78,16 @@ def test_ball_query_equals_brute_force(backend):
 
 def test_ball_query_chunked_equals_unchunked(monkeypatch):
     xyz, centres = _cloud(2, 300, 3), _cloud(2, 64, 4)
-    whole = layers.ball_query(xyz, centres, 0.5, 16, backend="torch")
-    monkeypatch.setattr(layers, "_CHUNK_ELEMENTS", 2 * 300 * 5)  # 5 centres per chunk
-    assert torch.equal(layers.ball_query(xyz, centres, 0.5, 16, backend="torch"), whole)
-    assert torch.equal(layers.ball_query(xyz, centres, 0.5, 16), whole)
+    whole = kernels.ball_query(xyz, centres, 0.5, 16, backend="torch")
+    monkeypatch.setattr(kernels, "_CHUNK_ELEMENTS", 2 * 300 * 5)  # 5 centres per chunk
+    assert torch.equal(kernels.ball_query(xyz, centres, 0.5, 16, backend="torch"), whole)
+    assert torch.equal(kernels.ball_query(xyz, centres, 0.5, 16), whole)
 
 
 @pytest.mark.parametrize("backend", ["torch", "kdtree"])
 def test_knn_equals_brute_force(backend):
     xyz, queries = _cloud(2, 120, 5), _cloud(2, 25, 6)
-    d2, idx = layers.knn(xyz, queries, 10, backend=backend)
+    d2, idx = kernels.knn(xyz, queries, 10, backend=backend)
     assert idx.shape == d2.shape == (2, 25, 10)
     for b in range(2):
         pts = xyz[b].double().numpy()
@@ -105,7 +105,7 @@ def test_set_abstraction_groups_offsets_and_features():
     sa = layers.SetAbstraction(npoint=32, radius=0.5, nsample=16, in_channels=5, mlp=(8, 12))
     centres, out = sa(xyz, feats)
     assert centres.shape == (2, 32, 3) and out.shape == (2, 32, 12)
-    assert torch.equal(centres, layers.index_points(xyz, layers.farthest_point_sample(xyz, 32)))
+    assert torch.equal(centres, kernels.index_points(xyz, kernels.farthest_point_sample(xyz, 32)))
     assert (out >= 0).all()  # ReLU then max pool
 
 
@@ -130,13 +130,13 @@ def test_cuda_matches_cpu():
     """CUDA runs the tensor path; on these clouds (no float32 border case) it matches both CPU paths."""
     xyz, centres = _cloud(2, 500, 10), _cloud(2, 50, 11)
     cuda = torch.device("cuda")
-    assert torch.equal(layers.farthest_point_sample(xyz, 64), layers.farthest_point_sample(xyz.to(cuda), 64).cpu())
-    gpu = layers.ball_query(xyz.to(cuda), centres.to(cuda), 0.3, 16).cpu()
-    assert torch.equal(layers.ball_query(xyz, centres, 0.3, 16, backend="torch"), gpu)
-    assert torch.equal(layers.ball_query(xyz, centres, 0.3, 16), gpu)
-    gpu_knn = layers.knn(xyz.to(cuda), centres.to(cuda), 10)[1].cpu()
-    assert torch.equal(layers.knn(xyz, centres, 10, backend="torch")[1], gpu_knn)
-    assert torch.equal(layers.knn(xyz, centres, 10)[1], gpu_knn)
+    assert torch.equal(kernels.farthest_point_sample(xyz, 64), kernels.farthest_point_sample(xyz.to(cuda), 64).cpu())
+    gpu = kernels.ball_query(xyz.to(cuda), centres.to(cuda), 0.3, 16).cpu()
+    assert torch.equal(kernels.ball_query(xyz, centres, 0.3, 16, backend="torch"), gpu)
+    assert torch.equal(kernels.ball_query(xyz, centres, 0.3, 16), gpu)
+    gpu_knn = kernels.knn(xyz.to(cuda), centres.to(cuda), 10)[1].cpu()
+    assert torch.equal(kernels.knn(xyz, centres, 10, backend="torch")[1], gpu_knn)
+    assert torch.equal(kernels.knn(xyz, centres, 10)[1], gpu_knn)
     net = layers.SetAbstraction(32, 0.4, 8, 0, (8,)).eval()
     with torch.no_grad():
         cpu_out = net(xyz)[1]

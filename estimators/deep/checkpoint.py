@@ -18,7 +18,7 @@ bool, None): :func:`save` converts NumPy scalars and arrays to those and refuses
 file that holds one is refused with a one-line :class:`InputError`).
 
 For inference, :func:`build_model` returns the network with batch norm folded into its weights
-(:func:`~kittiodom.estimators.deep.layers.fold_batchnorm`).
+(:func:`~kittiodom.estimators.deep.runtime.fold_batchnorm`).
 """
 
 from __future__ import annotations
@@ -36,9 +36,9 @@ import torch
 from kittiodom.atomic import atomic_path
 from kittiodom.errors import InputError
 from kittiodom.estimators.deep.config import ModelConfig
-from kittiodom.estimators.deep.layers import fold_batchnorm
 from kittiodom.estimators.deep.loss import LabelCodec, LabelStats
 from kittiodom.estimators.deep.model import OdometryNet
+from kittiodom.estimators.deep.runtime import fold_batchnorm
 
 FORMAT = "kittiodom-deep/1"
 RUN_FORMAT = "kittiodom-deep-run/1"

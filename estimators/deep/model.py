@@ -7,9 +7,7 @@ abstraction reduces to 300 × 64, which is flattened (19200), dropped out (keep 
 two independent heads (FC 128 → 3 rotation, FC 128 → 3 translation). The outputs are
 *normalized* label components (see :mod:`kittiodom.estimators.deep.loss`).
 
-``backend`` (``auto`` or ``torch``) picks the layers' implementation (see
-:mod:`kittiodom.estimators.deep.layers`); it is not part of the weights. For inference, a loaded
-network is folded with :func:`~kittiodom.estimators.deep.layers.fold_batchnorm`.
+For inference, a loaded network is folded with :func:`~kittiodom.estimators.deep.runtime.fold_batchnorm`.
 """
 
 from __future__ import annotations
@@ -20,7 +18,8 @@ import torch
 from torch import nn
 
 from kittiodom.estimators.deep.config import ModelConfig
-from kittiodom.estimators.deep.layers import FlowEmbedding, SetAbstraction, configure_threads, set_backend
+from kittiodom.estimators.deep.layers import FlowEmbedding, SetAbstraction
+from kittiodom.estimators.deep.runtime import configure_threads
 
 
 @dataclass
@@ -42,11 +41,14 @@ class OdometryNet(nn.Module):
 
     ``rotation_outputs`` is 3 for Euler labels, 9 for the ``tmat`` variant (rotation matrix
     entries); the translation head always has 3. Building one sets torch's CPU threads once per
-    process (:func:`~kittiodom.estimators.deep.layers.configure_threads`, which respects a count
+    process (:func:`~kittiodom.estimators.deep.runtime.configure_threads`, which respects a count
     the user chose).
     """
 
-    def __init__(self, config: ModelConfig, rotation_outputs: int = 3, backend: str = "auto"):
+    stack_frames = True
+    """Encode both frames of a pair in one pass when they have the same shape (False: one pass each)."""
+
+    def __init__(self, config: ModelConfig, rotation_outputs: int = 3):
         super().__init__()
         configure_threads()
         self.config = config
@@ -64,13 +66,6 @@ class OdometryNet(nn.Module):
         self.dropout = nn.Dropout(p=1.0 - c.keep_prob)
         self.rotation_head = _head(c.flat_features, c.fc, rotation_outputs)
         self.translation_head = _head(c.flat_features, c.fc, 3)
-        self.set_backend(backend)
-
-    def set_backend(self, backend: str) -> OdometryNet:
-        """Switch every layer to ``backend`` (``auto`` or ``torch``); returns the network."""
-        set_backend(self, backend)
-        self.backend = backend
-        return self
 
     def _check_ground(self, ground: torch.Tensor | None) -> None:
         if self.ground is not None and (ground is None or ground.shape[1] == 0):
@@ -108,7 +103,7 @@ class OdometryNet(nn.Module):
         same = src_ng.shape == tgt_ng.shape and (
             (src_g is None and tgt_g is None) or (src_g is not None and tgt_g is not None and src_g.shape == tgt_g.shape)
         )
-        if self.backend == "torch" or not same:
+        if not (self.stack_frames and same):
             return self.encode(src_ng, src_g), self.encode(tgt_ng, tgt_g)
         B = src_ng.shape[0]
         ng = torch.cat([src_ng, tgt_ng])
