@@ -3,12 +3,14 @@
 Every import of every module is checked, function-local ones and ``importlib.import_module``
 calls with a literal name included. The old top-level names ``estimators`` and ``eval`` are
 never imported: they are folders of the repository, installed as ``kittiodom.estimators`` and
-``kittiodom.eval``.
+``kittiodom.eval``. And the report reads what the producers publish through their readers: none
+of its modules names a producer's file (:func:`format_copies`).
 """
 
 from __future__ import annotations
 
 import ast
+import re
 import shutil
 from pathlib import Path
 
@@ -116,3 +118,64 @@ def test_every_package_folder_is_installed():
     assert found | {"kittiodom.data", "kittiodom.data.pretrained"} == listed  # package data, no code
     assert project["package-dir"] == {"kittiodom": "kittiodom", "kittiodom.estimators": "estimators",
                                       "kittiodom.eval": "eval"}
+
+
+# --- the report reads what the producers publish -------------------------------------------------
+
+CONSUMERS = ("kittiodom/app/report",)
+"""Packages that read other commands' outputs only through the producers' readers
+(``kittiodom.eval.results``, ``kittiodom.estimators.deep.runfolder``, ``kittiodom.shards``)."""
+
+PRODUCER_NAMES = re.compile(
+    r"(?<![\w.-])(run\.json|metrics\.json|metrics\.csv|comparison\.json|comparison\.csv|temporal\.json"
+    r"|best\.pt|last\.pt|manifest\.json|index\.h5|simulation\.json|iter_|gt/)"
+    r"|_(drift|drift_length|drift_speed|errors|timings)\.csv"
+)
+"""File and folder names the producers write: evaluate, train, train-temporal, prepare, simulate."""
+
+
+def _docstrings(tree: ast.AST) -> set[int]:
+    """Ids of the docstring nodes: a body's first string, and the string after an assignment."""
+    out = set()
+    for body in (n.body for n in ast.walk(tree) if isinstance(getattr(n, "body", None), list)):
+        for i, node in enumerate(body):
+            after = i == 0 or isinstance(body[i - 1], (ast.Assign, ast.AnnAssign))
+            if after and isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant):
+                out.add(id(node.value))
+    return out
+
+
+def format_copies(root: Path) -> list[str]:
+    """Every string literal of a consumer (docstrings aside; f-string parts included) that names
+    a producer's file or folder: it would be a copy of that format."""
+    problems = []
+    for folder in CONSUMERS:
+        for path in sorted((root / folder).rglob("*.py")):
+            tree = ast.parse(path.read_text(), filename=str(path))
+            docs = _docstrings(tree)
+            for node in ast.walk(tree):
+                if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docs:
+                    m = PRODUCER_NAMES.search(node.value)
+                    if m:
+                        problems.append(f"{path.relative_to(root)}:{node.lineno}: names {m.group(0)!r}; "
+                                        "read it through its producer's reader")
+    return problems
+
+
+def test_the_report_names_no_producer_file():
+    assert format_copies(ROOT) == []
+
+
+def test_the_check_catches_a_copy_of_a_format(tmp_path):
+    for folder in CONSUMERS:
+        shutil.copytree(ROOT / folder, tmp_path / folder, ignore=shutil.ignore_patterns("__pycache__"))
+    assert format_copies(tmp_path) == []
+    training = tmp_path / "kittiodom" / "app" / "report" / "training.py"
+    training.write_text(training.read_text() + '\n\ndef _bad(run_dir, k):\n    """Reads iter_K/best.pt."""\n'
+                        '    return run_dir / f"iter_{k}" / "best.pt", run_dir / "run.json"\n')
+    plots = tmp_path / "kittiodom" / "app" / "report" / "plots.py"
+    plots.write_text(plots.read_text() + '\n_ERRORS = "{seq}_errors.csv"\n"""An attribute docstring may say metrics.json."""\n')
+    found = format_copies(tmp_path)
+    assert sorted(p.split("names ")[1].split(";")[0] for p in found) == ["'_errors.csv'", "'best.pt'", "'iter_'",
+                                                                         "'run.json'"]
+    assert all(p.startswith(("kittiodom/app/report/training.py", "kittiodom/app/report/plots.py")) for p in found)
