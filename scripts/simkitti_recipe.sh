@@ -19,8 +19,6 @@
 # Every step resumes when rerun: finished trainings and evaluations are skipped (FULL=1 after the
 # default recipe trains only the temporal models and evaluates only what changed).
 # Set TOY=1 for the same pipeline at toy size in a minute (what CI runs: tests/test_recipe.py).
-# PROTOCOL=simkitti-v1-mw trains on the same frames cut into 100-frame pieces with a world each
-# (docs/simulate.md); the report's title still names SimKITTI-v1, whose test sequences it shares.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WORK="${1:-runs/simkitti-v1}"
@@ -73,8 +71,7 @@ step simulate
 $K simkitti --out "$DATA" --validation-out "$VAL" --protocol "$PROTOCOL" --workers "$WORKERS"
 
 step prepare
-TRAIN_IDS=$($K simkitti --protocol "$PROTOCOL" --train-ids)   # 00-08 (simkitti-v1-mw: its pieces, 11-77)
-$K prepare --dataset "$DATA" --sequences "$TRAIN_IDS" --train-sequences "$TRAIN_IDS" --sampling "$SAMPLING" --augment \
+$K prepare --dataset "$DATA" --sequences 00-08 --train-sequences 00-08 --sampling "$SAMPLING" --augment \
   --out "$SHARDS/train" --workers "$WORKERS"
 $K prepare --dataset "$VAL" --sequences 08 --train-sequences 08 --sampling "$SAMPLING" --out "$SHARDS/val"
 

@@ -2,15 +2,12 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 from conftest import KITTI
 
 from kittiodom import kitti
 from kittiodom.app.cli import main
-from kittiodom.errors import InputError
 from kittiodom.sim.protocol import KITTI_FRAMES, PROTOCOLS, TEST, TRAIN, protocol
 
 
@@ -87,58 +84,8 @@ def test_out_is_required_without_list(capsys):
     assert "--out KITTI_ROOT is required" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("name, ids", [("simkitti-v1", "00-08"), ("simkitti-v1-mw", "11-77")])
-def test_train_ids_print_what_prepare_takes(capsys, name, ids):
-    assert main(["simkitti", "--protocol", name, "--train-ids"]) == 0
-    assert capsys.readouterr().out.strip() == ids
-
-
 def test_list_prints_the_frames(capsys):
     assert main(["simkitti", "--list"]) == 0
     out = capsys.readouterr().out
     assert "09  frames 0:1591" in out and "OUT-validation/08" in out
-
-
-def test_world_frames_cut_each_training_trajectory_into_worlds_of_their_own():
-    mw, v1 = protocol("simkitti-v1-mw"), protocol("simkitti-v1")
-    pieces = mw.pieces()
-    ids = [p.id for p in pieces]
-    assert len(set(ids)) == len(ids) and len({p.seed for p in pieces}) == len(pieces)
-    assert mw.train_ids() == [f"{n:02d}" for n in range(11, 78)]
-    for seq in TRAIN:  # the pieces tile the same frames as simkitti-v1, in order, 100 at a time
-        own = [p for p in pieces if p.trajectory == seq]
-        assert own[0].frames[0] == v1.frames[seq][0] and own[-1].frames[1] == v1.frames[seq][1]
-        assert all(a.frames[1] == b.frames[0] for a, b in zip(own[:-1], own[1:], strict=True))
-        assert all(p.frames[1] - p.frames[0] <= 100 for p in own) and all(int(p.id) >= 11 for p in own)
-    for seq in TEST:  # never cut, same world as simkitti-v1
-        assert [(p.id, p.frames, p.seed) for p in pieces if p.trajectory == seq] == [(seq, v1.frames[seq], int(seq))]
-    assert mw.validation == v1.validation and mw.validation[2] not in {p.seed for p in pieces}
-    assert [p.id for p in v1.pieces()] == list(v1.frames)  # without world_frames nothing changes
-    short_tail = dataclasses.replace(v1, frames={"04": (0, 271)}, world_frames=90)
-    assert [p.frames for p in short_tail.pieces()] == [(0, 90), (90, 180), (180, 271)]  # 1 frame joins the last
-    with pytest.raises(InputError, match="at most 89 fit"):
-        dataclasses.replace(v1, world_frames=5).pieces()
-
-
-def test_pieces_are_simulated_along_their_frames_in_a_world_each(tmp_path, monkeypatch, capsys):
-    toy = PROTOCOLS["simkitti-toy"]
-    monkeypatch.setitem(PROTOCOLS, "toy-mw", dataclasses.replace(toy, name="toy-mw", world_frames=6))
-    out = tmp_path / "sim"
-    assert main(["simkitti", "--out", str(out), "--protocol", "toy-mw", "--sequences", "04", "09",
-                 "--workers", "1", "--no-progress"]) == 0
-    pieces = [p for p in PROTOCOLS["toy-mw"].pieces() if p.trajectory == "04"]
-    assert [p.frames for p in pieces] == [(0, 6), (6, 12)]
-    assert sorted(p.name for p in (out / "sequences").iterdir()) == sorted([p.id for p in pieces] + ["09"])
-    real = kitti.read_poses(KITTI / "poses" / "04.txt").poses
-    for p in pieces:
-        a, b = p.frames
-        written = kitti.read_poses(out / "poses" / f"{p.id}.txt").poses
-        np.testing.assert_allclose(written, np.linalg.inv(real[a]) @ real[a:b], atol=2e-6)
-    # the second piece's first scan is frame 6 of 04, in another world than the whole sequence's
-    whole = tmp_path / "whole"
-    assert main(["simkitti", "--out", str(whole), "--protocol", "simkitti-toy", "--sequences", "04",
-                 "--workers", "1", "--no-progress"]) == 0
-    piece_scan = kitti.read_scan(out / "sequences" / pieces[1].id / "velodyne" / "000000.bin")
-    whole_scan = kitti.read_scan(whole / "sequences" / "04" / "velodyne" / "000006.bin")
-    assert len(piece_scan) > 1000 and (len(piece_scan) != len(whole_scan) or not np.allclose(piece_scan, whole_scan))
-    assert f"train {pieces[0].id},{pieces[1].id}, test 09" in capsys.readouterr().out
+    assert list(PROTOCOLS) == ["simkitti-v1", "simkitti-full", "simkitti-toy"]

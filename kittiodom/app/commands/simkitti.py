@@ -34,9 +34,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                         help="worker processes (default: min(2, CPUs))")
     parser.add_argument("--list", action="store_true", help="print the protocol's frames and exit")
-    parser.add_argument("--train-ids", action="store_true",
-                        help="print the protocol's training sequence ids as prepare --sequences takes them "
-                             "(00-08, or the pieces' 11-77) and exit")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -46,25 +43,18 @@ def run(args: argparse.Namespace) -> int:
     from kittiodom.sim.protocol import protocol
 
     proto = protocol(args.protocol)
-    if args.train_ids:
-        print(_ranges(proto.train_ids()))
-        return 0
     if args.list:
         print(f"{proto.name}: {proto.description}")
-        for piece in proto.pieces():
-            a, b = piece.frames
-            role = "train" if piece.trajectory in proto.train else "test"
-            where = f"frames {a}:{b}" if piece.id == piece.trajectory else f"frames {a}:{b} of {piece.trajectory}"
-            print(f"  {piece.id}  {where}  ({b - a} scans, {role}, world seed {piece.seed})")
+        for seq, (a, b) in proto.frames.items():
+            role = "train" if seq in proto.train else "test"
+            print(f"  {seq}  frames {a}:{b}  ({b - a} scans, {role}, world seed {int(seq)})")
         if proto.validation is not None:
             seq, (a, b), seed = proto.validation
             print(f"  OUT-validation/{seq}  frames {a}:{b} of {seq}'s trajectory, world seed {seed}")
         print(f"  {proto.frame_count()} scans, {proto.azimuth_steps} columns a revolution")
         return 0
     if args.out is None:
-        raise InputError("--out KITTI_ROOT is required (or --list / --train-ids to print the protocol)")
-    if args.workers < 1:
-        raise InputError(f"--workers must be at least 1, not {args.workers}")
+        raise InputError("--out KITTI_ROOT is required (or --list to print the protocol)")
     seqs = parse_sequences(args.sequences) if args.sequences else None
     poses_root = args.poses_root or _default_poses_root()
     from kittiodom.sim import simulate
@@ -79,14 +69,14 @@ def run(args: argparse.Namespace) -> int:
         seq_dir = simulate(val_root, val, workers=args.workers, progress=not args.no_progress)
         print(f"wrote {seq_dir} (validation, {val.frames[1] - val.frames[0]} scans, seed {val.seed})")
     written = {c.sequence_id for c in configs}
-    train = [i for i in proto.train_ids() if i in written]
+    train = [i for i in proto.train if i in written]
     test = [i for i in proto.test if i in written]
     print(f"{proto.name}: {args.out} ready (train {_ranges(train) or 'none'}, test {' '.join(test) or 'none'})")
     return 0
 
 
 def _ranges(ids: list[str]) -> str:
-    """``11-77`` for consecutive ids, else the ids: the form ``prepare --sequences`` takes."""
+    """``00-08`` for consecutive ids, else the ids: the form ``prepare --sequences`` takes."""
     nums = [int(i) for i in ids]
     if len(nums) > 2 and nums == list(range(nums[0], nums[-1] + 1)):
         return f"{ids[0]}-{ids[-1]}"
