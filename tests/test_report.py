@@ -427,3 +427,35 @@ def test_refuses_to_replace_a_folder_that_is_not_a_report(tmp_path, evaluated, c
     (out / "stale.txt").write_text("old")
     report(tmp_path, evaluated, name="again")
     assert not (out / "stale.txt").exists() and (out / "report.html").is_file()
+
+
+def test_paths_are_written_as_given(tmp_path, evaluated, monkeypatch):
+    """Inputs appear as the user typed them and a model folder as the estimator named it: a report
+    written from relative paths holds no absolute path of the machine that wrote it."""
+    monkeypatch.chdir(tmp_path)
+    _training_run(tmp_path / "runs" / "train_run")
+    _deep_copy(evaluated / LABELS[0], tmp_path / "results" / "deep", "deep", {}, "runs/train_run")
+    assert main(["report", "results/deep", "--out", "reports/mine"]) == 0
+    md = (tmp_path / "reports" / "mine" / "report.md").read_text()
+    assert "Evaluation `results/deep`" in md and "### Training run runs/train_run" in md
+    assert "Full record: `runs/train_run/run.json`" in md
+    assert "`kittiodom report results/deep --out reports/mine`" in md
+    assert str(tmp_path) not in md and str(tmp_path.resolve()) not in md
+
+
+def test_the_run_folder_reader_agrees_with_the_trainers():
+    """The reader's layout is the trainers' (they write the names estimators/deep/runfolder.py defines)."""
+    pytest.importorskip("torch")
+    from kittiodom.estimators.deep import checkpoint, runfolder, train
+    from kittiodom.estimators.deep.temporal import train as temporal
+
+    assert train.METRIC_FIELDS == runfolder.METRIC_FIELDS
+    assert (temporal.METRIC_FIELDS, temporal.SUMMARY) == (runfolder.TEMPORAL_METRIC_FIELDS, runfolder.TEMPORAL_SUMMARY)
+    assert (checkpoint.RUN_FILE, checkpoint.RUN_FORMAT) == (runfolder.RUN_FILE, runfolder.RUN_FORMAT)
+    assert checkpoint.iteration_dir("r", 3) == runfolder.iteration_dir("r", 3)
+    from kittiodom.estimators.deep.estimator import DeepEstimator, DeepICPEstimator
+    from kittiodom.estimators.deep.temporal.estimator import DeepTemporalEstimator
+
+    assert (DeepEstimator.name, DeepICPEstimator.name) == runfolder.REGISTRATION_ESTIMATORS
+    assert DeepTemporalEstimator.name == runfolder.TEMPORAL_ESTIMATOR
+    assert {DeepEstimator.spec_param, DeepTemporalEstimator.spec_param} == {runfolder.CHECKPOINT_PARAM}
