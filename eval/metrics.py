@@ -3,6 +3,10 @@
 Inputs are camera-0 trajectories. The ground truth is dense (frames 0..N-1); the estimate may
 cover a subset of its frames (13-column files), in which case drift uses the segments whose ends
 both have an estimate, RTE/RRE the pairs of adjacent frames, and ATE the common frames.
+
+The drift (t_rel, r_rel) keeps the devkit's own arithmetic on the poses as read; ATE and RTE/RRE
+are computed on true rotations (:func:`kittiodom.transforms.nearest_rigid`), so that rounded pose
+files score as their unrounded originals.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from kittiodom.eval.devkit32 import segment_errors32
 from kittiodom.eval.drift import LENGTHS, Segments, segment_errors
 from kittiodom.eval.rpe import frame_errors
 from kittiodom.trajectory import Trajectory
+from kittiodom.transforms import nearest_rigid
 
 DEVKIT_MODES: tuple[str, ...] = ("float64", "float32")
 """Drift arithmetic: the devkit's definition in float64, or the official binary's float32."""
@@ -79,11 +84,12 @@ def evaluate_sequence(
     else:
         segments = segment_errors(gt_full, est_full, sparse, lengths, inv_gt=inv_gt_full, inv_est=inv_est_full)
     consecutive = np.diff(frames) == 1
-    rte, rre = frame_errors(gt_common, est_common, consecutive, inv_gt=inv_gt_full[frames], inv_est=inv_est_full[frames])
+    gt_rigid, est_rigid, _ = align(nearest_rigid(gt.poses[frames]), nearest_rigid(est.poses), alignment)
+    rte, rre = frame_errors(gt_rigid, est_rigid, consecutive)
     values = {
         "t_rel_pct": segments.t_rel_pct,
         "r_rel_deg_per_100m": segments.r_rel_deg_per_100m,
-        "ate_m": ate_rmse(gt_common, est_common),
+        "ate_m": ate_rmse(gt_rigid, est_rigid),
         "rte_m": float(rte.mean()) if len(rte) else float("nan"),
         "rte_rmse_m": float(np.sqrt((rte**2).mean())) if len(rte) else float("nan"),
         "rre_deg": float(rre.mean()) if len(rre) else float("nan"),

@@ -72,6 +72,22 @@ def is_rigid(T: np.ndarray, tol: float = RIGID_TOLERANCE) -> np.ndarray:
     return (rigidity_error(T) < tol) & last_row_ok
 
 
+def nearest_rigid(T: np.ndarray) -> np.ndarray:
+    """``T`` (…, 4, 4) with each rotation block replaced by the nearest rotation (Frobenius norm).
+
+    The projection ``U · diag(1, 1, det(U Vᵀ)) · Vᵀ`` of the SVD ``R = U Σ Vᵀ``: a pose file's
+    rounded numbers (``%.4f``) leave blocks a little off orthonormal, which angle formulas read as
+    rotation. Translations are kept; a block that is already a rotation is returned unchanged up
+    to float64 rounding.
+    """
+    T = np.array(T, dtype=np.float64)
+    U, _, Vt = np.linalg.svd(T[..., :3, :3])
+    d = np.sign(np.linalg.det(U @ Vt))
+    U[..., :, 2] *= d[..., None]
+    T[..., :3, :3] = U @ Vt
+    return T
+
+
 def to_vector(T: np.ndarray) -> np.ndarray:
     """(..., 4, 4) transforms → (..., 6) vectors ``[alpha, beta, gamma, tx, ty, tz]``."""
     from scipy.spatial.transform import Rotation

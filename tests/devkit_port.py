@@ -294,16 +294,31 @@ def _rms(v: list[float]) -> float:
     return math.sqrt(total / len(v))
 
 
+def nearest_rotation(P: np.ndarray) -> np.ndarray:
+    """``P`` with its rotation block replaced by the nearest rotation: ``U diag(1, 1, det(U V^T)) V^T``."""
+    U, _, Vt = np.linalg.svd(P[:3, :3])
+    D = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(U @ Vt)))])
+    out = P.copy()
+    out[:3, :3] = U @ D @ Vt
+    return out
+
+
 def evaluate(poses_gt: dict, poses_result: dict, method: str = "none") -> dict:
-    """All figures of one sequence, plus the raw segments and curves."""
+    """All figures of one sequence, plus the raw segments and curves.
+
+    The drift on the poses as read (the devkit's arithmetic); ATE and RTE/RRE on true rotations
+    (each rotation block projected to the nearest rotation before alignment, docs/conventions.md).
+    """
     gt, res, scale = align(poses_gt, poses_result, method)
     err = calc_sequence_errors(gt, res)
     t_rel, r_rel = mean_errors(err)
-    frames, rte, rre = frame_errors(gt, res)
+    rigid_gt, rigid_res, _ = align({k: nearest_rotation(v) for k, v in poses_gt.items()},
+                                   {k: nearest_rotation(v) for k, v in poses_result.items()}, method)
+    frames, rte, rre = frame_errors(rigid_gt, rigid_res)
     return {
         "t_rel_pct": t_rel,
         "r_rel_deg_per_100m": r_rel,
-        "ate_m": ate(gt, res),
+        "ate_m": ate(rigid_gt, rigid_res),
         "rte_m": _mean(rte),
         "rte_rmse_m": _rms(rte),
         "rre_deg": _mean(rre),
