@@ -299,7 +299,7 @@ def read_estimator_folder(folder: Path, comparison: dict | None = None) -> Evalu
             folder,
         )
     run = read_json(run_path)
-    if not isinstance(run, dict) or run.get("kind") != RUN_KIND:
+    if _kind(run) != RUN_KIND:
         raise InputError(f'not a `kittiodom evaluate` run record (expected "kind": "{RUN_KIND}")', run_path)
     metrics = read_json(metrics_path)
     if not isinstance(metrics, dict) or not isinstance(metrics.get("sequences"), dict):
@@ -321,6 +321,14 @@ def read_estimator_folder(folder: Path, comparison: dict | None = None) -> Evalu
     return Evaluation(folder=folder, run=run, metrics=metrics, comparison=comparison)
 
 
+def _kind(record: Any) -> str | None:
+    """What a record says it is: its ``kind``, or its provenance header's."""
+    if not isinstance(record, dict):
+        return None
+    head = record.get("provenance")
+    return record.get("kind") or (head.get("kind") if isinstance(head, dict) else None)
+
+
 def _check_values(values: dict, what: str, where: Path) -> None:
     """Every figure of a metrics entry is a number or null (a hand-edited string would reach the tables)."""
     for key in ALL_KEYS:
@@ -340,7 +348,7 @@ def load_evaluation(path: str | Path) -> list[Evaluation]:
     if not comparison_path.is_file():
         return [read_estimator_folder(path)]
     comparison = read_json(comparison_path)
-    if not isinstance(comparison, dict) or comparison.get("kind") != COMPARISON_KIND:
+    if _kind(comparison) != COMPARISON_KIND:
         raise InputError(f'not an evaluate comparison (expected "kind": "{COMPARISON_KIND}")', comparison_path)
     labels = comparison.get("estimators")
     if not isinstance(labels, list) or not labels:

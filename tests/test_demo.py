@@ -53,7 +53,7 @@ def test_demo_without_deep_model_writes_a_report(workspace, capsys):
     assert (report / "report.html").is_file() and (report / "plots" / "09_trajectory.png").is_file()
     # provenance names the step's own command line, not `kittiodom demo`
     run = json.loads((work / "results" / "baselines" / "icp" / "run.json").read_text())
-    assert run["command"][1:] == demo.plan(demo.DemoConfig(work=work, report=report, frames=20, deep=False,
+    assert run["provenance"]["command"][1:] == demo.plan(demo.DemoConfig(work=work, report=report, frames=20, deep=False,
                                                            workers=1))[1].argv
     assert "$ kittiodom evaluate --estimator identity" in md
     assert "Simulated by `kittiodom simulate`, not recorded: sequence 09 (seed 1, frames 440:460" in md
