@@ -20,6 +20,7 @@ from pathlib import Path
 
 from kittiodom.atomic import claim_output_dir, mark_output_dir, write_text
 from kittiodom.errors import KittiodomError
+from kittiodom.provenance import header
 
 MARKERS = ".demo"
 OUTPUT_KIND = "demo"
@@ -179,21 +180,16 @@ def _clear(step: Step, config: DemoConfig) -> None:
     _marker(config, step).unlink(missing_ok=True)
 
 
-def _is_demo_work(work: Path) -> bool:
-    """A work folder written before output folders were marked: its own state file."""
-    return (work / STATE).is_file()
-
-
 def _prepare_work(config: DemoConfig) -> None:
     work = config.work
-    claim_output_dir(work, OUTPUT_KIND, "--out", legacy=_is_demo_work)  # never delete what is not ours
+    claim_output_dir(work, OUTPUT_KIND, "--out")  # never delete what is not ours
     if config.fresh and work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True, exist_ok=True)
     mark_output_dir(work, OUTPUT_KIND)
     state = work / STATE
     if not state.is_file():
-        write_text(state, json.dumps({"kind": "kittiodom-demo", "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}))
+        write_text(state, json.dumps({"provenance": header("kittiodom-demo")}))
 
 
 def _run_as_typed(main, argv: list[str]) -> int:
