@@ -122,8 +122,8 @@ def test_every_package_folder_is_installed():
 
 # --- the report reads what the producers publish -------------------------------------------------
 
-CONSUMERS = ("kittiodom/app/report",)
-"""Packages that read other commands' outputs only through the producers' readers
+REPORT = Path("kittiodom/app/report")
+"""The package that reads other commands' outputs, only through the producers' readers
 (``kittiodom.eval.results``, ``kittiodom.estimators.deep.runfolder``, ``kittiodom.shards``)."""
 
 PRODUCER_NAMES = re.compile(
@@ -149,16 +149,15 @@ def format_copies(root: Path) -> list[str]:
     """Every string literal of a consumer (docstrings aside; f-string parts included) that names
     a producer's file or folder: it would be a copy of that format."""
     problems = []
-    for folder in CONSUMERS:
-        for path in sorted((root / folder).rglob("*.py")):
-            tree = ast.parse(path.read_text(), filename=str(path))
-            docs = _docstrings(tree)
-            for node in ast.walk(tree):
-                if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docs:
-                    m = PRODUCER_NAMES.search(node.value)
-                    if m:
-                        problems.append(f"{path.relative_to(root)}:{node.lineno}: names {m.group(0)!r}; "
-                                        "read it through its producer's reader")
+    for path in sorted((root / REPORT).rglob("*.py")):
+        tree = ast.parse(path.read_text(), filename=str(path))
+        docs = _docstrings(tree)
+        strings = [n for n in ast.walk(tree) if isinstance(n, ast.Constant) and isinstance(n.value, str)]
+        for node in strings:
+            m = None if id(node) in docs else PRODUCER_NAMES.search(node.value)
+            if m:
+                problems.append(f"{path.relative_to(root)}:{node.lineno}: names {m.group(0)!r}; "
+                                "read it through its producer's reader")
     return problems
 
 
@@ -167,14 +166,13 @@ def test_the_report_names_no_producer_file():
 
 
 def test_the_check_catches_a_copy_of_a_format(tmp_path):
-    for folder in CONSUMERS:
-        shutil.copytree(ROOT / folder, tmp_path / folder, ignore=shutil.ignore_patterns("__pycache__"))
+    copy = shutil.copytree(ROOT / REPORT, tmp_path / REPORT, ignore=shutil.ignore_patterns("__pycache__"))
     assert format_copies(tmp_path) == []
-    training = tmp_path / "kittiodom" / "app" / "report" / "training.py"
-    training.write_text(training.read_text() + '\n\ndef _bad(run_dir, k):\n    """Reads iter_K/best.pt."""\n'
-                        '    return run_dir / f"iter_{k}" / "best.pt", run_dir / "run.json"\n')
-    plots = tmp_path / "kittiodom" / "app" / "report" / "plots.py"
-    plots.write_text(plots.read_text() + '\n_ERRORS = "{seq}_errors.csv"\n"""An attribute docstring may say metrics.json."""\n')
+    bad = {"training.py": '\n\ndef _bad(run_dir, k):\n    """Reads iter_K/best.pt."""\n'
+                          '    return run_dir / f"iter_{k}" / "best.pt", run_dir / "run.json"\n',
+           "plots.py": '\n_ERRORS = "{seq}_errors.csv"\n"""An attribute docstring may say metrics.json."""\n'}
+    for name, text in bad.items():
+        (copy / name).write_text((copy / name).read_text() + text)
     found = format_copies(tmp_path)
     assert sorted(p.split("names ")[1].split(";")[0] for p in found) == ["'_errors.csv'", "'best.pt'", "'iter_'",
                                                                          "'run.json'"]
