@@ -27,6 +27,31 @@ BUILTIN: dict[str, str] = {
     "deep-temporal": "kittiodom.estimators.deep.temporal.estimator:DeepTemporalEstimator",
 }
 
+OPTIONAL: dict[str, tuple[str, str, str]] = {
+    "genz-icp": ("kittiodom.estimators.genz:GenZICPEstimator", "genz_icp", "genz-icp"),
+    "small-gicp": ("kittiodom.estimators.gicp:SmallGICPEstimator", "small_gicp", "small-gicp"),
+    "kiss-slam": ("kittiodom.estimators.kissslam:KissSLAMEstimator", "kiss_slam", "kiss-slam"),
+}
+"""Built-ins that wrap another package: ``{name: (target, module the package installs, kittiodom extra)}``.
+They are available only when the module can be found; otherwise :func:`not_installed` lists them."""
+
+
+def install_command(name: str) -> str:
+    """The command that installs the package an :data:`OPTIONAL` estimator needs."""
+    return f"pip install 'kittiodom[{OPTIONAL[name][2]}]'"
+
+
+def _installed(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):
+        return False
+
+
+def not_installed() -> dict[str, str]:
+    """``{name: install command}`` of the :data:`OPTIONAL` estimators whose package is missing."""
+    return {name: install_command(name) for name, (_, module, _) in OPTIONAL.items() if not _installed(module)}
+
 
 def _plugin_targets() -> dict[str, str]:
     return {ep.name: ep.value for ep in entry_points(group=ENTRY_POINT_GROUP)}
@@ -35,6 +60,7 @@ def _plugin_targets() -> dict[str, str]:
 def available() -> dict[str, str]:
     """``{name: "module:Class"}`` of every known estimator and trajectory source (built-ins first, then plugins)."""
     targets = {name: t for name, t in BUILTIN.items() if importlib.util.find_spec(t.split(":")[0]) is not None}
+    targets.update({name: t for name, (t, module, _) in OPTIONAL.items() if _installed(module)})
     for name, target in _plugin_targets().items():
         targets.setdefault(name, target)
     return targets
@@ -43,6 +69,9 @@ def available() -> dict[str, str]:
 def load(name: str) -> type[Estimator] | type[TrajectorySource]:
     """The :class:`Estimator` or :class:`TrajectorySource` class registered under ``name``."""
     targets = available()
+    if name not in targets and name in OPTIONAL:
+        raise InputError(f"estimator {name!r} needs the {OPTIONAL[name][2]} package, which is not installed: "
+                         f"{install_command(name)}")
     if name not in targets:
         raise InputError(f"unknown estimator {name!r}; available: {', '.join(sorted(targets))}")
     module_name, _, attr = targets[name].partition(":")

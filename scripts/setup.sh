@@ -3,7 +3,7 @@
 # environment in .venv with the package (editable), PyTorch (CPU build), Dask (the cluster extra)
 # and the test tools.
 # Idempotent: a second run only checks. Set KITTIODOM_TEST_DEPS=1 to add the browser used by
-# the report tests (Debian's chromium).
+# the report tests (Debian's chromium) and the optional systems (genz-icp, small-gicp, kiss-slam).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -37,6 +37,9 @@ if ! python -c "import torch" >/dev/null 2>&1; then
   pipq install -q --disable-pip-version-check "torch==2.13.0"
 fi
 pipq install -q --disable-pip-version-check -e ".[deep,cluster,test]"
+if [ "${KITTIODOM_TEST_DEPS:-0}" = "1" ]; then   # the optional systems, so that the tests exercise them
+  pipq install -q --disable-pip-version-check -e ".[systems]"
+fi
 python -c "import open3d, kiss_icp, pypatchworkpp, fpsample, h5py, torch, distributed" \
   || { echo "setup: an installed package fails to import" >&2; exit 1; }
 echo "setup: ready (.venv)"

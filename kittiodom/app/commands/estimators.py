@@ -1,10 +1,15 @@
-"""``kittiodom estimators``: list the installed estimators and trajectory sources (built-ins and plugins)."""
+"""``kittiodom estimators``: list the installed estimators and trajectory sources (built-ins and plugins).
+
+Built-ins that wrap an optional package (``genz-icp``, ``small-gicp``, ``kiss-slam``) are listed
+also when their package is missing, with the command that installs it.
+"""
 
 from __future__ import annotations
 
 import argparse
 
-HELP = "list installed estimators (built-ins and plugins) with a one-line description; --verbose adds parameters"
+HELP = ("list estimators (built-ins and plugins) with a one-line description, and how to install the missing "
+        "optional ones; --verbose adds parameters")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -51,18 +56,20 @@ def _kind_text(entry: dict) -> str:
 def run(args: argparse.Namespace) -> int:
     import json
 
-    from kittiodom.estimators.registry import BUILTIN, available
+    from kittiodom.estimators.registry import BUILTIN, OPTIONAL, available, not_installed
     from kittiodom.provenance import jsonable
 
-    entries = [describe(name, target, name in BUILTIN) for name, target in available().items()]
+    entries = [describe(name, target, name in BUILTIN or name in OPTIONAL) for name, target in available().items()]
+    missing = [{"name": name, "target": OPTIONAL[name][0], "origin": "built-in", "installed": False, "install": command}
+               for name, command in not_installed().items()]
     shipped = _shipped_specs()
     for e in entries:
         if e["name"] in ("deep", "deep+icp") and "error" not in e:
             e["pretrained"] = [f"{e['name']}:{spec}" for spec in shipped]
     if args.json:
-        print(json.dumps(jsonable(entries), indent=2))
+        print(json.dumps(jsonable(entries + missing), indent=2))
         return 0
-    width = max(len(e["name"]) for e in entries) if entries else 0
+    width = max(len(e["name"]) for e in entries + missing) if entries or missing else 0
     for e in entries:
         origin = "" if e["origin"] == "built-in" else f"  [plugin: {e['target']}]"
         if "error" in e:
@@ -80,6 +87,8 @@ def run(args: argparse.Namespace) -> int:
                     print(f"{pad}      {p['doc']}")
             if e.get("pretrained"):
                 print(f"{pad}  shipped models: {', '.join(e['pretrained'])} (see kittiodom/data/pretrained/*/MODEL_CARD.md)")
+    for e in missing:
+        print(f"{e['name']:<{width}}  (not installed: {e['install']})")
     return 0
 
 
