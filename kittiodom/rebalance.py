@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kittiodom.config import configuration
 from kittiodom.errors import InputError
 from kittiodom.transforms import to_vector, translation_norm
 
@@ -30,7 +31,7 @@ PAPER_COUNTS = {"rotation": 10000, "translation": 6000, "both": 2000, "identity"
 """Copies the paper reports adding on sequences 00–08 (approximate figures)."""
 
 
-@dataclass(frozen=True)
+@configuration
 class RebalanceConfig:
     """Rebalancing options; defaults give counts of the paper's order on KITTI 00–08."""
 

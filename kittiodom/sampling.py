@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from kittiodom.config import configuration
 from kittiodom.errors import InputError
 
 PRESETS: dict[str, tuple[int, int, bool]] = {
@@ -43,7 +44,7 @@ def _count(number: str, kilo: str) -> int:
     return int(number) * (1000 if kilo else 1)
 
 
-@dataclass(frozen=True)
+@configuration
 class GroundConfig:
     """Patchwork++ settings that differ from its defaults (KITTI HDL-64E defaults otherwise)."""
 
@@ -53,7 +54,7 @@ class GroundConfig:
     min_range: float = 2.7
 
 
-@dataclass(frozen=True)
+@configuration
 class SamplingConfig:
     """How a frame is down-sampled. Defaults are the paper's main ``8k4k`` configuration.
 

@@ -7,11 +7,13 @@ Units are metres, seconds and degrees unless a name says otherwise. Frames follo
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import field
 from pathlib import Path
 
+from kittiodom.config import configuration
 
-@dataclass(frozen=True)
+
+@configuration
 class SensorConfig:
     """A Velodyne HDL-64E as mounted on the KITTI car.
 
@@ -40,7 +42,7 @@ class SensorConfig:
     """Beams below this elevation see the bonnet within ±30° of straight ahead."""
 
 
-@dataclass(frozen=True)
+@configuration
 class WorldConfig:
     """The procedural street built along the trajectory (all lengths in metres).
 
@@ -78,7 +80,7 @@ class WorldConfig:
     """Straight road added before the first and after the last pose."""
 
 
-@dataclass(frozen=True)
+@configuration
 class SimConfig:
     """One simulated sequence.
 
