@@ -23,12 +23,7 @@ def plot_trajectories(path: Path, sequence: str, gt: np.ndarray, estimates: dict
     for label, poses in estimates.items():
         ax.plot(poses[:, 0, 3], poses[:, 2, 3], color=colours[label], lw=1.3, label=label)
     ax.plot(gt[0, 0, 3], gt[0, 2, 3], "o", color=style.GT_COLOUR, ms=5, label="start")
-    ax.set_xlabel(style.X_M)
-    ax.set_ylabel(style.Z_M)
-    ax.set_title(f"Sequence {sequence}: trajectory (top view)")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.grid(True, alpha=style.GRID_ALPHA)
-    ax.legend(loc="best", fontsize=style.LEGEND_FONTSIZE)
+    style.finish_top_view(ax, f"Sequence {sequence}: trajectory (top view)")
     style.save_figure(fig, path)
 
 

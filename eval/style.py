@@ -71,6 +71,16 @@ def colour_map(labels: list[str]) -> dict[str, str]:
     return {label: out[label] for label in labels}
 
 
+def finish_top_view(ax, title: str) -> None:
+    """Axes of a top view (camera-0 x right, z forward, metres): labels, ``title``, equal scales, grid, legend."""
+    ax.set_xlabel(X_M)
+    ax.set_ylabel(Z_M)
+    ax.set_title(title)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=GRID_ALPHA)
+    ax.legend(loc="best", fontsize=LEGEND_FONTSIZE)
+
+
 def new_figure(figsize: tuple[float, float]):
     """A :class:`~matplotlib.figure.Figure` of ``figsize`` inches (Agg canvas, no pyplot)."""
     from matplotlib.figure import Figure

@@ -362,32 +362,24 @@ def test_different_sequences(tmp_path, evaluated, capsys):
     assert not (tmp_path / "out").exists()
 
 
-def test_different_ground_truth(tmp_path, evaluated, capsys):
+def _other_ground_truth(run: dict) -> None:
+    run["dataset"]["sequences"]["10"]["ground_truth_sha256"] = "0" * 64
+
+
+@pytest.mark.parametrize(("edit", "fragments"), [
+    (_other_ground_truth, ("sequence 10", "different ground truth")),
+    (lambda run: run.update(frames="0:100"), ("different frame ranges",)),
+    (lambda run: run.update(align="se3"), ("aligned differently",)),
+], ids=["ground-truth", "frames", "align"])
+def test_results_scored_differently_are_refused(tmp_path, evaluated, capsys, edit, fragments):
+    """One folder's run record edited: another ground truth, frame range or alignment."""
     other = tmp_path / "other"
     shutil.copytree(evaluated / LABELS[0], other)
     run = json.loads((other / "run.json").read_text())
-    run["dataset"]["sequences"]["10"]["ground_truth_sha256"] = "0" * 64
+    edit(run)
     (other / "run.json").write_text(json.dumps(run))
-    _fails(["report", str(evaluated), str(other), "--out", str(tmp_path / "out")], capsys,
-           "sequence 10", "different ground truth")
-
-
-def test_different_frame_ranges(tmp_path, evaluated, capsys):
-    other = tmp_path / "window"
-    shutil.copytree(evaluated / LABELS[0], other)
-    run = json.loads((other / "run.json").read_text())
-    run["frames"] = "0:100"
-    (other / "run.json").write_text(json.dumps(run))
-    _fails(["report", str(evaluated), str(other), "--out", str(tmp_path / "out")], capsys, "different frame ranges")
-
-
-def test_mixed_alignment_is_refused(tmp_path, evaluated, capsys):
-    other = tmp_path / "aligned"
-    shutil.copytree(evaluated / LABELS[0], other)
-    run = json.loads((other / "run.json").read_text())
-    run["align"] = "se3"
-    (other / "run.json").write_text(json.dumps(run))
-    _fails(["report", str(evaluated), str(other), "--out", str(tmp_path / "out")], capsys, "aligned differently")
+    _fails(["report", str(evaluated), str(other), "--out", str(tmp_path / "out")], capsys, *fragments)
+    assert not (tmp_path / "out").exists()
 
 
 def test_own_literature_file_and_unknown_set(tmp_path, evaluated, capsys):

@@ -35,8 +35,12 @@ def _log_if_spread(ax, ratio: float = 100.0) -> None:
         ax.set_yscale("log")
 
 
-def _save(fig, path: Path) -> None:
+def _finish(fig, title: str, path: Path) -> bool:
+    """Title, tight layout, save; ``True`` (drawn)."""
+    fig.suptitle(title)
+    fig.tight_layout()
     style.save_figure(fig, path)
+    return True
 
 
 def _aligned_positions(gt: np.ndarray, result: EstimatorResult, est_file: Path) -> np.ndarray:
@@ -78,13 +82,8 @@ def trajectory_plot(results: list[EstimatorResult], sequence: str, colours: dict
             poses = read_poses(f).poses
             p = (np.linalg.inv(poses[0]) @ poses)[:, :3, 3]
         ax.plot(p[:, 0], p[:, 2], color=colours[r.label], lw=1.3, label=r.label)
-    ax.set_xlabel(style.X_M)
-    ax.set_ylabel(style.Z_M)
-    ax.set_title(f"Sequence {sequence}: trajectories, top view (camera-0 frame)")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.grid(True, alpha=style.GRID_ALPHA)
-    ax.legend(loc="best", fontsize=style.LEGEND_FONTSIZE)
-    _save(fig, path)
+    style.finish_top_view(ax, f"Sequence {sequence}: trajectories, top view (camera-0 frame)")
+    style.save_figure(fig, path)
     return True
 
 
@@ -120,10 +119,7 @@ def drift_plot(results: list[EstimatorResult], sequence: str, colours: dict, pat
         ax.set_ylabel(ylabel + (", log scale" if ax.get_yscale() == "log" else ""))
         ax.grid(True, alpha=style.GRID_ALPHA)
         ax.legend(fontsize=style.LEGEND_FONTSIZE)
-    fig.suptitle(f"Sequence {sequence}: drift per segment length and per speed (KITTI devkit)")
-    fig.tight_layout()
-    _save(fig, path)
-    return True
+    return _finish(fig, f"Sequence {sequence}: drift per segment length and per speed (KITTI devkit)", path)
 
 
 def error_histogram(results: list[EstimatorResult], sequence: str, colours: dict, path: Path) -> bool:
@@ -153,10 +149,7 @@ def error_histogram(results: list[EstimatorResult], sequence: str, colours: dict
         ax.set_ylabel("frame pairs (count)")
         ax.grid(True, alpha=style.GRID_ALPHA)
         ax.legend(fontsize=style.LEGEND_FONTSIZE)
-    fig.suptitle(f"Sequence {sequence}: frame-to-frame errors (values beyond the range in the end bins)")
-    fig.tight_layout()
-    _save(fig, path)
-    return True
+    return _finish(fig, f"Sequence {sequence}: frame-to-frame errors (values beyond the range in the end bins)", path)
 
 
 def training_plot(logs: dict[int, pd.DataFrame], title: str, path: Path) -> bool:
@@ -179,10 +172,7 @@ def training_plot(logs: dict[int, pd.DataFrame], title: str, path: Path) -> bool
         ax.grid(True, alpha=style.GRID_ALPHA)
         if ax.lines:
             ax.legend(fontsize=style.LEGEND_FONTSIZE)
-    fig.suptitle(title)
-    fig.tight_layout()
-    _save(fig, path)
-    return True
+    return _finish(fig, title, path)
 
 
 def ablation_plot(variants: list[tuple[str, str]], values: dict[str, dict[str, float | None]], setting: str,
@@ -207,7 +197,4 @@ def ablation_plot(variants: list[tuple[str, str]], values: dict[str, dict[str, f
         ax.set_ylabel(ylabel)
         ax.grid(True, axis="y", alpha=style.GRID_ALPHA)
     axes[0].legend(fontsize=style.LEGEND_FONTSIZE)
-    fig.suptitle(f"Ablation over {setting}")
-    fig.tight_layout()
-    _save(fig, path)
-    return True
+    return _finish(fig, f"Ablation over {setting}", path)
