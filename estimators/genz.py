@@ -132,9 +132,7 @@ class GenZICPEstimator(Estimator):
         t0 = time.perf_counter()
         xyz = self._preprocess_frame(frame)
         c = self.config
-        ranges = np.linalg.norm(xyz, axis=1)
-        require_points(int(np.count_nonzero((ranges > c.min_range) & (ranges < c.max_range))),
-                       "points within genz-icp's range", f"min_range={c.min_range}, max_range={c.max_range}")
+        require_points(len(xyz), "points in the scan")
         first = self.pipeline is None
         if first:
             self.pipeline = self.new_pipeline()

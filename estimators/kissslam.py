@@ -125,20 +125,35 @@ def kiss_slam_config(config: KissSLAMSettings) -> Any:
     return KissSLAMConfig(**data)
 
 
+def _flush_c_stdio() -> None:
+    import ctypes
+
+    try:
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):  # no C library to flush (not on Linux/macOS)
+        pass
+
+
 @contextlib.contextmanager
 def silenced() -> Iterator[None]:
-    """Keep kiss-slam's prints and its C++ pose-graph optimizer's log (file descriptor 1) off stdout."""
+    """Keep kiss-slam's prints and its C++ pose-graph optimizer's log (g2o, on stderr) off the terminal."""
     sys.stdout.flush()
-    saved = os.dup(1)
+    sys.stderr.flush()
+    saved = [os.dup(1), os.dup(2)]
     try:
-        with open(os.devnull, "w") as devnull, contextlib.redirect_stdout(io.StringIO()):
+        with (open(os.devnull, "w") as devnull, contextlib.redirect_stdout(io.StringIO()),
+              contextlib.redirect_stderr(io.StringIO())):
             os.dup2(devnull.fileno(), 1)
+            os.dup2(devnull.fileno(), 2)
             try:
                 yield
             finally:
-                os.dup2(saved, 1)
+                _flush_c_stdio()  # what the C++ side buffered goes to /dev/null too, not later to the terminal
+                os.dup2(saved[0], 1)
+                os.dup2(saved[1], 2)
     finally:
-        os.close(saved)
+        for fd in saved:
+            os.close(fd)
 
 
 class KissSLAMEstimator(Estimator):
@@ -175,9 +190,7 @@ class KissSLAMEstimator(Estimator):
         t0 = time.perf_counter()
         xyz = self._preprocess_frame(frame)
         c = self.config
-        ranges = np.linalg.norm(xyz, axis=1)
-        require_points(int(np.count_nonzero((ranges > c.min_range) & (ranges < c.max_range))),
-                       "points within kiss-slam's range", f"min_range={c.min_range}, max_range={c.max_range}")
+        require_points(len(xyz), "points in the scan")
         first = self.slam is None
         if first:
             self.slam = self.new_pipeline()
