@@ -26,7 +26,7 @@ def main() -> int:
     try:
         for run in spec["runs"]:
             train(spec["shards"], run["out"], config, model_config=model, stop_after=run.get("stop_after"),
-                  resume=run.get("resume", False), show_progress=False, ddp=ddp)
+                  resume=run.get("resume", False), show_progress=False, replicas=ddp)
     finally:
         ddp.stop()
     return 0

@@ -16,7 +16,8 @@ from kittiodom.estimators.base import Frame  # noqa: E402
 from kittiodom.estimators.deep import checkpoint as ckpt  # noqa: E402
 from kittiodom.estimators.deep.config import train_config  # noqa: E402
 from kittiodom.estimators.deep.estimator import _as_input  # noqa: E402
-from kittiodom.estimators.deep.train import predict, train  # noqa: E402
+from kittiodom.estimators.deep.inference import predict  # noqa: E402
+from kittiodom.estimators.deep.train import train  # noqa: E402
 from kittiodom.estimators.registry import create  # noqa: E402
 from kittiodom.kitti import read_scan  # noqa: E402
 from kittiodom.labels import relative_errors as rte_rre  # noqa: E402
@@ -273,3 +274,20 @@ def test_model_and_train_configurations_are_validated():
             train_config("tiny", **values)
     with pytest.raises(InputError, match=re.escape("TrainConfig: invalid epochs=0: epochs must be an integer >= 1")):
         TrainConfig(epochs=0)
+
+
+def test_inference_does_not_import_the_trainers():
+    """The deep estimators and the shipped models' loader leave the training modules alone."""
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "import kittiodom.estimators.deep.estimator, kittiodom.estimators.deep.pretrained\n"
+            "import kittiodom.estimators.deep.temporal.estimator, kittiodom.estimators.deep.temporal.saved\n"
+            "from kittiodom.estimators.registry import create\n"
+            "create('deep:pretrained')\n"
+            "print(' '.join(m for m in sys.modules if m.startswith('kittiodom.estimators.deep')))")
+    loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert "kittiodom.estimators.deep.inference" in loaded
+    training = ("train", "train_common", "resume", "distributed", "augment", "temporal.train")
+    assert not [m for m in loaded if m.removeprefix("kittiodom.estimators.deep.") in training]

@@ -5,8 +5,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from kittiodom.estimators.deep.inference import move_points  # noqa: E402
 from kittiodom.estimators.deep.loss import LabelCodec, LabelStats, UncertaintyLoss, ohem_fraction  # noqa: E402
-from kittiodom.estimators.deep.train import move_points  # noqa: E402
 from kittiodom.labels import residual  # noqa: E402
 from kittiodom.transforms import from_vector, inverse, rotation_angle  # noqa: E402
 

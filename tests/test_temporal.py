@@ -14,8 +14,10 @@ from kittiodom.estimators.deep.config import train_config  # noqa: E402
 from kittiodom.estimators.deep.temporal import features as tf  # noqa: E402
 from kittiodom.estimators.deep.temporal.config import LEVELS, TemporalConfig, TemporalTrainConfig  # noqa: E402
 from kittiodom.estimators.deep.temporal.model import TemporalNet  # noqa: E402
-from kittiodom.estimators.deep.temporal.train import load_temporal, train_temporal  # noqa: E402
-from kittiodom.estimators.deep.train import open_shards, train  # noqa: E402
+from kittiodom.estimators.deep.temporal.saved import load_temporal  # noqa: E402
+from kittiodom.estimators.deep.temporal.train import train_temporal  # noqa: E402
+from kittiodom.estimators.deep.train import train  # noqa: E402
+from kittiodom.estimators.deep.train_common import open_shards  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

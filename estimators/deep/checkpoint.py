@@ -38,16 +38,10 @@ from kittiodom.errors import InputError
 from kittiodom.estimators.deep.config import ModelConfig
 from kittiodom.estimators.deep.loss import LabelCodec, LabelStats
 from kittiodom.estimators.deep.model import OdometryNet
+from kittiodom.estimators.deep.runfolder import RUN_FILE, RUN_FORMAT, iteration_dir  # noqa: F401 (the run folder's names)
 from kittiodom.estimators.deep.runtime import fold_batchnorm
 
 FORMAT = "kittiodom-deep/1"
-RUN_FORMAT = "kittiodom-deep-run/1"
-RUN_FILE = "run.json"
-
-
-def iteration_dir(run_dir: str | os.PathLike, k: int) -> Path:
-    return Path(run_dir) / f"iter_{k}"
-
 
 _PLAIN = (str, int, float, bool, type(None))
 

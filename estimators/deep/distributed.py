@@ -4,7 +4,8 @@ torchrun starts one process per rank with ``RANK``, ``LOCAL_RANK``, ``WORLD_SIZE
 ``MASTER_ADDR`` and ``MASTER_PORT`` set; :func:`from_environment` reads them, :meth:`Ddp.start`
 joins the process group (gloo on CPU, NCCL on CUDA, one GPU per local rank) and the
 :class:`~kittiodom.estimators.deep.train.Trainer` asks this object at the few places where a
-rank's work differs from a single process's:
+rank's work differs from a single process's (a plain run gets :data:`SINGLE`, whose methods do
+what one process does):
 
 - the sampler (:class:`EpochShare`): over the repeat-expanded pairs, the single process's
   shuffled order of the epoch (seeded per epoch); rank ``r`` takes positions ``r, r+W, …``, so
@@ -191,13 +192,90 @@ class Ddp:
         dist.broadcast_object_list(box, src=0)
         return box[0]
 
-    def rng_states(self, state: dict) -> list[dict]:
-        """Every rank's random state (for rank 0's checkpoint)."""
+    def checkpoint_fields(self, rng: dict) -> dict[str, Any]:
+        """What a checkpoint records of the job: every rank's random state (``rng`` is this rank's)
+        and the number of processes."""
         import torch.distributed as dist
 
         states: list[Any] = [None] * self.world
-        dist.all_gather_object(states, state)
-        return states
+        dist.all_gather_object(states, rng)
+        return {"rng_ranks": states, "world_size": self.world}
+
+    def own_rng(self, checkpoint: dict) -> dict:
+        """This rank's random state in a checkpoint."""
+        return checkpoint["rng_ranks"][self.rank]
+
+    def run_fields(self) -> dict[str, Any]:
+        """What ``run.json`` records of the job."""
+        return {"world_size": self.world, "sync_batchnorm": self.sync_batchnorm}
+
+
+class Single:
+    """A plain run: one process, the interface of :class:`Ddp` doing what one process does."""
+
+    rank, local_rank, world, sync_batchnorm, main = 0, 0, 1, False, True
+
+    def device(self, device: torch.device) -> torch.device:
+        return device
+
+    def start(self, device: torch.device) -> None:
+        pass
+
+    def stop(self) -> None:
+        pass
+
+    def agree(self, fn: Callable[[], T]) -> T:
+        return fn()
+
+    def barrier(self) -> None:
+        pass
+
+    def prepare_net(self, net: nn.Module) -> nn.Module:
+        return net
+
+    def wrap(self, net: nn.Module, device: torch.device) -> nn.Module:
+        return net
+
+    def reseed(self, seed: int) -> None:
+        pass
+
+    def loader(self, dataset, batch_size: int, shuffle_seed: int, workers: int):
+        from kittiodom.estimators.deep.train_common import data_loader
+
+        return data_loader(dataset, batch_size, shuffle_seed, workers)
+
+    def motions(self, rng: np.random.Generator, n: int, std, scale: float) -> np.ndarray:
+        from kittiodom.estimators.deep.augment import random_motions
+
+        return random_motions(rng, n, std, scale)
+
+    def loss(self, criterion, rot, trans, rot_t, trans_t, keep: float) -> tuple[torch.Tensor, torch.Tensor]:
+        return criterion(rot, trans, rot_t, trans_t, keep)
+
+    def after_backward(self, criterion: nn.Module) -> None:
+        pass
+
+    def totals(self, *values: float) -> list[float]:
+        return list(values)
+
+    def on_main(self, fn: Callable[[], T]) -> T:
+        return fn()
+
+    def checkpoint_fields(self, rng: dict) -> dict[str, Any]:
+        return {}
+
+    def own_rng(self, checkpoint: dict) -> dict:
+        return checkpoint["rng"]
+
+    def run_fields(self) -> dict[str, Any]:
+        return {}
+
+
+SINGLE = Single()
+"""The one process of a plain run."""
+
+Replicas = Ddp | Single
+"""The processes training together, as the trainer sees them."""
 
 
 class EpochShare(torch.utils.data.Sampler):
@@ -279,8 +357,8 @@ def convert_global_batchnorm(module: nn.Module) -> nn.Module:
     return module
 
 
-def from_environment(sync_batchnorm: bool = False) -> Ddp | None:
-    """The torchrun job this process belongs to; None for a plain (single-process) run.
+def from_environment(sync_batchnorm: bool = False) -> Replicas:
+    """The torchrun job this process belongs to; :data:`SINGLE` for a plain (single-process) run.
 
     A job of one process (``--nproc-per-node 1``) is a plain run. Some but not all of torchrun's
     variables, or values that do not fit, are a :class:`KittiodomError` naming what is wrong
@@ -289,7 +367,7 @@ def from_environment(sync_batchnorm: bool = False) -> Ddp | None:
     env = os.environ
     present = [v for v in TORCHRUN_VARIABLES if v in env]
     if not present:
-        return None  # one process: its batch norm is over the whole batch already
+        return SINGLE  # one process: its batch norm is over the whole batch already
     missing = [v for v in TORCHRUN_VARIABLES if v not in env]
     if missing:
         raise KittiodomError(f"torchrun environment incomplete: {', '.join(present)} set but "
@@ -304,5 +382,5 @@ def from_environment(sync_batchnorm: bool = False) -> Ddp | None:
     if world < 1 or not 0 <= rank < world or local_rank < 0:
         raise KittiodomError(f"torchrun environment: RANK {rank} does not fit WORLD_SIZE {world}; {LAUNCH}")
     if world == 1:
-        return None
+        return SINGLE
     return Ddp(rank, local_rank, world, sync_batchnorm)

@@ -132,7 +132,7 @@ def torch_device(estimator: str, device: str, threads: int):
         import torch
     except ImportError:
         raise InputError(f"estimator {estimator!r} needs PyTorch: pip install 'kittiodom[deep]'") from None
-    from kittiodom.estimators.deep.train import resolve_device
+    from kittiodom.estimators.deep.inference import resolve_device
 
     if threads:
         torch.set_num_threads(threads)
@@ -247,7 +247,7 @@ class DeepEstimator(Estimator):
 
     def _estimate(self, source: DeepInput, target: DeepInput) -> tuple[np.ndarray, dict[str, Any]]:
         """The estimate and what the registration's ``info`` should say about it."""
-        from kittiodom.estimators.deep.train import predict
+        from kittiodom.estimators.deep.inference import predict
         from kittiodom.transforms import mean_transform
 
         if self.config.level == "ground" and not all(c.level_fitted for c in (source, target)):

@@ -58,7 +58,7 @@ class DeepTemporalEstimator(Estimator):
         from kittiodom.estimators.deep.estimator import torch_device
 
         self.device = torch_device(self.name, c.device, c.threads)
-        from kittiodom.estimators.deep.temporal.train import load_temporal
+        from kittiodom.estimators.deep.temporal.saved import load_temporal
         from kittiodom.sampling import SamplingConfig
 
         self.net, self.base, payload = load_temporal(folder, self.device)

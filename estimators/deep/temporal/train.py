@@ -30,18 +30,17 @@ from kittiodom import __version__
 from kittiodom.atomic import claim_output_dir, mark_output_dir, output_lock, read_json, write_json
 from kittiodom.errors import InputError
 from kittiodom.estimators.deep import checkpoint as ckpt
+from kittiodom.estimators.deep.inference import resolve_device
 from kittiodom.estimators.deep.loss import UncertaintyLoss, ohem_fraction
+from kittiodom.estimators.deep.runfolder import TEMPORAL_METRIC_FIELDS as METRIC_FIELDS
 from kittiodom.estimators.deep.temporal import features as tf
 from kittiodom.estimators.deep.temporal.config import TemporalConfig, TemporalTrainConfig
 from kittiodom.estimators.deep.temporal.model import TemporalNet
-from kittiodom.estimators.deep.train import diverged, open_shards, resolve_device, write_metrics
+from kittiodom.estimators.deep.temporal.saved import FORMAT, SUMMARY
+from kittiodom.estimators.deep.train_common import diverged, open_shards, write_metrics
 from kittiodom.labels import relative_errors
 
-FORMAT = "kittiodom-deep-temporal/1"
-SUMMARY = "temporal.json"
 OUTPUT_KIND = "train-temporal"
-METRIC_FIELDS = ("epoch", "train_loss", "train_error", "val_error", "val_rte_mean", "val_rre_mean", "lr",
-                 "ohem_fraction", "seconds")
 
 
 def _check_sampling(base: tf.Base, ds, role: str) -> None:
@@ -232,16 +231,3 @@ def train_temporal(base_spec: str, shards: str | Path, out: str | Path, config: 
     """Train a temporal model into ``out``; returns the ``temporal.json`` summary (see :class:`TemporalTrainer`)."""
     with output_lock(Path(out), "--out"):
         return TemporalTrainer(base_spec, shards, out, config, train_config, **kwargs).run()
-
-
-def load_temporal(folder: str | Path, device: torch.device | str = "cpu") -> tuple[TemporalNet, tf.Base, dict]:
-    """The best temporal network of a finished ``train-temporal`` folder (eval mode), its base, and the payload."""
-    folder = Path(folder)
-    if not (folder / SUMMARY).is_file():
-        raise InputError("not a kittiodom train-temporal folder (no temporal.json)", folder)
-    payload = ckpt.load(folder / "best.pt", device, fmt=FORMAT)
-    base = tf.base_from_payload(payload["base"], device, payload.get("base_source", ""), folder / "best.pt")
-    config = TemporalConfig.from_dict(payload["config"])
-    net = TemporalNet(config, base.config, base.codec.rotation_outputs)
-    net.load_state_dict(payload["model"])
-    return net.to(device).eval(), base, payload

@@ -80,19 +80,19 @@ def run(args: argparse.Namespace) -> int:
 
         raise KittiodomError("kittiodom train needs PyTorch: pip install 'kittiodom[deep]'") from None
     from kittiodom.estimators.deep.distributed import from_environment
-    from kittiodom.estimators.deep.train import resolve_device, train
+    from kittiodom.estimators.deep.inference import resolve_device
+    from kittiodom.estimators.deep.train import train
 
-    ddp = from_environment(args.sync_bn)  # a torchrun job (docs/scale.md), or None
+    replicas = from_environment(args.sync_bn)  # a torchrun job (docs/scale.md), or the single process
     if threads:
         torch.set_num_threads(threads)
-    if ddp is not None:
-        ddp.start(ddp.device(resolve_device(config.device)))
+    replicas.start(replicas.device(resolve_device(config.device)))
     try:
-        summary = train(args.shards, args.out, config, val_shards=args.val_shards, resume=args.resume, ddp=ddp)
+        summary = train(args.shards, args.out, config, val_shards=args.val_shards, resume=args.resume,
+                        replicas=replicas)
     finally:
-        if ddp is not None:
-            ddp.stop()
-    if ddp is not None and not ddp.main:
+        replicas.stop()
+    if not replicas.main:
         return 0  # rank 0 reports
     for it in summary["iterations"]:
         figures = ""
