@@ -248,7 +248,8 @@ def read_params(path: str | Path) -> dict[str, Any]:
     """Parameters from a file: a JSON object (``.json``) or a TOML table (``.toml``), ``{name: value}``."""
     p = Path(path)
     if not p.is_file():
-        raise InputError("parameter file not found", p)
+        raise InputError("not a file (a folder): give the parameter file itself" if p.is_dir()
+                         else "parameter file not found", p)
     try:
         if p.suffix.lower() == ".toml":
             import tomllib

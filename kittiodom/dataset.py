@@ -155,7 +155,8 @@ class KittiOdometry:
     def __init__(self, root: str | os.PathLike):
         self.root = Path(root)
         if not self.root.is_dir():
-            raise InputError("dataset folder not found", self.root)
+            raise InputError("a file, not a dataset folder (give the KITTI root holding poses/ and sequences/)"
+                             if self.root.exists() else "dataset folder not found", self.root)
         if not (self.root / "poses").is_dir() and not (self.root / "sequences").is_dir():
             raise InputError("not a KITTI odometry root (no poses/ or sequences/ inside)", self.root)
 

@@ -68,6 +68,20 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:  # also while starting up, before a command runs
         print("interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `kittiodom estimators --json | head`: the reader has all it wanted
+        _silence_stdout()
+        return 0
+
+
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null so that the interpreter's final flush to a closed pipe stays quiet."""
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
 
 
 def _main(argv: list[str] | None = None) -> int:
@@ -82,6 +96,8 @@ def _main(argv: list[str] | None = None) -> int:
     except KittiodomError as exc:
         print(f"error: {one_line(str(exc))}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        raise  # handled by main: not an error of the environment
     except OSError as exc:  # the environment, not the input: a read-only, immutable or full output folder
         print(f"error: {os_error_text(exc)}", file=sys.stderr)
         return 1

@@ -23,7 +23,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--params", metavar="FILE",
                         help="estimator parameters from a JSON object or TOML table (--param overrides them)")
     parser.add_argument("--init", metavar="FILE",
-                        help="initial guess of T: a 4x4 or 3x4 matrix, or 12 numbers on one line (KITTI)")
+                        help="initial guess of T: a 4x4 or 3x4 matrix, 12 numbers on one line (KITTI), or "
+                             "the output of register --json")
     parser.add_argument("--json", action="store_true",
                         help="print a JSON object (T, translation, rotation_deg, seconds; fitness, inlier_rmse, info "
                              "where the estimator has them)")
@@ -63,7 +64,9 @@ def read_points(path: str):
 
 
 def read_matrix(path: str):
-    """A rigid 4x4 from a text file: 4x4, 3x4, or one line of 12 numbers (KITTI pose format)."""
+    """A rigid 4x4 from a text file: 4x4, 3x4, one line of 12 numbers (KITTI pose format), or the
+    JSON that ``kittiodom register --json`` prints."""
+    import json
     from pathlib import Path
 
     import numpy as np
@@ -73,9 +76,16 @@ def read_matrix(path: str):
 
     p = Path(path)
     if not p.is_file():
-        raise InputError("initial guess file not found", p)
+        raise InputError("not a file (a folder)" if p.is_dir() else "initial guess file not found", p)
+    text = p.read_text()
+    if text.lstrip().startswith("{"):  # the output of `kittiodom register --json`
+        try:
+            text = " ".join(str(v) for row in json.loads(text)["T"] for v in row)
+        except (ValueError, KeyError, TypeError):
+            raise InputError("initial guess: a JSON file must be `kittiodom register --json` output (with \"T\")",
+                             p) from None
     try:
-        values = np.array(p.read_text().split(), dtype=np.float64)
+        values = np.array(text.split(), dtype=np.float64)
     except ValueError:
         raise InputError("initial guess: expected numbers only", p) from None
     if values.size == 16:
@@ -112,8 +122,8 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from kittiodom.errors import KittiodomError
     from kittiodom.config import read_params
+    from kittiodom.errors import KittiodomError
     from kittiodom.estimators.runner import check_transform
     from kittiodom.parsing import parse_key_values
     from kittiodom.provenance import jsonable

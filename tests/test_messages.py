@@ -1,0 +1,62 @@
+"""Messages a new user meets: a path of the wrong kind is not "not found", a closed pipe is no
+error, and register's own JSON output is a valid initial guess."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+from conftest import KITTI
+
+from kittiodom.app.cli import main
+
+SCANS = KITTI / "sequences" / "00" / "velodyne"
+
+
+def _one_error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    return err
+
+
+def test_a_file_given_as_dataset_says_it_is_a_file(tmp_path, capsys):
+    poses = KITTI / "poses" / "00.txt"
+    assert main(["evaluate", "--estimator", "identity", "--dataset", str(poses), "--out", str(tmp_path / "o")]) == 2
+    err = _one_error_line(capsys)
+    assert str(poses) in err and "a file, not a dataset folder" in err and "not found" not in err
+
+
+def test_a_folder_given_as_parameter_file_says_it_is_a_folder(tmp_path, capsys):
+    assert main(["register", "--params", str(tmp_path), str(SCANS / "000094.bin"), str(SCANS / "000095.bin")]) == 2
+    err = _one_error_line(capsys)
+    assert str(tmp_path) in err and "a folder" in err and "not found" not in err
+
+
+def test_register_json_output_is_an_initial_guess(tmp_path, capsys):
+    pair = [str(SCANS / "000094.bin"), str(SCANS / "000095.bin")]
+    assert main(["register", "--estimator", "icp", "--json", *pair]) == 0
+    guess = tmp_path / "guess.json"
+    guess.write_text(capsys.readouterr().out)
+    first = np.array(json.loads(guess.read_text())["T"])
+    assert np.linalg.norm(first[:3, 3]) > 0.3  # a real motion, not the identity
+    assert main(["register", "--estimator", "icp", "--init", str(guess), "--json", *pair]) == 0
+    again = np.array(json.loads(capsys.readouterr().out)["T"])
+    assert np.abs(again - first).max() < 0.01  # started at its own answer, ICP stays there
+    guess.write_text('{"not": "register output"}')
+    assert main(["register", "--estimator", "identity", "--init", str(guess), *pair]) == 2
+    assert "register --json" in _one_error_line(capsys)
+
+
+def test_a_closed_pipe_is_not_an_error():
+    """``kittiodom estimators --json | head``: the reader left; no "error: Broken pipe", exit 0."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        out = subprocess.run([sys.executable, "-P", "-m", "kittiodom", "estimators", "--json"], stdout=write_end,
+                             stderr=subprocess.PIPE, text=True, timeout=120)
+    finally:
+        os.close(write_end)
+    assert out.returncode == 0 and out.stderr == ""
