@@ -133,20 +133,28 @@ def mean_errors(err) -> tuple[float, float]:
     return t_sum / len(err) * 100.0, math.degrees(r_sum / len(err)) * 100.0
 
 
+def _binned(err, column: int, centre: float, half_width: float) -> tuple[float, float, float, int] | None:
+    """saveErrorPlots for one bin: the segments whose ``column`` lies within ``half_width`` of ``centre``."""
+    t_err = 0.0
+    r_err = 0.0
+    num = 0
+    for e in err:
+        if abs(e[column] - centre) < half_width:
+            t_err += e[2]
+            r_err += e[1]
+            num += 1
+    if num > 2.5:
+        return (centre, t_err / num * 100.0, math.degrees(r_err / num) * 100.0, num)
+    return None
+
+
 def errors_by_length(err, lengths=LENGTHS) -> list[tuple[float, float, float, int]]:
     """saveErrorPlots per length: ``(length, t_rel_pct, r_rel_deg_per_100m, num)`` where num > 2.5."""
     out = []
     for length in lengths:
-        t_err = 0.0
-        r_err = 0.0
-        num = 0
-        for e in err:
-            if abs(e[3] - length) < 1.0:
-                t_err += e[2]
-                r_err += e[1]
-                num += 1
-        if num > 2.5:
-            out.append((length, t_err / num * 100.0, math.degrees(r_err / num) * 100.0, num))
+        row = _binned(err, 3, length, 1.0)
+        if row is not None:
+            out.append(row)
     return out
 
 
@@ -155,16 +163,9 @@ def errors_by_speed(err) -> list[tuple[float, float, float, int]]:
     out = []
     speed = 2.0
     while speed < 25.0:
-        t_err = 0.0
-        r_err = 0.0
-        num = 0
-        for e in err:
-            if abs(e[4] - speed) < 2.0:
-                t_err += e[2]
-                r_err += e[1]
-                num += 1
-        if num > 2.5:
-            out.append((speed, t_err / num * 100.0, math.degrees(r_err / num) * 100.0, num))
+        row = _binned(err, 4, speed, 2.0)
+        if row is not None:
+            out.append(row)
         speed += 2.0
     return out
 
