@@ -36,7 +36,7 @@ import time
 from pathlib import Path
 
 VOLATILE = {
-    "created",  # manifest.json, evaluate's run.json / comparison.json: when the file was written
+    "created",  # the provenance header of every record (manifest.json, run.json, simulation.json, ...): when written
     "runtime_ms_per_frame", "fps",  # evaluate's metrics.json / metrics.csv / comparison.*: measured speed
     "step_s", "load_s",  # evaluate's NN_timings.csv: measured durations
     "seconds", "best_seconds",  # train's metrics.csv, run.json and checkpoint histories: epoch durations

@@ -62,7 +62,7 @@ def files(folder: Path) -> dict[str, bytes]:
     return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
-MANIFEST_DIFFERS = ("created", "command")
+MANIFEST_DIFFERS = ("provenance",)
 """The manifest fields that legitimately differ between two runs: the time and the command line."""
 
 
@@ -138,7 +138,7 @@ def test_local_n_from_the_command_line(root, pool_shards, tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert_same_shards(pool_shards, out)
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["command"][-2:] == ["--scheduler", "local:2"]
+    assert manifest["provenance"]["command"][-2:] == ["--scheduler", "local:2"]
 
 
 def one_line_error(proc) -> str:
@@ -252,7 +252,11 @@ def test_simulate_on_a_dask_cluster_writes_the_same_sequence(cluster, tmp_path):
     assert main(["simulate", "--out", str(b), *common, "--scheduler", cluster[0].scheduler_address]) == 0
     fa, fb = files(a), files(b)
     assert len([n for n in fa if n.endswith(".bin")]) == 6
-    assert fa == fb  # scans, labels, poses, calib, times and simulation.json, byte for byte
+    manifests = [json.loads(f.pop("sequences/00/simulation.json")) for f in (fa, fb)]
+    assert fa == fb  # scans, labels, poses, calib and times, byte for byte
+    for m in manifests:
+        assert m.pop("provenance")["kind"] == "kittiodom-simulate"  # when and by which command line
+    assert manifests[0] == manifests[1]
 
 
 def test_shard_bytes_do_not_depend_on_who_holds_its_datasets(tmp_path, monkeypatch):

@@ -124,6 +124,7 @@ def test_trajectories_run_json_and_plots(example_1_out):
             assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000, png
     run = json.loads((example_1_out / "run.json").read_text())
     assert run["kind"] == "kittiodom-evaluate" and run["align"] == "none"
+    assert run["provenance"]["kind"] == "kittiodom-evaluate" and not {"version", "created", "versions"} & set(run)
     assert run["estimator"]["name"] == "file" and run["estimator"]["label"] == "file-example_1"
     seqs = run["dataset"]["sequences"]
     assert seqs["09"]["frames"] == 1591 and seqs["10"]["frames"] == 1201

@@ -300,8 +300,9 @@ def test_foreign_folder_is_refused_and_left_as_it_was(root, tmp_path, capsys):
         assert {str(p.relative_to(out)): p.read_bytes() for p in out.rglob("*") if p.is_file()} == files
 
 
-def test_earlier_outputs_without_marker_still_resume(root, tmp_path, capsys):
-    """Shards folders written before the ownership marker: complete (manifest) and interrupted."""
+def test_an_unmarked_folder_is_refused_and_a_marked_one_resumes(root, tmp_path, capsys):
+    """A shards folder without the ownership marker (another program's, or written before outputs
+    were marked) is refused in one line; a marked one resumes with its frame shards."""
     from kittiodom.atomic import OUTPUT_MARKER, output_kind
 
     out = tmp_path / "shards"
@@ -309,12 +310,14 @@ def test_earlier_outputs_without_marker_still_resume(root, tmp_path, capsys):
             "--max-shard-mb", "0.01"]
     assert prepare(*args) == 0
     assert output_kind(out) == "prepare"
-    (out / OUTPUT_MARKER).unlink()  # as written before
-    capsys.readouterr()
-    assert prepare(*args) == 0
-    assert "4 frames already prepared, 0 to go" in capsys.readouterr().err
-    assert output_kind(out) == "prepare"
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["provenance"]["kind"] == "kittiodom-shards" and "kittiodom_version" not in manifest
+    marker = (out / OUTPUT_MARKER).read_bytes()
     (out / OUTPUT_MARKER).unlink()
+    capsys.readouterr()
+    assert prepare(*args) == 2
+    assert "not a kittiodom prepare output" in capsys.readouterr().err
+    (out / OUTPUT_MARKER).write_bytes(marker)
     (out / "manifest.json").unlink()  # interrupted before the manifest: frames/ and index.h5 only
     assert prepare(*args) == 0
     assert "4 frames already prepared, 0 to go" in capsys.readouterr().err

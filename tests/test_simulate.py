@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import shutil
 from pathlib import Path
@@ -81,20 +82,24 @@ def test_rerun_is_a_no_op_and_resume_rewrites_only_missing(small, tmp_path):
     assert not (velo / ".000003.bin.tmp-x").exists()  # a killed run's leftover is removed (#14)
 
 
-def test_output_folder_is_marked_and_unmarked_folders_still_resume(small, tmp_path):
+def test_output_folder_is_marked_and_an_unmarked_or_older_one_is_refused(small, tmp_path):
     from kittiodom.atomic import OUTPUT_MARKER, output_kind
 
     out, config = small
     assert output_kind(out) == "simulate"
+    manifest = json.loads((out / "sequences/00/simulation.json").read_text())
+    assert manifest["provenance"]["kind"] == "kittiodom-simulate" and manifest["complete"]
     copy = tmp_path / "before_marker"
     shutil.copytree(out, copy)
     (copy / OUTPUT_MARKER).unlink()  # a folder written before the marker
-    before = _files(copy)
-    simulate(copy, config, workers=1, progress=False)  # complete: nothing to do
-    assert _files(copy) == before
-    (copy / "sequences/00/velodyne/000005.bin").unlink()
-    simulate(copy, config, workers=1, progress=False)  # resumes, and marks the folder
-    assert (copy / "sequences/00/velodyne/000005.bin").is_file() and output_kind(copy) == "simulate"
+    with pytest.raises(InputError, match="not a kittiodom simulate output"):
+        simulate(copy, config, workers=1, progress=False)
+    older = tmp_path / "older"
+    shutil.copytree(out, older)
+    del manifest["provenance"]  # as written before the provenance header
+    (older / "sequences/00/simulation.json").write_text(json.dumps(manifest))
+    with pytest.raises(InputError, match="use a fresh --out"):
+        simulate(older, config, workers=1, progress=False)
     other = tmp_path / "report_like"
     other.mkdir()
     (other / OUTPUT_MARKER).write_text('{"kind": "report"}')
@@ -117,7 +122,7 @@ def test_other_config_or_foreign_folder_is_an_error(small, tmp_path):
     kitti_like = tmp_path / "kitti"
     (kitti_like / "sequences/00/velodyne").mkdir(parents=True)
     (kitti_like / "sequences/00/velodyne/000000.bin").write_bytes(b"")
-    with pytest.raises(InputError, match="not written by 'simulate'"):
+    with pytest.raises(InputError, match="not a kittiodom simulate output"):  # unmarked: not simulate's
         simulate(kitti_like, config, progress=False)
 
 
@@ -172,22 +177,6 @@ def test_procedural_drive_from_a_later_frame_starts_at_the_identity(tmp_path):
     seq = KittiOdometry(seq_dir.parents[1])["00"]
     np.testing.assert_allclose(seq.poses[0], np.eye(4), atol=1e-12)  # KITTI: P_0 = I
     np.testing.assert_allclose(seq.labels("velodyne"), frame_to_frame(drive[40:43]), atol=1e-8)
-
-
-def test_version_1_folders_are_reused_only_where_they_hold_the_same_poses(tmp_path):
-    config = SimConfig(frames=(0, 2), seed=1, sensor=dataclasses.replace(FAST, azimuth_steps=60))
-    seq_dir = simulate(tmp_path / "a", config, workers=1, progress=False)
-    manifest = seq_dir / "simulation.json"
-    manifest.write_text(manifest.read_text().replace('"kittiodom_simulate": 2', '"kittiodom_simulate": 1'))
-    before = _files(tmp_path / "a")
-    simulate(tmp_path / "a", config, workers=1, progress=False)  # frames 0:N were anchored already
-    assert _files(tmp_path / "a") == before
-    later = dataclasses.replace(config, frames=(5, 7))
-    seq_dir = simulate(tmp_path / "b", later, workers=1, progress=False)
-    manifest = seq_dir / "simulation.json"
-    manifest.write_text(manifest.read_text().replace('"kittiodom_simulate": 2', '"kittiodom_simulate": 1'))
-    with pytest.raises(InputError, match="another configuration.*version"):
-        simulate(tmp_path / "b", later, workers=1, progress=False)
 
 
 def test_real_trajectory_is_rebased_to_first_written_frame(tmp_path):

@@ -15,7 +15,6 @@ interrupted run resumes; the results are written into a temporary folder that re
 from __future__ import annotations
 
 import dataclasses
-import datetime
 import re
 import shutil
 import sys
@@ -25,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from kittiodom import __version__, kitti
+from kittiodom import kitti
 from kittiodom.atomic import (
     atomic_dir,
     claim_output_dir,
@@ -39,15 +38,12 @@ from kittiodom.dataset import Sequence
 from kittiodom.errors import InputError, KittiodomError
 from kittiodom.executor import Work, check_workers, results, scheduled
 from kittiodom.parsing import parse_frame_range
-from kittiodom.provenance import current_command, package_versions, sha256_file, sha256_json
+from kittiodom.provenance import current_command, header, sha256_file, sha256_json
 from kittiodom.trajectory import Trajectory
 from kittiodom.validate import files_identity
 
 KIND = "evaluate"
 """The output-folder kind of this command (:func:`kittiodom.atomic.claim_output_dir`)."""
-RUN_KIND = "kittiodom-evaluate"
-COMPARISON_KIND = "kittiodom-comparison"
-VERSION_PACKAGES = ("kittiodom", "numpy", "scipy", "open3d", "kiss-icp", "torch", "fpsample", "pypatchworkpp")
 
 
 @dataclass
@@ -167,21 +163,9 @@ def labels_for(specs: list[str]) -> list[str]:
     return labels
 
 
-def _legacy_output(out: Path) -> bool:
-    """An evaluation written before output folders were marked: its own run or comparison file."""
-    for name, kind in (("run.json", RUN_KIND), ("comparison.json", COMPARISON_KIND)):
-        if (out / name).is_file():
-            try:
-                if read_json(out / name).get("kind") == kind:
-                    return True
-            except InputError:
-                return False
-    return False
-
-
 def claim_out(out: Path) -> None:
     """Refuse an ``OUT_DIR`` that holds anything but an earlier evaluation."""
-    claim_output_dir(out, KIND, "--out", legacy=_legacy_output)
+    claim_output_dir(out, KIND, "--out")
 
 
 def plan(request: EvaluateRequest) -> Plan:
@@ -358,10 +342,6 @@ def write_trajectory(folder: Path, name: str, traj: Trajectory, seq: Sequence, f
         tum.write_tum(folder / f"{name}.tum", times[traj.frames], traj.poses)
 
 
-def _created() -> str:
-    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
-
-
 def _gt_info(seq: Sequence) -> dict:
     if not seq.has_poses:
         return {"ground_truth_sha256": None, "frames": len(seq)}
@@ -387,7 +367,7 @@ def write_results(folder: Path, method: Method, scored: list[Scored], plan_: Pla
     import pandas as pd
 
     from kittiodom.eval.drift import pool
-    from kittiodom.eval.results import write_csv, write_metrics, write_sequence_tables
+    from kittiodom.eval.results import RUN_KIND, write_csv, write_metrics, write_run, write_sequence_tables
 
     folder.mkdir(parents=True, exist_ok=True)
     failures = []
@@ -412,15 +392,14 @@ def write_results(folder: Path, method: Method, scored: list[Scored], plan_: Pla
                      "r_rel_deg_per_100m": pooled.r_rel_deg_per_100m if len(pooled) else None,
                      "segments": len(pooled), "devkit": plan_.request.devkit}
     doc = write_metrics(folder, method.label, plan_.request.align, {s.sequence: s.values for s in scored}, pooled_values)
-    write_json(folder / "run.json", {
-        "kind": RUN_KIND, "version": __version__, "created": _created(), "command": plan_.request.command,
+    write_run(folder, {
+        "provenance": header(RUN_KIND, plan_.request.command),
         "estimator": {"name": method.producer.name, "label": method.label, "spec": method.spec,
                       "params": method.params, "config": method.producer.describe_config()},
         "align": plan_.request.align, "frames": plan_.request.frames, "devkit": plan_.request.devkit,
         "save_format": list(plan_.request.save_format),
         "dataset": {"root": dataset_ref(plan_.request.dataset),
                     "sequences": {s.id: _gt_info(s) for s in plan_.sequences}},
-        "versions": package_versions(VERSION_PACKAGES),
     })
     return doc
 
@@ -429,7 +408,8 @@ def write_comparison(folder: Path, docs: dict[str, dict], scored: dict[str, list
     """``comparison.json``, ``comparison.csv`` and the overlaid plots of several methods."""
     import pandas as pd
 
-    from kittiodom.eval.results import ALL_KEYS, write_csv
+    from kittiodom.eval.results import ALL_KEYS, COMPARISON_KIND, write_csv
+    from kittiodom.eval.results import write_comparison as comparison_record
 
     rows = [{"estimator": label, "sequence": seq, **{k: values.get(k) for k in ALL_KEYS}}
             for label, doc in docs.items() for seq, values in [*doc["sequences"].items(), ("mean", doc["mean"])]]
@@ -441,8 +421,8 @@ def write_comparison(folder: Path, docs: dict[str, dict], scored: dict[str, list
         vals = {k: v for k, v in vals.items() if v is not None}
         if vals:
             best[seq] = min(vals, key=vals.get)
-    write_json(folder / "comparison.json", {
-        "kind": COMPARISON_KIND, "version": __version__, "created": _created(), "command": plan_.request.command,
+    comparison_record(folder, {
+        "provenance": header(COMPARISON_KIND, plan_.request.command),
         "estimators": list(docs), "sequences": [s.id for s in plan_.sequences], "align": plan_.request.align,
         "best_t_rel": best, "mean": {label: d["mean"] for label, d in docs.items()},
     })

@@ -13,8 +13,6 @@ where they are used.
 
 from __future__ import annotations
 
-import datetime
-import json
 from pathlib import Path
 
 from kittiodom.atomic import claim_output_dir, discard_if_unused, mark_output_dir, output_kind, output_lock
@@ -24,11 +22,10 @@ from kittiodom.folder_dataset import PREFIX, FolderDataset, dataset_root, open_d
 from kittiodom.prepare.frames import FPS_SEED, sample_frames
 from kittiodom.prepare.pairs import LabelledPairs, consecutive_pairs, label_pairs, rebalancing_record
 from kittiodom.prepare.plan import PrepareRequest, SequencePlan, plan_sequence
-from kittiodom.provenance import current_command, invoked_as_kittiodom
+from kittiodom.provenance import header, invoked_as_kittiodom
 from kittiodom.rebalance import RebalanceConfig
 from kittiodom.sampling import SamplingConfig
 from kittiodom.shards import (
-    FORMAT,
     FRAMES_DIR,
     INDEX,
     MANIFEST,
@@ -43,24 +40,8 @@ __all__ = ["OUTPUT_KIND", "PrepareRequest", "prepare", "summary"]
 
 OUTPUT_KIND = "prepare"
 """The ``kind`` of a shards folder (:func:`kittiodom.atomic.claim_output_dir`)."""
-
-
-def _earlier_output(out: Path) -> bool:
-    """A shards folder written before output folders were marked: its manifest is a prepare manifest,
-    or (a run interrupted before writing it) it holds only ``frames/`` with frame shards and ``index.h5``."""
-    if (out / MANIFEST).exists():
-        try:
-            manifest = json.loads((out / MANIFEST).read_text())
-        except (OSError, UnicodeDecodeError, ValueError):
-            return False
-        return isinstance(manifest, dict) and manifest.get("format") == FORMAT
-    names = {p.name for p in out.iterdir() if not p.name.startswith(".")}
-    frames = out / FRAMES_DIR
-    if not names <= {FRAMES_DIR, INDEX} or not frames.is_dir():
-        return False
-    from kittiodom.shards import is_frame_shard
-
-    return all(is_frame_shard(p) for p in frames.iterdir() if not p.name.startswith("."))
+PROVENANCE_KIND = "kittiodom-shards"
+"""The ``kind`` of the manifest's provenance header (:func:`kittiodom.provenance.header`)."""
 
 
 def prepare(request: PrepareRequest) -> dict:
@@ -102,7 +83,7 @@ def _prepare(request: PrepareRequest, client=None) -> dict:
     sequences = select_sequences(dataset, request.sequences if request.sequences or folder else ["00-08"])
     train = set(parse_sequences(request.train_sequences))
     out = Path(request.out)
-    claim_output_dir(out, OUTPUT_KIND, legacy=_earlier_output)
+    claim_output_dir(out, OUTPUT_KIND)
 
     skipped: list[dict] = []
     plans = [plan_sequence(dataset.sequence(s), skipped, request.dry_run, request.skip_bad) for s in sequences]
@@ -120,9 +101,7 @@ def _prepare(request: PrepareRequest, client=None) -> dict:
 
     labelled = label_pairs(consecutive_pairs(plans, kept), train, rebalance_config, request.augment, request.seed)
     head = {
-        "kittiodom_version": _version(),
-        "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "command": current_command()[1:] if invoked_as_kittiodom() else None,  # the arguments after "kittiodom"
+        "provenance": header(PROVENANCE_KIND, None if invoked_as_kittiodom() else []),  # [] from Python
         "dry_run": request.dry_run,
         "dataset": f"{PREFIX}{dataset.root.resolve()}" if folder else str(Path(request.dataset).resolve()),
     }
@@ -144,12 +123,6 @@ def _prepare(request: PrepareRequest, client=None) -> dict:
                     *index_columns(frame_table, labelled.pairs, labelled.vectors, labelled.rebalanced))
     write_manifest(out, manifest)
     return manifest
-
-
-def _version() -> str:
-    from kittiodom import __version__
-
-    return __version__
 
 
 def _counts(plans: list[SequencePlan], kept: dict[str, list[int]], labelled: LabelledPairs, frame_table: dict | None,

@@ -6,7 +6,7 @@
     OUT/sequences/NN/labels/FFFFFF.label   uint32 SemanticKITTI class | instance << 16
     OUT/sequences/NN/calib.txt             Tr (velodyne → camera-0)
     OUT/sequences/NN/times.txt             seconds, 1 / rate_hz apart
-    OUT/sequences/NN/simulation.json       the configuration (a rerun must match it)
+    OUT/sequences/NN/simulation.json       provenance and the configuration (a rerun must match it)
     OUT/poses/NN.txt                       camera-0 poses P_i = Tr Q_i Tr⁻¹
 
 Every file is written atomically; a scan counts as done when its ``.bin`` and ``.label`` hold the
@@ -36,6 +36,7 @@ from kittiodom.calibration import DEFAULT_TR
 from kittiodom.errors import InputError
 from kittiodom.executor import Work, check_workers, results, scheduled
 from kittiodom.labels import camera_to_lidar, lidar_to_camera
+from kittiodom.provenance import header, read_header
 from kittiodom.sim.config import SimConfig
 from kittiodom.sim.drive import procedural_drive
 from kittiodom.sim.world import World, build_world
@@ -46,7 +47,9 @@ OUTPUT_KIND = "simulate"
 """The ``kind`` of a simulated KITTI root (:func:`kittiodom.atomic.claim_output_dir`)."""
 MANIFEST_VERSION = 2
 """Version 2 re-anchors the procedural drive at the first written frame (version 1 did not for
-``--frames A:B`` with A > 0); a version-1 folder is accepted only where the two agree."""
+``--frames A:B`` with A > 0)."""
+PROVENANCE_KIND = "kittiodom-simulate"
+"""The ``kind`` of the provenance header in ``simulation.json`` (:func:`kittiodom.provenance.header`)."""
 MAX_STEP = 8.0
 """Largest sensor displacement (m) between consecutive frames of a valid trajectory (290 km/h at 10 Hz)."""
 
@@ -111,8 +114,6 @@ def _manifest(config: SimConfig) -> dict:
 def _same_output(recorded: dict, config: SimConfig) -> bool:
     """True if a recorded manifest describes the files ``config`` writes now."""
     expected = _manifest(config)
-    if recorded.get("kittiodom_simulate") == 1 and (config.frames[0] == 0 or config.trajectory is not None):
-        recorded = {**recorded, "kittiodom_simulate": MANIFEST_VERSION}  # version 1 wrote the same files
     return {k: recorded.get(k) for k in expected} == expected
 
 
@@ -121,18 +122,13 @@ def _foreign_entries(out_root: Path) -> list[str]:
     return sorted(p.name for p in out_root.iterdir() if p.name not in ("poses", "sequences") and not p.name.startswith("."))
 
 
-def _is_kitti_layout(out_root: Path) -> bool:
-    """What ``simulate`` accepted before output folders were marked: a KITTI root (``poses/``, ``sequences/``)."""
-    return not _foreign_entries(out_root)
-
-
 def _check_out(out_root: Path, seq: str, config: SimConfig) -> bool:
-    """Check that ``out_root`` is empty, or a KITTI root without sequence ``seq`` or holding this very
-    simulation of it; True if that simulation is complete."""
+    """Check that ``out_root`` is empty, or a simulated KITTI root (marked by ``simulate``) without
+    sequence ``seq`` or holding this very simulation of it; True if that simulation is complete."""
     if out_root.is_dir() and (other := _foreign_entries(out_root)):
         raise InputError(f"output folder holds something else ({', '.join(other[:3])}); use an empty folder",
                          out_root)
-    if not claim_output_dir(out_root, OUTPUT_KIND, legacy=_is_kitti_layout):
+    if not claim_output_dir(out_root, OUTPUT_KIND):
         return False
     seq_dir = out_root / "sequences" / seq
     manifest = seq_dir / MANIFEST
@@ -141,6 +137,11 @@ def _check_out(out_root: Path, seq: str, config: SimConfig) -> bool:
             recorded = json.loads(manifest.read_text())
         except (OSError, ValueError) as exc:
             raise InputError(f"unreadable simulation manifest ({exc})", manifest) from None
+        try:
+            read_header(recorded, manifest)
+        except InputError:
+            raise InputError("written by an older kittiodom (no provenance header); use a fresh --out",
+                             manifest) from None
         expected = _manifest(config)
         if not _same_output(recorded, config):
             diff = [k for k, v in expected["config"].items() if recorded.get("config", {}).get(k) != v]
@@ -251,7 +252,7 @@ def _simulate(out_root: Path, config: SimConfig, workers: int, progress: bool, c
         n = len(Q)
         if all(_done(seq_dir, k) for k in range(n)):
             return seq_dir
-    manifest = _manifest(config)
+    manifest = {"provenance": header(PROVENANCE_KIND), **_manifest(config)}
     seq_dir.mkdir(parents=True, exist_ok=True)
     if output_kind(out_root) != OUTPUT_KIND:
         mark_output_dir(out_root, OUTPUT_KIND)
