@@ -178,7 +178,7 @@ def sample_frames(plans: list[SequencePlan], config: SamplingConfig, request: Pr
     counts``) and the storage settings; frames that fail to sample are added to ``skipped``
     (with ``skip_bad``) or raise :class:`InputError`.
     """
-    from kittiodom.shards import is_frame_shard, read_shard_header, shard_name
+    from kittiodom.shards import is_frame_shard
 
     storage = Storage(compression=request.compression, level=4 if request.compression == "gzip" else None,
                       max_shard_mb=request.max_shard_mb)
@@ -189,16 +189,7 @@ def sample_frames(plans: list[SequencePlan], config: SamplingConfig, request: Pr
     for stale in frames_dir.glob(".*.tmp-*"):
         stale.unlink(missing_ok=True)
 
-    units: list[_Unit] = []
-    for plan in plans:
-        for start in range(0, len(plan.frames), per_shard):
-            frames = plan.frames[start : start + per_shard]
-            name = shard_name(plan.id, frames[0])
-            key = _unit_key(config_dict, request, storage, plan, frames)
-            header = read_shard_header(frames_dir / name) if (frames_dir / name).is_file() else None
-            usable = header is not None and header["key"] == key and (request.skip_bad or not header["skipped"])
-            units.append(_Unit(plan, frames, name, key, header if usable else None))
-
+    units = _units(plans, per_shard, config_dict, request, storage, frames_dir)
     todo = [u for u in units if u.header is None]
     tasks = [(str(u.plan.seq.scan_file(f)), frame_seed(request.seed, f)) for u in todo for f in u.frames]
     reused = sum(len(u.frames) for u in units if u.header is not None)
@@ -225,9 +216,34 @@ def sample_frames(plans: list[SequencePlan], config: SamplingConfig, request: Pr
     for old in frames_dir.glob("*.h5"):
         if old.name not in names and is_frame_shard(old):  # a stale shard; any other file is left alone
             old.unlink()
+    table = _frame_table(units, config)
+    for unit in units:
+        skipped.extend(unit.header["skipped"])
+    return names, table, storage
+
+
+def _units(plans: list[SequencePlan], per_shard: int, config_dict: dict, request: PrepareRequest, storage: Storage,
+           frames_dir: Path) -> list[_Unit]:
+    """The frame shards of ``plans``, ``per_shard`` frames each; one already complete with the same
+    key (and without skipped frames, unless ``skip_bad``) carries its header and is reused."""
+    from kittiodom.shards import read_shard_header, shard_name
+
+    units: list[_Unit] = []
+    for plan in plans:
+        for start in range(0, len(plan.frames), per_shard):
+            frames = plan.frames[start : start + per_shard]
+            name = shard_name(plan.id, frames[0])
+            key = _unit_key(config_dict, request, storage, plan, frames)
+            header = read_shard_header(frames_dir / name) if (frames_dir / name).is_file() else None
+            usable = header is not None and header["key"] == key and (request.skip_bad or not header["skipped"])
+            units.append(_Unit(plan, frames, name, key, header if usable else None))
+    return units
+
+
+def _frame_table(units: list[_Unit], config: SamplingConfig) -> dict[str, list]:
+    """The frame table of the written shards: one row per kept frame, in shard order."""
     table: dict[str, list] = {"sequence": [], "frame": [], "shard": [], "row": [], "repeated": [], "counts": []}
     for i, unit in enumerate(units):
-        skipped.extend(unit.header["skipped"])
         kept = [int(f) for f in unit.header["frame"]]
         unique = unit.header["counts"][:, 3:5] if kept else np.zeros((0, 2), np.int32)
         repeated = (unique[:, 0] < config.nonground) | (unique[:, 1] < config.ground)
@@ -238,4 +254,4 @@ def sample_frames(plans: list[SequencePlan], config: SamplingConfig, request: Pr
             table["row"].append(row)
             table["repeated"].append(bool(repeated[row]))
             table["counts"].append(unit.header["counts"][row])
-    return names, table, storage
+    return table
