@@ -199,7 +199,7 @@ def test_keep_iterations_builds_a_new_iteration_on_a_finished_runs_first(shards,
     assert summary["complete"] and ckpt.trained_iterations(tmp_path / "new") == 2
     kept, original_1 = (ckpt.load(r / "iter_1" / "best.pt") for r in (tmp_path / "new", src))
     assert all(torch.equal(kept["model"][n], original_1["model"][n]) for n in original_1["model"])
-    assert kept["kept_from"] == str((src / "iter_1" / "best.pt").resolve())
+    assert kept["kept_from"] == str(src / "iter_1" / "best.pt")
     assert not (tmp_path / "new" / "iter_1" / "last.pt").exists()
     assert summary["iterations"][0]["kept_from"] and summary["iterations"][0]["best_epoch"] == 1
     # only iteration 2 trained, on the kept iteration's estimates, from the source's iteration 2 (init_from)

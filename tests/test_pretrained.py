@@ -78,3 +78,23 @@ def test_bad_pretrained_input_is_one_line(capsys):
     assert main(["register", "--estimator", "deep:pretrained:nope", scan, scan]) == 2
     err = capsys.readouterr().err.strip()
     assert "no pretrained model 'nope'" in err and len(err.splitlines()) == 1
+
+
+def test_run_folders_record_a_provenance_header_and_the_paths_as_given(tmp_path, monkeypatch):
+    """The shipped model's run.json and a fresh run's: the one provenance header, no absolute path."""
+    import json
+
+    from kittiodom.provenance import read_header
+
+    shipped = pretrained.resolve("pretrained") / "run.json"
+    run = json.loads(shipped.read_text())
+    assert read_header(run, shipped)["kind"] == "kittiodom-train" and "version" not in run
+    assert "/work" not in shipped.read_text() and not Path(run["shards"]).is_absolute()
+    monkeypatch.chdir(tmp_path)
+    make_shards(tmp_path / "data" / "shards", frames=3, nonground=384, ground=128)
+    assert main(["train", "--shards", "data/shards", "--out", "run", "--preset", "tiny", "--iterations", "1",
+                 "--epochs", "1"]) == 0
+    run = json.loads((tmp_path / "run" / "run.json").read_text())
+    head = read_header(run, tmp_path / "run" / "run.json")
+    assert head["kind"] == "kittiodom-train" and head["command"][:2] == ["kittiodom", "train"]
+    assert run["shards"] == "data/shards" and run["val_shards"] is None

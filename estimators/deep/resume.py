@@ -21,14 +21,6 @@ OUTPUT_KIND = "train"
 """The output-folder kind of a training run (:func:`kittiodom.atomic.claim_output_dir`)."""
 
 
-def _is_training_run(folder: Path) -> bool:
-    """A run written before output folders were marked: its own ``run.json``."""
-    try:
-        return (folder / ckpt.RUN_FILE).is_file() and bool(ckpt.read_run(folder))
-    except InputError:
-        return False
-
-
 def before_first_epoch(path: Path) -> bool:
     """Files of a run that failed before finishing its first epoch (nothing to resume: removed with
     the folder it created)."""
@@ -55,20 +47,11 @@ def _plain(value: Any) -> Any:
 
 
 def differing_settings(saved: dict, wanted: dict, where: Path) -> list[str]:
-    """Training settings that differ between a saved configuration and a wanted one, but for
-    :data:`RESUME_IGNORED`. A setting either lacks (a run or checkpoint written before the setting
-    existed) counts as its default, which is what that run trained with."""
-    defaults = TrainConfig().to_dict()
+    """Training settings that differ between a saved configuration and a wanted one (one either
+    lacks differs), but for :data:`RESUME_IGNORED`."""
     saved = without_retired(saved, "training configuration", where)
-    out = []
-    for key in sorted(set(saved) | set(wanted)):
-        if key in RESUME_IGNORED:
-            continue
-        old = saved[key] if key in saved else defaults.get(key)
-        new = wanted[key] if key in wanted else defaults.get(key)
-        if _plain(old) != _plain(new):
-            out.append(key)
-    return out
+    keys = sorted((set(saved) | set(wanted)) - set(RESUME_IGNORED))
+    return [key for key in keys if key not in saved or key not in wanted or _plain(saved[key]) != _plain(wanted[key])]
 
 
 def check_checkpoint(payload: dict, k: int, run: dict, path: Path) -> None:
@@ -113,7 +96,7 @@ def open_run(
     checked against this launch), or None for a fresh run. A ``run.json`` without a finished epoch
     is removed (by the ``main`` process): nothing there to resume or keep."""
     run_file = out / ckpt.RUN_FILE
-    claim_output_dir(out, OUTPUT_KIND, "--out", legacy=_is_training_run)
+    claim_output_dir(out, OUTPUT_KIND, "--out")
     stale = run_file.exists() and not _has_progress(out)
     if stale and main:
         run_file.unlink(missing_ok=True)

@@ -46,6 +46,10 @@ from kittiodom.estimators.deep.train_common import (
 )
 from kittiodom.labels import relative_errors, residual
 from kittiodom.progress import progress
+from kittiodom.provenance import header
+
+PROVENANCE_KIND = "kittiodom-train"
+"""The ``kind`` of a training run's provenance header (``run.json``)."""
 
 
 def chain_priors(
@@ -83,12 +87,15 @@ class Trainer:
         stop_after: int | None = None,
         show_progress: bool = True,
         replicas: Replicas = SINGLE,
+        command: list[str] | None = None,
     ):
         """``stop_after``: leave after that many epochs in this invocation, as if interrupted (a job
         limited in time; ``--resume`` continues exactly). ``replicas``: the processes training
         together (:mod:`kittiodom.estimators.deep.distributed`: this rank of a torchrun job, or
-        the single process)."""
+        the single process). ``command``: the command line the provenance header records (default:
+        this process's)."""
         self.config = config
+        self.command = command
         self.out = Path(out)
         self.replicas = replicas
         self.main = replicas.main
@@ -107,9 +114,8 @@ class Trainer:
                     f"--val-shards are sampled as {self.val.sampling} but --shards as {self.ds.sampling}",
                     Path(val_shards) / MANIFEST,
                 )
-        self.shards_path, self.val_path = str(Path(shards).resolve()), (
-            str(Path(val_shards).resolve()) if val_shards is not None else None
-        )
+        self.shards_path = str(shards)  # as the user gave them: a run folder records no machine's absolute paths
+        self.val_path = str(val_shards) if val_shards is not None else None
         self.stop_after = stop_after
         self.epochs_run = 0
         self.show_progress = show_progress and self.main
@@ -174,7 +180,7 @@ class Trainer:
         self._fresh = run is None
         self.summary = run if run is not None else {
             "format": ckpt.RUN_FORMAT,
-            "version": __version__,
+            "provenance": header(PROVENANCE_KIND, self.command),
             "train_config": self.config.to_dict(),
             "model_config": self.model_config.to_dict(),
             "sampling": self.sampling,
@@ -227,6 +233,7 @@ class Trainer:
         if not self.main:
             return
         source = ckpt.iteration_dir(self.keep_dir, k) / "best.pt"
+        kept_from = str(ckpt.iteration_dir(self.config.init_from, k) / "best.pt")  # as the user named the run
         payload = ckpt.load(source)
         if payload.get("iteration") != k:
             raise InputError(f"the kept checkpoint is of iteration {payload.get('iteration')!r}, not {k}",
@@ -234,14 +241,14 @@ class Trainer:
         if not (it_dir / "best.pt").is_file():
             for key in ("optimizer", "scheduler", "scaler", "rng", "rng_ranks"):
                 payload.pop(key, None)
-            payload.update(complete=True, kept_from=str(source.resolve()))
+            payload.update(complete=True, kept_from=kept_from)
             it_dir.mkdir(parents=True, exist_ok=True)
             if (source.parent / "metrics.csv").is_file():
                 write_text(it_dir / "metrics.csv", (source.parent / "metrics.csv").read_text())
             ckpt.save(it_dir / "best.pt", payload)
         entries = [e for e in ckpt.read_run(self.keep_dir).get("iterations", []) if e.get("iteration") == k]
         entry = dict(entries[0]) if entries else {"iteration": k, "stats": payload.get("stats")}
-        entry["kept_from"] = str(source.resolve())
+        entry["kept_from"] = kept_from
         its = [e for e in self.summary["iterations"] if e["iteration"] != k] + [entry]
         self.summary["iterations"] = sorted(its, key=lambda e: e["iteration"])
         self._write_summary()
@@ -449,6 +456,7 @@ def train(
     show_progress: bool = True,
     on_start: Callable[[Trainer], None] | None = None,
     replicas: Replicas = SINGLE,
+    command: list[str] | None = None,
 ) -> dict:
     """Train a hierarchical run into ``out``; returns the ``run.json`` summary.
 
@@ -461,7 +469,7 @@ def train(
         if replicas.world == 1:  # a single process removes what it created if it fails before its first epoch
             stack.enter_context(discard_if_unused(out, run_folder.before_first_epoch))
         trainer = replicas.agree(lambda: Trainer(shards, out, config, val_shards, resume, model_config, stop_after,
-                                                 show_progress, replicas))
+                                                 show_progress, replicas, command))
         replicas.agree(trainer.create_out)
         if on_start is not None:
             on_start(trainer)

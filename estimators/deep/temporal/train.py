@@ -39,8 +39,11 @@ from kittiodom.estimators.deep.temporal.model import TemporalNet
 from kittiodom.estimators.deep.temporal.saved import FORMAT, SUMMARY
 from kittiodom.estimators.deep.train_common import diverged, open_shards, write_metrics
 from kittiodom.labels import relative_errors
+from kittiodom.provenance import header
 
 OUTPUT_KIND = "train-temporal"
+PROVENANCE_KIND = "kittiodom-train-temporal"
+"""The ``kind`` of a temporal run's provenance header (``temporal.json``)."""
 
 
 def _check_sampling(base: tf.Base, ds, role: str) -> None:
@@ -71,8 +74,10 @@ class TemporalTrainer:
     def __init__(self, base_spec: str, shards: str | Path, out: str | Path, config: TemporalConfig,
                  train_config: TemporalTrainConfig, val_shards: str | Path | None = None,
                  cache_dir: str | Path | None = None, resume: bool = False, show_progress: bool = True,
-                 stop_after: int | None = None):
+                 stop_after: int | None = None, command: list[str] | None = None):
+        """``command``: the command line the provenance header records (default: this process's)."""
         self.config, self.tc = config, train_config
+        self.command = command
         self.out = Path(out)
         self.show = show_progress
         self.stop_after = stop_after
@@ -88,8 +93,8 @@ class TemporalTrainer:
             _check_lengths(self.val, config.window, "--val-shards")
         self.cache_dir = Path(cache_dir) if cache_dir is not None else self.out / "cache"
         self.digest = tf.base_digest(self.base)
-        self.summary = self._prepare_out(resume, str(Path(shards).resolve()),
-                                         str(Path(val_shards).resolve()) if val_shards is not None else None)
+        # the shards as the user gave them: the folder records no machine's absolute paths
+        self.summary = self._prepare_out(resume, str(shards), str(val_shards) if val_shards is not None else None)
 
     def _prepare_out(self, resume: bool, shards: str, val_shards: str | None) -> dict:
         path = self.out / SUMMARY
@@ -104,12 +109,14 @@ class TemporalTrainer:
                 if key == "train_config":  # the device may change on resume
                     saved = {k: v for k, v in (saved or {}).items() if k != "device"}
                     value = {k: v for k, v in value.items() if k != "device"}
+                if key in ("shards", "val_shards") and saved is not None and value is not None:
+                    saved, value = str(Path(saved).resolve()), str(Path(value).resolve())  # the same folder, as given
                 if saved != json.loads(json.dumps(value)):
                     raise InputError(f"cannot resume: {key} of the run differs from what was asked", path)
             return summary
         self.out.mkdir(parents=True, exist_ok=True)
         mark_output_dir(self.out, OUTPUT_KIND)
-        summary = {"format": FORMAT, "version": __version__, "base": self.base.source, **wanted,
+        summary = {"format": FORMAT, "provenance": header(PROVENANCE_KIND, self.command), "base": self.base.source, **wanted,
                    "history": [], "best_epoch": None, "complete": False}
         write_json(path, summary)
         return summary

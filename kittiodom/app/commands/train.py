@@ -89,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
     replicas.start(replicas.device(resolve_device(config.device)))
     try:
         summary = train(args.shards, args.out, config, val_shards=args.val_shards, resume=args.resume,
-                        replicas=replicas)
+                        replicas=replicas, command=getattr(args, "_argv", None))
     finally:
         replicas.stop()
     if not replicas.main:

@@ -61,7 +61,8 @@ def run(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     summary = train_temporal(args.base, args.shards, args.out, config, train_config, val_shards=args.val_shards,
-                             cache_dir=args.cache, resume=args.resume, show_progress=not args.no_progress)
+                             cache_dir=args.cache, resume=args.resume, show_progress=not args.no_progress,
+                             command=getattr(args, "_argv", None))
     best = next((r for r in summary["history"] if r["epoch"] == summary["best_epoch"]), {})
     if "val_rte_mean" in best:
         print(f"{config.level}: best epoch {summary['best_epoch']}/{train_config.epochs}  "
