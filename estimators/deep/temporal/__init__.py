@@ -6,6 +6,7 @@
 - :mod:`~kittiodom.estimators.deep.temporal.features`: the frozen base, its PREF / POSF / FCLF
   features, their cache, and the windows of consecutive pairs.
 - :mod:`~kittiodom.estimators.deep.temporal.train`: ``kittiodom train-temporal``.
+- :mod:`~kittiodom.estimators.deep.temporal.saved`: loading a trained temporal model (inference).
 - :mod:`~kittiodom.estimators.deep.temporal.estimator`: the online ``deep-temporal`` estimator.
 
 The choices the paper leaves open are listed in ``docs/temporal.md``.
