@@ -36,6 +36,7 @@ from kittiodom.estimators.deep.loss import LabelCodec, LabelStats, UncertaintyLo
 from kittiodom.estimators.deep.model import OdometryNet
 from kittiodom.estimators.deep.runfolder import METRIC_FIELDS
 from kittiodom.estimators.deep.train_common import (
+    close_epoch,
     data_loader,
     diverged,
     open_shards,
@@ -348,12 +349,7 @@ class Trainer:
                 scheduler.step()
                 if val_set is not None:
                     row.update(self.replicas.on_main(lambda: self._validate(net, chain, codec, val_set, val_priors, k)))
-                row["seconds"] = round(time.perf_counter() - t0, 3)
-                history.append(row)
-                score = row.get("val_error", train_error)
-                improved = score < best["score"]
-                if improved:
-                    best = {"epoch": epoch + 1, "score": float(score)}
+                best, improved = close_epoch(history, row, t0, train_error, best)
                 payload = dict(
                     base, model=net.state_dict(), loss=criterion.state_dict(), optimizer=optimizer.state_dict(),
                     scheduler=scheduler.state_dict(), scaler=scaler.state_dict(), epoch=epoch + 1,

@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -84,3 +85,15 @@ def tensorboard(log_dir: Path):
     except ImportError:  # tensorboard is optional
         return None
     return SummaryWriter(str(log_dir))
+
+
+def close_epoch(history: list[dict], row: dict, t0: float, error: float, best: dict) -> tuple[dict, bool]:
+    """Finish an epoch's ``row``: its wall time since ``t0`` (``time.perf_counter``, s), appended to
+    ``history``. Returns the best epoch so far, ``{"epoch", "score"}`` (the lowest validation error,
+    or training ``error`` without validation), and whether it is this one."""
+    row["seconds"] = round(time.perf_counter() - t0, 3)
+    history.append(row)
+    score = row.get("val_error", error)
+    if score < best["score"]:
+        return {"epoch": row["epoch"], "score": float(score)}, True
+    return best, False

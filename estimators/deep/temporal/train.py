@@ -37,7 +37,7 @@ from kittiodom.estimators.deep.temporal import features as tf
 from kittiodom.estimators.deep.temporal.config import TemporalConfig, TemporalTrainConfig
 from kittiodom.estimators.deep.temporal.model import TemporalNet
 from kittiodom.estimators.deep.temporal.saved import FORMAT, SUMMARY
-from kittiodom.estimators.deep.train_common import diverged, open_shards, write_metrics
+from kittiodom.estimators.deep.train_common import close_epoch, diverged, open_shards, write_metrics
 from kittiodom.labels import relative_errors
 from kittiodom.provenance import header
 
@@ -170,12 +170,7 @@ class TemporalTrainer:
             scheduler.step()
             if val_in is not None:
                 row.update(self._validate(net, val_in, codec))
-            row["seconds"] = round(time.perf_counter() - t0, 3)
-            history.append(row)
-            score = row.get("val_error", error)
-            improved = score < best["score"]
-            if improved:
-                best = {"epoch": epoch + 1, "score": float(score)}
+            best, improved = close_epoch(history, row, t0, error, best)
             payload = dict(head, model=net.state_dict(), loss=criterion.state_dict(),
                            optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(), epoch=epoch + 1,
                            complete=epoch + 1 == tc.epochs, best=best, history=history, rng=torch.get_rng_state())
