@@ -12,9 +12,15 @@ that the machine's load hits both alike:
 - ``kiss-slam``: ``kiss_slam.slam.KissSLAM.process_scan`` with kiss-slam's defaults (deskew off,
   kiss-icp's KITTI scan correction, as on KITTI).
 
-The figure to look at is the median per-frame time ratio kittiodom/library (target: ≤ 1.01,
-i.e. ≤ 1 % overhead); the largest pose difference shows they compute the same thing (genz-icp is
-not deterministic from run to run, so its two poses differ by millimetres).
+Two figures, target ≤ 1 % each:
+
+1. side by side: the median per-frame time ratio kittiodom/library, and the largest pose
+   difference (genz-icp is not deterministic from run to run, so its two poses differ by
+   millimetres, and so does its work per frame: its ratio is noisier);
+2. the wrapper's own time: kittiodom's ``step`` with the library's entry points timed inside it
+   (those the wrapper calls: the pipeline's registration, the scan correction, small_gicp's
+   preprocessing and alignment); what is left is the wrapper's own work, as a share of the
+   library's time. This one does not depend on the machine's load.
 
     python bench/bench_systems.py [--frames 60] [--repeat 3] [--dataset ROOT --sequence NN] [--only NAME ...]
 
@@ -116,14 +122,92 @@ def bare_kiss_slam() -> Step:
     return step
 
 
-SYSTEMS: dict[str, tuple[str, Callable[[], Step], Callable[[], Step]]] = {
-    "genz-icp": ("genz_icp", bare_genz, lambda: wrapped("genz-icp")),
-    "small-gicp": ("small_gicp", lambda: bare_small_gicp("GICP"), lambda: wrapped("small-gicp")),
-    "small-gicp VGICP": ("small_gicp", lambda: bare_small_gicp("VGICP"),
-                         lambda: wrapped("small-gicp", {"registration_type": "VGICP"})),
-    "kiss-slam": ("kiss_slam", bare_kiss_slam, lambda: wrapped("kiss-slam")),
+ESTIMATORS: dict[str, tuple[str, dict]] = {
+    "genz-icp": ("genz-icp", {}), "small-gicp": ("small-gicp", {}),
+    "small-gicp VGICP": ("small-gicp", {"registration_type": "VGICP"}), "kiss-slam": ("kiss-slam", {}),
 }
-"""``{label: (module, library called directly, kittiodom's estimator)}``."""
+"""``{label: (estimator, parameters)}``: kittiodom's side of each comparison."""
+
+SYSTEMS: dict[str, tuple[str, Callable[[], Step]]] = {
+    "genz-icp": ("genz_icp", bare_genz),
+    "small-gicp": ("small_gicp", lambda: bare_small_gicp("GICP")),
+    "small-gicp VGICP": ("small_gicp", lambda: bare_small_gicp("VGICP")),
+    "kiss-slam": ("kiss_slam", bare_kiss_slam),
+}
+"""``{label: (module, the library called directly)}``."""
+
+
+def timing_patches(label: str) -> list[tuple[object, str]]:
+    """``(owner, attribute)`` of the library entry points kittiodom's wrapper of ``label`` calls."""
+    if label == "genz-icp":
+        from genz_icp.genz_icp import GenZICP
+
+        from kittiodom.estimators import genz
+
+        # correct_kitti_scan is the expression of genz-icp's own KITTI loader (np.asarray included)
+        return [(GenZICP, "register_frame"), (genz, "correct_kitti_scan")]
+    if label.startswith("small-gicp"):
+        import small_gicp
+
+        return [(small_gicp, "preprocess_points"), (small_gicp, "align"), (small_gicp, "GaussianVoxelMap")]
+    from kiss_slam.slam import KissSLAM
+
+    from kittiodom.estimators import kissslam
+
+    return [(KissSLAM, "process_scan"), (kissslam, "correct_kitti_scan")]  # as kiss-icp's KITTI loader
+
+
+def own_time(label: str, scans: list[np.ndarray]) -> tuple[float, float]:
+    """(seconds in the library's entry points, seconds in kittiodom's ``step`` altogether) over ``scans[1:]``.
+
+    The scans are handed over already as (N, 3) float64, the libraries' input, so that the
+    conversion every caller of the library needs (float32 → float64) is not counted as the wrapper's.
+    """
+    inside = [0.0]
+    depth = [0]
+    originals = []
+
+    def timed(function):
+        def call(*args, **kwargs):
+            depth[0] += 1
+            t0 = time.perf_counter()
+            try:
+                return function(*args, **kwargs)
+            finally:
+                depth[0] -= 1
+                if depth[0] == 0:  # count the outermost library call only
+                    inside[0] += time.perf_counter() - t0
+
+        return call
+
+    for owner, attr in timing_patches(label):
+        original = getattr(owner, attr)
+        originals.append((owner, attr, original))
+        if attr == "GaussianVoxelMap":  # a class whose construction and insert() are the library's work
+            class TimedVoxelMap(original):
+                __init__ = timed(original.__init__)
+                insert = timed(original.insert)
+
+            setattr(owner, attr, TimedVoxelMap)
+        else:
+            setattr(owner, attr, timed(original))
+    try:
+        name, params = ESTIMATORS[label]
+        est = create(name, params)
+        est.reset()
+        total = 0.0
+        points = [np.ascontiguousarray(scan[:, :3], dtype=np.float64) for scan in scans]
+        est.step(Frame(0, points[0], 0.0))  # builds the library's pipeline: not per-frame work
+        inside[0] = 0.0
+        for i, xyz in enumerate(points[1:], start=1):
+            frame = Frame(i, xyz, 0.1 * i)
+            t0 = time.perf_counter()
+            est.step(frame)
+            total += time.perf_counter() - t0
+    finally:
+        for owner, attr, original in originals:
+            setattr(owner, attr, original)
+    return inside[0], total
 
 
 def lockstep(scans: list[np.ndarray], bare: Step, ours: Step) -> tuple[np.ndarray, np.ndarray, float]:
@@ -170,8 +254,8 @@ def main() -> int:
         print(f"sequence {seq.id}: {len(scans)} scans, {np.mean([len(s) for s in scans]):.0f} points each, "
               f"{args.repeat} side-by-side runs per system\n")
         print(f"{'system':<18} {'library f/s':>11} {'kittiodom f/s':>13} {'median ratio':>12} {'overhead':>9}"
-              f" {'max |dQ|':>9}")
-        for label, (module, bare, ours) in SYSTEMS.items():
+              f" {'max |dQ|':>9} {'own time':>9}")
+        for label, (module, bare) in SYSTEMS.items():
             if args.only is not None and label.split()[0] not in args.only and label not in args.only:
                 continue
             if importlib.util.find_spec(module) is None:
@@ -179,13 +263,15 @@ def main() -> int:
                 continue
             ratios, best_bare, best_ours, diff = [], np.inf, np.inf, 0.0
             for _ in range(args.repeat):
-                t_bare, t_ours, d = lockstep(scans, bare(), ours())
+                t_bare, t_ours, d = lockstep(scans, bare(), wrapped(*ESTIMATORS[label]))
                 ratios.append(t_ours / t_bare)
                 best_bare, best_ours, diff = min(best_bare, t_bare.sum()), min(best_ours, t_ours.sum()), max(diff, d)
             ratio = float(np.median(np.concatenate(ratios)))
+            inside, total = own_time(label, scans)
             print(f"{label:<18} {len(scans) / best_bare:11.1f} {len(scans) / best_ours:13.1f} {ratio:12.4f}"
-                  f" {100 * (ratio - 1):+8.2f}% {diff:9.1e}")
-        print("\ntarget: median ratio <= 1.01 (the wrapper adds at most 1 % to the library's own calls)")
+                  f" {100 * (ratio - 1):+8.2f}% {diff:9.1e} {100 * (total - inside) / inside:8.2f}%")
+        print("\ntarget <= 1 %: overhead (side by side, median per frame) and own time (the wrapper's work outside "
+              "the library's calls, share of their time)")
     return 0
 
 

@@ -125,26 +125,33 @@ def kiss_slam_config(config: KissSLAMSettings) -> Any:
     return KissSLAMConfig(**data)
 
 
-def _flush_c_stdio() -> None:
-    import ctypes
+_QUIET: dict[str, Any] = {}
 
-    try:
-        ctypes.CDLL(None).fflush(None)
-    except (OSError, AttributeError):  # no C library to flush (not on Linux/macOS)
-        pass
+
+def _flush_c_stdio() -> None:
+    if "libc" not in _QUIET:
+        import ctypes
+
+        try:
+            _QUIET["libc"] = ctypes.CDLL(None)
+        except OSError:  # no C library to flush (not on Linux/macOS)
+            _QUIET["libc"] = None
+    if _QUIET["libc"] is not None:
+        _QUIET["libc"].fflush(None)
 
 
 @contextlib.contextmanager
 def silenced() -> Iterator[None]:
     """Keep kiss-slam's prints and its C++ pose-graph optimizer's log (g2o, on stderr) off the terminal."""
+    if "devnull" not in _QUIET:
+        _QUIET["devnull"] = os.open(os.devnull, os.O_WRONLY)
     sys.stdout.flush()
     sys.stderr.flush()
     saved = [os.dup(1), os.dup(2)]
     try:
-        with (open(os.devnull, "w") as devnull, contextlib.redirect_stdout(io.StringIO()),
-              contextlib.redirect_stderr(io.StringIO())):
-            os.dup2(devnull.fileno(), 1)
-            os.dup2(devnull.fileno(), 2)
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            os.dup2(_QUIET["devnull"], 1)
+            os.dup2(_QUIET["devnull"], 2)
             try:
                 yield
             finally:

@@ -36,6 +36,20 @@ OPTIONAL: dict[str, tuple[str, str, str]] = {
 They are available only when the module can be found; otherwise :func:`not_installed` lists them."""
 
 
+def package_version(name: str) -> str | None:
+    """``"genz-icp 0.3.2"``: the package an :data:`OPTIONAL` estimator wraps and its installed version (``None``
+    for other estimators or when it is missing); what a result row records beside the parameters."""
+    if name not in OPTIONAL:
+        return None
+    from importlib.metadata import PackageNotFoundError, version
+
+    distribution = OPTIONAL[name][2]
+    try:
+        return f"{distribution} {version(distribution)}"
+    except PackageNotFoundError:
+        return None
+
+
 def install_command(name: str) -> str:
     """The command that installs the package an :data:`OPTIONAL` estimator needs."""
     return f"pip install 'kittiodom[{OPTIONAL[name][2]}]'"

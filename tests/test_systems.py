@@ -153,6 +153,19 @@ def test_evaluate_without_the_package_names_the_install_command(hidden, tiny_kit
                    "pip install 'kittiodom[genz-icp]'")
 
 
+def test_installed_systems_are_listed_with_their_package_version(capsys):
+    from importlib.metadata import version
+
+    assert main(["estimators", "--json"]) == 0
+    entries = {e["name"]: e for e in json.loads(capsys.readouterr().out)}
+    for name in SYSTEMS:
+        if installed(name):
+            assert entries[name]["package"] == f"{name} {version(name)}" and entries[name]["pairwise"] == (
+                name == "small-gicp")
+        else:
+            assert entries[name]["installed"] is False
+
+
 @needs("genz-icp")
 def test_genz_defaults_are_its_kitti_preset():
     yaml = pytest.importorskip("yaml")

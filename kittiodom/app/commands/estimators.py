@@ -22,7 +22,7 @@ def describe(name: str, target: str, builtin: bool) -> dict:
     """Name, origin, kind, description and parameters of one estimator or trajectory source (or why it cannot load)."""
     from kittiodom.errors import KittiodomError
     from kittiodom.estimators.base import Estimator
-    from kittiodom.estimators.registry import load
+    from kittiodom.estimators.registry import load, package_version
 
     entry: dict = {"name": name, "target": target, "origin": "built-in" if builtin else "plugin"}
     try:
@@ -40,6 +40,8 @@ def describe(name: str, target: str, builtin: bool) -> dict:
         entry["pairwise"] = cls.pairwise
     if cls.spec_param:
         entry["spec"] = f"{name}:{cls.spec_param.upper()}"
+    if package := package_version(name):
+        entry["package"] = package
     entry["parameters"] = {
         key: {"type": p.type, "default": p.default, "range": p.range, "optional": p.optional, "doc": p.doc}
         for key, p in cls.parameters().items()
@@ -78,7 +80,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"{e['name']:<{width}}  {e['description']}{origin}")
         if args.verbose:
             pad = " " * width
-            print(f"{pad}  kind: {_kind_text(e)}" + (f"; spec: {e['spec']}" if "spec" in e else ""))
+            print(f"{pad}  kind: {_kind_text(e)}" + (f"; spec: {e['spec']}" if "spec" in e else "")
+                  + (f"; package: {e['package']}" if "package" in e else ""))
             for key, p in e["parameters"].items():
                 valid = p["range"] + (" or none" if p["optional"] else "") if p["range"] else ("or none" if p["optional"] else "")
                 line = f"{pad}    {key:<32} {p['type']:<30} default {p['default']!r:<20} {valid}"
