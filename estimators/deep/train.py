@@ -19,6 +19,7 @@ import math
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -445,27 +446,24 @@ def train(
     shards: str | Path,
     out: str | Path,
     config: TrainConfig,
-    val_shards: str | Path | None = None,
-    resume: bool = False,
-    model_config: ModelConfig | None = None,
-    stop_after: int | None = None,
-    show_progress: bool = True,
+    *,
     on_start: Callable[[Trainer], None] | None = None,
     replicas: Replicas = SINGLE,
-    command: list[str] | None = None,
+    **options: Any,
 ) -> dict:
     """Train a hierarchical run into ``out``; returns the ``run.json`` summary.
 
-    ``replicas``: this process's rank of a torchrun job (:mod:`kittiodom.estimators.deep.distributed`,
-    already started), or the single process: every rank checks the inputs, the main one holds the
-    ``--out`` lock and writes.
+    ``options``: :class:`Trainer`'s (``val_shards``, ``resume``, ``model_config``, ``stop_after``,
+    ``show_progress``, ``command``). ``replicas``: this process's rank of a torchrun job
+    (:mod:`kittiodom.estimators.deep.distributed`, already started), or the single process: every
+    rank checks the inputs, the main one holds the ``--out`` lock and writes. ``on_start`` is
+    called with the trainer once the run folder is ready.
     """
     with contextlib.ExitStack() as stack:
         replicas.agree(lambda: stack.enter_context(output_lock(Path(out), "--out")) if replicas.main else None)
         if replicas.world == 1:  # a single process removes what it created if it fails before its first epoch
             stack.enter_context(discard_if_unused(out, run_folder.before_first_epoch))
-        trainer = replicas.agree(lambda: Trainer(shards, out, config, val_shards, resume, model_config, stop_after,
-                                                 show_progress, replicas, command))
+        trainer = replicas.agree(lambda: Trainer(shards, out, config, replicas=replicas, **options))
         replicas.agree(trainer.create_out)
         if on_start is not None:
             on_start(trainer)
