@@ -215,3 +215,14 @@ def test_small_gicp_is_deterministic(drive):
     a, b = (run_sequence(create("small-gicp"), seq, seq.scan_frames[:6], show_progress=False).trajectory.poses
             for _ in range(2))
     assert np.array_equal(a, b)
+
+
+def test_no_system_is_imported_to_build_the_command_line_or_find_estimators():
+    import subprocess
+    import sys
+
+    code = ("import sys; from kittiodom.app.cli import build_parser; from kittiodom.estimators import registry; "
+            "build_parser(); registry.available(); registry.not_installed(); "
+            "print([m for m in ('genz_icp', 'small_gicp', 'kiss_slam', 'map_closures') if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-P", "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
