@@ -226,3 +226,27 @@ def test_no_system_is_imported_to_build_the_command_line_or_find_estimators():
             "print([m for m in ('genz_icp', 'small_gicp', 'kiss_slam', 'map_closures') if m in sys.modules])")
     out = subprocess.run([sys.executable, "-P", "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+@needs("kiss-slam")
+def test_kiss_slam_revised_poses_reach_the_trajectory(drive, monkeypatch):
+    """What finish() returns after the last frame is the run's trajectory (loop closures move past frames)."""
+    from kittiodom.estimators.base import Estimator
+    from kittiodom.estimators.kissslam import KissSLAMEstimator
+    from kittiodom.estimators.runner import run_sequence
+    from kittiodom.labels import lidar_to_camera
+
+    if not hasattr(Estimator, "finish"):
+        pytest.skip("the runner does not call Estimator.finish() yet")
+    revised, original = {}, KissSLAMEstimator.finish
+
+    def finish(self):
+        Q = original(self)
+        Q[5:, 1, 3] += 1.0  # as if a closure had moved frames 5.. one metre to the left
+        revised["Q"] = Q
+        return Q
+
+    monkeypatch.setattr(KissSLAMEstimator, "finish", finish)
+    seq = KittiOdometry(drive)["00"]
+    result = run_sequence(create("kiss-slam"), seq, seq.scan_frames[:10], show_progress=False)
+    assert np.allclose(result.trajectory.poses, lidar_to_camera(revised["Q"], seq.Tr))
