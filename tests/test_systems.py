@@ -250,3 +250,16 @@ def test_kiss_slam_revised_poses_reach_the_trajectory(drive, monkeypatch):
     seq = KittiOdometry(drive)["00"]
     result = run_sequence(create("kiss-slam"), seq, seq.scan_frames[:10], show_progress=False)
     assert np.allclose(result.trajectory.poses, lidar_to_camera(revised["Q"], seq.Tr))
+
+
+@needs("genz-icp")
+@pytest.mark.parametrize("frame", [94, 198])
+def test_genz_icp_two_steps_on_real_kitti_pairs(frame):
+    """A sequence pipeline registers a real pair as the first two frames of a sequence (within 3 cm / 0.1°)."""
+    from kittiodom.estimators.base import Frame
+
+    seq = KittiOdometry(KITTI)["00"]
+    est = create("genz-icp")
+    assert est.step(Frame(frame, seq.scan(frame))) is None
+    t_err, r_err = errors(est.step(Frame(frame + 1, seq.scan(frame + 1))).transformation, seq.labels("velodyne")[frame])
+    assert t_err <= 0.03 and r_err <= 0.1, f"{frame}: {t_err * 100:.2f} cm, {r_err:.3f} deg"
