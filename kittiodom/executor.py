@@ -20,8 +20,8 @@ worker dies is run again on another worker; every file a task writes goes throug
 Ctrl-C with a process pool: only the main process handles it. A terminal sends SIGINT to every
 process of the foreground group; the workers are started inside :func:`workers_ignore_interrupts`
 and never see it. A Ctrl-C that reaches the main process while they start is held back until every
-worker is registered with the pool, then ends the run: the pool shuts down with its queued tasks
-cancelled.
+worker is registered with the pool, then ends the run: the queued tasks are cancelled and the
+running ones ended.
 """
 
 from __future__ import annotations
@@ -110,10 +110,41 @@ def _context(start: str, preload: Sequence[str]):
     return ctx
 
 
+POLL_S = 0.5
+"""Seconds the main thread waits on a worker at a time: between waits it handles a Ctrl-C that a
+native thread (Open3D, TBB, BLAS) received, which would otherwise wait for the task to end."""
+
+
+def _call_each(function: Callable[[Any], Any], tasks: Sequence) -> list:
+    """Worker: ``function`` of each of ``tasks`` (a chunk of them, in order)."""
+    return [function(task) for task in tasks]
+
+
+def _result(future) -> Any:
+    """``future.result()``, waiting :data:`POLL_S` at a time."""
+    while True:
+        try:
+            return future.result(timeout=POLL_S)
+        except TimeoutError:
+            if future.done():
+                raise  # the task's own TimeoutError
+
+
+def _as_completed(futures: list) -> Iterator:
+    """The futures' results as they finish, waiting :data:`POLL_S` at a time."""
+    from concurrent.futures import FIRST_COMPLETED, wait
+
+    pending = set(futures)
+    while pending:
+        finished, pending = wait(pending, timeout=POLL_S, return_when=FIRST_COMPLETED)
+        for future in finished:
+            yield future.result()
+
+
 @contextlib.contextmanager
 def _pool(work: Work, tasks: Sequence, workers: int, ordered: bool, chunksize: int, start: str,
           preload: Sequence[str]) -> Iterator[Iterator]:
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import ProcessPoolExecutor
 
     # an executor, not multiprocessing.Pool: a worker that dies raises BrokenProcessPool instead
     # of being respawned forever
@@ -123,13 +154,25 @@ def _pool(work: Work, tasks: Sequence, workers: int, ordered: bool, chunksize: i
     try:
         with starting:  # the workers start here; a Ctrl-C meanwhile waits until each is registered
             if ordered:
-                done = pool.map(work.function, tasks, chunksize=chunksize)
+                futures = [pool.submit(_call_each, work.function, tasks[i : i + chunksize])
+                           for i in range(0, len(tasks), chunksize)]
+                done = (value for future in futures for value in _result(future))
             else:
-                futures = [pool.submit(work.function, task) for task in tasks]
-                done = (f.result() for f in as_completed(futures))
+                done = _as_completed([pool.submit(work.function, task) for task in tasks])
         yield done
+    except KeyboardInterrupt:
+        _stop(pool)
+        raise
     finally:
         pool.shutdown(wait=True, cancel_futures=True)  # done, an error or a Ctrl-C: no queued task starts
+
+
+def _stop(pool) -> None:
+    """After a Ctrl-C: end the running tasks now (the workers ignore SIGINT, and a task may be a
+    whole sequence's estimate); the shutdown that follows cancels the queued ones. Every file a
+    task writes is atomic, so an ended task leaves at most a temporary file, which the next run removes."""
+    for process in list((getattr(pool, "_processes", None) or {}).values()):  # the stdlib has no public handle
+        process.terminate()
 
 
 def _serial(work: Work, tasks: Sequence) -> Iterator:

@@ -461,9 +461,9 @@ def _children(pid: int) -> list[int]:
 
 
 def _long_job_with_workers(base: Path, tmp_path: Path, command: str, frames: int) -> list[str]:
-    """Arguments of a ``simulate`` or ``prepare`` run on 2 workers long enough to interrupt:
-    ``frames`` simulated frames, or ``frames`` frames to prepare (hard links to the five scans,
-    without poses)."""
+    """Arguments of a ``simulate``, ``prepare`` or ``evaluate`` run on 2 workers long enough to
+    interrupt: ``frames`` simulated frames, or ``frames`` frames to prepare or to estimate on (hard
+    links to the five scans, without poses)."""
     out = tmp_path / "out"
     if command == "simulate":
         return ["simulate", "--out", str(out), "--frames", f"0:{frames}", "--azimuth-steps", "2000",
@@ -473,13 +473,17 @@ def _long_job_with_workers(base: Path, tmp_path: Path, command: str, frames: int
     shutil.copy(base / "sim" / "sequences" / "00" / "calib.txt", velo.parent / "calib.txt")
     for i in range(frames):
         os.link(base / "sim" / "sequences" / "00" / "velodyne" / f"{i % 5:06d}.bin", velo / f"{i:06d}.bin")
+    if command == "evaluate":  # two long estimates, one a worker: the Ctrl-C ends them, not waits for them
+        shutil.copytree(velo.parent, velo.parents[1] / "01", copy_function=os.link)
+        return ["evaluate", "--estimator", "icp", "--dataset", str(tmp_path / "many"), "--sequences", "00", "01",
+                "--workers", "2", "--quiet", "--no-plots", "--out", str(out)]
     return ["prepare", "--dataset", str(tmp_path / "many"), "--sequences", "00", "--sampling", "4000+2000",
             "--workers", "2", "--out", str(out)]
 
 
-@pytest.mark.parametrize("command", ["simulate", "prepare"])
+@pytest.mark.parametrize("command", ["simulate", "prepare", "evaluate"])
 def test_ctrl_c_with_workers_prints_no_traceback(base, tmp_path, command):
-    argv = _long_job_with_workers(base, tmp_path, command, {"simulate": 400, "prepare": 2000}[command])
+    argv = _long_job_with_workers(base, tmp_path, command, {"simulate": 400, "prepare": 2000, "evaluate": 2000}[command])
     proc = subprocess.Popen([sys.executable, "-m", "kittiodom", *argv], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True, start_new_session=True, preexec_fn=_as_from_a_terminal,
                             env={**os.environ, "KITTIODOM_NO_PROGRESS": "1"})
@@ -497,22 +501,24 @@ def test_ctrl_c_with_workers_prints_no_traceback(base, tmp_path, command):
 
 _CTRL_C_AS_WORKERS_START = """
 import concurrent.futures as cf, os, signal, sys
-original = cf.ProcessPoolExecutor.map
-def map_then_ctrl_c(self, *args, **kwargs):
-    results = original(self, *args, **kwargs)  # the workers start and every task is queued
-    os.kill(os.getpid(), signal.SIGINT)  # held back until they are registered with the pool
-    return results
-cf.ProcessPoolExecutor.map = map_then_ctrl_c
+original = cf.ProcessPoolExecutor.submit
+def submit_then_ctrl_c(self, *args, **kwargs):
+    future = original(self, *args, **kwargs)  # the workers start as the tasks are queued
+    if not getattr(self, "interrupted", False):
+        self.interrupted = True
+        os.kill(os.getpid(), signal.SIGINT)  # held back until they are registered with the pool
+    return future
+cf.ProcessPoolExecutor.submit = submit_then_ctrl_c
 from kittiodom.app.cli import main
 sys.exit(main(sys.argv[1:]))
 """
 
 
-@pytest.mark.parametrize("command", ["simulate", "prepare"])
+@pytest.mark.parametrize("command", ["simulate", "prepare", "evaluate"])
 def test_ctrl_c_while_workers_start_ends_the_run_without_doing_the_queued_work(base, tmp_path, command):
     """The Ctrl-C lands while the workers start, every time (the test above hits that moment only
     sometimes): the run ends at once, not after its workers have done every queued frame (minutes)."""
-    argv = _long_job_with_workers(base, tmp_path, command, {"simulate": 4000, "prepare": 20000}[command])
+    argv = _long_job_with_workers(base, tmp_path, command, {"simulate": 4000, "prepare": 20000, "evaluate": 20000}[command])
     proc = subprocess.Popen([sys.executable, "-c", _CTRL_C_AS_WORKERS_START, *argv], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True, start_new_session=True,
                             env={**os.environ, "KITTIODOM_NO_PROGRESS": "1"})
