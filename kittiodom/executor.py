@@ -26,6 +26,7 @@ running ones ended.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import os
 import re
@@ -130,11 +131,17 @@ def _result(future) -> Any:
                 raise  # the task's own TimeoutError
 
 
-def _as_completed(futures: list) -> Iterator:
-    """The futures' results as they finish, waiting :data:`POLL_S` at a time."""
+def _in_order(queue: collections.deque) -> Iterator:
+    """The results of the futures in ``queue`` (each a list of task results), in order; a future
+    leaves the queue once read, so that results are not all kept."""
+    while queue:
+        yield from _result(queue.popleft())
+
+
+def _as_completed(pending: set) -> Iterator:
+    """The results of the futures in ``pending`` as they finish, waiting :data:`POLL_S` at a time."""
     from concurrent.futures import FIRST_COMPLETED, wait
 
-    pending = set(futures)
     while pending:
         finished, pending = wait(pending, timeout=POLL_S, return_when=FIRST_COMPLETED)
         for future in finished:
@@ -154,11 +161,10 @@ def _pool(work: Work, tasks: Sequence, workers: int, ordered: bool, chunksize: i
     try:
         with starting:  # the workers start here; a Ctrl-C meanwhile waits until each is registered
             if ordered:
-                futures = [pool.submit(_call_each, work.function, tasks[i : i + chunksize])
-                           for i in range(0, len(tasks), chunksize)]
-                done = (value for future in futures for value in _result(future))
+                done = _in_order(collections.deque(pool.submit(_call_each, work.function, tasks[i : i + chunksize])
+                                                   for i in range(0, len(tasks), chunksize)))
             else:
-                done = _as_completed([pool.submit(work.function, task) for task in tasks])
+                done = _as_completed({pool.submit(work.function, task) for task in tasks})
         yield done
     except KeyboardInterrupt:
         _stop(pool)
@@ -368,12 +374,10 @@ def _on_dask(client, work: Work, tasks: Sequence, ordered: bool, per_task: int) 
     futures = submit_chunks(client, work, tasks, per_task)
 
     def done() -> Iterator:
-        if ordered:
-            for f in futures:
-                yield from f.result()
-        else:
-            for _, f in as_completed_results(futures, "", "", show=False):
-                yield from f.result()
+        finished = iter(futures) if ordered else (f for _, f in as_completed_results(futures, "", "", show=False))
+        for f in finished:
+            yield from f.result()
+            f.release()  # its results leave the cluster's memory
 
     try:
         yield done()
