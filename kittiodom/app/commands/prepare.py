@@ -44,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
     parser.epilog = ("Reproducibility: the same options and scans give bit-identical shards, whatever --workers "
-                     "(manifest.json differs only in 'created' and the recorded command); an interrupted run resumes, "
+                     "(manifest.json differs only in its provenance: time and command line); an interrupted run resumes, "
                      "reusing finished shards.")
 
 

@@ -26,8 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--azimuth-steps", type=int, default=None, help="columns per revolution (default 2000)")
     parser.add_argument("--no-noise", action="store_true", help="exact ranges: no range noise, no dropouts")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    parser.epilog = ("Reproducibility: the same options give bit-identical files, whatever --workers; an "
-                     "interrupted run resumes and ends with the same files.")
+    parser.epilog = ("Reproducibility: the same options give bit-identical files, whatever --workers "
+                     "(simulation.json differs only in its provenance: time and command line); an interrupted "
+                     "run resumes and ends with the same files.")
 
 
 def run(args: argparse.Namespace) -> int:
