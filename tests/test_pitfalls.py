@@ -3,11 +3,15 @@ LiDAR poses, the real ORB-SLAM2 estimate of 00 and its rounded copies."""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 from conftest import KITTI, TRAJECTORIES
 
 from kittiodom import kitti
+from kittiodom.app.cli import main
 from kittiodom.eval import pitfalls
 from kittiodom.trajectory import Trajectory
 
@@ -63,3 +67,60 @@ def test_a_public_sequence_without_ground_truth(tmp_path):
     assert found.code == "no-ground-truth" and str(tmp_path / "poses" / "00.txt") in found.message
     assert pitfalls.missing_ground_truth_pitfalls("11", tmp_path / "poses" / "11.txt") == []
     assert found.line("ROOT").startswith("warning: ROOT: KITTI sequence 00")
+
+
+# --- through evaluate: a warning on stderr naming the file, and in metrics.json ------------------
+
+
+def _evaluate_file(results: Path, root: Path, out: Path, *extra: str) -> int:
+    return main(["evaluate", "--estimator", f"file:{results}", "--dataset", str(root), "--sequences", "00",
+                 "--out", str(out), "--no-plots", "--quiet", *extra])
+
+
+def _warnings(out: Path) -> list[str]:
+    doc = json.loads((out / "metrics.json").read_text())["sequences"]["00"]
+    return [w["code"] for w in doc.get("warnings", [])]
+
+
+def _write(folder: Path, poses: np.ndarray, fmt: str = "%.12e") -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    np.savetxt(folder / "00.txt", poses[:, :3, :].reshape(len(poses), 12), fmt=fmt)
+    return folder
+
+
+def test_evaluate_warns_of_lidar_frame_poses_and_the_fix_silences_it(tmp_path, capsys):
+    results = _write(tmp_path / "lidar", _lidar("00").poses)
+    assert _evaluate_file(results, KITTI, tmp_path / "as-given") == 0
+    err = capsys.readouterr().err
+    assert f"warning: {results / '00.txt'}: " in err and "frame=velodyne" in err
+    assert _warnings(tmp_path / "as-given") == ["lidar-frame"]
+    assert _evaluate_file(results, KITTI, tmp_path / "fixed", "--param", "frame=velodyne") == 0
+    assert "warning" not in capsys.readouterr().err and _warnings(tmp_path / "fixed") == []
+
+
+def test_evaluate_warns_of_rounded_rotations(tmp_path, capsys):
+    est = kitti.read_poses(TRAJECTORIES / "kitti00_orb_slam2.txt").poses
+    assert _evaluate_file(_write(tmp_path / "r4", est, "%.4f"), KITTI, tmp_path / "out") == 0
+    assert "from orthonormal" in capsys.readouterr().err
+    assert _warnings(tmp_path / "out") == ["not-orthonormal"]
+
+
+def test_evaluate_warns_of_a_public_sequence_without_ground_truth(tmp_path, tiny_kitti_root, capsys):
+    root = tiny_kitti_root({"00": None})
+    (root / "poses" / "00.txt").unlink()
+    results = tmp_path / "orb"
+    results.mkdir()
+    (results / "00.txt").write_bytes((TRAJECTORIES / "kitti00_orb_slam2.txt").read_bytes())
+    assert _evaluate_file(results, root, tmp_path / "out") == 0
+    err = capsys.readouterr().err
+    assert "KITTI sequence 00 has public ground truth" in err and str(root / "poses" / "00.txt") in err
+    assert _warnings(tmp_path / "out") == ["no-ground-truth"]
+
+
+def test_evaluate_explains_an_undefined_drift_on_a_short_drive(tmp_path, tiny_kitti_root, capsys):
+    root = tiny_kitti_root({"00": 60})
+    results = _write(tmp_path / "short", _gt("00").poses[:60])
+    assert _evaluate_file(results, root, tmp_path / "out") == 0
+    assert "shorter than the devkit's shortest segment" in capsys.readouterr().err
+    doc = json.loads((tmp_path / "out" / "metrics.json").read_text())["sequences"]["00"]
+    assert doc["t_rel_pct"] is None and _warnings(tmp_path / "out") == ["short-drive"]

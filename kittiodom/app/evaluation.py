@@ -314,13 +314,38 @@ def score(estimate_: Estimate, seq: Sequence, align: str, devkit: str = "float64
         extra["association"] = estimate_.association
     if not seq.has_poses:
         values = {**dict.fromkeys(METRIC_KEYS), "ground_truth": False, "frames": len(estimate_.trajectory), **extra}
-        return Scored(seq.id, estimate_, values)
+        return Scored(seq.id, estimate_, _with_pitfalls(values, estimate_, seq))
     _check_estimate(estimate_.trajectory, seq, estimate_.source_file)
     try:
         m = evaluate_sequence(seq.ground_truth, estimate_.trajectory, align, devkit=devkit)
     except ValueError as exc:
         raise InputError(str(exc), estimate_.source_file or seq.poses_file) from None
-    return Scored(seq.id, estimate_, {**m.values, **extra, "ground_truth": True}, m)
+    return Scored(seq.id, estimate_, _with_pitfalls({**m.values, **extra, "ground_truth": True}, estimate_, seq), m)
+
+
+def pitfalls_of(estimate_: Estimate, seq: Sequence, values: dict[str, Any]) -> list:
+    """The :mod:`kittiodom.eval.pitfalls` that one scored estimate raises (README, "Warnings")."""
+    from kittiodom.eval import pitfalls
+    from kittiodom.folder_dataset import FolderSequence
+
+    est = estimate_.trajectory
+    if not values.get("ground_truth"):
+        if isinstance(seq, FolderSequence):
+            return []
+        return pitfalls.missing_ground_truth_pitfalls(seq.id, seq.poses_file)
+    found = pitfalls.frame_pitfalls(est, seq.ground_truth) + pitfalls.short_drive_pitfalls(values["path_length_m"])
+    if estimate_.source_file is not None:
+        found += pitfalls.rotation_pitfalls(est)
+    return found
+
+
+def _with_pitfalls(values: dict[str, Any], estimate_: Estimate, seq: Sequence) -> dict[str, Any]:
+    """``values`` with the pitfalls found, printed on stderr too (each naming the file it is about)."""
+    found = pitfalls_of(estimate_, seq, values)
+    where = estimate_.source_file or f"sequence {seq.id}"
+    for p in found:
+        print(p.line(where), file=sys.stderr)
+    return {**values, "warnings": [p.as_dict() for p in found]} if found else values
 
 
 # --- 4. write -------------------------------------------------------------------------------
