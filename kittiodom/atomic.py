@@ -146,17 +146,14 @@ def output_kind(path: str | os.PathLike) -> str | None:
     return value.get("kind") if isinstance(value, dict) else None
 
 
-def claim_output_dir(
-    path: str | os.PathLike, kind: str, what: str = "--out", legacy: Callable[[Path], bool] | None = None
-) -> bool:
+def claim_output_dir(path: str | os.PathLike, kind: str, what: str = "--out") -> bool:
     """Check that folder ``path`` may be written by the command of ``kind``.
 
     Returns ``False`` when ``path`` does not exist or is empty (a fresh output), ``True`` when it
-    holds an earlier output of the same kind (to resume or replace): one marked by
-    :func:`mark_output_dir`, or an unmarked folder that ``legacy(path)`` recognises (the
-    signature of an output written before folders were marked). Anything else — a file, a
-    folder with files that no kittiodom command of this kind wrote — is an
-    :class:`~kittiodom.errors.InputError`: kittiodom never replaces what is not its own.
+    holds an earlier output of the same kind (to resume or replace), as its marker
+    (:func:`mark_output_dir`) proves. Anything else — a file, a folder without the marker of this
+    kind, whatever files it holds — is an :class:`~kittiodom.errors.InputError`: kittiodom never
+    replaces what is not its own.
     """
     from kittiodom.errors import InputError
 
@@ -170,8 +167,6 @@ def claim_output_dir(
         return True
     if found is not None:
         raise InputError(f"{what}: holds the output of 'kittiodom {found}', not of {kind}; refusing to replace it", path)
-    if legacy is not None and legacy(path):
-        return True
     names = sorted(p.name for p in path.iterdir())
     shown = ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
     raise InputError(f"{what}: not a kittiodom {kind} output (the folder holds {shown}); refusing to replace it", path)

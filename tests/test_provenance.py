@@ -1,6 +1,6 @@
 """``kittiodom.provenance`` and the output-folder ownership of ``kittiodom.atomic``: the one JSON
 conversion (the bytes ``write_json`` wrote before it existed), the hashes (the digests earlier
-versions wrote), the command line, and ``claim_output_dir`` with a ``legacy`` signature."""
+versions wrote), the command line, and ``claim_output_dir``, which only a marker convinces."""
 
 from __future__ import annotations
 
@@ -121,7 +121,9 @@ def test_claim_output_dir(tmp_path):
     (foreign / "thesis.tex").write_text("keep me")
     with pytest.raises(InputError, match=r"not a kittiodom report output \(the folder holds thesis.tex\)"):
         claim_output_dir(foreign, "report")
-    assert claim_output_dir(foreign, "report", legacy=lambda p: (p / "thesis.tex").is_file()) is True
+    (foreign / "report.md").write_text("# my notes")  # an output's file name proves nothing: only the marker does
+    with pytest.raises(InputError, match="not a kittiodom report output"):
+        claim_output_dir(foreign, "report")
     with pytest.raises(InputError, match="not a folder"):
         claim_output_dir(foreign / "thesis.tex", "report")
     assert (foreign / "thesis.tex").read_text() == "keep me"
