@@ -221,6 +221,12 @@ class Estimator(Configurable):
         self.__has_previous = False
         self.__last = None
 
+    def finish(self) -> np.ndarray | None:
+        """Called once after a sequence's last frame: the LiDAR poses ``Q_i`` (n, 4, 4, ``Q_0 = I``) of the
+        frames stepped since :meth:`reset`, where the pipeline revises its past at the end (loop closures:
+        ``kiss-slam``); they replace the integrated steps. ``None`` (the default): the steps stand."""
+        return None
+
     def step(self, frame: Frame) -> Registration | None:
         """Consume the next frame of a sequence.
 

@@ -55,6 +55,16 @@ def check_transform(T: object) -> np.ndarray:
     return T
 
 
+def check_poses(Q: object) -> np.ndarray:
+    """``Q`` as (n, 4, 4) float64; ``ValueError`` unless every pose is finite and rigid."""
+    Q = np.asarray(Q, dtype=np.float64)
+    if Q.ndim != 3 or Q.shape[1:] != (4, 4):
+        raise ValueError(f"finish() returned an array of shape {Q.shape}, not (n, 4, 4)")
+    for T in Q:
+        check_transform(T)
+    return Q
+
+
 def run_sequence(
     estimator: Estimator,
     sequence: Sequence,
@@ -72,7 +82,9 @@ def run_sequence(
     recorded and its motion is taken as the previous one (constant velocity); after a scan that
     cannot be loaded the estimator is reset, so the pair after it is filled the same way.
     Scans that are not neighbours (a sparse folder) are never registered to each other: see
-    :attr:`RunResult.gaps`.
+    :attr:`RunResult.gaps`. After the last frame :meth:`Estimator.finish` may return revised poses
+    of every frame (kiss-slam's loop closures); they replace the integrated steps when the run had
+    no gap and no failure (the estimator saw the whole run as one sequence).
     """
     if isinstance(estimator, TrajectorySource):
         raise TypeError(f"{estimator.name!r} is a trajectory source: read it with .trajectory(sequence), not run_sequence")
@@ -136,5 +148,10 @@ def run_sequence(
         steps.append(T)
         last = T
     Q = integrate(np.array(steps).reshape(-1, 4, 4))
+    t0 = time.perf_counter()
+    revised = estimator.finish()  # a pipeline that revises its past (loop closures) replaces the steps
+    step_s[-1] += time.perf_counter() - t0
+    if revised is not None and not failures and not gaps and len(revised) == len(Q):
+        Q = check_poses(revised)
     P = lidar_to_camera(Q, sequence.Tr)
     return RunResult(sequence.id, Trajectory(P, frames), step_s, load_s, failures, gaps)

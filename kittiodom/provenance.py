@@ -19,8 +19,9 @@ from pathlib import Path
 from typing import Any
 
 PACKAGES = ("kittiodom", "numpy", "scipy", "pandas", "matplotlib", "open3d", "kiss-icp", "torch", "fpsample",
-            "pypatchworkpp", "h5py")
-"""The packages whose versions a result depends on (the sampled clouds on fpsample and Patchwork++)."""
+            "pypatchworkpp", "h5py", "genz-icp", "small-gicp", "kiss-slam", "map-closures")
+"""The packages whose versions a result depends on (the sampled clouds on fpsample and Patchwork++; the
+optional systems' estimates on theirs: ``—`` where one is not installed)."""
 
 _PROGRAM_NAMES = ("__main__.py", "kittiodom", "cli.py")
 

@@ -193,17 +193,24 @@ def test_kiss_slam_defaults_are_its_own():
 
 
 @needs("kiss-slam")
-def test_kiss_slam_final_poses_replace_its_odometry(drive):
-    """Without a loop closure the optimized poses equal the odometry; finish() covers every frame, once."""
+def test_kiss_slam_final_poses_replace_its_odometry(drive, monkeypatch):
+    """The runner calls finish() once after the last frame; its poses, covering every frame from the
+    identity, are the trajectory; without a closure they stay the odometry's (frame to frame)."""
+    from kittiodom.estimators.kissslam import KissSLAMEstimator
     from kittiodom.estimators.runner import run_sequence
     from kittiodom.labels import lidar_to_camera
 
+    calls, original = [], KissSLAMEstimator.finish
+    monkeypatch.setattr(KissSLAMEstimator, "finish", lambda self: calls.append(original(self)) or calls[-1])
     seq = KittiOdometry(drive)["00"]
     est = create("kiss-slam", {"max_num_threads": "1"})
     result = run_sequence(est, seq, seq.scan_frames[:15], show_progress=False)
-    Q = est.finish()
+    (Q,) = calls
     assert Q.shape == (15, 4, 4) and np.allclose(Q[0], np.eye(4))
     assert np.abs(lidar_to_camera(Q, seq.Tr) - result.trajectory.poses).max() < 1e-6
+    odometry = run_sequence(create("kiss-icp", {"max_num_threads": "1"}), seq, seq.scan_frames[:15],
+                            show_progress=False).trajectory.poses
+    assert np.abs(odometry - result.trajectory.poses)[:, :3, 3].max() < 0.05  # no closure on 15 frames
     assert est.finish() is None  # the pipeline is gone: a new sequence starts afresh
 
 
@@ -231,13 +238,10 @@ def test_no_system_is_imported_to_build_the_command_line_or_find_estimators():
 @needs("kiss-slam")
 def test_kiss_slam_revised_poses_reach_the_trajectory(drive, monkeypatch):
     """What finish() returns after the last frame is the run's trajectory (loop closures move past frames)."""
-    from kittiodom.estimators.base import Estimator
     from kittiodom.estimators.kissslam import KissSLAMEstimator
     from kittiodom.estimators.runner import run_sequence
     from kittiodom.labels import lidar_to_camera
 
-    if not hasattr(Estimator, "finish"):
-        pytest.skip("the runner does not call Estimator.finish() yet")
     revised, original = {}, KissSLAMEstimator.finish
 
     def finish(self):
