@@ -340,12 +340,20 @@ def pitfalls_of(estimate_: Estimate, seq: Sequence, values: dict[str, Any]) -> l
 
 
 def _with_pitfalls(values: dict[str, Any], estimate_: Estimate, seq: Sequence) -> dict[str, Any]:
-    """``values`` with the pitfalls found, printed on stderr too (each naming the file it is about)."""
+    """``values`` with the pitfalls found (``warnings``; printed once the results are written)."""
     found = pitfalls_of(estimate_, seq, values)
-    where = estimate_.source_file or f"sequence {seq.id}"
-    for p in found:
-        print(p.line(where), file=sys.stderr)
     return {**values, "warnings": [p.as_dict() for p in found]} if found else values
+
+
+def print_warnings(scored: dict[str, list[Scored]]) -> None:
+    """One stderr line per pitfall found, naming the estimate's file (or the sequence) and the fix."""
+    from kittiodom.eval.pitfalls import Pitfall
+
+    for items in scored.values():
+        for s in items:
+            where = s.estimate.source_file or f"sequence {s.sequence}"
+            for w in s.values.get("warnings", []):
+                print(Pitfall(**w).line(where), file=sys.stderr)
 
 
 # --- 4. write -------------------------------------------------------------------------------
@@ -500,6 +508,7 @@ def _evaluate(request: EvaluateRequest) -> dict[str, dict]:
             write_comparison(build, docs, scored, plan_)
         mark_output_dir(build, KIND)
     cache.remove()
+    print_warnings(scored)
     print(format_table(docs))
     print(f"results written to {plan_.out}")
     return docs
