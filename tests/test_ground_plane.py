@@ -138,5 +138,5 @@ def test_bad_ground_gives_no_plane_and_bad_settings_are_refused():
         level_rotation(np.array([0.0, 0.0, -1.0]))
     for bad in ({"min_range": 50.0, "max_range": 40.0}, {"min_points": 2}, {"seed_half_width": 6.0},
                 {"band": 0.0}, {"max_normal_angle": 95.0}):
-        with pytest.raises(InputError, match="ground plane"):
+        with pytest.raises(InputError, match="GroundPlaneConfig: .*(ground plane|must be)"):
             GroundPlaneConfig(**bad)

@@ -18,46 +18,40 @@ deterministic and exact for noise-free points.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from kittiodom.errors import InputError
+from kittiodom.config import Field, configuration
 
 
-@dataclass(frozen=True)
+@configuration
 class GroundPlaneConfig:
     """Where the road plane is fitted (velodyne frame, metres) and what counts as a plane."""
 
-    min_range: float = 3.0
+    min_range: float = Field(3.0, ge=0)
     """Nearest ground point used, metres from the sensor (horizontally)."""
-    max_range: float = 40.0
+    max_range: float = Field(40.0, gt=0)
     """Farthest ground point used, metres."""
-    half_width: float = 5.0
+    half_width: float = Field(5.0, gt=0)
     """Half-width of the strip along the sensor's x axis, metres (a lane and a half each side)."""
-    seed_half_width: float = 2.0
+    seed_half_width: float = Field(2.0, gt=0)
     """Half-width of the lane under the sensor that the first fit uses, metres: the sensor drives
     on the road, so these points are road, whatever lies beside it."""
-    band: float = 0.05
+    band: float = Field(0.05, gt=0)
     """Points of the strip within this distance (metres) of the lane's plane are the road."""
-    min_points: int = 50
+    min_points: int = Field(50, ge=3)
     """Fewer ground points in the lane or the strip than this: no plane."""
-    refits: int = 3
+    refits: int = Field(3, ge=0)
     """Refits to the road points after the first fit."""
-    max_normal_angle: float = 10.0
+    max_normal_angle: float = Field(10.0, gt=0, lt=90)
     """A plane whose normal is further than this from the sensor's z axis (degrees) is refused:
     the sensor sits level on the road to a few degrees, so such a plane is a bad fit."""
 
     def __post_init__(self) -> None:
-        if not 0 <= self.min_range < self.max_range:
-            raise InputError(f"ground plane: need 0 ≤ min_range < max_range, got {self.min_range} and {self.max_range}")
-        if not 0 < self.seed_half_width <= self.half_width:
-            raise InputError("ground plane: need 0 < seed_half_width ≤ half_width")
-        if self.band <= 0 or not 0 < self.max_normal_angle < 90:
-            raise InputError("ground plane: band must be positive and max_normal_angle within (0, 90) degrees")
-        if self.min_points < 3 or self.refits < 0:
-            raise InputError("ground plane: min_points must be at least 3 and refits non-negative")
+        if self.min_range >= self.max_range:
+            raise ValueError(f"ground plane: need min_range < max_range, got {self.min_range} and {self.max_range}")
+        if self.seed_half_width > self.half_width:
+            raise ValueError("ground plane: need seed_half_width ≤ half_width")
 
 
 def fit_plane(points: np.ndarray, refits: int = 3, band: float | None = None) -> tuple[np.ndarray, float] | None:

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from kittiodom.atomic import claim_output_dir, mark_output_dir, write_text
+from kittiodom.config import Field, configuration
 from kittiodom.errors import KittiodomError
 from kittiodom.provenance import header
 
@@ -37,23 +38,23 @@ both already moving; the test drive also gets another world (seed + 1). 180 fram
 drive are about 180 m: enough 100 m segments for the devkit's drift curves."""
 
 
-@dataclass
+@configuration(frozen=False)
 class DemoConfig:
     """Options of ``kittiodom demo``."""
 
     work: Path = Path("runs/demo")
     """Simulated data, shards, model and evaluate outputs."""
     report: Path = Path("reports/demo")
-    frames: int = 180
+    frames: int = Field(180, ge=1)
     """Frames of each simulated drive (training and test)."""
     deep: bool = True
     """Train and evaluate the deep model (needs PyTorch)."""
     fresh: bool = False
     seed: int = 0
-    workers: int = 2
-    iterations: int = 2
+    workers: int = Field(2, ge=1, le=256)
+    iterations: int = Field(2, ge=1)
     """Hierarchical iterations of the tiny model."""
-    epochs: int = 2
+    epochs: int = Field(2, ge=1)
     """Epochs per iteration."""
 
 
