@@ -39,6 +39,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+from bench_estimators import simulate_sequence  # the same simulated drive as the kiss-icp bench (this folder)
 
 from kittiodom.dataset import KittiOdometry
 from kittiodom.estimators.base import Frame
@@ -223,13 +224,6 @@ def lockstep(scans: list[np.ndarray], bare: Step, ours: Step) -> tuple[np.ndarra
             (t_bare, t_ours)[which][i] = time.perf_counter() - t0
         diff = max(diff, float(np.abs(poses[0] - poses[1]).max()))
     return t_bare, t_ours, diff
-
-
-def simulate_sequence(root: Path, frames: int) -> None:
-    from kittiodom.sim import SimConfig, simulate
-
-    simulate(root, SimConfig(sequence_id="00", frames=(0, frames), trajectory=ROOT / "tests/data/kitti/poses/00.txt",
-                             seed=0), workers=2, progress=False)
 
 
 def main() -> int:
