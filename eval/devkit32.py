@@ -95,13 +95,8 @@ def translation_error32(E: np.ndarray) -> np.ndarray:
 
 
 def segment_errors32(
-    gt: np.ndarray,
-    est: np.ndarray,
-    available: np.ndarray | None = None,
-    lengths: tuple[float, ...] = LENGTHS,
-    step: int = STEP,
-    inv_gt: np.ndarray | None = None,
-    inv_est: np.ndarray | None = None,
+    gt: np.ndarray, est: np.ndarray, available: np.ndarray | None = None, lengths: tuple[float, ...] = LENGTHS,
+    step: int = STEP, inv_gt: np.ndarray | None = None, inv_est: np.ndarray | None = None,
     distance_poses: np.ndarray | None = None,
 ) -> Segments32:
     """:func:`kittiodom.eval.drift.segment_errors` in the binary's float32 arithmetic.

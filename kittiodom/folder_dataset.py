@@ -172,10 +172,6 @@ class FolderSequence(Sequence):
             return np.array([_stamp(p.stem) for p in self.scan_files]) * unit
         return np.arange(len(self)) * 0.1
 
-    @property
-    def has_poses(self) -> bool:
-        return self.poses_file.is_file()
-
     @functools.cached_property
     def ground_truth(self) -> Trajectory:
         """Ground-truth poses of every scan, frames 0..N-1 (KITTI: by line; TUM: by time)."""
