@@ -81,6 +81,17 @@ def simulate_sequence(root: Path, frames: int) -> None:
                              seed=0), workers=2, progress=False)
 
 
+def bench_scans(dataset: str | None, sequence: str, frames: int, tmp: Path) -> tuple:
+    """``(sequence, scans)``: the first ``frames`` scans of ``dataset`` (default: a drive simulated into ``tmp``)."""
+    root = Path(dataset) if dataset else tmp
+    if not dataset:
+        t0 = time.perf_counter()
+        simulate_sequence(root, frames)
+        print(f"simulated {frames} frames along KITTI 00 in {time.perf_counter() - t0:.1f} s")
+    seq = KittiOdometry(root)[sequence]
+    return seq, [seq.scan(int(f)) for f in seq.scan_frames[:frames]]
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=100, help="frames to use (default 100)")
@@ -91,16 +102,8 @@ def main() -> int:
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory(prefix="bench_estimators_") as tmp:
-        if args.dataset:
-            root = Path(args.dataset)
-        else:
-            root = Path(tmp)
-            t0 = time.perf_counter()
-            simulate_sequence(root, args.frames)
-            print(f"simulated {args.frames} frames along KITTI 00 in {time.perf_counter() - t0:.1f} s")
-        seq = KittiOdometry(root)[args.sequence]
+        seq, scans = bench_scans(args.dataset, args.sequence, args.frames, Path(tmp))
         frames = seq.scan_frames[: args.frames]
-        scans = [seq.scan(int(f)) for f in frames]
         print(f"sequence {seq.id}: {len(scans)} scans, {np.mean([len(s) for s in scans]):.0f} points each\n")
 
         print("1. kiss-icp: bare kiss_icp.KissICP vs kittiodom's estimator, side by side on the same in-memory scans")

@@ -39,9 +39,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-from bench_estimators import simulate_sequence  # the same simulated drive as the kiss-icp bench (this folder)
+from bench_estimators import bench_scans  # the same simulated drive as the kiss-icp bench (this folder)
 
-from kittiodom.dataset import KittiOdometry
 from kittiodom.estimators.base import Frame
 from kittiodom.estimators.registry import create
 
@@ -236,15 +235,7 @@ def main() -> int:
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory(prefix="bench_systems_") as tmp:
-        if args.dataset:
-            root = Path(args.dataset)
-        else:
-            root = Path(tmp)
-            t0 = time.perf_counter()
-            simulate_sequence(root, args.frames)
-            print(f"simulated {args.frames} frames along KITTI 00 in {time.perf_counter() - t0:.1f} s")
-        seq = KittiOdometry(root)[args.sequence]
-        scans = [seq.scan(int(f)) for f in seq.scan_frames[: args.frames]]
+        seq, scans = bench_scans(args.dataset, args.sequence, args.frames, Path(tmp))
         print(f"sequence {seq.id}: {len(scans)} scans, {np.mean([len(s) for s in scans]):.0f} points each, "
               f"{args.repeat} side-by-side runs per system\n")
         print(f"{'system':<18} {'library f/s':>11} {'kittiodom f/s':>13} {'median ratio':>12} {'overhead':>9}"
