@@ -81,6 +81,16 @@ def simulate_sequence(root: Path, frames: int) -> None:
                              seed=0), workers=2, progress=False)
 
 
+def bench_parser(doc: str, frames: int, repeat_help: str) -> argparse.ArgumentParser:
+    """The options every estimator bench shares: ``--frames``, ``--repeat``, ``--dataset``, ``--sequence``."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=frames, help=f"frames to use (default {frames})")
+    parser.add_argument("--repeat", type=int, default=3, help=f"{repeat_help} (default 3)")
+    parser.add_argument("--dataset", help="KITTI root with scans (default: simulate into a temporary folder)")
+    parser.add_argument("--sequence", default="00")
+    return parser
+
+
 def bench_scans(dataset: str | None, sequence: str, frames: int, tmp: Path) -> tuple:
     """``(sequence, scans)``: the first ``frames`` scans of ``dataset`` (default: a drive simulated into ``tmp``)."""
     root = Path(dataset) if dataset else tmp
@@ -93,11 +103,7 @@ def bench_scans(dataset: str | None, sequence: str, frames: int, tmp: Path) -> t
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=100, help="frames to use (default 100)")
-    parser.add_argument("--repeat", type=int, default=3, help="alternating runs of each kiss variant (default 3)")
-    parser.add_argument("--dataset", help="KITTI root with scans (default: simulate into a temporary folder)")
-    parser.add_argument("--sequence", default="00")
+    parser = bench_parser(__doc__, 100, "alternating runs of each kiss variant")
     parser.add_argument("--skip", nargs="*", default=[], help="estimators not to time")
     args = parser.parse_args()
 

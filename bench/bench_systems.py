@@ -30,7 +30,6 @@ noisy on a shared machine, the alternation keeps the comparison fair.
 
 from __future__ import annotations
 
-import argparse
 import importlib.util
 import sys
 import tempfile
@@ -39,7 +38,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-from bench_estimators import bench_scans  # the same simulated drive as the kiss-icp bench (this folder)
+from bench_estimators import bench_parser, bench_scans  # the same simulated drive as the kiss-icp bench (this folder)
 
 from kittiodom.estimators.base import Frame
 from kittiodom.estimators.registry import create
@@ -226,11 +225,7 @@ def lockstep(scans: list[np.ndarray], bare: Step, ours: Step) -> tuple[np.ndarra
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=60, help="frames to use (default 60)")
-    parser.add_argument("--repeat", type=int, default=3, help="side-by-side runs of each system (default 3)")
-    parser.add_argument("--dataset", help="KITTI root with scans (default: simulate into a temporary folder)")
-    parser.add_argument("--sequence", default="00")
+    parser = bench_parser(__doc__, 60, "side-by-side runs of each system")
     parser.add_argument("--only", nargs="*", default=None, help="systems to time (default: every installed one)")
     args = parser.parse_args()
 

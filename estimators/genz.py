@@ -24,7 +24,7 @@ import numpy as np
 from genz_icp.config.config import AdaptiveThresholdConfig, DataConfig, MappingConfig, RegistrationConfig
 
 from kittiodom.estimators.base import Estimator, Field, Frame, Registration, configuration, require_points
-from kittiodom.estimators.kiss import azimuth_times
+from kittiodom.estimators.kiss import azimuth_times, scan_xyz
 from kittiodom.transforms import inverse
 
 KITTI_PRESET: dict[str, Any] = {
@@ -120,8 +120,7 @@ class GenZICPEstimator(Estimator):
 
     def preprocess(self, points: np.ndarray) -> np.ndarray:
         """(N, 3+) velodyne points → (N, 3) float64, KITTI-corrected when ``correct_scan``."""
-        xyz = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float64)
-        return correct_kitti_scan(xyz) if self.config.correct_scan else xyz
+        return scan_xyz(points, correct_kitti_scan if self.config.correct_scan else None)
 
     def reset(self) -> None:
         super().reset()

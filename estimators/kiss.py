@@ -23,6 +23,7 @@ spinning clockwise seen from above and starting behind it: ``t = (π − atan2(y
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -90,6 +91,13 @@ def kiss_config(config: KissConfig) -> Any:
     return KISSConfig(**{section: models[section](**{k: values[k] for k in names}) for section, names in SECTIONS.items()})
 
 
+def scan_xyz(points: np.ndarray, correct: Callable[[np.ndarray], np.ndarray] | None = None) -> np.ndarray:
+    """(N, 3+) velodyne points → (N, 3) contiguous float64, passed through ``correct`` (a KITTI scan
+    correction) when given: what the kiss-icp family of pipelines takes."""
+    xyz = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float64)
+    return correct(xyz) if correct is not None else xyz
+
+
 def correct_kitti_scan(xyz: np.ndarray) -> np.ndarray:
     """kiss-icp's KITTI scan correction of (N, 3) float64 points."""
     from kiss_icp.pybind import kiss_icp_pybind
@@ -136,8 +144,7 @@ class KissICPEstimator(Estimator):
 
     def preprocess(self, points: np.ndarray) -> np.ndarray:
         """(N, 3+) velodyne points → (N, 3) float64, KITTI-corrected when ``correct_scan``."""
-        xyz = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float64)
-        return correct_kitti_scan(xyz) if self.config.correct_scan else xyz
+        return scan_xyz(points, correct_kitti_scan if self.config.correct_scan else None)
 
     def _times(self, xyz: np.ndarray) -> np.ndarray:
         return azimuth_times(xyz) if self.config.deskew else np.zeros(0)

@@ -35,7 +35,7 @@ import numpy as np
 from kiss_slam.config import KissSLAMConfig
 
 from kittiodom.estimators.base import Estimator, Field, Frame, Registration, configuration, require_points
-from kittiodom.estimators.kiss import azimuth_times, correct_kitti_scan
+from kittiodom.estimators.kiss import azimuth_times, correct_kitti_scan, scan_xyz
 from kittiodom.transforms import inverse
 
 _D = KissSLAMConfig()
@@ -184,8 +184,7 @@ class KissSLAMEstimator(Estimator):
 
     def preprocess(self, points: np.ndarray) -> np.ndarray:
         """(N, 3+) velodyne points → (N, 3) float64, KITTI-corrected when ``correct_scan``."""
-        xyz = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float64)
-        return correct_kitti_scan(xyz) if self.config.correct_scan else xyz
+        return scan_xyz(points, correct_kitti_scan if self.config.correct_scan else None)
 
     def reset(self) -> None:
         super().reset()

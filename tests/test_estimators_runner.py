@@ -57,26 +57,30 @@ class NaNEstimator(Estimator):
         return Registration(T)
 
 
-class BareMatrixEstimator(Estimator):
+class PairwiseOnFrameIds(Estimator):
+    """Pairwise: ``preprocess`` keeps only the frame id; ``register`` returns ``bad()`` on frame 3."""
+
+    @staticmethod
+    def bad():
+        raise NotImplementedError
+
+    def preprocess(self, points):
+        return self.current_frame
+
+    def register(self, source, target, init=None):
+        return self.bad() if target == BAD_FRAME else Registration(np.eye(4))
+
+
+class BareMatrixEstimator(PairwiseOnFrameIds):
     name = "test-bare-matrix"
     description = "returns a bare matrix instead of a Registration on frame 3"
-
-    def preprocess(self, points):
-        return self.current_frame
-
-    def register(self, source, target, init=None):
-        return np.eye(4) if target == BAD_FRAME else Registration(np.eye(4))
+    bad = staticmethod(lambda: np.eye(4))
 
 
-class WrongShapeEstimator(Estimator):
+class WrongShapeEstimator(PairwiseOnFrameIds):
     name = "test-wrong-shape"
     description = "returns a 3x3 matrix on frame 3"
-
-    def preprocess(self, points):
-        return self.current_frame
-
-    def register(self, source, target, init=None):
-        return Registration(np.eye(3) if target == BAD_FRAME else np.eye(4))
+    bad = staticmethod(lambda: Registration(np.eye(3)))
 
 
 @pytest.fixture()
