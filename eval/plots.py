@@ -1,6 +1,7 @@
 """Matplotlib figures of one sequence: trajectory top view, drift per length and per speed.
 
-Camera-0 frame: the top view plots x (right) against z (forward), in metres. The look — colours
+The top view plots the poses' ground plane, in metres: x (right) against z (forward) for KITTI's
+camera-0 poses, x (forward) against y (left) for a scanner's own poses. The look — colours
 (one per estimator label, :func:`kittiodom.eval.style.colour_map`), resolution, axis labels — is
 :mod:`kittiodom.eval.style`, shared with the report's figures.
 """
@@ -14,16 +15,21 @@ import numpy as np
 from kittiodom.eval import style
 
 
-def plot_trajectories(path: Path, sequence: str, gt: np.ndarray, estimates: dict[str, np.ndarray]) -> None:
-    """Top view (x–z, camera-0) of ground truth and each estimate {label: (N, 4, 4)}."""
+def plot_trajectories(path: Path, sequence: str, gt: np.ndarray | None, estimates: dict[str, np.ndarray],
+                      frame: str = "camera-0") -> None:
+    """Top view of the ground truth (if any) and each estimate {label: (N, 4, 4)}, poses in ``frame``
+    (``camera-0``: x against z; ``scanner``: x against y, :data:`kittiodom.eval.style.POSE_FRAMES`)."""
+    h, v = style.top_view_axes(frame)
     fig = style.new_figure((6.4, 6.0))
     ax = fig.add_subplot()
-    ax.plot(gt[:, 0, 3], gt[:, 2, 3], color=style.GT_COLOUR, lw=2.0, label="ground truth")
+    start = gt if gt is not None else next(iter(estimates.values()))
+    if gt is not None:
+        ax.plot(gt[:, h, 3], gt[:, v, 3], color=style.GT_COLOUR, lw=2.0, label="ground truth")
     colours = style.colour_map(list(estimates))
     for label, poses in estimates.items():
-        ax.plot(poses[:, 0, 3], poses[:, 2, 3], color=colours[label], lw=1.3, label=label)
-    ax.plot(gt[0, 0, 3], gt[0, 2, 3], "o", color=style.GT_COLOUR, ms=5, label="start")
-    style.finish_top_view(ax, f"Sequence {sequence}: trajectory (top view)")
+        ax.plot(poses[:, h, 3], poses[:, v, 3], color=colours[label], lw=1.3, label=label)
+    ax.plot(start[0, h, 3], start[0, v, 3], "o", color=style.GT_COLOUR, ms=5, label="start")
+    style.finish_top_view(ax, f"Sequence {sequence}: trajectory (top view, {frame} frame)", frame)
     style.save_figure(fig, path)
 
 

@@ -264,6 +264,12 @@ class Evaluation:
         gt = self.ground_truth_file(sequence)
         return sha256_file(gt) if gt is not None else None
 
+    def pose_frame(self, sequence: str) -> str:
+        """The frame the sequence's poses are in: ``camera-0`` (KITTI) or ``scanner`` (a scan folder
+        without ``calib.txt``), as evaluate recorded it (:data:`kittiodom.eval.style.POSE_FRAMES`)."""
+        info = (self.dataset.get("sequences") or {}).get(sequence) or {}
+        return str(info.get("pose_frame") or "camera-0")
+
     def trajectory_file(self, sequence: str) -> Path | None:
         """The estimate of a sequence (``None`` if the folder has none)."""
         return _file(self.folder / trajectory_name(sequence))

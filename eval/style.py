@@ -38,8 +38,6 @@ def axis_label(quantity: str, unit: str | None = None) -> str:
     return f"{quantity} ({unit})" if unit else quantity
 
 
-X_M = axis_label("x", "m")
-Z_M = axis_label("z", "m")
 PATH_LENGTH_M = axis_label("path length", "m")
 SPEED_KMH = axis_label("speed", "km/h")
 T_REL_PCT = axis_label("translation error", "%")
@@ -71,10 +69,23 @@ def colour_map(labels: list[str]) -> dict[str, str]:
     return {label: out[label] for label in labels}
 
 
-def finish_top_view(ax, title: str) -> None:
-    """Axes of a top view (camera-0 x right, z forward, metres): labels, ``title``, equal scales, grid, legend."""
-    ax.set_xlabel(X_M)
-    ax.set_ylabel(Z_M)
+POSE_FRAMES = {"camera-0": (0, 2), "scanner": (0, 1)}
+"""The two frames poses come in, and the axes of their top view: KITTI's camera-0 (x right, z
+forward; y points down) and a scanner's own (x forward, y left; z points up)."""
+
+
+def top_view_axes(frame: str) -> tuple[int, int]:
+    """The (horizontal, vertical) position axes of a top view of poses in ``frame`` (:data:`POSE_FRAMES`)."""
+    if frame not in POSE_FRAMES:
+        raise ValueError(f"unknown pose frame {frame!r}; one of {', '.join(POSE_FRAMES)}")
+    return POSE_FRAMES[frame]
+
+
+def finish_top_view(ax, title: str, frame: str = "camera-0") -> None:
+    """Axes of a top view of poses in ``frame`` (metres): labels, ``title``, equal scales, grid, legend."""
+    h, v = top_view_axes(frame)
+    ax.set_xlabel(axis_label("xyz"[h], "m"))
+    ax.set_ylabel(axis_label("xyz"[v], "m"))
     ax.set_title(title)
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True, alpha=GRID_ALPHA)

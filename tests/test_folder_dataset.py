@@ -193,3 +193,37 @@ def test_sequences_required_for_kitti_roots_and_format_for_files_only(tmp_path, 
     assert _evaluate(str(KITTI), out, "--sequences", "00", "--format", "tum") == 2
     assert capsys.readouterr().err.strip() == "error: --format and --max-time-diff apply to file:DIR estimators only"
     assert not out.exists()
+
+
+def test_a_scan_folder_is_drawn_in_the_scanners_frame(tmp_path, monkeypatch):
+    """A 27 m circle driven in the scanner's x–y plane (a folder without calib.txt, no ground truth)
+    is drawn as a circle in x–y, titled with its frame, with no ground-truth line — by evaluate's
+    plot and by the report's."""
+    from kittiodom.eval import style
+
+    folder = tmp_path / "scans"
+    folder.mkdir()
+    cloud = np.random.default_rng(0).uniform(-10, 10, (200, 4)).astype(np.float32)
+    for i in range(90):
+        kitti.write_scan(folder / f"{i:06d}.bin", cloud)
+    figures, save = {}, style.save_figure
+
+    def keep(fig, path):
+        figures[f"{Path(path).parent.parent.name}/{Path(path).name}"] = fig
+        save(fig, path)
+
+    monkeypatch.setattr(style, "save_figure", keep)
+    out = tmp_path / "out"
+    assert main(["evaluate", "--estimator", "constant-velocity", "--param", "yaw_rate=4", "--dataset",
+                 f"folder:{folder}", "--out", str(out), "--quiet"]) == 0
+    assert main(["report", str(out), "--out", str(tmp_path / "report")]) == 0
+    drawn = [name for name in figures if name.endswith("00_trajectory.png")]
+    assert len(drawn) == 2  # evaluate's plot and the report's
+    for name in drawn:
+        ax = figures[name].axes[0]
+        assert "scanner frame" in ax.get_title() and ax.get_ylabel().startswith("y")
+        labels = [line.get_label() for line in ax.get_lines()]
+        assert "ground truth" not in labels
+        (circle,) = [line for line in ax.get_lines() if line.get_label().startswith("constant-velocity")]
+        x, y = circle.get_xdata(), circle.get_ydata()
+        assert np.ptp(x) > 25 and np.ptp(y) > 25  # a circle, not the flat line of a side view

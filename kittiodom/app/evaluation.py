@@ -375,24 +375,38 @@ def write_trajectory(folder: Path, name: str, traj: Trajectory, seq: Sequence, f
         tum.write_tum(folder / f"{name}.tum", times[traj.frames], traj.poses)
 
 
+def pose_frame(seq: Sequence) -> str:
+    """The frame of ``seq``'s poses (:data:`kittiodom.eval.style.POSE_FRAMES`): camera-0 for KITTI, or
+    a scan folder with a ``calib.txt``; the scanner's own for a folder without one (``Tr`` = I)."""
+    from kittiodom.folder_dataset import FolderSequence
+
+    return "scanner" if isinstance(seq, FolderSequence) and not seq.calib_file.is_file() else "camera-0"
+
+
 def _gt_info(seq: Sequence) -> dict:
+    frame = pose_frame(seq)
     if not seq.has_poses:
-        return {"ground_truth_sha256": None, "frames": len(seq)}
-    return {"ground_truth_sha256": sha256_file(seq.poses_file), "frames": len(seq.ground_truth)}
+        return {"ground_truth_sha256": None, "frames": len(seq), "pose_frame": frame}
+    return {"ground_truth_sha256": sha256_file(seq.poses_file), "frames": len(seq.ground_truth), "pose_frame": frame}
 
 
-def _plot_sequence(folder: Path, seq: str, scored: dict[str, Scored]) -> None:
-    """Trajectories and the two drift curves of one sequence, one line per method."""
+def _plot_sequence(folder: Path, seq: Sequence, scored: dict[str, Scored]) -> None:
+    """Trajectories and the two drift curves of one sequence, one line per method, in the frame of its
+    poses (without ground truth: the estimates alone, each from its first pose)."""
     from kittiodom.eval.plots import plot_drift, plot_trajectories
 
     have = {label: s.metrics for label, s in scored.items() if s.metrics is not None}
+    trajectory = folder / f"{seq.id}_trajectory.png"
     if not have:
+        alone = {label: np.linalg.inv(s.estimate.trajectory.poses[0]) @ s.estimate.trajectory.poses
+                 for label, s in scored.items()}
+        plot_trajectories(trajectory, seq.id, None, alone, pose_frame(seq))
         return
     gt = next(iter(have.values())).gt_aligned.poses
-    plot_trajectories(folder / f"{seq}_trajectory.png", seq, gt, {lab: m.est_aligned.poses for lab, m in have.items()})
+    plot_trajectories(trajectory, seq.id, gt, {lab: m.est_aligned.poses for lab, m in have.items()}, pose_frame(seq))
     for by in ("length", "speed"):
         curves = {lab: (m.segments.by_length() if by == "length" else m.segments.by_speed()) for lab, m in have.items()}
-        plot_drift(folder / f"{seq}_drift_{by}.png", seq, curves, by)
+        plot_drift(folder / f"{seq.id}_drift_{by}.png", seq.id, curves, by)
 
 
 def write_results(folder: Path, method: Method, scored: list[Scored], plan_: Plan) -> dict:
@@ -412,12 +426,12 @@ def write_results(folder: Path, method: Method, scored: list[Scored], plan_: Pla
         if t is not None and len(t) > 1:
             write_csv(folder / f"{s.sequence}_timings.csv",
                       pd.DataFrame(t, columns=["frame", "step_s", "load_s"]).astype({"frame": int}))
+        if plan_.request.plots:
+            _plot_sequence(folder / "plots", seq, {method.label: s})
         if s.metrics is None:
             continue
         write_trajectory(folder / "gt", s.sequence, seq.ground_truth, seq, plan_.request.save_format)
         write_sequence_tables(folder, s.sequence, s.metrics)
-        if plan_.request.plots:
-            _plot_sequence(folder / "plots", s.sequence, {method.label: s})
     if failures:
         write_json(folder / "failures.json", failures)
     pooled = pool([s.metrics.segments for s in scored if s.metrics is not None])
@@ -461,7 +475,7 @@ def write_comparison(folder: Path, docs: dict[str, dict], scored: dict[str, list
     })
     if plan_.request.plots:
         for seq in plan_.sequences:
-            _plot_sequence(folder / "plots", seq.id,
+            _plot_sequence(folder / "plots", seq,
                            {label: s for label, items in scored.items() for s in items if s.sequence == seq.id})
 
 

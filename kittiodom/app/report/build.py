@@ -154,7 +154,8 @@ def _errors_section(doc, root, results, sequences) -> None:
 def _plot_sections(doc, root, results, sequences, colours) -> None:
     sections = [
         ("Trajectories", "trajectory", plots.trajectory_plot,
-         "Top view of every estimate and the ground truth (black), camera-0 frame, metres."),
+         "Top view of every estimate, and of the ground truth (black) where there is one, in the frame of "
+         "the poses (its name in the title), metres."),
         ("Drift curves", "drift", plots.drift_plot,
          "The devkit's four curves: translation and rotation drift per segment length and per speed."),
         ("Frame-to-frame error distribution", "errors_hist", plots.error_histogram,

@@ -56,33 +56,35 @@ def _aligned_positions(gt: np.ndarray, result: EstimatorResult, est_file: Path) 
 
 
 def trajectory_plot(results: list[EstimatorResult], sequence: str, colours: dict, path: Path) -> bool:
-    """Top view (camera-0 x right, z forward) of every estimate against the ground truth.
+    """Top view of every estimate against the ground truth (if any), in the frame of the poses
+    (camera-0: x against z; a scanner's own: x against y).
 
     Both start at the origin (the ground truth re-anchored at its first pose, ``P_0⁻¹ P_i``), as
-    they were scored.
+    they were scored; without ground truth each estimate starts at its own first pose.
     """
     gt_file = next((f for r in results if (f := r.ground_truth_file(sequence))), None)
     estimates = [(r, f) for r in results if (f := r.trajectory_file(sequence))]
     if not estimates:
         return False
+    frame = estimates[0][0].pose_frame(sequence)
+    h, v = style.top_view_axes(frame)
     fig = style.new_figure((6.4, 5.6))
     ax = fig.add_subplot()
     gt = read_poses(gt_file).poses if gt_file is not None else None
     if gt is not None:
         p = (np.linalg.inv(gt[0]) @ gt)[:, :3, 3]
-        ax.plot(p[:, 0], p[:, 2], color=GT_COLOUR, lw=2.0, label="ground truth")
+        ax.plot(p[:, h], p[:, v], color=GT_COLOUR, lw=2.0, label="ground truth")
     else:
-        p = np.zeros((1, 3))
         ax.text(0.02, 0.02, "no ground truth", transform=ax.transAxes)
-    ax.plot(p[0, 0], p[0, 2], "o", color=GT_COLOUR, ms=6, label="start")
+    ax.plot(0.0, 0.0, "o", color=GT_COLOUR, ms=6, label="start")
     for r, f in estimates:
         if gt is not None:
             p = _aligned_positions(gt, r, f)
         else:
             poses = read_poses(f).poses
             p = (np.linalg.inv(poses[0]) @ poses)[:, :3, 3]
-        ax.plot(p[:, 0], p[:, 2], color=colours[r.label], lw=1.3, label=r.label)
-    style.finish_top_view(ax, f"Sequence {sequence}: trajectories, top view (camera-0 frame)")
+        ax.plot(p[:, h], p[:, v], color=colours[r.label], lw=1.3, label=r.label)
+    style.finish_top_view(ax, f"Sequence {sequence}: trajectories, top view ({frame} frame)", frame)
     style.save_figure(fig, path)
     return True
 
