@@ -2,7 +2,8 @@
 
 Inputs are camera-0 trajectories. The ground truth is dense (frames 0..N-1); the estimate may
 cover a subset of its frames (13-column files), in which case drift uses the segments whose ends
-both have an estimate, RTE/RRE the pairs of adjacent frames, and ATE the common frames.
+both have an estimate, RTE/RRE the pairs of adjacent frames, ATE the common frames, and the path
+length the ground truth from the first estimated frame to the last.
 
 The drift (t_rel, r_rel) keeps the devkit's own arithmetic on the poses as read; ATE and RTE/RRE
 are computed on true rotations (:func:`kittiodom.transforms.nearest_rigid`), so that rounded pose
@@ -96,7 +97,7 @@ def evaluate_sequence(
         "rre_rmse_deg": float(np.sqrt((rre**2).mean())) if len(rre) else float("nan"),
         "frames": int(len(frames)),
         "segments": int(len(segments)),
-        "path_length_m": float(Trajectory.dense(gt_full).path_length()),
+        "path_length_m": float(Trajectory.dense(gt_full[frames[0]:frames[-1] + 1]).path_length()),
     }
     return SequenceMetrics(
         values,

@@ -13,6 +13,7 @@ from conftest import KITTI, TRAJECTORIES
 
 from kittiodom import kitti, tum
 from kittiodom.app.cli import main
+from kittiodom.trajectory import Trajectory
 
 ORB = TRAJECTORIES / "kitti00_orb_slam2.txt"
 ORB_T_REL = 0.69973  # the devkit's t_rel of ORB-SLAM2 on 00, float64 (test_metrics_devkit)
@@ -107,3 +108,25 @@ def test_velodyne_frame_ground_truth_scores_zero_with_the_frame_parameter(tmp_pa
     assert _t_rel(tmp_path / "as-camera") > 50
     assert _evaluate(f"file:{results}", tmp_path / "velodyne", KITTI, "00", "--param", "frame=velodyne") == 0
     assert _t_rel(tmp_path / "velodyne") < 1e-3
+
+
+def test_frames_select_a_files_poses_and_the_written_pair_matches(tmp_path):
+    """--frames applies to file: estimates; the estimate and gt/NN.txt written cover the same frames, so
+    the pair re-scores to the same figures (the devkit port reads it as the official binary would)."""
+    import devkit_port
+
+    results = tmp_path / "orb"
+    results.mkdir()
+    (results / "00.txt").write_bytes(ORB.read_bytes())
+    out = tmp_path / "part"
+    assert _evaluate(f"file:{results}", out, KITTI, "00", "--frames", "10:30") == 0
+    doc = json.loads((out / "metrics.json").read_text())["sequences"]["00"]
+    written, gt = kitti.read_poses(out / "00.txt"), kitti.read_poses(out / "gt" / "00.txt")
+    assert doc["frames"] == 20 and list(written.frames) == list(gt.frames) == list(range(10, 30))
+    full = kitti.read_poses(KITTI / "poses" / "00.txt")
+    assert doc["path_length_m"] == pytest.approx(Trajectory.dense(full.poses[10:30]).path_length())
+    out = tmp_path / "head"
+    assert _evaluate(f"file:{results}", out, KITTI, "00", "--frames", "0:2000") == 0
+    doc = json.loads((out / "metrics.json").read_text())["sequences"]["00"]
+    port = devkit_port.evaluate(devkit_port.load_poses(out / "gt" / "00.txt"), devkit_port.load_poses(out / "00.txt"))
+    assert doc["frames"] == 2000 and doc["t_rel_pct"] == pytest.approx(port["t_rel_pct"], rel=1e-9)

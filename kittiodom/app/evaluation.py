@@ -253,6 +253,14 @@ def estimate(method: Method, seq: Sequence, plan_: Plan, cache: EstimateCache) -
         traj = method.producer.trajectory(seq)
         association = getattr(method.producer, "associations", {}).get(seq.id)
         source = method.producer.trajectory_file(seq.id)
+        if seq.has_poses and traj.is_dense and len(traj) != len(seq.ground_truth):
+            raise InputError(f"estimate has {len(traj)} poses but the ground truth {seq.poses_file} has "
+                             f"{len(seq.ground_truth)}", source)
+        if plan_.frames is not None:  # --frames scores a file's poses of those frames only
+            keep = (traj.frames >= plan_.frames[0]) & (traj.frames < plan_.frames[1])
+            if np.count_nonzero(keep) < 2:
+                raise InputError(f"fewer than two poses in frames {plan_.request.frames}", source)
+            traj = Trajectory(traj.poses[keep], traj.frames[keep])
         if association and association["unmatched"]:
             print(f"warning: {source}: {association['unmatched']} of {association['poses']} poses match no frame "
                   f"within {association['tolerance_s']:g} s (first at {association['unmatched_times'][0]:.6f} s); "
@@ -282,8 +290,6 @@ def estimate(method: Method, seq: Sequence, plan_: Plan, cache: EstimateCache) -
 def _check_estimate(est: Trajectory, seq: Sequence, source: Path | None) -> None:
     gt = seq.ground_truth
     where = source if source is not None else seq.poses_file
-    if source is not None and est.is_dense and len(est) != len(gt):
-        raise InputError(f"estimate has {len(est)} poses but the ground truth {seq.poses_file} has {len(gt)}", where)
     if len(est) and est.frames[-1] >= len(gt):
         raise InputError(f"estimate has frame {int(est.frames[-1])}; the ground truth has {len(gt)} frames", where)
     if len(est) < 2:
@@ -430,7 +436,9 @@ def write_results(folder: Path, method: Method, scored: list[Scored], plan_: Pla
             _plot_sequence(folder / "plots", seq, {method.label: s})
         if s.metrics is None:
             continue
-        write_trajectory(folder / "gt", s.sequence, seq.ground_truth, seq, plan_.request.save_format)
+        est = s.estimate.trajectory  # the ground truth of the same frames, in the same layout: a devkit-readable pair
+        write_trajectory(folder / "gt", s.sequence, Trajectory(seq.ground_truth.poses[est.frames], est.frames), seq,
+                         plan_.request.save_format)
         write_sequence_tables(folder, s.sequence, s.metrics)
     if failures:
         write_json(folder / "failures.json", failures)
