@@ -235,6 +235,11 @@ class Evaluation:
         return str(self.run.get("align") or self.metrics.get("align") or "none")
 
     @property
+    def devkit(self) -> str:
+        """The drift arithmetic it was scored with: ``float64`` (the devkit's definition) or ``float32``."""
+        return str(self.run.get("devkit") or "float64")
+
+    @property
     def sequences(self) -> list[str]:
         return sorted(self.metrics["sequences"])
 

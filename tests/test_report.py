@@ -370,9 +370,10 @@ def _other_ground_truth(run: dict) -> None:
     (_other_ground_truth, ("sequence 10", "different ground truth")),
     (lambda run: run.update(frames="0:100"), ("different frame ranges",)),
     (lambda run: run.update(align="se3"), ("aligned differently",)),
-], ids=["ground-truth", "frames", "align"])
+    (lambda run: run.update(devkit="float32"), ("different devkit arithmetic", "--devkit")),
+], ids=["ground-truth", "frames", "align", "devkit"])
 def test_results_scored_differently_are_refused(tmp_path, evaluated, capsys, edit, fragments):
-    """One folder's run record edited: another ground truth, frame range or alignment."""
+    """One folder's run record edited: another ground truth, frame range, alignment or drift arithmetic."""
     other = tmp_path / "other"
     shutil.copytree(evaluated / LABELS[0], other)
     run = json.loads((other / "run.json").read_text())

@@ -75,6 +75,10 @@ def _build_report(request: ReportRequest) -> Path:
     if len(aligns) > 1:
         raise InputError(f"results were aligned differently ({', '.join(sorted(aligns))}); "
                          "ATE figures would not compare — evaluate them with the same --align")
+    modes = {r.devkit for r in results}
+    if len(modes) > 1:
+        raise InputError(f"results were scored with different devkit arithmetic ({', '.join(sorted(modes))}); "
+                         "their drift would not compare to the last digit — evaluate them with the same --devkit")
     literature = load_literature(request.literature) if request.literature else None
     out = Path(request.out)
     _check_out(out, request.inputs)
