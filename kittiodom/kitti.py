@@ -36,7 +36,9 @@ def _parse_rows(path: Path, text: str, widths: tuple[int, ...], what: str) -> tu
     counts = [len(line.split()) for line in lines]
     width = counts[0]
     if width not in widths:
-        raise InputError(f"expected {' or '.join(map(str, widths))} values, found {width}", path, 1)
+        tum_like = what == "pose" and (lines[0].lstrip().startswith("#") or width == 8)
+        hint = " (a TUM trajectory, timestamp tx ty tz qx qy qz qw? evaluate reads it with --format tum)" if tum_like else ""
+        raise InputError(f"expected {' or '.join(map(str, widths))} values, found {width}{hint}", path, 1)
     for number, count in enumerate(counts, start=1):
         if count != width:
             raise InputError(f"expected {width} values like line 1, found {count}", path, number)

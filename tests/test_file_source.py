@@ -130,3 +130,13 @@ def test_frames_select_a_files_poses_and_the_written_pair_matches(tmp_path):
     doc = json.loads((out / "metrics.json").read_text())["sequences"]["00"]
     port = devkit_port.evaluate(devkit_port.load_poses(out / "gt" / "00.txt"), devkit_port.load_poses(out / "00.txt"))
     assert doc["frames"] == 2000 and doc["t_rel_pct"] == pytest.approx(port["t_rel_pct"], rel=1e-9)
+
+
+def test_tum_content_forced_as_kitti_suggests_the_tum_format(tmp_path, root_00, capsys):
+    results = tmp_path / "results"
+    results.mkdir()
+    times = kitti.read_times(root_00 / "sequences" / "00" / "times.txt")
+    (results / "00.txt").write_text("# timestamp tx ty tz qx qy qz qw\n" + tum.format_tum(times, kitti.read_poses(ORB).poses))
+    assert _evaluate(f"file:{results}", tmp_path / "out", root_00, "00", "--format", "kitti") == 2
+    err = capsys.readouterr().err.strip()
+    assert f"{results / '00.txt'}:1" in err and "--format tum" in err

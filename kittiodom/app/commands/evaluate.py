@@ -76,7 +76,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--devkit", default="float64", choices=("float64", "float32"),
                    help="drift arithmetic: float64 (devkit definition, default) or float32 (the official binary's)")
     p.add_argument("--format", dest="trajectory_format", choices=("kitti", "tum"),
-                   help="format of file:DIR trajectories (default kitti; tum: matched to times.txt by timestamp)")
+                   help="format of file: trajectories (default: told from the content; tum: matched to times.txt "
+                        "by timestamp)")
     p.add_argument("--max-time-diff", type=float, metavar="S",
                    help="TUM trajectories: seconds a timestamp may differ from its frame's (default 0.01)")
     p.add_argument("--save-format", nargs="+", default=["kitti"], choices=("kitti", "tum"),
