@@ -87,7 +87,11 @@ def load(name: str) -> type[Estimator] | type[TrajectorySource]:
         raise InputError(f"estimator {name!r} needs the {OPTIONAL[name][2]} package, which is not installed: "
                          f"{install_command(name)}")
     if name not in targets:
-        raise InputError(f"unknown estimator {name!r}; available: {', '.join(sorted(targets))}")
+        import difflib
+
+        close = difflib.get_close_matches(name.replace("_", "-"), list(targets) + list(OPTIONAL), n=1, cutoff=0.6)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise InputError(f"unknown estimator {name!r}{hint}; available: {', '.join(sorted(targets))}")
     module_name, _, attr = targets[name].partition(":")
     try:
         cls = getattr(importlib.import_module(module_name), attr)

@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 from conftest import KITTI
 
 from kittiodom.app.cli import main
@@ -60,3 +61,23 @@ def test_a_closed_pipe_is_not_an_error():
     finally:
         os.close(write_end)
     assert out.returncode == 0 and out.stderr == ""
+
+
+def test_a_misspelt_estimator_gets_a_suggestion(tmp_path, capsys):
+    assert main(["evaluate", "--estimator", "kiss_icp", "--dataset", str(KITTI), "--sequences", "00",
+                 "--out", str(tmp_path / "o")]) == 2
+    err = _one_error_line(capsys)
+    assert "unknown estimator 'kiss_icp' (did you mean 'kiss-icp'?)" in err and "available: " in err
+
+
+def test_a_cuda_device_names_the_option_the_user_gave(capsys):
+    pytest.importorskip("torch")
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA: the message is for machines without it")
+    pair = [str(SCANS / "000094.bin"), str(SCANS / "000095.bin")]
+    assert main(["register", "--estimator", "deep:pretrained", "--param", "device=cuda", *pair]) == 2
+    err = _one_error_line(capsys)
+    assert "--param device=cuda: CUDA is not available" in err and "use --param device=cpu" in err
+    assert "--device" not in err

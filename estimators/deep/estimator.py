@@ -136,7 +136,7 @@ def torch_device(estimator: str, device: str, threads: int):
 
     if threads:
         torch.set_num_threads(threads)
-    return resolve_device(device)
+    return resolve_device(device, "--param device=")
 
 
 class DeepEstimator(Estimator):

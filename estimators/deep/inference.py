@@ -20,15 +20,19 @@ Chain = list[tuple[OdometryNet, LabelCodec]]
 """The networks of iterations 1..K, in order, each with its label codec."""
 
 
-def resolve_device(name: str) -> torch.device:
-    """``cpu`` or ``cuda[:N]``; :class:`KittiodomError` when CUDA is asked for but unavailable."""
+def resolve_device(name: str, option: str = "--device ") -> torch.device:
+    """``cpu`` or ``cuda[:N]``; :class:`KittiodomError` when CUDA is asked for but unavailable.
+
+    ``option`` is how the user gave the device, for the message: ``--device `` (train) or
+    ``--param device=`` (an estimator's parameter).
+    """
     if name == "cpu":
         return torch.device("cpu")
     if name.startswith("cuda"):
         if not torch.cuda.is_available():
             raise KittiodomError(
-                f"--device {name}: CUDA is not available (torch {torch.__version__}, "
-                f"built with CUDA {torch.version.cuda or 'none'}); use --device cpu"
+                f"{option}{name}: CUDA is not available (torch {torch.__version__}, "
+                f"built with CUDA {torch.version.cuda or 'none'}); use {option}cpu"
             )
         return torch.device(name)
     raise InputError(f"unknown device {name!r} (cpu or cuda)")
