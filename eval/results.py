@@ -21,6 +21,7 @@ import pandas as pd
 
 from kittiodom.atomic import write_json, write_text
 from kittiodom.errors import InputError
+from kittiodom.eval.drift import LENGTHS
 from kittiodom.eval.metrics import METRIC_KEYS, SequenceMetrics
 from kittiodom.provenance import jsonable
 from kittiodom.provenance import sha256_file as sha256_file  # re-exported: its home is kittiodom.provenance
@@ -138,6 +139,7 @@ def format_table(docs: dict[str, dict]) -> str:
     """
     header = ["seq", "estimator", "t_rel %", "r_rel °/100m", "ATE m", "RTE m", "RRE °", "frames", "fps"]
     rows: list[list[str]] = []
+    starred = False
     sequences = sorted({s for d in docs.values() for s in d["sequences"]})
     for seq in [*sequences, "mean"]:
         entries = {lab: (d["mean"] if seq == "mean" else d["sequences"].get(seq)) for lab, d in docs.items()}
@@ -147,6 +149,7 @@ def format_table(docs: dict[str, dict]) -> str:
             if not e:
                 continue
             star = "*" if lab == best else ""
+            starred = starred or bool(star)
             rows.append(
                 [
                     seq,
@@ -170,8 +173,12 @@ def format_table(docs: dict[str, dict]) -> str:
     out = [line, "-" * len(line)]
     for r in rows:
         out.append("  ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True))))
-    if len(docs) > 1:
+    if starred:
         out.append("* lowest t_rel of the sequence")
+    if any(e.get("t_rel_pct") is None and e.get("ground_truth") is not False
+           for d in docs.values() for e in d["sequences"].values()):
+        out.append(f"t_rel —: the drive is shorter than the shortest devkit segment ({min(LENGTHS):g} m) "
+                   "or has no segment both of whose ends were estimated")
     if any(len(d["sequences"]) > 1 for d in docs.values()):
         out.append("mean: per-sequence mean (unweighted over sequences); "
                    "pooled: the devkit's mean over all segments (the leaderboard's figure)")

@@ -124,3 +124,17 @@ def test_evaluate_explains_an_undefined_drift_on_a_short_drive(tmp_path, tiny_ki
     assert "shorter than the devkit's shortest segment" in capsys.readouterr().err
     doc = json.loads((tmp_path / "out" / "metrics.json").read_text())["sequences"]["00"]
     assert doc["t_rel_pct"] is None and _warnings(tmp_path / "out") == ["short-drive"]
+
+
+def test_the_summary_table_explains_an_undefined_drift_and_stars_only_a_real_minimum(tmp_path, tiny_kitti_root,
+                                                                                    capsys):
+    root = tiny_kitti_root({"00": 60})
+    results = _write(tmp_path / "short", _gt("00").poses[:60])
+    shifted = _gt("00").poses[:60].copy()
+    shifted[1:, 0, 3] += 0.1
+    other = _write(tmp_path / "other", shifted)
+    assert main(["evaluate", "--estimator", f"file:{results}", "--estimator", f"file:{other}", "--dataset", str(root),
+                 "--sequences", "00", "--out", str(tmp_path / "out"), "--no-plots"]) == 0
+    out = capsys.readouterr().out
+    assert "t_rel —: the drive is shorter than the shortest devkit segment (100 m)" in out
+    assert "lowest t_rel" not in out  # no t_rel at all: nothing is starred, no footnote for a star
