@@ -81,3 +81,31 @@ def test_a_cuda_device_names_the_option_the_user_gave(capsys):
     err = _one_error_line(capsys)
     assert "--param device=cuda: CUDA is not available" in err and "use --param device=cpu" in err
     assert "--device" not in err
+
+
+def test_evaluate_and_report_show_an_overall_bar_that_stays(tmp_path, monkeypatch):
+    """One bar over every (estimator, sequence) run of evaluate, and one over the report's figures,
+    both left on screen when done (``leave=True``); the bars of a run's scans vanish."""
+    import kittiodom.app.evaluation as evaluation
+    import kittiodom.app.report.build as build
+    from kittiodom import progress as real
+
+    bars = []
+
+    def spy(iterable, desc, total=None, unit="it", leave=False):
+        items = list(iterable)
+        bars.append((desc, len(items), leave))
+        return real.progress(items, desc, total, unit, leave)
+
+    monkeypatch.setattr(evaluation, "progress", spy)
+    monkeypatch.setattr(build, "progress", spy)
+    results = tmp_path / "orb"
+    results.mkdir()
+    orb = (KITTI.parent / "trajectories" / "kitti00_orb_slam2.txt").read_bytes()
+    (results / "00.txt").write_bytes(orb)
+    out = tmp_path / "ev"
+    assert main(["evaluate", "--estimator", f"file:{results}", "--estimator", f"file:{results}", "--label", "a",
+                 "--label", "b", "--dataset", str(KITTI), "--sequences", "00", "--out", str(out), "--no-plots"]) == 0
+    assert ("evaluate", 2, True) in bars
+    assert main(["report", str(out), "--out", str(tmp_path / "report")]) == 0
+    assert any(desc == "report figures" and n >= 3 and leave for desc, n, leave in bars)

@@ -38,6 +38,7 @@ from kittiodom.dataset import Sequence
 from kittiodom.errors import InputError, KittiodomError
 from kittiodom.executor import Work, check_workers, results, scheduled
 from kittiodom.parsing import parse_frame_range
+from kittiodom.progress import progress
 from kittiodom.provenance import current_command, header, sha256_file, sha256_json
 from kittiodom.trajectory import Trajectory
 from kittiodom.validate import files_identity
@@ -519,9 +520,10 @@ def _evaluate(request: EvaluateRequest) -> dict[str, dict]:
     cache = EstimateCache(plan_.out, plan_.state_key())
     if request.workers > 1 or request.scheduler is not None:
         _estimate_in_parallel(plan_, cache)  # into the cache, read back below as a resumed run would
-    scored = {m.label: [score(estimate(m, seq, plan_, cache), seq, request.align, request.devkit)
-                        for seq in plan_.sequences]
-              for m in plan_.methods}
+    scored: dict[str, list[Scored]] = {m.label: [] for m in plan_.methods}
+    runs = [(m, seq) for m in plan_.methods for seq in plan_.sequences]
+    for m, seq in progress(runs, "evaluate", unit="run", leave=True) if request.progress else runs:
+        scored[m.label].append(score(estimate(m, seq, plan_, cache), seq, request.align, request.devkit))
     multi = len(plan_.methods) > 1
     with atomic_dir(plan_.out, remove_stale=True) as build:  # under the output lock
         docs = {m.label: write_results(build / m.label if multi else build, m, scored[m.label], plan_)

@@ -39,6 +39,7 @@ from kittiodom.app.report.training import find_training_runs
 from kittiodom.atomic import atomic_dir, claim_output_dir, mark_output_dir, output_lock, write_text
 from kittiodom.errors import InputError
 from kittiodom.estimators.deep.runfolder import RunFolder
+from kittiodom.progress import progress
 from kittiodom.provenance import header
 
 OUTPUT_KIND = "report"
@@ -165,14 +166,15 @@ def _plot_sections(doc, root, results, sequences, colours) -> None:
         ("Frame-to-frame error distribution", "errors_hist", plots.error_histogram,
          "Histograms of RTE and RRE over all frame pairs."),
     ]
-    for title, stem, fn, caption in sections:
-        images = []
-        for s in sequences:
-            rel = f"plots/{s}_{stem}.png"
-            if fn(results, s, colours, root / rel):
-                images.append(Image(rel, f"{title}, sequence {s}", f"{caption} Sequence {s}."))
-        if images:
-            doc.add(Heading(title), *images)
+    images: dict[str, list[Image]] = {title: [] for title, *_ in sections}
+    figures = [(section, s) for section in sections for s in sequences]
+    for (title, stem, fn, caption), s in progress(figures, "report figures", unit="figure", leave=True):
+        rel = f"plots/{s}_{stem}.png"
+        if fn(results, s, colours, root / rel):
+            images[title].append(Image(rel, f"{title}, sequence {s}", f"{caption} Sequence {s}."))
+    for title, shown in images.items():
+        if shown:
+            doc.add(Heading(title), *shown)
 
 
 def _training_section(doc, root, runs: list[RunFolder]) -> None:
