@@ -220,8 +220,9 @@ class FolderDataset:
                 raise InputError(f"'timestamp_unit' must be one of {', '.join(_UNITS)}", self.root / MANIFEST)
             if manifest.get("ground_truth_format", "kitti") not in ("kitti", "tum"):
                 raise InputError("'ground_truth_format' must be 'kitti' or 'tum'", self.root / MANIFEST)
-            if not re.fullmatch(r"[A-Za-z0-9_.+-]+", str(manifest.get("id", "00"))):
-                raise InputError("'id' may hold letters, digits and . _ + - only (it names files)", self.root / MANIFEST)
+            if not re.fullmatch(r"[A-Za-z0-9_.+-]+", str(manifest.get("id", "00"))) or set(str(manifest.get("id"))) == {"."}:
+                raise InputError("'id' may hold letters, digits and . _ + - only, not . or .. alone (it names files)",
+                                 self.root / MANIFEST)
         self.seq = FolderSequence(self.root, manifest)
         if not self.seq.scan_files:
             raise InputError(f"no scans ({', '.join(SCAN_SUFFIXES)}) in the folder", self.seq.velodyne_dir)

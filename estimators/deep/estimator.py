@@ -54,7 +54,7 @@ class DeepConfig:
     inside a sequence, ``[seed, k]`` for a lone pair),
     in one batch, and average their estimates (chordal mean rotation, mean translation). The
     network's cost grows about linearly with it."""
-    threads: int = Field(0, ge=0)
+    threads: int = Field(0, ge=0, le=1024)
     """CPU threads for torch (0: torch's default)."""
     level: Literal["none", "ground"] = "none"
     """``ground``: take roll and pitch from the road planes of the two raw scans

@@ -190,8 +190,9 @@ def plan(request: EvaluateRequest) -> Plan:
     labels = labels_for([spec for spec, _ in request.estimators])
     for i, given in enumerate(request.labels or []):
         if given is not None:
-            if not re.fullmatch(r"[A-Za-z0-9_.+-]+", given):
-                raise InputError(f"--label {given!r}: use letters, digits and . _ + - only (it names a folder)")
+            if not re.fullmatch(r"[A-Za-z0-9_.+-]+", given) or set(given) == {"."}:
+                raise InputError(f"--label {given!r}: use letters, digits and . _ + - only, not . or .. alone "
+                                 "(it names a folder inside --out)")
             labels[i] = given
     if len(set(labels)) != len(labels):
         raise InputError(f"--label: two estimators are called the same ({', '.join(labels)})")

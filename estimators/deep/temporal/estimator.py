@@ -32,7 +32,7 @@ class DeepTemporalConfig:
     """``cpu``, ``cuda`` or ``cuda:N``."""
     seed: int = Field(0, ge=0)
     """Seed of the farthest-point-sampling start points when sampling raw scans."""
-    threads: int = Field(0, ge=0)
+    threads: int = Field(0, ge=0, le=1024)
     """CPU threads for torch (0: torch's default)."""
 
 

@@ -40,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="any model or training parameter (kittiodom train-temporal --help lists the options; "
                              "docs/temporal.md all of them)")
     parser.add_argument("--resume", action="store_true", help="continue the run in TEMPORAL_DIR exactly")
-    parser.add_argument("--threads", type=int, default=None, help="CPU threads for torch")
+    parser.add_argument("--threads", default=None, metavar="N", help="CPU threads for torch (0 to 1024)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -48,7 +48,9 @@ def run(args: argparse.Namespace) -> int:
     from kittiodom.errors import KittiodomError
     from kittiodom.estimators.deep.temporal.config import temporal_configs
     from kittiodom.parsing import parse_key_values
+    from kittiodom.validate import check_number
 
+    threads = None if args.threads is None else check_number("--threads", args.threads, 0, 1024, integer=True)
     values = {**parse_key_values(args.param), "level": args.features}
     values.update({k: getattr(args, k) for k in OPTIONS if getattr(args, k) is not None})
     config, train_config = temporal_configs(values)
@@ -58,8 +60,8 @@ def run(args: argparse.Namespace) -> int:
         raise KittiodomError("kittiodom train-temporal needs PyTorch: pip install 'kittiodom[deep]'") from None
     from kittiodom.estimators.deep.temporal.train import train_temporal
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    if threads:
+        torch.set_num_threads(threads)
     summary = train_temporal(args.base, args.shards, args.out, config, train_config, val_shards=args.val_shards,
                              cache_dir=args.cache, resume=args.resume, show_progress=not args.no_progress,
                              command=getattr(args, "_argv", None))
