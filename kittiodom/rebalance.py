@@ -27,6 +27,9 @@ from kittiodom.transforms import to_vector, translation_norm
 
 RULES = ("two-sided", "upper", "printed")
 
+MAX_MEAN_REPEATS = 100
+"""Most uses of a pair per epoch, on average, that a rebalancing may give (the paper's a = 0.75 gives
+2.2 on KITTI 00–08, a = 0.3 96; a = 0.2 would give 9245, and smaller values overflow)."""
 PAPER_COUNTS = {"rotation": 10000, "translation": 6000, "both": 2000, "identity": 2000}
 """Copies the paper reports adding on sequences 00–08 (approximate figures)."""
 
@@ -137,6 +140,10 @@ def rebalance(
     (mr, sr), (mt, st) = stats
     nr = copies(rot, mr, sr, config.a, config.D, config.rule)
     nt = copies(trans, mt, st, config.a, config.D, config.rule)
+    uses = len(T) + float(nr.astype(np.float64).sum()) + float(nt.astype(np.float64).sum())
+    if len(T) and uses > MAX_MEAN_REPEATS * len(T):
+        raise InputError(f"rebalancing with a={config.a:g}, D={config.D:g} would use each pair {uses / len(T):.3g} "
+                         f"times an epoch on average (at most {MAX_MEAN_REPEATS}): raise --a or --D")
     rng = np.random.default_rng([int(seed), 0x1D])
     identity = rng.random(len(T)) < config.identity_probability
     return Rebalancing(nr, nt, (nr > 0) & (nt > 0), identity, (mr, sr), (mt, st))

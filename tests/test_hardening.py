@@ -53,3 +53,14 @@ def test_thread_counts_are_bounded(tmp_path, capsys):
     assert main(["train-temporal", "--from", "pretrained", "--features", "fclf", "--shards", str(tmp_path),
                  "--out", str(tmp_path / "t"), "--threads", "-1"]) == 2
     assert "--threads" in _one_error_line(capsys)
+
+
+@pytest.mark.parametrize("a", ["1e-300", "0.05"])
+def test_a_rebalancing_that_would_explode_is_refused(tmp_path, capsys, a):
+    """On the real ground truth of 00–08: --a 1e-300 gave 5.8e17 repeats of a pair, --a 0.05 1e9 pairs an epoch."""
+    argv = ["prepare", "--dataset", str(KITTI), "--sequences", "00-08", "--out", str(tmp_path / "p"), "--dry-run",
+            "--augment"]
+    assert main([*argv, "--a", a]) == 2
+    err = _one_error_line(capsys)
+    assert "at most 100" in err and "raise --a or --D" in err
+    assert main([*argv, "--a", "0.3"]) == 0  # 96 uses a pair: heavy, but allowed
