@@ -112,6 +112,8 @@ def time_span_pitfalls(association: dict | None) -> list[Pitfall]:
     """``other-time-span`` when a TUM estimate's poses left frames unmatched at either end."""
     if not association or not association.get("unmatched"):
         return []
+    first = (association.get("unmatched_times") or [None])[0]
+    at = f" (first at {first:.6f} s)" if first is not None else ""
     return [Pitfall("other-time-span", f"{association['unmatched']} of {association['poses']} poses match no "
-                    f"frame within {association['tolerance_s']:g} s",
+                    f"frame within {association['tolerance_s']:g} s{at}; they are not scored",
                     "check the timestamps' origin and unit (seconds from the first scan, as times.txt)")]

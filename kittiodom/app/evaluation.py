@@ -263,10 +263,6 @@ def estimate(method: Method, seq: Sequence, plan_: Plan, cache: EstimateCache) -
             if np.count_nonzero(keep) < 2:
                 raise InputError(f"fewer than two poses in frames {plan_.request.frames}", source)
             traj = Trajectory(traj.poses[keep], traj.frames[keep])
-        if association and association["unmatched"]:
-            print(f"warning: {source}: {association['unmatched']} of {association['poses']} poses match no frame "
-                  f"within {association['tolerance_s']:g} s (first at {association['unmatched_times'][0]:.6f} s); "
-                  "they are not scored", file=sys.stderr)
         return Estimate(traj, source_file=source, association=association)
     if not seq.has_scans:
         raise InputError(f"sequence {seq.id} has no scans for estimator {method.label!r}", seq.velodyne_dir)
@@ -338,10 +334,11 @@ def pitfalls_of(estimate_: Estimate, seq: Sequence, values: dict[str, Any]) -> l
 
     est = estimate_.trajectory
     if not values.get("ground_truth"):
-        if isinstance(seq, FolderSequence):
-            return []
-        return pitfalls.missing_ground_truth_pitfalls(seq.id, seq.poses_file)
-    found = pitfalls.frame_pitfalls(est, seq.ground_truth) + pitfalls.short_drive_pitfalls(values["path_length_m"])
+        found = pitfalls.time_span_pitfalls(estimate_.association)
+        return found if isinstance(seq, FolderSequence) else found + pitfalls.missing_ground_truth_pitfalls(
+            seq.id, seq.poses_file)
+    found = (pitfalls.time_span_pitfalls(estimate_.association) + pitfalls.frame_pitfalls(est, seq.ground_truth)
+             + pitfalls.short_drive_pitfalls(values["path_length_m"]))
     if estimate_.source_file is not None:
         found += pitfalls.rotation_pitfalls(est)
     return found
