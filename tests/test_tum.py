@@ -152,6 +152,7 @@ def test_jittered_missing_unsorted_and_stray_poses(tmp_path, root_00, capsys):
     got = _metrics(tmp_path / "o")
     assert got["association"]["unmatched"] == 5 and got["association"]["matched"] == 3000
     assert got["association"]["max_time_diff_s"] <= 0.004 + 1e-12
+    assert [w["code"] for w in got["warnings"]] == ["other-time-span"]
     kitti.write_poses(tmp_path / "sparse" / "00.txt", kitti.Trajectory(poses[keep], keep))
     assert _evaluate(tmp_path / "sparse", root_00, tmp_path / "ref") == 0
     ref = _metrics(tmp_path / "ref")
