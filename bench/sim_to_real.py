@@ -1,6 +1,6 @@
 """What a model trained on simulated scans does on real ones (sim-to-real), as figures.
 
-    python bench/sim_to_real.py [--model deep:pretrained] [--unidentified ../shared/data/scans_unidentified/patchworkpp_hdl64]
+    python bench/sim_to_real.py [--model deep:pretrained] [--unidentified DIR_OF_REAL_CONSECUTIVE_SCANS]
 
 1. The two real KITTI 00 pairs of ``tests/data`` (94→95, 198→199), with ground truth: RTE / RRE
    of the model, the model with the sampling ensemble (``samples=8``), both with the road planes'

@@ -10,7 +10,7 @@ label ``T_{i,i+1}`` of ``docs/conventions.md``.
 What an estimator can do is declared, not probed: ``pairwise = True`` (the default) means
 :meth:`Estimator.register` aligns two independent scans and the default :meth:`Estimator.step`
 registers consecutive scans pairwise; ``pairwise = False`` marks a sequence pipeline (a map, a
-motion model: KISS-ICP) that overrides :meth:`Estimator.step` and :meth:`Estimator.reset` and
+motion model: GenZ-ICP, KISS-SLAM, the temporal model) that overrides :meth:`Estimator.step` and :meth:`Estimator.reset` and
 cannot register two independent scans.
 
 A :class:`TrajectorySource` is not an estimator: it reads trajectories that already exist

@@ -1,8 +1,8 @@
 """End to end on a simulated sequence along the real trajectory of KITTI 00: kiss-icp, icp and the
 constant-velocity floor compared by ``kittiodom evaluate``.
 
-CI runs a shorter variant (200 frames, 1000 azimuth steps, about a minute on 2 cores). The issue's
-figures come from the full variant, 300 frames at the simulator's default resolution::
+CI runs a shorter variant (200 frames, 1000 azimuth steps, about a minute on 2 cores). The
+figures in docs/experiments come from the full variant, 300 frames at the simulator's default resolution::
 
     KITTIODOM_SIM_FRAMES=300 KITTIODOM_SIM_AZIMUTH=2000 pytest tests/test_estimators_sim.py
 """

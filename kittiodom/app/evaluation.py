@@ -328,7 +328,7 @@ def score(estimate_: Estimate, seq: Sequence, align: str, devkit: str = "float64
 
 
 def pitfalls_of(estimate_: Estimate, seq: Sequence, values: dict[str, Any]) -> list:
-    """The :mod:`kittiodom.eval.pitfalls` that one scored estimate raises (README, "Warnings")."""
+    """The :mod:`kittiodom.eval.pitfalls` that one scored estimate raises (docs/interop.md, "Warnings")."""
     from kittiodom.eval import pitfalls
     from kittiodom.folder_dataset import FolderSequence
 

@@ -2,8 +2,8 @@
 
 ``T`` (4x4, in the scans' frame) maps SOURCE points onto TARGET: ``x_target = T · x_source``.
 For KITTI frames i → i+1 that is the label ``T_{i,i+1}`` (the inverse of the ego-motion).
-Sequence pipelines (``pairwise = False``, e.g. ``kiss-icp``) and trajectory sources (``file``)
-are refused with the reason.
+Sequence pipelines (``pairwise = False``, e.g. ``genz-icp``, ``deep-temporal``) and trajectory sources
+(``file``) are refused with the reason.
 """
 
 from __future__ import annotations
