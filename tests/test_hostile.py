@@ -1,4 +1,4 @@
-"""Hostile input through every command (issue #14): each bad input gives exit != 0 and one line on
+"""Hostile input through every command: each bad input gives exit != 0 and one line on
 stderr without a traceback, deletes or changes nothing it did not write, and leaves nothing partial.
 
 The inputs are a tiny simulated sequence, its shards, a trained tiny run and an evaluation, built
