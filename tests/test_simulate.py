@@ -79,7 +79,7 @@ def test_rerun_is_a_no_op_and_resume_rewrites_only_missing(small, tmp_path):
     after = _files(out)
     unchanged = [k for k in before if "000002" not in k and "000004" not in k and "simulation.json" not in k]
     assert all(after[k] == before[k] for k in unchanged)
-    assert not (velo / ".000003.bin.tmp-x").exists()  # a killed run's leftover is removed (#14)
+    assert not (velo / ".000003.bin.tmp-x").exists()  # a killed run's leftover is removed
 
 
 def test_output_folder_is_marked_and_an_unmarked_or_older_one_is_refused(small, tmp_path):
