@@ -69,7 +69,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="OUT_DIR",
         help="output folder (replaced if it holds an earlier evaluation)",
     )
-    p.add_argument("--frames", metavar="A:B", help="only frames A..B-1 of each sequence (scan estimators)")
+    p.add_argument("--frames", metavar="A:B", help="only frames A..B-1 of each sequence (the scans run, or a file: estimate's "
+                   "poses scored)")
     p.add_argument("--keep-going", action="store_true", help="record failed frames and go on instead of stopping")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--quiet", action="store_true", help="no progress bars")

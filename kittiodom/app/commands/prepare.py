@@ -23,7 +23,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--train-sequences", default="00-08", help="sequences rebalanced by --augment and used for statistics (00-08)"
     )
-    parser.add_argument("--a", type=float, default=0.75, help="rebalancing ratio a (default 0.75)")
+    parser.add_argument("--a", type=float, default=0.75, help="rebalancing ratio a (default 0.75; refused when a pair "
+                        "would be used over 100 times an epoch on average)")
     parser.add_argument("--D", type=float, default=4.0, help="rebalancing divisor D (default 4, the paper's)")
     parser.add_argument("--identity-probability", type=float, default=0.1, help="share of identity pairs (0.1)")
     parser.add_argument(
