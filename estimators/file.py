@@ -128,11 +128,12 @@ class FileTrajectorySource(TrajectorySource):
         self.formats[sequence.id] = fmt
         if fmt == "kitti":
             traj = kitti.read_poses(path)
+            if traj.is_dense:  # a scan folder's file of one pose per scan holds the scans' frames
+                traj = Trajectory(traj.poses, sequence.line_frames(len(traj)))
         else:
-            times = sequence.times
-            if len(times) != len(sequence):
-                raise InputError(f"{len(times)} timestamps for {len(sequence)} frames", sequence.times_file)
+            frames, times = sequence.timed_frames()
             traj, report = tum.to_trajectory(tum.read_tum(path), times, self.config.max_time_diff, path)
+            traj = Trajectory(traj.poses, frames[traj.frames])
             self.associations[sequence.id] = report
         if self.config.frame == "velodyne":
             Tr = sequence.Tr

@@ -39,8 +39,10 @@ class RunResult:
     failures: list[dict] = field(default_factory=list)
     """``{"frame": i, "stage": "load" | "estimate", "error": "..."}`` per affected frame."""
     gaps: list[dict] = field(default_factory=list)
-    """``{"after": i, "frame": j}`` where the scans skip frames; the motion across the gap is the
-    last estimated one repeated ``j − i`` times (constant velocity), and the estimator restarts."""
+    """``{"after": i, "frame": j}`` where the scans skip frames: the pair (i, j) is never registered and
+    the estimator restarts at j. The trajectory bridges the gap by repeating the last motion ``j − i``
+    times (so that it stays one file); scores treat each unbroken piece on its own
+    (:func:`kittiodom.eval.metrics.evaluate_sequence` ``breaks``)."""
 
 
 def check_transform(T: object) -> np.ndarray:

@@ -1,9 +1,11 @@
 """All metrics of one sequence: KITTI drift, ATE, RTE/RRE.
 
-Inputs are camera-0 trajectories. The ground truth is dense (frames 0..N-1); the estimate may
-cover a subset of its frames (13-column files), in which case drift uses the segments whose ends
-both have an estimate, RTE/RRE the pairs of adjacent frames, ATE the common frames, and the path
-length the ground truth from the first estimated frame to the last.
+Inputs are camera-0 trajectories. The ground truth is dense (frames 0..N-1), or sparse with the
+estimate scored piece by piece between its holes. The estimate may cover a subset of its frames
+(13-column files), in which case drift uses the segments whose ends both have an estimate,
+RTE/RRE the pairs of adjacent frames, ATE the common frames, and the path length the ground truth
+from the first estimated frame to the last. Where the scans skip frames (``breaks``: nothing was
+registered across), each unbroken piece is scored on its own and the results pooled.
 
 The drift (t_rel, r_rel) keeps the devkit's own arithmetic on the poses as read; ATE and RTE/RRE
 are computed on true rotations (:func:`kittiodom.transforms.nearest_rigid`), so that rounded pose
@@ -12,14 +14,14 @@ files score as their unrounded originals.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from kittiodom.eval.align import align
 from kittiodom.eval.ate import ate_rmse
 from kittiodom.eval.devkit32 import segment_errors32
-from kittiodom.eval.drift import LENGTHS, Segments, segment_errors
+from kittiodom.eval.drift import LENGTHS, Segments, pool, segment_errors
 from kittiodom.eval.rpe import frame_errors
 from kittiodom.trajectory import Trajectory
 from kittiodom.transforms import nearest_rigid
@@ -52,16 +54,94 @@ def evaluate_sequence(
     alignment: str = "none",
     lengths: tuple[float, ...] = LENGTHS,
     devkit: str = "float64",
+    breaks: tuple[int, ...] | list[int] | np.ndarray = (),
 ) -> SequenceMetrics:
     """Score ``est`` against ``gt`` (camera-0 poses) after ``alignment`` (see :mod:`kittiodom.eval.align`).
 
     ``devkit`` picks the drift arithmetic: ``float64`` (the devkit's definition, default) or
     ``float32`` (the official binary's, :mod:`kittiodom.eval.devkit32`); other metrics are float64.
+
+    ``breaks`` are frames that start a new piece of the estimate (the scans skip frames before them:
+    nothing was registered across). The estimate is then scored piece by piece, as are the pieces
+    between the holes of a sparse ``gt`` (a scan folder's per-scan ground truth): each piece is
+    aligned and anchored on its own; drift segments, RTE/RRE pairs and the path length lie within
+    one piece; ``ate_m`` is the RMSE over all pieces' frames. One-frame pieces score nothing.
     """
     if devkit not in DEVKIT_MODES:
         raise ValueError(f"unknown devkit arithmetic {devkit!r}; choose one of {', '.join(DEVKIT_MODES)}")
+    cuts = _piece_starts(gt, est, breaks)
+    if len(cuts) or not gt.is_dense:
+        return _evaluate_pieces(gt, est, alignment, lengths, devkit, cuts)
+    return _evaluate_whole(gt, est, alignment, lengths, devkit)
+
+
+def _piece_starts(gt: Trajectory, est: Trajectory, breaks) -> np.ndarray:
+    """Indices k into ``est.frames`` where a piece starts (k ≥ 1): a break, or a hole in ``gt`` between
+    frames k-1 and k."""
+    frames = est.frames
+    if len(frames) < 2:
+        raise ValueError("an estimate needs at least two frames")
+    at = np.searchsorted(gt.frames, frames)
+    inside = at < len(gt.frames)
+    if not inside.all() or np.any(gt.frames[at[inside]] != frames[inside]):
+        lacking = frames[~inside] if not inside.all() else frames[inside][gt.frames[at[inside]] != frames[inside]]
+        raise ValueError(f"estimate has frame {int(lacking[0])} but the ground truth has no pose for it")
+    cut = np.isin(frames[1:], np.asarray(breaks, dtype=np.int64))
     if not gt.is_dense:
-        raise ValueError("ground truth must hold frames 0..N-1")
+        cut |= np.diff(at) != np.diff(frames)
+    return np.flatnonzero(cut) + 1
+
+
+def _evaluate_pieces(gt: Trajectory, est: Trajectory, alignment: str, lengths: tuple[float, ...], devkit: str,
+                     cuts: np.ndarray) -> SequenceMetrics:
+    at = np.searchsorted(gt.frames, est.frames)
+    world = np.linalg.inv(gt.poses[at[0]])
+    parts: list[tuple[int, SequenceMetrics]] = []
+    for idx in np.split(np.arange(len(est.frames)), cuts):
+        if len(idx) < 2:
+            continue
+        first = int(est.frames[idx[0]])
+        local_gt = Trajectory.dense(gt.poses[at[idx[0]]:at[idx[-1]] + 1])
+        local_est = Trajectory(est.poses[idx], est.frames[idx] - first)
+        parts.append((first, _evaluate_whole(local_gt, local_est, alignment, lengths, devkit)))
+    if not parts:
+        raise ValueError("no two consecutive frames to score: every piece between the gaps holds one frame")
+    segments = pool([replace(m.segments, first_frame=m.segments.first_frame + first) for first, m in parts])
+    rte = np.concatenate([m.rte_m for _, m in parts])
+    rre = np.concatenate([m.rre_deg for _, m in parts])
+    frames = np.concatenate([m.gt_aligned.frames + first for first, m in parts])
+    sq = sum(m.values["ate_m"] ** 2 * m.values["frames"] for _, m in parts)
+
+    def placed(first: int, poses: np.ndarray) -> np.ndarray:  # a piece drawn where its ground truth starts
+        return world @ gt.poses[np.searchsorted(gt.frames, first)] @ poses
+
+    values = {
+        "t_rel_pct": segments.t_rel_pct,
+        "r_rel_deg_per_100m": segments.r_rel_deg_per_100m,
+        "ate_m": float(np.sqrt(sq / len(frames))),
+        "rte_m": float(rte.mean()) if len(rte) else float("nan"),
+        "rte_rmse_m": float(np.sqrt((rte**2).mean())) if len(rte) else float("nan"),
+        "rre_deg": float(rre.mean()) if len(rre) else float("nan"),
+        "rre_rmse_deg": float(np.sqrt((rre**2).mean())) if len(rre) else float("nan"),
+        "frames": int(len(frames)),
+        "segments": int(len(segments)),
+        "path_length_m": float(sum(m.values["path_length_m"] for _, m in parts)),
+        "pieces": len(parts),
+    }
+    return SequenceMetrics(
+        values,
+        segments,
+        np.concatenate([m.pair_frames + first for first, m in parts]),
+        rte,
+        rre,
+        Trajectory(np.concatenate([placed(f, m.gt_aligned.poses) for f, m in parts]), frames),
+        Trajectory(np.concatenate([placed(f, m.est_aligned.poses) for f, m in parts]), frames),
+        {**parts[0][1].alignment, "pieces": [m.alignment for _, m in parts]},
+    )
+
+
+def _evaluate_whole(gt: Trajectory, est: Trajectory, alignment: str, lengths: tuple[float, ...],
+                    devkit: str) -> SequenceMetrics:
     n = len(gt)
     frames = est.frames
     if len(frames) < 2:

@@ -11,6 +11,7 @@ them changes a figure: they say when a figure is likely meaningless.
   ``t_rel`` / ``r_rel`` are undefined.
 - ``no-ground-truth``: a KITTI sequence with public ground truth (00–10) scored without it.
 - ``other-time-span``: a TUM estimate whose timestamps cover a different span than the frames.
+- ``gaps``: the scans skip frames, so the run was scored as separate pieces.
 """
 
 from __future__ import annotations
@@ -67,7 +68,11 @@ def forward_axis(poses: np.ndarray) -> int | None:
 def frame_pitfalls(est: Trajectory, gt: Trajectory) -> list[Pitfall]:
     """``lidar-frame`` or ``camera-frame`` when estimate and ground truth move along different axes."""
     est_axis = forward_axis(est.poses)
-    gt_axis = forward_axis(gt.poses[est.frames] if len(gt) > int(est.frames[-1]) else gt.poses)
+    try:
+        gt_poses = gt.select(est.frames).poses
+    except KeyError:
+        gt_poses = gt.poses
+    gt_axis = forward_axis(gt_poses)
     if est_axis is None or gt_axis is None or est_axis == gt_axis:
         return []
     found = f"the estimate moves forward along {AXES[est_axis]}, the ground truth along {AXES[gt_axis]}"
@@ -117,3 +122,14 @@ def time_span_pitfalls(association: dict | None) -> list[Pitfall]:
     return [Pitfall("other-time-span", f"{association['unmatched']} of {association['poses']} poses match no "
                     f"frame within {association['tolerance_s']:g} s{at}; they are not scored",
                     "check the timestamps' origin and unit (seconds from the first scan, as times.txt)")]
+
+
+def gap_pitfalls(gaps: list[dict]) -> list[Pitfall]:
+    """``gaps`` when the scans skip frames (``{"after": i, "frame": j}`` each): nothing was registered
+    across, and each unbroken piece was scored on its own."""
+    if not gaps:
+        return []
+    shown = ", ".join(f"{g['after']}→{g['frame']}" for g in gaps[:3]) + (" …" if len(gaps) > 3 else "")
+    return [Pitfall("gaps", f"the scans skip frames at {len(gaps)} place{'s' * (len(gaps) > 1)} ({shown}): "
+                    f"scored as {len(gaps) + 1} pieces, {len(gaps)} pair{'s' * (len(gaps) > 1)} across not registered",
+                    "add the missing scans if they were lost; nothing to do if the subset is intended")]

@@ -121,6 +121,16 @@ class Sequence:
             return kitti.read_times(self.times_file)
         return np.arange(len(self)) * 0.1
 
+    def timed_frames(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(frames, times)``: every frame and its time (what TUM stamps are matched to); one time per frame."""
+        if len(self.times) != len(self):
+            raise InputError(f"{len(self.times)} timestamps for {len(self)} frames", self.times_file)
+        return np.arange(len(self.times), dtype=np.int64), self.times
+
+    def line_frames(self, lines: int) -> np.ndarray:
+        """The frames a per-line file (KITTI poses) of ``lines`` lines describes: line i is frame i."""
+        return np.arange(lines, dtype=np.int64)
+
     def __len__(self) -> int:
         """Number of frames: from the ground truth, else from the scans."""
         if self.has_poses:

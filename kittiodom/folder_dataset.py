@@ -4,8 +4,9 @@
 
     PATH/                       scans here, or in PATH/scans/ or PATH/velodyne/ (first with any)
       *.bin | *.pcd | *.ply     one scan a file (.bin as KITTI: float32 x y z reflectance)
-      times.txt                 optional: one time in seconds per scan, in scan order
-      poses.txt                 optional ground truth, KITTI format: one pose per scan, in scan order
+      times.txt                 optional: times in seconds, one per scan or one per frame number
+      poses.txt                 optional ground truth, KITTI format: one pose per scan in scan order,
+                                or one per frame number (line i: frame i)
       poses.tum                 optional ground truth, TUM format (also groundtruth.txt): matched
                                 to the scans by time within ``max_time_diff`` seconds
       calib.txt                 optional: a KITTI ``Tr:`` line (scan frame → pose frame); default
@@ -16,12 +17,17 @@
                                  "ground_truth": "poses.txt", "ground_truth_format": "kitti" | "tum",
                                  "max_time_diff": 0.01}
 
-Scans are frames 0..N-1 in the order of their file names (``sort: name``, default) or of the
-timestamps their names spell (``sort: timestamp``, e.g. ``1317384506.123.pcd`` or
+Frame numbers: scans whose names are whole numbers (``000094.bin``, ``95.pcd``) keep them as
+their frame numbers, so missing numbers are gaps (``evaluate`` never registers across one);
+other names make frames 0..N-1 in name order (``sort: name``, default) or in the order of the
+timestamps the names spell (``sort: timestamp``, e.g. ``1317384506.123.pcd`` or
 ``1564718063503232284.pcd`` with ``timestamp_unit: ns``; these are then the scan times).
-Scan times: ``times.txt``, else the name timestamps, else 0.1 s apart. Everything is read on
-first use, like :class:`kittiodom.dataset.Sequence`, whose interface :class:`FolderSequence`
-keeps, so ``evaluate`` and ``prepare`` take either.
+A per-line file (``times.txt``, a KITTI ``poses.txt``, a KITTI estimate) holding exactly one line
+per scan gives the scans' values in scan order; any other length is indexed by frame number,
+line i for frame i, as in the KITTI layout (:meth:`FolderSequence.line_frames`).
+Scan times: ``times.txt``, else the name timestamps, else 0.1 s per frame number. Everything is
+read on first use, like :class:`kittiodom.dataset.Sequence`, whose interface
+:class:`FolderSequence` keeps, so ``evaluate`` and ``prepare`` take either.
 """
 
 from __future__ import annotations
@@ -132,7 +138,7 @@ class FolderSequence(Sequence):
 
     @functools.cached_property
     def scan_files(self) -> list[Path]:
-        """The scan files, frame 0 first."""
+        """The scan files, in frame order."""
         if not self.velodyne_dir.is_dir():
             raise InputError("scan folder not found", self.velodyne_dir)
         files = [p for p in self.velodyne_dir.iterdir() if p.suffix.lower() in SCAN_SUFFIXES and p.is_file()]
@@ -141,54 +147,102 @@ class FolderSequence(Sequence):
             if bad:
                 raise InputError(f"sort 'timestamp': scan name {bad[0]!r} is not a timestamp", self.velodyne_dir)
             files.sort(key=lambda p: (_stamp(p.stem), p.name))
+        elif files and all(p.stem.isdigit() for p in files):
+            files.sort(key=lambda p: (int(p.stem), p.name))
+            same = [(a.name, b.name) for a, b in zip(files[:-1], files[1:], strict=True) if int(a.stem) == int(b.stem)]
+            if same:
+                raise InputError(f"scans {same[0][0]} and {same[0][1]} name the same frame number", self.velodyne_dir)
         else:
             files.sort(key=lambda p: p.name)
         return files
 
     @functools.cached_property
+    def numbered(self) -> bool:
+        """True when the scans' names are their frame numbers (every name a whole number, ``sort: name``)."""
+        return (self.manifest.get("sort", "name") == "name" and bool(self.scan_files)
+                and all(p.stem.isdigit() for p in self.scan_files))
+
+    @functools.cached_property
     def scan_frames(self) -> np.ndarray:
+        """Frame number of each scan, sorted: the numbers of the names (:attr:`numbered`), else 0..N-1."""
+        if self.numbered:
+            return np.array([int(p.stem) for p in self.scan_files], dtype=np.int64)
         return np.arange(len(self.scan_files), dtype=np.int64)
 
+    @functools.cached_property
+    def _files_by_frame(self) -> dict[int, Path]:
+        return dict(zip((int(f) for f in self.scan_frames), self.scan_files, strict=True))
+
     def __len__(self) -> int:
-        return len(self.scan_files)
+        """Frames 0 through the last scan's frame number (the scans themselves when not numbered)."""
+        return int(self.scan_frames[-1]) + 1 if len(self.scan_frames) else 0
+
+    def line_frames(self, lines: int) -> np.ndarray:
+        """The frames a per-line file of ``lines`` lines describes: the scans in order when it has one
+        line per scan, else frames 0..lines-1 (line i: frame i, as in the KITTI layout)."""
+        if lines == len(self.scan_frames):
+            return self.scan_frames
+        return np.arange(lines, dtype=np.int64)
 
     def scan_file(self, frame: int) -> Path:
-        return self.scan_files[int(frame)]
+        found = self._files_by_frame.get(int(frame))
+        return found if found is not None else self.velodyne_dir / f"{int(frame):06d}.bin"
 
     def scan(self, frame: int, mmap: bool = False) -> np.ndarray:
         """Scan of ``frame`` as (N, 4) float32 ``x y z reflectance`` (scanner frame)."""
+        if int(frame) not in self._files_by_frame:
+            raise InputError(f"no scan of frame {int(frame)} in the folder", self.velodyne_dir)
         return read_points(self.scan_file(frame))
 
     @functools.cached_property
     def times(self) -> np.ndarray:
-        """Scan times in seconds: ``times.txt``, the name timestamps (``sort: timestamp``), or 0.1 s apart."""
+        """Scan times in seconds indexed by frame number (NaN for frames without a scan or a time):
+        ``times.txt``, the name timestamps (``sort: timestamp``), or 0.1 s per frame number."""
         if self.times_file.is_file():
             times = kitti.read_times(self.times_file)
-            if len(times) != len(self):
-                raise InputError(f"{len(times)} timestamps for {len(self)} scans", self.times_file)
+            if len(times) == len(self.scan_frames):
+                out = np.full(len(self), np.nan)
+                out[self.scan_frames] = times
+                return out
+            if len(times) < len(self):
+                raise InputError(f"{len(times)} timestamps: neither one per scan ({len(self.scan_frames)}) nor one "
+                                 f"per frame up to the last scan's frame {len(self) - 1}", self.times_file)
             return times
         if self.manifest.get("sort", "name") == "timestamp":
             unit = _UNITS[self.manifest.get("timestamp_unit", "s")]
             return np.array([_stamp(p.stem) for p in self.scan_files]) * unit
         return np.arange(len(self)) * 0.1
 
+    def timed_frames(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(frames, times)`` of the scans: what a TUM trajectory's stamps are matched to."""
+        return self.scan_frames, self.times[self.scan_frames]
+
     @functools.cached_property
     def ground_truth(self) -> Trajectory:
-        """Ground-truth poses of every scan, frames 0..N-1 (KITTI: by line; TUM: by time)."""
+        """Ground-truth poses of the scans' frames (KITTI: by line, :meth:`line_frames`; TUM: by time).
+
+        Sparse (the scans' frames only) when the file has one pose per scan and the scans skip numbers.
+        """
         if not self.has_poses:
             raise InputError(f"sequence {self.id} has no ground truth", self.poses_file)
         if self.gt_format == "kitti":
             traj = kitti.read_poses(self.poses_file)
-            if not traj.is_dense or len(traj) != len(self):
-                raise InputError(f"ground truth has {len(traj)} poses for {len(self)} scans", self.poses_file)
+            if traj.is_dense:
+                traj = Trajectory(traj.poses, self.line_frames(len(traj)))
+            missing = np.setdiff1d(self.scan_frames, traj.frames)
+            if len(missing):
+                raise InputError(f"ground truth has {len(traj)} poses for {len(self.scan_frames)} scans, none for "
+                                 f"frame {int(missing[0])} ({self.scan_file(missing[0]).name}): give one pose per scan, "
+                                 "or one per frame number", self.poses_file)
             return traj
-        traj, self.association = tum.to_trajectory(tum.read_tum(self.poses_file), self.times, self.max_time_diff,
+        frames, times = self.timed_frames()
+        traj, self.association = tum.to_trajectory(tum.read_tum(self.poses_file), times, self.max_time_diff,
                                                    self.poses_file, min_share=0.0)
-        if len(traj) != len(self):
-            missing = sorted(set(range(len(self))) - {int(f) for f in traj.frames})
-            raise InputError(f"no ground-truth pose within {self.max_time_diff:g} s of {len(missing)} of {len(self)} "
-                             f"scans (first: {self.scan_file(missing[0]).name})", self.poses_file)
-        return traj
+        if len(traj) != len(frames):
+            missing = sorted(set(range(len(frames))) - {int(f) for f in traj.frames})
+            raise InputError(f"no ground-truth pose within {self.max_time_diff:g} s of {len(missing)} of {len(frames)} "
+                             f"scans (first: {self.scan_files[missing[0]].name})", self.poses_file)
+        return Trajectory(traj.poses, frames[traj.frames])
 
     @functools.cached_property
     def Tr(self) -> np.ndarray:

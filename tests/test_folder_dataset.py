@@ -78,12 +78,12 @@ def test_folder_gives_the_kitti_layout_trajectory(tmp_path, kitti_run, suffix):
     assert _evaluate(f"folder:{folder}", out, "--save-format", "kitti", "tum") == 0
     ours = kitti.read_poses(out / "00.txt")
     ref = kitti.read_poses(kitti_run / "00.txt")
-    np.testing.assert_array_equal(ours.frames, [0, 1])
+    np.testing.assert_array_equal(ours.frames, [94, 95])  # the frame numbers of the scans' names
     np.testing.assert_array_equal(ours.poses, ref.poses)  # the same points give the same ICP result, bit for bit
     m, r = (json.loads((o / "metrics.json").read_text())["sequences"]["00"] for o in (out, kitti_run))
     for key in ("rte_m", "rre_deg", "ate_m"):
         assert m[key] == r[key], key
-    assert tum.read_tum(out / "00.tum").times.tolist() == [0.0, 0.1]  # no times.txt: 0.1 s apart
+    np.testing.assert_allclose(tum.read_tum(out / "00.tum").times, [9.4, 9.5])  # no times.txt: 0.1 s a frame
     run = json.loads((out / "run.json").read_text())
     assert run["dataset"]["sequences"]["00"]["frames"] == 2
     assert run["dataset"]["root"] == f"folder:{folder.resolve()}"
@@ -180,7 +180,7 @@ def test_prepare_a_pcd_folder(tmp_path):
     ds = ShardDataset(out)
     assert len(ds) == 1
     pair = ds.pair(0)
-    assert (pair.sequence, pair.source_frame, pair.target_frame) == ("00", 0, 1)
+    assert (pair.sequence, pair.source_frame, pair.target_frame) == ("00", 94, 95)
     np.testing.assert_allclose(pair.T, KittiOdometry(KITTI)["00"].labels("velodyne")[94], atol=1e-9)
     assert pair.source_nonground.shape == (4000, 3)
     assert ds.manifest["dataset"] == f"folder:{folder.resolve()}"

@@ -125,6 +125,9 @@ class Estimate:
     """The trajectory file read (trajectory sources only)."""
     association: dict | None = None
     """How the poses of a TUM file were matched to frames (:func:`kittiodom.tum.to_trajectory`)."""
+    gaps: list[dict] = field(default_factory=list)
+    """``{"after": i, "frame": j}`` where the scans skip frames (:attr:`kittiodom.estimators.runner.RunResult.gaps`):
+    each unbroken piece is scored on its own."""
 
 
 @dataclass
@@ -234,13 +237,14 @@ class EstimateCache:
         if inputs is not None and meta.get("inputs") != inputs:
             return None
         timings = np.array(meta["timings"]) if meta.get("timings") is not None else None
-        return Estimate(kitti.read_poses(traj_file), timings, meta["failures"])
+        return Estimate(kitti.read_poses(traj_file), timings, meta["failures"], gaps=meta.get("gaps", []))
 
-    def put(self, label: str, seq: str, estimate: Estimate, gaps: list[dict], inputs: str | None = None) -> Estimate:
+    def put(self, label: str, seq: str, estimate: Estimate, inputs: str | None = None) -> Estimate:
         traj_file, meta_file = self._paths(label, seq)
         kitti.write_poses(traj_file, estimate.trajectory, with_index=True)
         timings = None if estimate.timings is None else estimate.timings.tolist()
-        write_json(meta_file, {"timings": timings, "failures": estimate.failures, "gaps": gaps, "inputs": inputs})
+        write_json(meta_file, {"timings": timings, "failures": estimate.failures, "gaps": estimate.gaps,
+                               "inputs": inputs})
         return self.get(label, seq, inputs)  # exactly what a resumed run reads back
 
     def remove(self) -> None:
@@ -255,7 +259,7 @@ def estimate(method: Method, seq: Sequence, plan_: Plan, cache: EstimateCache) -
         traj = method.producer.trajectory(seq)
         association = getattr(method.producer, "associations", {}).get(seq.id)
         source = method.producer.trajectory_file(seq.id)
-        if seq.has_poses and traj.is_dense and len(traj) != len(seq.ground_truth):
+        if seq.has_poses and traj.is_dense and seq.ground_truth.is_dense and len(traj) != len(seq.ground_truth):
             raise InputError(f"estimate has {len(traj)} poses but the ground truth {seq.poses_file} has "
                              f"{len(seq.ground_truth)}", source)
         if plan_.frames is not None:  # --frames scores a file's poses of those frames only
@@ -279,7 +283,8 @@ def estimate(method: Method, seq: Sequence, plan_: Plan, cache: EstimateCache) -
     result = run_sequence(method.producer, seq, sel, keep_going=plan_.request.keep_going,
                           show_progress=plan_.request.progress)
     timings = np.stack([result.trajectory.frames, result.step_seconds, result.load_seconds], axis=1)
-    return cache.put(method.label, seq.id, Estimate(result.trajectory, timings, result.failures), result.gaps, inputs)
+    return cache.put(method.label, seq.id, Estimate(result.trajectory, timings, result.failures, gaps=result.gaps),
+                     inputs)
 
 
 # --- 3. score -------------------------------------------------------------------------------
@@ -288,7 +293,7 @@ def estimate(method: Method, seq: Sequence, plan_: Plan, cache: EstimateCache) -
 def _check_estimate(est: Trajectory, seq: Sequence, source: Path | None) -> None:
     gt = seq.ground_truth
     where = source if source is not None else seq.poses_file
-    if len(est) and est.frames[-1] >= len(gt):
+    if len(est) and est.frames[-1] > gt.frames[-1]:
         raise InputError(f"estimate has frame {int(est.frames[-1])}; the ground truth has {len(gt)} frames", where)
     if len(est) < 2:
         raise InputError("estimate needs at least two poses", where)
@@ -316,12 +321,15 @@ def score(estimate_: Estimate, seq: Sequence, align: str, devkit: str = "float64
     extra = runtime_values(estimate_)
     if estimate_.association is not None:
         extra["association"] = estimate_.association
+    if estimate_.gaps:
+        extra["skipped_pairs"] = len(estimate_.gaps)
     if not seq.has_poses:
         values = {**dict.fromkeys(METRIC_KEYS), "ground_truth": False, "frames": len(estimate_.trajectory), **extra}
         return Scored(seq.id, estimate_, _with_pitfalls(values, estimate_, seq))
     _check_estimate(estimate_.trajectory, seq, estimate_.source_file)
     try:
-        m = evaluate_sequence(seq.ground_truth, estimate_.trajectory, align, devkit=devkit)
+        m = evaluate_sequence(seq.ground_truth, estimate_.trajectory, align, devkit=devkit,
+                              breaks=[g["frame"] for g in estimate_.gaps])
     except ValueError as exc:
         raise InputError(str(exc), estimate_.source_file or seq.poses_file) from None
     return Scored(seq.id, estimate_, _with_pitfalls({**m.values, **extra, "ground_truth": True}, estimate_, seq), m)
@@ -334,11 +342,11 @@ def pitfalls_of(estimate_: Estimate, seq: Sequence, values: dict[str, Any]) -> l
 
     est = estimate_.trajectory
     if not values.get("ground_truth"):
-        found = pitfalls.time_span_pitfalls(estimate_.association)
+        found = pitfalls.time_span_pitfalls(estimate_.association) + pitfalls.gap_pitfalls(estimate_.gaps)
         return found if isinstance(seq, FolderSequence) else found + pitfalls.missing_ground_truth_pitfalls(
             seq.id, seq.poses_file)
     found = (pitfalls.time_span_pitfalls(estimate_.association) + pitfalls.frame_pitfalls(est, seq.ground_truth)
-             + pitfalls.short_drive_pitfalls(values["path_length_m"]))
+             + pitfalls.short_drive_pitfalls(values["path_length_m"]) + pitfalls.gap_pitfalls(estimate_.gaps))
     if estimate_.source_file is not None:
         found += pitfalls.rotation_pitfalls(est)
     return found
@@ -436,7 +444,7 @@ def write_results(folder: Path, method: Method, scored: list[Scored], plan_: Pla
         if s.metrics is None:
             continue
         est = s.estimate.trajectory  # the ground truth of the same frames, in the same layout: a devkit-readable pair
-        write_trajectory(folder / "gt", s.sequence, Trajectory(seq.ground_truth.poses[est.frames], est.frames), seq,
+        write_trajectory(folder / "gt", s.sequence, seq.ground_truth.select(est.frames), seq,
                          plan_.request.save_format)
         write_sequence_tables(folder, s.sequence, s.metrics)
     if failures:
