@@ -12,6 +12,8 @@ them changes a figure: they say when a figure is likely meaningless.
 - ``no-ground-truth``: a KITTI sequence with public ground truth (00–10) scored without it.
 - ``other-time-span``: a TUM estimate whose timestamps cover a different span than the frames.
 - ``gaps``: the scans skip frames, so the run was scored as separate pieces.
+- ``repeated-pose`` / ``pose-count``: the ground truth repeats a line exactly, or holds another
+  number of poses than ``times.txt`` has times: a duplicated or lost line shifts every later pose.
 """
 
 from __future__ import annotations
@@ -133,3 +135,19 @@ def gap_pitfalls(gaps: list[dict]) -> list[Pitfall]:
     return [Pitfall("gaps", f"the scans skip frames at {len(gaps)} place{'s' * (len(gaps) > 1)} ({shown}): "
                     f"scored as {len(gaps) + 1} pieces, {len(gaps)} pair{'s' * (len(gaps) > 1)} across not registered",
                     "add the missing scans if they were lost; nothing to do if the subset is intended")]
+
+
+def ground_truth_pitfalls(gt: Trajectory, times: int | None) -> list[Pitfall]:
+    """``repeated-pose`` when two consecutive ground-truth poses are identical to the last digit, and
+    ``pose-count`` when the sequence's ``times.txt`` holds ``times`` entries for another number of poses."""
+    found = []
+    if len(gt) > 1 and gt.is_dense:
+        same = np.flatnonzero((gt.poses[1:] == gt.poses[:-1]).all(axis=(1, 2)))
+        if len(same):
+            found.append(Pitfall("repeated-pose", f"ground-truth line {int(same[0]) + 2} repeats line {int(same[0]) + 1} "
+                                 f"exactly ({len(same)} such line{'s' * (len(same) > 1)}): a duplicated line shifts "
+                                 "every later pose by a frame", "remove the duplicate if the sensor did not stand still"))
+        if times is not None and times != len(gt):
+            found.append(Pitfall("pose-count", f"the ground truth has {len(gt)} poses, times.txt {times} times",
+                                 "check both files: a line added or lost shifts every later pose"))
+    return found

@@ -11,7 +11,7 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 
@@ -146,20 +146,23 @@ def output_kind(path: str | os.PathLike) -> str | None:
     return value.get("kind") if isinstance(value, dict) else None
 
 
-def claim_output_dir(path: str | os.PathLike, kind: str, what: str = "--out") -> bool:
+def claim_output_dir(path: str | os.PathLike, kind: str, what: str = "--out",
+                     inputs: Iterable[str | os.PathLike | None] = ()) -> bool:
     """Check that folder ``path`` may be written by the command of ``kind``.
 
     Returns ``False`` when ``path`` does not exist or is empty (a fresh output), ``True`` when it
     holds an earlier output of the same kind (to resume or replace), as its marker
     (:func:`mark_output_dir`) proves. Anything else — a file, a folder without the marker of this
     kind, whatever files it holds — is an :class:`~kittiodom.errors.InputError`: kittiodom never
-    replaces what is not its own.
+    replaces what is not its own. So is any of the command's ``inputs`` (paths; ``None`` skipped)
+    lying inside ``path`` or being it: replacing the output would delete its own input.
     """
     from kittiodom.errors import InputError
 
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise InputError(f"{what}: exists and is not a folder", path)
+    refuse_inputs_inside(path, inputs, what)
     if not path.is_dir() or not any(path.iterdir()):
         return False
     found = output_kind(path)
@@ -170,6 +173,20 @@ def claim_output_dir(path: str | os.PathLike, kind: str, what: str = "--out") ->
     names = sorted(p.name for p in path.iterdir())
     shown = ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
     raise InputError(f"{what}: not a kittiodom {kind} output (the folder holds {shown}); refusing to replace it", path)
+
+
+def refuse_inputs_inside(out: str | os.PathLike, inputs: Iterable[str | os.PathLike | None], what: str = "--out") -> None:
+    """:class:`~kittiodom.errors.InputError` naming the first of ``inputs`` (``None`` skipped) that
+    is the output folder ``out`` or lies inside it (symbolic links resolved)."""
+    from kittiodom.errors import InputError
+
+    root = Path(out).expanduser().resolve()
+    for item in inputs:
+        if item is None or str(item) == "":
+            continue
+        if Path(item).expanduser().resolve().is_relative_to(root):
+            raise InputError(f"an input lies inside the output folder ({what} {out}); replacing the output would "
+                             "delete it: choose another --out or move the input", item)
 
 
 def mark_output_dir(path: str | os.PathLike, kind: str) -> None:

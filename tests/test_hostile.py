@@ -540,3 +540,52 @@ def test_evaluate_and_report_remove_the_staging_folders_of_a_killed_run(base, tm
                  "--out", str(tmp_path / "ev"), "--quiet", "--no-plots"]) == 0
     assert main(["report", str(tmp_path / "ev"), "--out", str(tmp_path / "rep")]) == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ev", "rep"]
+
+
+@pytest.mark.parametrize("command", ["evaluate dataset", "evaluate file:", "prepare", "train", "train-refine",
+                                     "report"])
+def test_an_input_inside_the_output_it_would_replace_is_refused(base, tmp_path, capsys, command):
+    """Every command refuses an input lying inside its own earlier output (replacing the output
+    would delete it): exit 2, one line naming the input, the input and the output intact."""
+    quiet = ["--quiet", "--no-plots"]
+    out = tmp_path / "out"
+    if command.startswith("evaluate"):
+        assert main(["evaluate", "--estimator", "constant-velocity", "--dataset", str(base / "sim"), "--sequences",
+                     "00", "--out", str(out), *quiet]) == 0
+        if command == "evaluate dataset":
+            inner = out / "mydata"
+            shutil.copytree(base / "sim", inner)
+            argv = ["evaluate", "--estimator", "identity", "--dataset", str(inner), "--sequences", "00"]
+        else:
+            inner = out / "orb"
+            inner.mkdir()
+            shutil.copy(out / "00.txt", inner / "00.txt")
+            argv = ["evaluate", "--estimator", f"file:{inner}", "--dataset", str(base / "sim"), "--sequences", "00"]
+        argv += ["--out", str(out), *quiet]
+    elif command == "prepare":
+        shutil.copytree(base / "shards", out)
+        inner = out / "mydata"
+        shutil.copytree(base / "sim", inner)
+        argv = ["prepare", "--dataset", str(inner), "--sequences", "00", "--sampling", SAMPLING, "--out", str(out)]
+    elif command == "train":
+        shutil.copytree(base / "other", out)
+        inner = out / "myshards"
+        shutil.copytree(base / "shards", inner)
+        argv = ["train", "--shards", str(inner), "--out", str(out), "--preset", "tiny", "--epochs", "1", "--resume"]
+    elif command == "train-refine":
+        out.mkdir()
+        inner = out / "myshards"
+        shutil.copytree(base / "shards", inner)
+        (out / ".kittiodom-output.json").write_text('{"kind": "train-refine"}')
+        argv = ["train-refine", "--shards", str(inner), "--out", str(out), "--epochs", "1", "--no-progress"]
+    else:
+        assert main(["report", str(base / "ev"), "--out", str(out)]) == 0
+        inner = out / "ev"
+        shutil.copytree(base / "ev", inner)
+        argv = ["report", str(inner), "--out", str(out)]
+    before = _snapshot(out)
+    capsys.readouterr()
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"error: {inner}: an input lies inside the output folder") and "\n" not in err, err
+    assert _snapshot(out) == before

@@ -138,3 +138,31 @@ def test_the_summary_table_explains_an_undefined_drift_and_stars_only_a_real_min
     out = capsys.readouterr().out
     assert "t_rel —: the drive is shorter than the shortest devkit segment (100 m)" in out
     assert "lowest t_rel" not in out  # no t_rel at all: nothing is starred, no footnote for a star
+
+
+@pytest.mark.parametrize("seq", SEQUENCES)
+def test_a_duplicated_ground_truth_line_is_reported_and_the_real_ones_pass(seq):
+    gt = _gt(seq)
+    assert pitfalls.ground_truth_pitfalls(gt, len(gt)) == []
+    doubled = Trajectory.dense(np.insert(gt.poses, 50, gt.poses[50], axis=0))
+    found = pitfalls.ground_truth_pitfalls(doubled, len(gt))
+    assert [p.code for p in found] == ["repeated-pose", "pose-count"]
+    assert "line 52 repeats line 51" in found[0].message
+    assert f"{len(gt) + 1} poses, times.txt {len(gt)} times" in found[1].message
+
+
+def test_evaluate_warns_of_a_duplicated_ground_truth_line(tmp_path, capsys):
+    root = tmp_path / "kitti"
+    (root / "poses").mkdir(parents=True)
+    (root / "sequences" / "00").mkdir(parents=True)
+    lines = (KITTI / "poses" / "00.txt").read_text().splitlines()
+    (root / "poses" / "00.txt").write_text("\n".join([*lines[:51], lines[50], *lines[51:]]) + "\n")
+    (root / "sequences" / "00" / "calib.txt").write_text((KITTI / "sequences" / "00" / "calib.txt").read_text())
+    est = tmp_path / "est"
+    est.mkdir()
+    (est / "00.txt").write_text((root / "poses" / "00.txt").read_text())
+    assert main(["evaluate", "--estimator", f"file:{est}", "--dataset", str(root), "--sequences", "00", "--out",
+                 str(tmp_path / "out"), "--quiet", "--no-plots"]) == 0
+    assert "ground-truth line 52 repeats line 51 exactly" in capsys.readouterr().err
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())["sequences"]["00"]
+    assert [w["code"] for w in m["warnings"]] == ["repeated-pose"]

@@ -90,13 +90,14 @@ def compare_configs(saved: dict, wanted: dict, where: Path) -> None:
 
 
 def open_run(
-    out: Path, resume: bool, config: TrainConfig, model_config: ModelConfig, sampling: dict, world: int, main: bool
+    out: Path, resume: bool, config: TrainConfig, model_config: ModelConfig, sampling: dict, world: int, main: bool,
+    inputs: tuple | list = (),
 ) -> dict | None:
     """Claim ``out`` for a training run; the ``run.json`` of the run there to continue (``resume``,
     checked against this launch), or None for a fresh run. A ``run.json`` without a finished epoch
     is removed (by the ``main`` process): nothing there to resume or keep."""
     run_file = out / ckpt.RUN_FILE
-    claim_output_dir(out, OUTPUT_KIND, "--out")
+    claim_output_dir(out, OUTPUT_KIND, "--out", inputs=inputs)
     stale = run_file.exists() and not _has_progress(out)
     if stale and main:
         run_file.unlink(missing_ok=True)

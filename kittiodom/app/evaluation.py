@@ -167,19 +167,24 @@ def labels_for(specs: list[str]) -> list[str]:
     return labels
 
 
-def claim_out(out: Path) -> None:
-    """Refuse an ``OUT_DIR`` that holds anything but an earlier evaluation."""
-    claim_output_dir(out, KIND, "--out")
+def _named_paths(estimators: list[tuple[str, dict]]) -> list[Path]:
+    """The existing paths the estimators name (``file:DIR``, ``deep:RUN_DIR``, ``--param init=FILE`` …)."""
+    found = []
+    for spec, params in estimators:
+        for text in (spec.partition(":")[2], *(str(v) for v in params.values())):
+            if text and not text.startswith("pretrained") and Path(text).expanduser().exists():
+                found.append(Path(text).expanduser())
+    return found
 
 
 def plan(request: EvaluateRequest) -> Plan:
     """Check the request and read what every later step needs (ground truth, calibration)."""
     from kittiodom.estimators import registry
     from kittiodom.eval.metrics import DEVKIT_MODES
-    from kittiodom.folder_dataset import open_dataset, select_sequences
+    from kittiodom.folder_dataset import dataset_root, open_dataset, select_sequences
 
     out = Path(request.out).resolve()
-    claim_out(out)
+    claim_output_dir(out, KIND, "--out", inputs=[dataset_root(request.dataset), *_named_paths(request.estimators)])
     if request.devkit not in DEVKIT_MODES:
         raise InputError(f"--devkit {request.devkit!r}: choose one of {', '.join(DEVKIT_MODES)}")
     bad_formats = set(request.save_format) - set(SAVE_FORMATS)
@@ -346,10 +351,20 @@ def pitfalls_of(estimate_: Estimate, seq: Sequence, values: dict[str, Any]) -> l
         return found if isinstance(seq, FolderSequence) else found + pitfalls.missing_ground_truth_pitfalls(
             seq.id, seq.poses_file)
     found = (pitfalls.time_span_pitfalls(estimate_.association) + pitfalls.frame_pitfalls(est, seq.ground_truth)
-             + pitfalls.short_drive_pitfalls(values["path_length_m"]) + pitfalls.gap_pitfalls(estimate_.gaps))
+             + pitfalls.short_drive_pitfalls(values["path_length_m"]) + pitfalls.gap_pitfalls(estimate_.gaps)
+             + pitfalls.ground_truth_pitfalls(seq.ground_truth, _times_count(seq)))
     if estimate_.source_file is not None:
         found += pitfalls.rotation_pitfalls(est)
     return found
+
+
+def _times_count(seq: Sequence) -> int | None:
+    """Lines of a KITTI sequence's ``times.txt`` (``None`` without one, or for a scan folder)."""
+    from kittiodom.folder_dataset import FolderSequence
+
+    if isinstance(seq, FolderSequence) or not seq.times_file.is_file():
+        return None
+    return len(seq.times)
 
 
 def _with_pitfalls(values: dict[str, Any], estimate_: Estimate, seq: Sequence) -> dict[str, Any]:

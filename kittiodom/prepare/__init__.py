@@ -83,7 +83,7 @@ def _prepare(request: PrepareRequest, client=None) -> dict:
     sequences = select_sequences(dataset, request.sequences if request.sequences or folder else ["00-08"])
     train = set(parse_sequences(request.train_sequences))
     out = Path(request.out)
-    claim_output_dir(out, OUTPUT_KIND)
+    claim_output_dir(out, OUTPUT_KIND, inputs=[dataset_root(request.dataset)])
 
     skipped: list[dict] = []
     plans = [plan_sequence(dataset.sequence(s), skipped, request.dry_run, request.skip_bad) for s in sequences]

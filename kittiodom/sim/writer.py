@@ -128,7 +128,7 @@ def _check_out(out_root: Path, seq: str, config: SimConfig) -> bool:
     if out_root.is_dir() and (other := _foreign_entries(out_root)):
         raise InputError(f"output folder holds something else ({', '.join(other[:3])}); use an empty folder",
                          out_root)
-    if not claim_output_dir(out_root, OUTPUT_KIND):
+    if not claim_output_dir(out_root, OUTPUT_KIND, inputs=[config.trajectory, config.calib]):
         return False
     seq_dir = out_root / "sequences" / seq
     manifest = seq_dir / MANIFEST

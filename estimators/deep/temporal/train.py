@@ -82,7 +82,8 @@ class TemporalTrainer:
         self.show = show_progress
         self.stop_after = stop_after
         self.device = resolve_device(train_config.device)
-        claim_output_dir(self.out, OUTPUT_KIND, "--out")
+        base_dir = None if str(base_spec).startswith("pretrained") else base_spec
+        claim_output_dir(self.out, OUTPUT_KIND, "--out", inputs=[shards, val_shards, base_dir])
         self.base = tf.base_from_run(base_spec, self.device)
         self.ds = open_shards(shards)
         _check_sampling(self.base, self.ds, "--shards")

@@ -57,10 +57,7 @@ class ReportRequest:
 
 def _check_out(out: Path, inputs: list[str]) -> None:
     """Refuse to replace a folder that is not an earlier report (or one that holds the inputs)."""
-    claim_output_dir(out, OUTPUT_KIND)
-    for i in inputs:
-        if Path(i).resolve().is_relative_to(out.resolve()):
-            raise InputError("the report folder must not contain its inputs", i)
+    claim_output_dir(out, OUTPUT_KIND, inputs=inputs)
 
 
 def build_report(request: ReportRequest) -> Path:
