@@ -85,3 +85,38 @@ def test_residual_composition_reproduces_ground_truth():
     direct = move_points(torch.from_numpy(T_gt), pts)
     assert torch.allclose(via_residual, direct, atol=1e-9)
     assert rotation_angle(R).max() > 0  # the residual is not trivially the identity
+
+
+def test_shared_normalization_gives_one_scale_to_the_angles_and_one_to_the_translations(tmp_path):
+    """On the real labels of KITTI 00: per component, pitch and roll errors are magnified ~7x more
+    than yaw's; shared, every angle (and every translation) has one scale, and a trained run
+    records the shared statistics it decodes with."""
+    from pathlib import Path
+
+    from test_deep_shards_fixture import make_shards
+
+    from kittiodom import kitti
+    from kittiodom.estimators.deep import checkpoint as ckpt
+    from kittiodom.estimators.deep.config import train_config
+    from kittiodom.estimators.deep.train import train
+    from kittiodom.labels import camera_to_lidar, frame_to_frame
+
+    kitti_dir = Path(__file__).parent / "data" / "kitti"
+    Tr = kitti.read_tr(kitti_dir / "sequences" / "00" / "calib.txt")
+    labels = frame_to_frame(camera_to_lidar(kitti.read_poses(kitti_dir / "poses" / "00.txt").poses, Tr))
+    component = LabelStats.of(labels)
+    assert component.std[2] > 5 * max(component.std[0], component.std[1])  # yaw spreads most
+    shared = component.shared()
+    np.testing.assert_allclose(shared.std[:3], np.sqrt(np.mean(component.std[:3] ** 2)))
+    np.testing.assert_allclose(shared.std[3:], np.sqrt(np.mean(component.std[3:] ** 2)))
+    np.testing.assert_array_equal(shared.mean, component.mean)
+    codec = LabelCodec("euler", shared)
+    np.testing.assert_allclose(codec.decode(*codec.encode(labels[:50])), labels[:50], atol=1e-7)  # 6-digit files
+
+    shards = make_shards(tmp_path / "shards", frames=4, nonground=512, ground=256)
+    cfg = train_config("tiny", epochs=1, iterations=1, normalization="shared")
+    train(shards, tmp_path / "run", cfg, show_progress=False)
+    saved = ckpt.load(tmp_path / "run" / "iter_1" / "best.pt")
+    assert saved["train_config"]["normalization"] == "shared"
+    std = np.asarray(saved["stats"]["std"])
+    assert np.ptp(std[:3]) == 0 and np.ptp(std[3:]) == 0

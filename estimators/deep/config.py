@@ -221,6 +221,11 @@ class TrainConfig:
     """``comp`` (one learned weight for rotation, one for translation) or ``indiv`` (one per output)."""
     labels: Literal["euler", "tmat"] = "euler"
     """``euler`` (normalized [α, β, γ, tx, ty, tz]) or ``tmat`` (the 12 numbers of the 3x4 matrix)."""
+    normalization: Literal["component", "shared"] = "component"
+    """Label scaling: ``component`` divides each of the six numbers by its own standard deviation
+    (the paper's reading); ``shared`` uses one for the three angles and one for the three
+    translations, so the nearly constant pitch, roll, ty and tz (spreads of 0.14°, 1–2 cm) do not
+    outweigh yaw and tx in the loss (docs/deep.md, ablation)."""
     epochs: int = Field(20, ge=1, le=100_000)
     """Epochs per iteration."""
     batch_size: int = Field(8, ge=1, le=4096)

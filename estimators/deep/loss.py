@@ -3,7 +3,8 @@
 Labels are velodyne-frame transforms ``T`` (source → target). Two encodings:
 
 - ``euler``: ``[α, β, γ, tx, ty, tz]`` (``kittiodom.transforms.to_vector``), normalized per
-  component with the training set's mean and standard deviation;
+  component with the training set's mean and standard deviation (or, ``normalization="shared"``,
+  one standard deviation for the angles and one for the translations, :meth:`LabelStats.shared`);
 - ``tmat``: the 12 numbers of the 3x4 matrix: rotation entries as ``(R − I) / s`` with ``s`` the
   mean standard deviation of the three angles (``R − I`` ≈ the skew matrix of the angles for small
   rotations, so it has their scale), translation normalized like ``euler``. Decoding projects the
@@ -51,6 +52,15 @@ class LabelStats:
 
     def to_dict(self) -> dict:
         return {"mean": self.mean.tolist(), "std": self.std.tolist()}
+
+    def shared(self) -> LabelStats:
+        """The same means with one scale for the three angles and one for the three translations
+        (the root mean square of their standard deviations), so that no component's spread
+        magnifies its errors: ``TrainConfig.normalization = "shared"``."""
+        std = self.std.copy()
+        std[:3] = np.sqrt(np.mean(self.std[:3] ** 2))
+        std[3:] = np.sqrt(np.mean(self.std[3:] ** 2))
+        return LabelStats(self.mean.copy(), std)
 
 
 class LabelCodec:

@@ -178,7 +178,7 @@ class Trainer:
 
     def _prepare_out(self, resume: bool) -> None:
         run = run_folder.open_run(self.out, resume, self.config, self.model_config, self.sampling,
-                                  self.replicas.world, self.main)
+                                  self.replicas.world, self.main, inputs=[self.shards_path, self.val_path, self.init_dir])
         self._fresh = run is None
         self.summary = run if run is not None else {
             "format": ckpt.RUN_FORMAT,
@@ -276,9 +276,10 @@ class Trainer:
             val_priors = chain_priors(chain, self.val, bs, self.device, workers, f"iter {k}: earlier (val)", show)
         labels = self.ds.labels
         if k == 1:
-            stats = LabelStats.from_dict(self.ds.label_stats)
+            spread = LabelStats.from_dict(self.ds.label_stats)
         else:
-            stats = LabelStats.of(residual(labels, [train_priors]))
+            spread = LabelStats.of(residual(labels, [train_priors]))
+        stats = spread.shared() if cfg.normalization == "shared" else spread
         codec = LabelCodec(cfg.labels, stats)
 
         torch.manual_seed(cfg.seed * 1000 + k)
@@ -337,7 +338,7 @@ class Trainer:
                 loader = self.replicas.loader(train_set, bs, shuffle_seed, workers)
                 motions = None
                 if cfg.augment > 0.0:
-                    motions = (augmentation_rng(cfg.seed, k, epoch), stats.std, cfg.augment)
+                    motions = (augmentation_rng(cfg.seed, k, epoch), spread.std, cfg.augment)
                 train_loss, train_error = self._train_epoch(
                     model, criterion, optimizer, scaler, loader, codec, labels, train_priors, keep, use_amp,
                     f"iter {k} epoch {epoch + 1}/{cfg.epochs}", motions,
