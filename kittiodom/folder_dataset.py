@@ -297,20 +297,35 @@ class FolderDataset:
 
 
 def dataset_root(spec: str | os.PathLike) -> Path:
-    """The folder a ``--dataset`` spec names (a KITTI_ROOT, or the scans of ``folder:PATH``)."""
-    return Path(str(spec)[len(PREFIX):] if str(spec).startswith(PREFIX) else spec)
+    """The folder a ``--dataset`` spec names (a KITTI_ROOT, the scans of ``folder:PATH``, or ``kitti360:ROOT``)."""
+    from kittiodom import kitti360_dataset
+
+    for prefix in (PREFIX, kitti360_dataset.PREFIX):
+        if str(spec).startswith(prefix):
+            return Path(str(spec)[len(prefix):])
+    return Path(spec)
 
 
 def open_dataset(spec: str | os.PathLike) -> KittiOdometry | FolderDataset:
-    """``folder:PATH`` → :class:`FolderDataset`; anything else a KITTI_ROOT (:class:`KittiOdometry`)."""
+    """``folder:PATH`` → :class:`FolderDataset`; ``kitti360:ROOT`` → a
+    :class:`kittiodom.kitti360_dataset.Kitti360Dataset`; anything else a KITTI_ROOT (:class:`KittiOdometry`)."""
+    from kittiodom import kitti360_dataset
+
     text = os.fspath(spec)
     if text.startswith(PREFIX):
         return FolderDataset(text[len(PREFIX):])
+    if text.startswith(kitti360_dataset.PREFIX):
+        return kitti360_dataset.Kitti360Dataset(text[len(kitti360_dataset.PREFIX):])
     return KittiOdometry(text)
 
 
 def select_sequences(dataset: KittiOdometry | FolderDataset, specs: list[str] | str | None) -> list[str]:
-    """Sequence ids to process: ``specs`` parsed (``00-10``); for a folder its one sequence by default."""
+    """Sequence ids to process: ``specs`` parsed (``00-10``); for a folder its one sequence by default; for
+    ``kitti360:ROOT`` drive numbers (:meth:`kittiodom.kitti360_dataset.Kitti360Dataset.select`), every drive by default."""
+    from kittiodom import kitti360_dataset
+
+    if isinstance(dataset, kitti360_dataset.Kitti360Dataset):
+        return dataset.select(specs)
     if isinstance(dataset, FolderDataset):
         if not specs:
             return dataset.sequence_ids()
