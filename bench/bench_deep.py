@@ -19,6 +19,14 @@ so that peak memory (CPU: the process's peak RSS minus its RSS before the model 
 after one warm-up; ``anchor`` is a 2048³ float32 matrix product timed in the same process right
 before each of them (median of as many), and ``/anchor`` divides the time per pair by it, so runs
 on different or busy machines compare. ``old/new`` is the old ``/anchor`` over the new one.
+
+Modes ``refine`` and ``refine-step`` time the fine-level refinement
+(:mod:`kittiodom.estimators.deep.refine`, an extension) on the preset's clouds: ``refine`` is its
+inference cost per frame (the new frame's normals and one refinement of 3 Gauss–Newton steps, in
+float64 as ``deep`` runs it), ``refine-step`` one training step per pair (float32, as
+``train-refine``); ``x fwd`` divides them by the preset's ``forward`` (iteration 1's inference).
+
+    python bench/bench_deep.py --preset small --modes forward refine refine-step --backends auto
 """
 
 from __future__ import annotations
@@ -137,7 +145,9 @@ def measure(
         scaler.step(opt)
         scaler.update()
 
-    seconds, anchor = _timed(forward if mode == "forward" else step, device, repeats, a, b)
+    if mode.startswith("refine"):
+        forward, step = _refinement(clouds, device)
+    seconds, anchor = _timed(forward if mode in ("forward", "refine") else step, device, repeats, a, b)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - base_rss
     result = {
         "preset": preset, "mode": mode, "backend": backend, "batch": batch, "device": device_name, "amp": use_amp,
@@ -151,12 +161,48 @@ def measure(
     return result
 
 
+def _refinement(clouds, device):
+    """The refinement's inference per frame and training step per batch on ``clouds``."""
+    import torch
+
+    from kittiodom.estimators.deep.refine import Refiner
+    from kittiodom.estimators.deep.refine_train import RefineTrainConfig, perturbation, pose_errors
+
+    sng, sg, tng, tg = clouds
+    src, tgt = torch.cat([sng, sg], 1), torch.cat([tng, tg], 1)
+    model = Refiner().to(device)
+    B = src.shape[0]
+    src64, tgt64 = src.double(), tgt.double()
+    model64 = Refiner().to(device).double()
+    cached = model64.prepare(src64)  # the previous frame's, prepared when it was the target
+    start = torch.eye(4, dtype=torch.float64, device=device).expand(B, 4, 4)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    config = RefineTrainConfig()
+    generator = torch.Generator().manual_seed(0)
+
+    def forward():
+        with torch.no_grad():
+            model64(src64, model64.prepare(tgt64), start, source_normals=cached.normals)
+
+    def step():
+        truth = start.clone()
+        out = model(src, tgt, (perturbation(B, config, generator).to(device) @ truth).float())
+        angle, trans = pose_errors(out.T.double(), truth)
+        loss = (angle / 1e-3 + trans / 0.02).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    return forward, step
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--preset", nargs="+", default=["paper", "small"])
     p.add_argument("--device", default="cpu")
     p.add_argument("--batch", type=int, nargs="+", default=[4])
-    p.add_argument("--modes", nargs="+", default=["forward", "step"], choices=("forward", "step"))
+    p.add_argument("--modes", nargs="+", default=["forward", "step"],
+                   choices=("forward", "step", "refine", "refine-step"))
     p.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=list(BACKENDS),
                    help="torch: the previous layers (old); auto: the current ones (new)")
     p.add_argument("--repeats", type=int, default=3)
@@ -175,6 +221,8 @@ def main(argv: list[str] | None = None) -> int:
         for batch in args.batch:
             for mode in args.modes:
                 for backend in args.backends:
+                    if mode.startswith("refine") and backend != "auto":
+                        continue  # the refinement has one implementation
                     cmd = [sys.executable, __file__, "--preset", preset, "--device", args.device, "--repeats",
                            str(args.repeats), "--threads", str(args.threads), "--one", mode, str(batch), backend]
                     if args.amp:
@@ -185,14 +233,16 @@ def main(argv: list[str] | None = None) -> int:
                         return out.returncode
                     results.append(json.loads(out.stdout.strip().splitlines()[-1]))
     ratio = {(r["preset"], r["mode"], r["batch"], r["backend"]): r["per_pair_over_anchor"] for r in results}
-    print(f"{'preset':<7} {'device':<6} {'mode':<8} {'layers':<10} {'batch':>5} {'s/pair':>8} {'/anchor':>8} "
-          f"{'old/new':>8} {'peak CPU MB':>12} {'peak GPU MB':>12}")
+    print(f"{'preset':<7} {'device':<6} {'mode':<11} {'layers':<10} {'batch':>5} {'s/pair':>8} {'/anchor':>8} "
+          f"{'old/new':>8} {'x fwd':>6} {'peak CPU MB':>12} {'peak GPU MB':>12}")
     for r in results:
         old = ratio.get((r["preset"], r["mode"], r["batch"], "torch"))
         speedup = f"{old / r['per_pair_over_anchor']:.1f}x" if r["backend"] == "auto" and old else ""
-        print(f"{r['preset']:<7} {r['device']:<6} {r['mode']:<8} {BACKENDS[r['backend']] + ' ' + r['backend']:<10} "
+        fwd = ratio.get((r["preset"], "forward", r["batch"], "auto"))
+        vs_fwd = f"{r['per_pair_over_anchor'] / fwd:.2f}" if fwd and r["mode"] != "forward" else ""
+        print(f"{r['preset']:<7} {r['device']:<6} {r['mode']:<11} {BACKENDS[r['backend']] + ' ' + r['backend']:<10} "
               f"{r['batch']:>5} {r['seconds_per_pair']:>8.3f} {r['per_pair_over_anchor']:>8.2f} {speedup:>8} "
-              f"{r['peak_cpu_mb']:>12.1f} {r.get('peak_gpu_mb', float('nan')):>12.1f}")
+              f"{vs_fwd:>6} {r['peak_cpu_mb']:>12.1f} {r.get('peak_gpu_mb', float('nan')):>12.1f}")
     anchors = [r["anchor_seconds"] for r in results]
     print(f"anchor: 2048^3 float32 matmul {statistics.median(anchors) * 1e3:.1f} ms (median over processes, range "
           f"{min(anchors) * 1e3:.1f}-{max(anchors) * 1e3:.1f}); threads {results[0]['threads']}; each time is the "

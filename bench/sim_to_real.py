@@ -4,7 +4,10 @@
 
 1. The two real KITTI 00 pairs of ``tests/data`` (94→95, 198→199), with ground truth: RTE / RRE
    of the model, the model with the sampling ensemble (``samples=8``), both with the road planes'
-   roll and pitch (``level=ground``), the model refined by ICP, ICP alone and constant velocity.
+   roll and pitch (``level=ground``), all without the fine-level refinement (``refine=none``, the
+   paper's network), then the model with its refinement (``deep refined``, the run's own
+   ``refine/`` if it has one, else the same as ``deep``), the model refined by ICP, ICP alone and
+   constant velocity.
 2. Six real consecutive HDL-64E scans without ground truth (``scans_unidentified``, if present):
    the model's estimate (single and ensemble, with and without the levelling) of each consecutive
    pair against ICP's (which is accurate to about a centimetre on such pairs, see the README), as
@@ -46,11 +49,13 @@ def main() -> int:
                         default=ROOT.parent / "shared" / "data" / "scans_unidentified" / "patchworkpp_hdl64")
     args = parser.parse_args()
     arg = args.model.partition(":")[2]
+    coarse = {"threads": "1", "refine": "none"}
     methods = {
-        "deep": create(args.model, {"threads": "1"}),
-        "deep samples=8": create(args.model, {"threads": "1", "samples": "8"}),
-        "deep level=ground": create(args.model, {"threads": "1", "level": "ground"}),
-        "deep samples=8 level=ground": create(args.model, {"threads": "1", "samples": "8", "level": "ground"}),
+        "deep": create(args.model, coarse),
+        "deep samples=8": create(args.model, {**coarse, "samples": "8"}),
+        "deep level=ground": create(args.model, {**coarse, "level": "ground"}),
+        "deep samples=8 level=ground": create(args.model, {**coarse, "samples": "8", "level": "ground"}),
+        "deep refined": create(args.model, {"threads": "1"}),
         "deep+icp": create(f"deep+icp:{arg}", {"threads": "1", "icp_input": "voxel"}),
         "icp": create("icp", {"init": "identity"}),
         "constant-velocity": create("constant-velocity"),
@@ -71,7 +76,8 @@ def main() -> int:
     scans = sorted(args.unidentified.glob("*.bin")) if args.unidentified.is_dir() else []
     if len(scans) >= 2:
         print(f"\n## Six real consecutive scans without ground truth ({args.unidentified.name}): against ICP\n")
-        compared = ("deep", "deep samples=8", "deep level=ground", "deep samples=8 level=ground", "deep+icp")
+        compared = ("deep", "deep samples=8", "deep level=ground", "deep samples=8 level=ground", "deep refined",
+                    "deep+icp")
         print("| pair | ICP motion (m, °) | " + " | ".join(f"{m} − ICP (cm, °)" for m in compared) + " |")
         print("|---|---|" + "---|" * len(compared))
         for i in range(len(scans) - 1):

@@ -2,8 +2,10 @@
 # The shipped model's recipe, end to end on a 2-core CPU machine (2 h 13 min measured; FULL=1 about 1 h 30 min more):
 #   SimKITTI-v1 (simulate) -> shards (prepare) -> the `small` model, 2 hierarchical iterations with
 #   motion augmentation (train, stage 1) -> 2 more epochs of each iteration at a quarter of the
-#   learning rate, without augmentation (train --init-from, stage 2: the shipped model) -> 09 and 10
-#   with the baselines and the deep estimators (evaluate) -> reports/simkitti (report).
+#   learning rate, without augmentation (train --init-from, stage 2: the shipped model's network) ->
+#   the fine-level refinement, an extension (train-refine, beside stage 1, once the baselines are
+#   evaluated; the shipped model's refine/) -> 09 and 10 with the baselines and the deep estimators,
+#   the paper's network alone (refine=none) and refined (evaluate) -> reports/simkitti (report).
 #
 #   bash scripts/simkitti_recipe.sh [WORK_DIR] [REPORT_DIR]      (defaults runs/simkitti-v1, reports/simkitti)
 #
@@ -30,20 +32,23 @@ export KITTIODOM_NO_PROGRESS="${KITTIODOM_NO_PROGRESS:-0}"
 PROTOCOL="${PROTOCOL:-simkitti-v1}" SAMPLING=2k+1k PRESET=small EPOCHS=2 LR_STEP=1 THREADS=1 WORKERS=2
 SAMPLES=8   # the test-time sampling ensemble's size (deep --param samples=K), FULL=1
 FT_EPOCHS=2 FT_LR=2.5e-4   # stage 2: where stage 1's schedule (1e-3 halved each epoch) would go on
+REFINE_EPOCHS=3            # the fine-level refinement (train-refine)
 # temporal model (FULL=1), per level: epochs, lr step, extra options (each level within about 45 min on one core)
 TEMPORAL=("fclf 10 4 --param run_length=1" "posf 5 2" "pref 2 1")
 if [ "${TOY:-0}" = "1" ]; then
-  PROTOCOL=simkitti-toy SAMPLING=256+128 PRESET=tiny EPOCHS=1 THREADS=1 WORKERS=1 FT_EPOCHS=1 SAMPLES=2
+  PROTOCOL=simkitti-toy SAMPLING=256+128 PRESET=tiny EPOCHS=1 THREADS=1 WORKERS=1 FT_EPOCHS=1 SAMPLES=2 REFINE_EPOCHS=1
   TEMPORAL=("fclf 1 1" "posf 1 1" "pref 1 1")
 fi
 DATA="$WORK/data" VAL="$WORK/data-validation" SHARDS="$WORK/shards" RUN="$WORK/model" EVAL="$WORK/eval"
-FINAL="$WORK/model-finetuned"   # the shipped model
+FINAL="$WORK/model-finetuned"   # the shipped model's network
+REFINE="$WORK/refine"           # its fine-level refinement (shipped as the model's refine/)
 mkdir -p "$WORK"
 
 step() { echo "== $* ($(date +%H:%M:%S))"; }
 # a background step's exit status; its log is printed when it failed
 finish() { if ! wait "$1"; then cat "$2"; exit 1; fi; }
 resume_flag() { if [ -f "$1/run.json" ]; then echo --resume; fi; }
+resume_flag_refine() { if [ -f "$REFINE/last.pt" ]; then echo --resume; fi; }
 # evaluate_once OUT ARGS...: `evaluate ARGS --out OUT`, unless OUT was already written by the same
 # arguments (an interrupted evaluation resumes by itself; a finished one is not redone)
 evaluate_once() {
@@ -86,8 +91,11 @@ for v in "icp:" "icp-gate0.3:--param max_correspondence_distance=0.3" \
   # shellcheck disable=SC2206
   ICP+=(--estimator icp $OPTS --label "$NAME" --estimator icp $OPTS --param init=identity --label "$NAME-from-identity")
 done
-evaluate_once "$EVAL/baselines" --estimator identity --estimator constant-velocity "${ICP[@]}" \
-  --estimator kiss-icp --dataset "$DATA" --sequences 09 10 --workers 1 > "$WORK/baselines.log" 2>&1 &
+# then the fine-level refinement (an extension: train-refine needs no network, only the shards' pairs)
+{ evaluate_once "$EVAL/baselines" --estimator identity --estimator constant-velocity "${ICP[@]}" \
+    --estimator kiss-icp --dataset "$DATA" --sequences 09 10 --workers 1 &&
+  $K train-refine --shards "$SHARDS/train" --val-shards "$SHARDS/val" --out "$REFINE" --epochs "$REFINE_EPOCHS" \
+    --threads "$THREADS" $(resume_flag_refine); } > "$WORK/baselines.log" 2>&1 &
 BASE_PID=$!
 
 stage1 1
@@ -102,14 +110,17 @@ finish "$FT1_PID" "$WORK/stage2-iteration1.log"
 
 step stage2-iteration2
 # beside it, the rows that need no iteration 2 of stage 2: iteration 1 of the shipped model, and stage 1
-IT1=(--estimator "deep:$FINAL" --param iterations=1 --param "threads=$THREADS" --label deep-it1)
+# the paper's network alone (refine=none), and with the fine-level refinement
+IT1=(--estimator "deep:$FINAL" --param iterations=1 --param refine=none --param "threads=$THREADS" --label deep-it1
+     --estimator "deep:$FINAL" --param iterations=1 --param "refine=$REFINE" --param "threads=$THREADS"
+     --label deep-it1-refined)
 if [ "$FULL" = "1" ]; then
-  IT1+=(--estimator "deep:$FINAL" --param iterations=1 --param "samples=$SAMPLES" --param "threads=$THREADS"
-        --label "deep-it1-s$SAMPLES")
+  IT1+=(--estimator "deep:$FINAL" --param iterations=1 --param "samples=$SAMPLES" --param refine=none
+        --param "threads=$THREADS" --label "deep-it1-s$SAMPLES")
 fi
 # roll and pitch from the road planes (deep --param level=ground)
-IT1+=(--estimator "deep:$FINAL" --param iterations=1 --param level=ground --param "threads=$THREADS" --label deep-it1-level
-      --estimator "deep:$RUN" --param "threads=$THREADS" --label deep-stage1)
+IT1+=(--estimator "deep:$FINAL" --param iterations=1 --param level=ground --param refine=none --param "threads=$THREADS"
+      --label deep-it1-level --estimator "deep:$RUN" --param refine=none --param "threads=$THREADS" --label deep-stage1)
 evaluate_once "$EVAL/deep-it1" "${IT1[@]}" --dataset "$DATA" --sequences 09 10 --workers 1 \
   > "$WORK/evaluate-iteration1.log" 2>&1 &
 EVAL1_PID=$!
@@ -117,20 +128,24 @@ stage2 2
 finish "$EVAL1_PID" "$WORK/evaluate-iteration1.log"
 
 step evaluate
-DEEP=(--estimator "deep:$FINAL" --param "threads=$THREADS" --label deep-it2)
+NONE=(--param refine=none --param "threads=$THREADS")
+DEEP=(--estimator "deep:$FINAL" "${NONE[@]}" --label deep-it2
+      --estimator "deep:$FINAL" --param "refine=$REFINE" --param "threads=$THREADS" --label deep-it2-refined)
 if [ "$FULL" = "1" ]; then
-  DEEP+=(--estimator "deep:$FINAL" --param "samples=$SAMPLES" --param "threads=$THREADS" --label "deep-it2-s$SAMPLES")
+  DEEP+=(--estimator "deep:$FINAL" --param "samples=$SAMPLES" "${NONE[@]}" --label "deep-it2-s$SAMPLES")
 fi
-DEEP+=(--estimator "deep:$FINAL" --param level=ground --param "threads=$THREADS" --label deep-it2-level)
+DEEP+=(--estimator "deep:$FINAL" --param level=ground "${NONE[@]}" --label deep-it2-level)
 if [ "$FULL" = "1" ]; then
-  DEEP+=(--estimator "deep:$FINAL" --param level=ground --param "samples=$SAMPLES" --param "threads=$THREADS"
+  DEEP+=(--estimator "deep:$FINAL" --param level=ground --param "samples=$SAMPLES" "${NONE[@]}"
          --label "deep-it2-s$SAMPLES-level")
 fi
 evaluate_once "$EVAL/deep" "${DEEP[@]}" \
-  --estimator "deep+icp:$FINAL" --param "threads=$THREADS" --label deep+icp \
-  --estimator "deep+icp:$FINAL" --param "threads=$THREADS" --param icp_input=voxel --label deep+icp-voxel \
-  --estimator "deep+icp:$FINAL" --param "threads=$THREADS" --param icp_input=voxel \
+  --estimator "deep+icp:$FINAL" "${NONE[@]}" --label deep+icp \
+  --estimator "deep+icp:$FINAL" "${NONE[@]}" --param icp_input=voxel --label deep+icp-voxel \
+  --estimator "deep+icp:$FINAL" "${NONE[@]}" --param icp_input=voxel \
   --param icp_max_correspondence_distance=0.3 --label deep+icp-gate0.3 \
+  --estimator "deep+icp:$FINAL" --param "refine=$REFINE" --param "threads=$THREADS" --param icp_input=voxel \
+  --param icp_max_correspondence_distance=0.3 --label deep-refined+icp-gate0.3 \
   --dataset "$DATA" --sequences 09 10 --workers "$WORKERS"
 EVALS=("$EVAL/baselines" "$EVAL/deep-it1" "$EVAL/deep")
 

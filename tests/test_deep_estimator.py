@@ -289,5 +289,5 @@ def test_inference_does_not_import_the_trainers():
             "print(' '.join(m for m in sys.modules if m.startswith('kittiodom.estimators.deep')))")
     loaded = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert "kittiodom.estimators.deep.inference" in loaded
-    training = ("train", "train_common", "resume", "distributed", "augment", "temporal.train")
+    training = ("train", "train_common", "resume", "distributed", "augment", "temporal.train", "refine_train")
     assert not [m for m in loaded if m.removeprefix("kittiodom.estimators.deep.") in training]

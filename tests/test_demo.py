@@ -77,7 +77,8 @@ def test_demo_adds_the_deep_model_reusing_finished_steps(workspace, capsys):
                                  "evaluate-deep", "report"}
     md = (report / "report.md").read_text()
     header, _ = md_table(md, "Drift per sequence")
-    assert header == ["Sequence", *BASELINES, "deep-pretrained", "deep+icp-pretrained", "deep-tiny", "deep+icp-tiny"]
+    assert header == ["Sequence", *BASELINES, "deep-pretrained-paper", "deep-pretrained", "deep+icp-pretrained", "deep-tiny",
+                      "deep+icp-tiny"]
     header, body = md_table(md, "Training")
     assert [r[0] for r in body] == ["1", "2"]  # one row per hierarchical iteration
     assert (report / "plots" / "training_1.png").is_file()

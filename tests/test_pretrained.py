@@ -98,3 +98,28 @@ def test_run_folders_record_a_provenance_header_and_the_paths_as_given(tmp_path,
     head = read_header(run, tmp_path / "run" / "run.json")
     assert head["kind"] == "kittiodom-train" and head["command"][:2] == ["kittiodom", "train"]
     assert run["shards"] == "data/shards" and run["val_shards"] is None
+
+
+def test_the_shipped_refinement_brings_a_real_pair_to_centimetres(tmp_path):
+    """On the real pair 94→95 of KITTI 00 (the model saw only simulated scans): the shipped model
+    with its refinement is within 3 cm and 0.1° of the truth, the paper's network alone is not; an
+    export of the shipped folder keeps the refinement and estimates exactly as the original."""
+    from kittiodom.dataset import KittiOdometry
+    from kittiodom.labels import relative_errors
+
+    truth = KittiOdometry(SCANS.parents[2])["00"].labels("velodyne")[94]
+    refined = create("deep:pretrained", {"threads": "1"})
+    alone = create("deep:pretrained", {"threads": "1", "refine": "none"})
+    assert refined.describe_config()["refine"] == str(pretrained.resolve("pretrained") / "refine")
+    a, b = (refined.preprocess(read_scan(SCANS / f"{f:06d}.bin")) for f in (94, 95))
+    result = refined.register(a, b)
+    assert result.info["refined"] is True
+    t, r = relative_errors(truth, result.transformation)
+    assert float(t) < 0.03 and float(r) < 0.1
+    t0, r0 = relative_errors(truth, alone.register(alone.preprocess(read_scan(SCANS / "000094.bin")),
+                                                   alone.preprocess(read_scan(SCANS / "000095.bin"))).transformation)
+    assert float(t0) > 3 * float(t) and float(r0) > 3 * float(r)
+    out = pretrained.export_run(pretrained.resolve("pretrained"), tmp_path / "model")
+    assert sorted(p.name for p in (out / "refine").iterdir()) == ["metrics.csv", "refine.pt", "run.json"]
+    again = create(f"deep:{out}", {"threads": "1"})
+    np.testing.assert_array_equal(again.register(a, b).transformation, result.transformation)

@@ -42,9 +42,11 @@ def test_recipe_runs_end_to_end_at_toy_size_split_training_equals_one_run_and_fu
     assert -1 not in positions and positions == sorted(positions), out.stdout
     assert "== train-temporal" not in out.stdout  # FULL=1 only
     assert _estimators(work / "eval" / "baselines") == BASELINES
-    assert _estimators(work / "eval" / "deep-it1") == ["deep-it1", "deep-it1-level", "deep-stage1"]
-    assert _estimators(work / "eval" / "deep") == ["deep-it2", "deep-it2-level", "deep+icp", "deep+icp-voxel",
-                                                   "deep+icp-gate0.3"]
+    assert _estimators(work / "eval" / "deep-it1") == ["deep-it1", "deep-it1-refined", "deep-it1-level", "deep-stage1"]
+    assert _estimators(work / "eval" / "deep") == ["deep-it2", "deep-it2-refined", "deep-it2-level", "deep+icp",
+                                                   "deep+icp-voxel", "deep+icp-gate0.3", "deep-refined+icp-gate0.3"]
+    refine = json.loads((work / "refine" / "run.json").read_text())  # the refinement, trained beside stage 1
+    assert refine["complete"] and refine["validation"]["val_pairs"] > 0
     # the shipped stage is stage 1 fine-tuned: it starts from stage 1's weights
     final = json.loads((work / "model-finetuned" / "run.json").read_text())
     assert final["complete"] and final["train_config"]["init_from"] == str(work / "model")
@@ -73,15 +75,17 @@ def test_recipe_runs_end_to_end_at_toy_size_split_training_equals_one_run_and_fu
 
     # FULL=1 over the finished default run: no training or evaluation is redone but those whose rows
     # change; it adds the sampling ensemble's rows and the temporal models to the report
-    trained = {run: _weights_mtimes(work / run) for run in ("model", "model-finetuned")}
+    trained = {run: _weights_mtimes(work / run) for run in ("model", "model-finetuned", "refine")}
     out = _run_recipe(work, report, FULL="1")
     assert f"{work / 'eval' / 'baselines'}: already evaluated" in (work / "baselines.log").read_text()
     assert {run: _weights_mtimes(work / run) for run in trained} == trained
     assert "== train-temporal" in out.stdout
     assert _estimators(work / "eval" / "baselines") == BASELINES
-    assert _estimators(work / "eval" / "deep-it1") == ["deep-it1", "deep-it1-s2", "deep-it1-level", "deep-stage1"]
-    assert _estimators(work / "eval" / "deep") == ["deep-it2", "deep-it2-s2", "deep-it2-level", "deep-it2-s2-level",
-                                                   "deep+icp", "deep+icp-voxel", "deep+icp-gate0.3"]
+    assert _estimators(work / "eval" / "deep-it1") == ["deep-it1", "deep-it1-refined", "deep-it1-s2", "deep-it1-level",
+                                                       "deep-stage1"]
+    assert _estimators(work / "eval" / "deep") == ["deep-it2", "deep-it2-refined", "deep-it2-s2", "deep-it2-level",
+                                                   "deep-it2-s2-level", "deep+icp", "deep+icp-voxel", "deep+icp-gate0.3",
+                                                   "deep-refined+icp-gate0.3"]
     assert _estimators(work / "eval" / "temporal") == ["deep-temporal-fclf", "deep-temporal-posf",
                                                        "deep-temporal-pref"]
     md = (report / "report.md").read_text()
@@ -89,4 +93,4 @@ def test_recipe_runs_end_to_end_at_toy_size_split_training_equals_one_run_and_fu
 
 
 def _weights_mtimes(run: Path) -> list[int]:
-    return [p.stat().st_mtime_ns for p in sorted(run.glob("iter_*/*.pt"))]
+    return [p.stat().st_mtime_ns for p in sorted([*run.glob("iter_*/*.pt"), *run.glob("*.pt")])]

@@ -71,6 +71,16 @@ class DeepConfig:
     level_half_width: float = Field(5.0, gt=0)
     """With ``level=ground``: half-width of the strip along the sensor's x axis that the plane is
     fitted in, metres."""
+    refine: str = "auto"
+    """The learned fine-level refinement (an extension of the paper, :mod:`kittiodom.estimators.deep.refine`):
+    ``auto`` uses the run's ``RUN_DIR/refine`` when it has one (the shipped model does), ``none``
+    the network's estimate alone (the paper's model), or a ``kittiodom train-refine`` folder. It
+    starts from the network's (levelled) estimate and runs on sample 0's clouds."""
+    refine_steps: int | None = Field(None, ge=1, le=20)
+    """Gauss–Newton steps of the refinement (default: as trained)."""
+    refine_weights: Literal["learned", "uniform"] = "learned"
+    """``uniform`` replaces the refinement's weight network by weight 1 for every pair within its
+    gate: plain truncated point-to-plane Gauss–Newton (the ablation of the learned weights)."""
 
 
 @configuration
@@ -103,6 +113,8 @@ class DeepInput:
     the scan has too few ground points to fit it."""
     level_fitted: bool = False
     """Whether :meth:`DeepEstimator.preprocess` looked for the road plane (``level=ground``)."""
+    refine: Any = None
+    """With a refinement: the frame's clouds and normals for it (:class:`kittiodom.estimators.deep.refine.Target`)."""
 
 
 def _as_input(value: Any) -> DeepInput:
@@ -150,6 +162,10 @@ class DeepEstimator(Estimator):
     def __init__(self, config: DeepConfig | None = None):
         super().__init__(config)
         c = self.config
+        self.refiner = None
+        self.refine_dir = None
+        self.refine_failures = 0
+        """Pairs where the refinement's system was degenerate and the network's estimate was returned."""
         if not c.checkpoint:
             raise InputError(f"estimator {self.name!r} needs a run folder: --estimator {self.name}:RUN_DIR "
                              f"or the shipped model --estimator {self.name}:pretrained")
@@ -173,6 +189,7 @@ class DeepEstimator(Estimator):
         fields = {f.name for f in dataclasses.fields(SamplingConfig)}
         self.sampling = SamplingConfig.from_dict({k: v for k, v in first["sampling"].items() if k in fields})
         self.model_config = self.chain[0][0].config
+        self._load_refiner(run_dir)
         self.ground_plane = None
         if c.level == "ground":
             from kittiodom.estimators.deep.ground_plane import GroundPlaneConfig
@@ -183,9 +200,41 @@ class DeepEstimator(Estimator):
             except InputError as exc:
                 raise InputError(f"level_max_range / level_half_width: {exc}") from None
 
+    def _load_refiner(self, run_dir) -> None:
+        from pathlib import Path
+
+        c = self.config
+        if c.refine == "none":
+            return
+        if c.refine == "auto":
+            folder = Path(run_dir) / "refine"
+            if not folder.is_dir():
+                return
+        else:
+            folder = Path(c.refine).expanduser()
+            if not folder.is_dir():
+                raise InputError("--param refine=: refinement folder not found (a kittiodom train-refine --out)", folder)
+        import dataclasses as dc
+
+        from kittiodom.estimators.deep.refine import load
+
+        refiner, payload = load(folder, self.device)
+        trained = payload.get("sampling", {})
+        if (trained.get("nonground"), trained.get("ground")) != (self.sampling.nonground, self.sampling.ground):
+            raise InputError(f"the refinement was trained on {trained.get('name')} clouds, the network on "
+                             f"{self.sampling.name}: train it on the network's shards", folder)
+        if c.refine_steps is not None:
+            refiner.config = dc.replace(refiner.config, steps=c.refine_steps)
+        self.refiner, self.refine_dir = refiner.double(), folder
+
     def describe_config(self) -> dict[str, Any]:
-        """The configuration, with ``iterations`` the number of iterations actually loaded."""
-        return {**super().describe_config(), "iterations": len(self.chain)}
+        """The configuration, with ``iterations`` the number of iterations actually loaded and
+        ``refine`` the refinement folder used (``none`` without one)."""
+        described = {**super().describe_config(), "iterations": len(self.chain),
+                     "refine": str(self.refine_dir) if self.refiner is not None else "none"}
+        if self.refiner is not None:
+            described["refine_steps"] = self.refiner.config.steps
+        return described
 
     # --- input ----------------------------------------------------------------------------------
 
@@ -203,7 +252,16 @@ class DeepEstimator(Estimator):
             frame = DeepInput(np.stack([f.nonground for f in frames]), np.stack([f.ground for f in frames]))
         if level:
             frame.level, frame.level_fitted = self._level(frames[0].ground_points), True
+        if self.refiner is not None:
+            frame.refine = self._refine_target(frame)
         return frame
+
+    def _refine_target(self, frame: DeepInput):
+        """The refinement's view of a frame (sample 0's clouds, their normals), computed once."""
+        import torch
+
+        cloud = np.concatenate([_first_sample(frame.nonground), _first_sample(frame.ground)]).astype(np.float64)
+        return self.refiner.prepare(torch.from_numpy(cloud)[None].to(self.device))
 
     def _level(self, ground: np.ndarray) -> np.ndarray | None:
         from kittiodom.estimators.deep.ground_plane import level_rotation, road_plane
@@ -271,7 +329,24 @@ class DeepEstimator(Estimator):
                 else:
                     info["level_skipped"] = f"the road planes tilt by more than {self.config.level_max_tilt:g}°"
             info["levelled"] = levelled
+        if self.refiner is not None:
+            T = self._refine(source, target, T, info)
         return T, info
+
+    def _refine(self, source: DeepInput, target: DeepInput, T: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+        import torch
+
+        src, tgt = (c.refine if c.refine is not None else self._refine_target(c) for c in (source, target))
+        with torch.no_grad():
+            out = self.refiner(src.points, tgt, torch.from_numpy(np.asarray(T, np.float64))[None].to(self.device),
+                               source_normals=src.normals, weights=self.config.refine_weights)
+        info["coarse_transformation"] = T
+        info["refined"] = bool(out.ok[0])
+        if not info["refined"]:
+            self.refine_failures += 1
+            info["refine_failed"] = "degenerate point-to-plane system (too few correspondences or a plane)"
+            return T
+        return out.T[0].cpu().numpy().astype(np.float64)
 
     def register(self, source: Any, target: Any, init: np.ndarray | None = None) -> Registration:
         """``T`` mapping ``source`` onto ``target`` (velodyne frame). ``init`` is not used: every

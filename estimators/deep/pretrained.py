@@ -1,10 +1,10 @@
 """Shipped trained models: ``--estimator deep:pretrained`` and their export from a run folder.
 
 A pretrained model is an inference-only copy of a ``kittiodom train`` run folder, installed with
-the package under ``kittiodom/data/pretrained/NAME/``: ``run.json``, ``MODEL_CARD.md`` and
-``iter_K/best.pt`` for each iteration, each checkpoint without optimizer, scheduler and RNG state
-(:func:`export_run`). ``deep:pretrained`` names :data:`DEFAULT`; ``deep:pretrained:NAME`` any
-other shipped one.
+the package under ``kittiodom/data/pretrained/NAME/``: ``run.json``, ``MODEL_CARD.md``,
+``iter_K/best.pt`` for each iteration and the fine-level refinement ``refine/refine.pt`` if any,
+each checkpoint without optimizer, scheduler and RNG state (:func:`export_run`).
+``deep:pretrained`` names :data:`DEFAULT`; ``deep:pretrained:NAME`` any other shipped one.
 """
 
 from __future__ import annotations
@@ -18,6 +18,8 @@ from kittiodom.errors import InputError
 from kittiodom.estimators.deep import shipped
 from kittiodom.estimators.deep.shipped import DEFAULT, PREFIX  # noqa: F401 (re-exported: the names deep:pretrained resolves)
 
+REFINE_FILE = "refine.pt"
+"""A run's fine-level refinement, ``RUN_DIR/refine/refine.pt`` (:mod:`kittiodom.estimators.deep.refine`)."""
 INFERENCE_KEYS = ("format", "version", "iteration", "model_config", "train_config", "sampling", "labels", "stats",
                   "model", "loss", "epoch", "best", "history")
 """What an exported checkpoint keeps: everything inference and the model card need."""
@@ -53,7 +55,8 @@ def export_run(run_dir: str | os.PathLike, out: str | os.PathLike, iterations: i
 
     Each ``iter_K/best.pt`` keeps :data:`INFERENCE_KEYS` and is marked ``complete`` (so the run
     reads as finished without ``last.pt``); ``run.json`` keeps the run's summary of those
-    iterations. The result loads with ``deep:OUT`` exactly as ``deep:RUN_DIR`` does.
+    iterations; a fine-level refinement in ``RUN_DIR/refine`` comes along (its ``refine.pt``, not
+    its ``last.pt``). The result loads with ``deep:OUT`` exactly as ``deep:RUN_DIR`` does.
     """
     from kittiodom.estimators.deep import checkpoint as ckpt
 
@@ -73,6 +76,12 @@ def export_run(run_dir: str | os.PathLike, out: str | os.PathLike, iterations: i
             metrics = ckpt.iteration_dir(run_dir, k) / "metrics.csv"
             if metrics.is_file():
                 shutil.copy2(metrics, ckpt.iteration_dir(tmp, k) / "metrics.csv")
+        refine = run_dir / "refine"
+        if (refine / REFINE_FILE).is_file():  # the run's fine-level refinement: its weights and record only
+            (tmp / "refine").mkdir()
+            for name in (REFINE_FILE, "run.json", "metrics.csv"):
+                if (refine / name).is_file():
+                    shutil.copy2(refine / name, tmp / "refine" / name)
         run = dict(run, iterations=[it for it in run.get("iterations", []) if it["iteration"] <= k_max])
         run["train_config"] = dict(run["train_config"], iterations=k_max)
         write_json(tmp / ckpt.RUN_FILE, run)

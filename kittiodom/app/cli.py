@@ -15,7 +15,8 @@ import sys
 from kittiodom import __version__
 from kittiodom.errors import KittiodomError
 
-COMMANDS = ("simulate", "simkitti", "prepare", "train", "train_temporal", "evaluate", "register", "estimators", "report", "demo")
+COMMANDS = ("simulate", "simkitti", "prepare", "train", "train_temporal", "train_refine", "evaluate", "register",
+            "estimators", "report", "demo")
 
 
 def _available_commands() -> list[str]:

@@ -99,8 +99,12 @@ def plan(config: DemoConfig) -> list[Step]:
     inputs = [str(results / "baselines")]
     if config.deep:
         steps.append(
-            # the shipped model (trained on SimKITTI-v1): labels deep-pretrained, deep+icp-pretrained
+            # the shipped model (trained on SimKITTI-v1): the paper's network alone (deep-pretrained-paper), with
+            # its fine-level refinement (deep-pretrained, the default), and refined by ICP (deep+icp-pretrained)
             Step("evaluate-pretrained", ["evaluate", "--estimator", "deep:pretrained", "--param", "threads=1",
+                                         "--param", "refine=none", "--label", "deep-pretrained-paper",
+                                         "--estimator", "deep:pretrained", "--param", "threads=1",
+                                         "--label", "deep-pretrained",
                                          "--estimator", "deep+icp:pretrained", "--param", "threads=1",
                                          "--param", "icp_input=voxel", "--dataset", str(kitti),
                                          "--sequences", TEST_SEQUENCE, "--out", str(results / "pretrained")],
