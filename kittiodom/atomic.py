@@ -162,11 +162,11 @@ def claim_output_dir(path: str | os.PathLike, kind: str, what: str = "--out",
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise InputError(f"{what}: exists and is not a folder", path)
-    refuse_inputs_inside(path, inputs, what)
     if not path.is_dir() or not any(path.iterdir()):
         return False
     found = output_kind(path)
     if found == kind:
+        refuse_inputs_inside(path, inputs, what)  # ours, to be replaced or resumed: not over its own inputs
         return True
     if found is not None:
         raise InputError(f"{what}: holds the output of 'kittiodom {found}', not of {kind}; refusing to replace it", path)

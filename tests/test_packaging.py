@@ -105,6 +105,7 @@ steps = [
     ["train", "--shards", w / "shards", "--out", w / "run", "--preset", "tiny", "--iterations", "1", "--epochs", "1"],
     ["train-temporal", "--from", w / "run", "--features", "fclf", "--shards", w / "shards", "--out", w / "temporal",
      "--window", "3", "--epochs", "1"],
+    ["train-refine", "--shards", w / "shards", "--out", w / "run" / "refine", "--epochs", "1", "--no-progress"],
     ["evaluate", "--estimator", "identity", "--estimator", f"deep:{w / 'run'}", "--dataset", w / "sim",
      "--sequences", "00", "--out", w / "eval", "--quiet"],
     ["report", w / "eval", "--out", w / "report"],
@@ -128,7 +129,7 @@ print(json.dumps({"codes": done, "missing": missing}))
 @pytest.mark.slow
 def test_the_wheel_runs_every_command(unpacked, tmp_path):
     """A smoke test of every command from the wheel alone: a tiny simulate → prepare → train → train-temporal →
-    evaluate → report chain, register on real scans, the listings, and the demo's --help."""
+    train-refine → evaluate → report chain, register on real scans, the listings, and the demo's --help."""
     out = _isolated(unpacked, SMOKE, tmp_path, str(tmp_path), str(DATA / "kitti"))
     assert out.returncode == 0, out.stderr[-3000:]
     result = json.loads(out.stdout.strip().splitlines()[-1])
