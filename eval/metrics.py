@@ -75,6 +75,29 @@ def evaluate_sequence(
     return _evaluate_whole(gt, est, alignment, lengths, devkit)
 
 
+def _values(segments: Segments, ate_m: float, rte: np.ndarray, rre: np.ndarray, frames: int,
+            path_length_m: float) -> dict[str, float]:
+    """The :data:`METRIC_KEYS` entries from the segments, ATE, the per-pair errors and the counts."""
+    def mean(x: np.ndarray) -> float:
+        return float(x.mean()) if len(x) else float("nan")
+
+    def rms(x: np.ndarray) -> float:
+        return float(np.sqrt((x**2).mean())) if len(x) else float("nan")
+
+    return {
+        "t_rel_pct": segments.t_rel_pct,
+        "r_rel_deg_per_100m": segments.r_rel_deg_per_100m,
+        "ate_m": ate_m,
+        "rte_m": mean(rte),
+        "rte_rmse_m": rms(rte),
+        "rre_deg": mean(rre),
+        "rre_rmse_deg": rms(rre),
+        "frames": int(frames),
+        "segments": int(len(segments)),
+        "path_length_m": path_length_m,
+    }
+
+
 def _piece_starts(gt: Trajectory, est: Trajectory, breaks) -> np.ndarray:
     """Indices k into ``est.frames`` where a piece starts (k ≥ 1): a break, or a hole in ``gt`` between
     frames k-1 and k."""
@@ -115,19 +138,9 @@ def _evaluate_pieces(gt: Trajectory, est: Trajectory, alignment: str, lengths: t
     def placed(first: int, poses: np.ndarray) -> np.ndarray:  # a piece drawn where its ground truth starts
         return world @ gt.poses[np.searchsorted(gt.frames, first)] @ poses
 
-    values = {
-        "t_rel_pct": segments.t_rel_pct,
-        "r_rel_deg_per_100m": segments.r_rel_deg_per_100m,
-        "ate_m": float(np.sqrt(sq / len(frames))),
-        "rte_m": float(rte.mean()) if len(rte) else float("nan"),
-        "rte_rmse_m": float(np.sqrt((rte**2).mean())) if len(rte) else float("nan"),
-        "rre_deg": float(rre.mean()) if len(rre) else float("nan"),
-        "rre_rmse_deg": float(np.sqrt((rre**2).mean())) if len(rre) else float("nan"),
-        "frames": int(len(frames)),
-        "segments": int(len(segments)),
-        "path_length_m": float(sum(m.values["path_length_m"] for _, m in parts)),
-        "pieces": len(parts),
-    }
+    values = _values(segments, float(np.sqrt(sq / len(frames))), rte, rre, len(frames),
+                     float(sum(m.values["path_length_m"] for _, m in parts)))
+    values["pieces"] = len(parts)
     return SequenceMetrics(
         values,
         segments,
@@ -167,18 +180,8 @@ def _evaluate_whole(gt: Trajectory, est: Trajectory, alignment: str, lengths: tu
     consecutive = np.diff(frames) == 1
     gt_rigid, est_rigid, _ = align(nearest_rigid(gt.poses[frames]), nearest_rigid(est.poses), alignment)
     rte, rre = frame_errors(gt_rigid, est_rigid, consecutive)
-    values = {
-        "t_rel_pct": segments.t_rel_pct,
-        "r_rel_deg_per_100m": segments.r_rel_deg_per_100m,
-        "ate_m": ate_rmse(gt_rigid, est_rigid),
-        "rte_m": float(rte.mean()) if len(rte) else float("nan"),
-        "rte_rmse_m": float(np.sqrt((rte**2).mean())) if len(rte) else float("nan"),
-        "rre_deg": float(rre.mean()) if len(rre) else float("nan"),
-        "rre_rmse_deg": float(np.sqrt((rre**2).mean())) if len(rre) else float("nan"),
-        "frames": int(len(frames)),
-        "segments": int(len(segments)),
-        "path_length_m": float(Trajectory.dense(gt_full[frames[0]:frames[-1] + 1]).path_length()),
-    }
+    values = _values(segments, ate_rmse(gt_rigid, est_rigid), rte, rre, len(frames),
+                     float(Trajectory.dense(gt_full[frames[0]:frames[-1] + 1]).path_length()))
     return SequenceMetrics(
         values,
         segments,
