@@ -109,3 +109,16 @@ def test_evaluate_and_report_show_an_overall_bar_that_stays(tmp_path, monkeypatc
     assert ("evaluate", 2, True) in bars
     assert main(["report", str(out), "--out", str(tmp_path / "report")]) == 0
     assert any(desc == "report figures" and n >= 3 and leave for desc, n, leave in bars)
+
+
+def test_a_negative_value_reaches_its_option(tmp_path, capsys):
+    """``--frames -1:5`` is checked by --frames itself, not refused by argparse as a missing argument."""
+    from kittiodom.app.cli import joined_values
+
+    assert joined_values(["evaluate", "--frames", "-1:5", "--quiet", "--seed", "-3"]) == [
+        "evaluate", "--frames=-1:5", "--quiet", "--seed=-3"]
+    assert joined_values(["--frames=0:5", "-1"]) == ["--frames=0:5", "-1"]
+    assert main(["evaluate", "--estimator", "identity", "--dataset", str(KITTI), "--sequences", "00", "--frames", "-1:5",
+                 "--out", str(tmp_path / "out")]) == 2
+    assert capsys.readouterr().err.strip() == "error: --frames: expected A:B (either may be left out), not '-1:5'"
+    assert not (tmp_path / "out").exists()

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
+import re
 import sys
 
 from kittiodom import __version__
@@ -85,9 +86,24 @@ def _silence_stdout() -> None:
         pass
 
 
+_NEGATIVE = re.compile(r"-\d[\d.:eE+-]*")
+
+
+def joined_values(argv: list[str]) -> list[str]:
+    """``--frames -1:5`` as ``--frames=-1:5``: a value that starts like a negative number or range
+    reaches its option (and its range check) instead of argparse's "expected one argument"."""
+    out: list[str] = []
+    for token in argv:
+        if out and out[-1].startswith("--") and "=" not in out[-1] and _NEGATIVE.fullmatch(token):
+            out[-1] = f"{out[-1]}={token}"
+        else:
+            out.append(token)
+    return out
+
+
 def _main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(joined_values(sys.argv[1:] if argv is None else list(argv)))
     args._argv = ["kittiodom", *(sys.argv[1:] if argv is None else argv)]  # provenance, also in-process
     if not getattr(args, "_run", None):
         parser.print_help()
