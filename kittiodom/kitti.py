@@ -59,7 +59,9 @@ def _parse_rows(path: Path, text: str, widths: tuple[int, ...], what: str) -> tu
     return rows, width
 
 
-def _read_text(path: Path, what: str) -> str:
+def read_text(path: Path, what: str) -> str:
+    """The text of a ``what`` file (a byte-order mark dropped); a one-line :class:`InputError` when it is
+    missing, a folder or unreadable."""
     try:
         return path.read_text(encoding="utf-8-sig")  # a byte-order mark (some Windows editors write one) is not data
     except FileNotFoundError:
@@ -89,7 +91,7 @@ def read_poses(path: str | os.PathLike, check_rigid: bool = True) -> Trajectory:
     With ``check_rigid`` a rotation block that is not orthonormal (or has det <= 0) is an error.
     """
     path = Path(path)
-    text = _read_text(path, "pose")
+    text = read_text(path, "pose")
     rows, width = _parse_rows(path, text, (12, 13), "pose")
     if width == 13:
         frames_f = rows[:, 0]
@@ -147,7 +149,7 @@ def write_poses(path: str | os.PathLike, poses: np.ndarray | Trajectory, with_in
 def read_calib(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """Read ``calib.txt`` into ``{key: matrix}``; 12-value entries become 4x4 matrices."""
     path = Path(path)
-    lines = _read_text(path, "calibration").splitlines()
+    lines = read_text(path, "calibration").splitlines()
     out: dict[str, np.ndarray] = {}
     for number, line in enumerate(lines, start=1):
         if not line.strip():
@@ -201,7 +203,7 @@ def write_calib(path: str | os.PathLike, Tr: np.ndarray, extra: dict | None = No
 def read_times(path: str | os.PathLike) -> np.ndarray:
     """Timestamps in seconds from ``times.txt``."""
     path = Path(path)
-    text = _read_text(path, "times")
+    text = read_text(path, "times")
     rows, _ = _parse_rows(path, text, (1,), "times")
     return rows[:, 0]
 

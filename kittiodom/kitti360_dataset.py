@@ -44,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
+from kittiodom import kitti
 from kittiodom.dataset import Sequence
 from kittiodom.errors import InputError
 from kittiodom.trajectory import Trajectory
@@ -64,14 +65,7 @@ _ID = re.compile(r"(\d{1,4})(?:-(\d{1,4}))?")
 
 def _lines(path: Path, what: str) -> list[str]:
     """The lines of a text file, trailing blank lines dropped; a missing, unreadable or empty file is an error."""
-    try:
-        lines = path.read_text(encoding="utf-8-sig").splitlines()
-    except FileNotFoundError:
-        raise InputError(f"{what} file not found", path) from None
-    except IsADirectoryError:
-        raise InputError(f"{what} path is a folder, not a file", path) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read {what} file ({exc.__class__.__name__}: {exc})", path) from None
+    lines = kitti.read_text(path, what).splitlines()
     while lines and not lines[-1].strip():
         lines.pop()
     if not lines:

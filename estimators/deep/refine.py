@@ -168,8 +168,6 @@ class Refined:
     """(B, 4, 4) refined source → target transforms (the coarse ones where ``ok`` is False)."""
     ok: torch.Tensor
     """(B,) bool: every step solved a well-conditioned system."""
-    inliers: torch.Tensor
-    """(B,) sum of the weights of the last step."""
 
 
 class Refiner(nn.Module):
@@ -212,7 +210,6 @@ class Refiner(nn.Module):
         dtype = source.dtype
         T = T0.to(dtype)
         ok = torch.ones(source.shape[0], dtype=torch.bool, device=source.device)
-        inliers = torch.zeros(source.shape[0], dtype=dtype, device=source.device)
         source_range = source.norm(dim=-1)
         eye = torch.eye(6, dtype=dtype, device=source.device)
         for _ in range(c.steps):
@@ -237,9 +234,8 @@ class Refiner(nn.Module):
             delta = torch.linalg.solve(A, -torch.where(good.view(-1, 1), g, torch.zeros_like(g)))
             T = torch.where(good.view(-1, 1, 1), se3_exp_left(delta) @ T, T)
             ok = ok & good
-            inliers = w.sum(-1).detach()
         T = torch.where(ok.view(-1, 1, 1), T, T0.to(dtype))
-        return Refined(T, ok, inliers)
+        return Refined(T, ok)
 
 
 def load(folder: str | Path, device: torch.device | str = "cpu", which: str = BEST) -> tuple[Refiner, dict[str, Any]]:
