@@ -30,6 +30,7 @@ from kittiodom.app.report.document import (
     to_html,
     to_markdown,
 )
+from kittiodom.app.report.figures import add_plot_sections
 from kittiodom.app.report.literature import Literature, load_literature
 from kittiodom.app.report.provenance import display_path, provenance_blocks
 from kittiodom.app.report.runs import EstimatorResult, load_results, mean_sequences, summary_value
@@ -39,7 +40,6 @@ from kittiodom.app.report.training import find_training_runs
 from kittiodom.atomic import atomic_dir, claim_output_dir, mark_output_dir, output_lock, write_text
 from kittiodom.errors import InputError
 from kittiodom.estimators.deep.runfolder import RunFolder
-from kittiodom.progress import progress
 from kittiodom.provenance import header
 
 OUTPUT_KIND = "report"
@@ -153,27 +153,6 @@ def _errors_section(doc, root, results, sequences) -> None:
         doc.add(Paragraph(f"Table: `{csv}`."))
 
 
-def _plot_sections(doc, root, results, sequences, colours) -> None:
-    sections = [
-        ("Trajectories", "trajectory", plots.trajectory_plot,
-         "Top view of every estimate, and of the ground truth (black) where there is one, in the frame of "
-         "the poses (its name in the title), metres."),
-        ("Drift curves", "drift", plots.drift_plot,
-         "The devkit's four curves: translation and rotation drift per segment length and per speed."),
-        ("Frame-to-frame error distribution", "errors_hist", plots.error_histogram,
-         "Histograms of RTE and RRE over all frame pairs."),
-    ]
-    images: dict[str, list[Image]] = {title: [] for title, *_ in sections}
-    figures = [(section, s) for section in sections for s in sequences]
-    for (title, stem, fn, caption), s in progress(figures, "report figures", unit="figure", leave=True):
-        rel = f"plots/{s}_{stem}.png"
-        if fn(results, s, colours, root / rel):
-            images[title].append(Image(rel, f"{title}, sequence {s}", f"{caption} Sequence {s}."))
-    for title, shown in images.items():
-        if shown:
-            doc.add(Heading(title), *shown)
-
-
 def _training_section(doc, root, runs: list[RunFolder]) -> None:
     blocks = []
     for i, run in enumerate(runs, start=1):
@@ -270,7 +249,7 @@ def write_report(
                           + ". Figures on simulated drives do not compare with KITTI results."))
     _drift_section(doc, root, results, sequences, literature)
     _errors_section(doc, root, results, sequences)
-    _plot_sections(doc, root, results, sequences, colours)
+    add_plot_sections(doc, root, results, sequences, colours)
     runs = find_training_runs(results)
     _training_section(doc, root, runs)
     _ablation_section(doc, root, results, sequences, runs, colours)
