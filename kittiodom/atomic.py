@@ -1,14 +1,24 @@
 """Atomic writes: write to a temporary name beside the target, then rename.
 
-A reader never sees a half-written file, and an interrupted job leaves only ``*.tmp-*``
-names that the next run ignores or overwrites.
+A reader never sees a half-written file, and an interrupted job leaves only temporary names
+(``.NAME.tmp-kittiodom-*``) that the next run ignores or removes.
+
+Ownership of leftovers (one rule for every command, :func:`is_own_leftover`): a run removes a
+temporary file or folder only when it proves that kittiodom made it: a file by the tag
+:data:`TEMP_TAG` in its name (only :func:`atomic_path` makes such names; a file cannot carry a
+marker without changing its content), a staging folder by the marker
+(:data:`OUTPUT_MARKER`) that :func:`atomic_dir` writes into it first, a lock file by the line
+:func:`output_lock` wrote into it. Anything else of the same pattern (a user's
+``.out.tmp-notes``, ``.out.lock``) is left alone.
 """
 
 from __future__ import annotations
 
 import contextlib
+import glob
 import json
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
@@ -21,12 +31,52 @@ def _umask() -> int:
     return mask
 
 
+TEMP_TAG = "kittiodom"
+"""Part of every temporary name kittiodom makes: ``.NAME.tmp-kittiodom-RANDOM`` (files and staging
+folders), ``.NAME.old-kittiodom-RANDOM`` (a replaced output on its way out)."""
+STAGING_KIND = "staging"
+"""The marker ``kind`` of a staging folder of :func:`atomic_dir` (the caller's own marker replaces it)."""
+
+
+def temp_prefix(name: str, role: str = "tmp") -> str:
+    """The start of a temporary name for ``name``: ``.NAME.tmp-kittiodom-`` (``role`` ``tmp`` or ``old``)."""
+    return f".{name}.{role}-{TEMP_TAG}-"
+
+
+def is_own_leftover(path: Path) -> bool:
+    """Whether ``path`` is a temporary file or folder that kittiodom made (see the module docstring):
+    a plain file named ``.NAME.tmp-kittiodom-*``, or a folder (not a link) named ``.NAME.tmp-*`` or
+    ``.NAME.old-*`` that holds a kittiodom marker."""
+    if path.is_symlink():
+        return False
+    if path.is_file():
+        return re.fullmatch(rf"\..+\.tmp-{TEMP_TAG}-[^/]+", path.name) is not None
+    return path.is_dir() and re.fullmatch(r"\..+\.(tmp|old)-.+", path.name) is not None \
+        and output_kind(path) is not None
+
+
+def remove_leftovers(folder: str | os.PathLike, pattern: str = ".*.tmp-*") -> None:
+    """Remove what a killed run left in ``folder`` under names matching ``pattern``, where
+    :func:`is_own_leftover` proves it kittiodom's. Only for a caller that holds :func:`output_lock`
+    of the output these lie in (so that none is a live run's)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return
+    for path in folder.glob(pattern):
+        if not is_own_leftover(path):
+            continue
+        if path.is_dir():
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            path.unlink(missing_ok=True)
+
+
 @contextlib.contextmanager
 def atomic_path(target: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path; on success it is renamed onto ``target``, on error removed."""
     target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.tmp-", dir=target.parent)
+    fd, tmp = tempfile.mkstemp(prefix=temp_prefix(target.name), dir=target.parent)
     os.close(fd)
     tmp_path = Path(tmp)
     os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes 0600; results should be readable like any file
@@ -80,24 +130,30 @@ def atomic_dir(target: str | os.PathLike, remove_stale: bool = False) -> Iterato
     """Yield a temporary directory that replaces ``target`` as a whole on success.
 
     An existing ``target`` is replaced only once the new content is complete; on error the
-    temporary directory is removed and ``target`` is left as it was. With ``remove_stale`` (for a
-    caller that holds :func:`output_lock` of ``target``, so that no other run is building one) the
-    temporary folders of a run that was killed (``.NAME.tmp-*``, ``.NAME.old-*``) are removed first.
+    temporary directory is removed and ``target`` is left as it was. The temporary directory holds
+    a marker of kind :data:`STAGING_KIND` from the start (a caller's :func:`mark_output_dir`
+    replaces it; one still there is removed before the rename). With ``remove_stale``
+    (for a caller that holds :func:`output_lock` of ``target``, so that no other run is building
+    one) the staging folders of a killed run (``.NAME.tmp-*``, ``.NAME.old-*``) are removed first,
+    those that prove to be kittiodom's (:func:`is_own_leftover`) only.
     """
     target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
     if remove_stale:
-        for pattern in (f".{target.name}.tmp-*", f".{target.name}.old-*"):
-            for stale in target.parent.glob(pattern):
-                if stale.is_dir() and not stale.is_symlink():
-                    shutil.rmtree(stale, ignore_errors=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
+        for role in ("tmp", "old"):
+            remove_leftovers(target.parent, f".{glob.escape(target.name)}.{role}-*")
+    tmp = Path(tempfile.mkdtemp(prefix=temp_prefix(target.name), dir=target.parent))
     os.chmod(tmp, 0o777 & ~_umask())
     try:
+        mark_output_dir(tmp, STAGING_KIND)
         yield tmp
+        if output_kind(tmp) == STAGING_KIND:
+            (tmp / OUTPUT_MARKER).unlink()
         if target.exists():
-            old = target.with_name(f".{target.name}.old-{os.getpid()}")
-            os.replace(target, old)
+            old = Path(tempfile.mkdtemp(prefix=temp_prefix(target.name, "old"), dir=target.parent))
+            os.replace(target, old)  # onto the empty folder just made: a name no one else holds
+            with contextlib.suppress(OSError):
+                mark_output_dir(old, STAGING_KIND)  # provably ours, should a kill leave it behind
             os.replace(tmp, target)
             shutil.rmtree(old, ignore_errors=True)
         else:
@@ -196,14 +252,41 @@ def mark_output_dir(path: str | os.PathLike, kind: str) -> None:
     write_json(Path(path) / OUTPUT_MARKER, {"kind": kind, "version": __version__})
 
 
+LOCK_LINE = "kittiodom output lock\n"
+"""The content of a lock file :func:`output_lock` made (what proves it kittiodom's, to remove)."""
+
+
+def _open_lock(lock: Path) -> int:
+    """A descriptor of lock file ``lock``, made (holding :data:`LOCK_LINE` from its first moment:
+    written under a temporary name, then linked into place) unless a file of that name exists."""
+    fd, tmp = tempfile.mkstemp(prefix=temp_prefix(lock.name), dir=lock.parent)
+    try:
+        os.write(fd, LOCK_LINE.encode())
+        os.fchmod(fd, 0o666 & ~_umask())
+        try:
+            os.link(tmp, lock)  # fails if a file of that name exists: never replaced
+        except FileExistsError:
+            pass
+        except OSError:  # a file system without hard links: create it in place
+            with contextlib.suppress(FileExistsError):
+                os.close(os.open(lock, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666 & ~_umask()))
+                lock.write_text(LOCK_LINE)
+    finally:
+        os.close(fd)
+        Path(tmp).unlink(missing_ok=True)
+    return os.open(lock, os.O_RDONLY | os.O_NOFOLLOW)
+
+
 @contextlib.contextmanager
 def output_lock(path: str | os.PathLike, what: str = "--out") -> Iterator[None]:
     """Hold the one writer's lock of output folder ``path`` while the block runs.
 
-    The lock is an ``flock`` on ``.NAME.lock`` beside the folder, removed and released when the
-    block ends (released by the system if the process dies). A second kittiodom run writing the
-    same folder meanwhile is refused with an :class:`~kittiodom.errors.InputError` instead of
-    interleaving its files with the first's.
+    The lock is an ``flock`` on ``.NAME.lock`` beside the folder (released by the system if the
+    process dies). A second kittiodom run writing the same folder meanwhile is refused with an
+    :class:`~kittiodom.errors.InputError` instead of interleaving its files with the first's. The
+    lock file is removed when the block ends if it is kittiodom's (it holds :data:`LOCK_LINE`: made
+    by this run or by one that was killed); a file of that name that is not is used as it is and
+    left in place.
     """
     import fcntl
 
@@ -214,7 +297,7 @@ def output_lock(path: str | os.PathLike, what: str = "--out") -> Iterator[None]:
     lock = path.parent / f".{path.name}.lock"
     while True:
         try:
-            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+            fd = _open_lock(lock)
         except OSError as exc:  # a read-only, immutable or full parent folder: name the output, not the lock file
             raise OSError(exc.errno, f"{what}: cannot write here: {exc.strerror}", str(path)) from None
         try:
@@ -224,16 +307,22 @@ def output_lock(path: str | os.PathLike, what: str = "--out") -> Iterator[None]:
             raise InputError(f"{what}: another kittiodom run is writing this folder now; wait for it to finish "
                              "or choose another folder", path) from None
         try:
-            if os.stat(lock).st_ino == os.fstat(fd).st_ino:
+            if os.stat(lock, follow_symlinks=False).st_ino == os.fstat(fd).st_ino:
                 break  # the lock file is still the one on disk (not removed by a run that just ended)
         except FileNotFoundError:
             pass
         os.close(fd)
+    remove_leftovers(lock.parent, f".{glob.escape(lock.name)}.tmp-*")  # of a run killed while making its lock file
+    try:
+        ours = os.pread(fd, len(LOCK_LINE) + 1, 0) == LOCK_LINE.encode()
+    except OSError:
+        ours = False
     try:
         yield
     finally:
-        with contextlib.suppress(FileNotFoundError):
-            lock.unlink()  # removed while still held: a run waiting on the old file retries above
+        if ours:
+            with contextlib.suppress(FileNotFoundError):
+                lock.unlink()  # removed while still held: a run waiting on the old file retries above
         fcntl.flock(fd, fcntl.LOCK_UN)
         os.close(fd)
 

@@ -59,3 +59,26 @@ def test_the_lock_is_released_after_a_run_and_after_an_error(tmp_path):
     with output_lock(out):
         pass
     assert time.perf_counter() - start < 5
+
+
+def test_a_lock_file_kittiodom_did_not_make_is_kept_and_a_killed_runs_is_removed(tmp_path):
+    out = tmp_path / "o"
+    lock = tmp_path / ".o.lock"
+    lock.write_text("my notes\n")  # a user's file that happens to have the lock's name
+    with output_lock(out):
+        with pytest.raises(InputError, match="another kittiodom run"):
+            with output_lock(out):
+                pass
+    assert lock.read_text() == "my notes\n"
+    lock.unlink()
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import time\nfrom kittiodom.atomic import output_lock\n"
+        f"with output_lock({str(out)!r}):\n    print('locked', flush=True)\n    time.sleep(60)\n")],
+        stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "locked"
+    holder.kill()  # as kill -9: its lock file stays behind
+    holder.wait()
+    assert lock.is_file()
+    with output_lock(out):
+        pass
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # the killed run's lock file, proved kittiodom's, is gone

@@ -72,14 +72,14 @@ def test_rerun_is_a_no_op_and_resume_rewrites_only_missing(small, tmp_path):
     lab4 = (labels / "000004.label").read_bytes()
     (velo / "000002.bin").unlink()
     (labels / "000004.label").write_bytes(lab4[:-8])
-    (velo / ".000003.bin.tmp-x").write_bytes(b"junk")
+    (velo / ".000003.bin.tmp-kittiodom-x").write_bytes(b"junk")
     simulate(out, config, workers=1, progress=False)
     assert (velo / "000002.bin").read_bytes() == scan2  # deterministic per frame
     assert (labels / "000004.label").read_bytes() == lab4
     after = _files(out)
     unchanged = [k for k in before if "000002" not in k and "000004" not in k and "simulation.json" not in k]
     assert all(after[k] == before[k] for k in unchanged)
-    assert not (velo / ".000003.bin.tmp-x").exists()  # a killed run's leftover is removed
+    assert not (velo / ".000003.bin.tmp-kittiodom-x").exists()  # a killed run's leftover is removed
 
 
 def test_output_folder_is_marked_and_an_unmarked_or_older_one_is_refused(small, tmp_path):

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from kittiodom.atomic import remove_leftovers
 from kittiodom.errors import InputError, KittiodomError
 from kittiodom.executor import Work, as_completed_results, results, submit_chunks
 from kittiodom.prepare.plan import PrepareRequest, SequencePlan
@@ -186,8 +187,7 @@ def sample_frames(plans: list[SequencePlan], config: SamplingConfig, request: Pr
     config_dict = config.to_dict()
     frames_dir = Path(request.out) / FRAMES_DIR
     frames_dir.mkdir(parents=True, exist_ok=True)
-    for stale in frames_dir.glob(".*.tmp-*"):
-        stale.unlink(missing_ok=True)
+    remove_leftovers(frames_dir)  # a killed run's temporary shards (under the output lock: none is a live run's)
 
     units = _units(plans, per_shard, config_dict, request, storage, frames_dir)
     todo = [u for u in units if u.header is None]
@@ -202,8 +202,7 @@ def sample_frames(plans: list[SequencePlan], config: SamplingConfig, request: Pr
     if client is not None:
         for unit, header in zip(todo, _sample_on_dask(client, jobs, tasks, config, storage, request), strict=True):
             unit.header = header
-        for stale in frames_dir.glob(".*.tmp-*"):  # left by a task whose worker died while writing
-            stale.unlink(missing_ok=True)
+        remove_leftovers(frames_dir)  # left by a task whose worker died while writing
         todo = jobs = []
     work = Work(sample_one, init_worker, (config_dict,))
     with results(work, tasks if jobs else [], request.workers, desc="prepare", unit="frame",

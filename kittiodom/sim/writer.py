@@ -29,6 +29,7 @@ from kittiodom.atomic import (
     mark_output_dir,
     output_kind,
     output_lock,
+    remove_leftovers,
     write_json,
     write_text,
 )
@@ -36,7 +37,7 @@ from kittiodom.calibration import DEFAULT_TR
 from kittiodom.errors import InputError
 from kittiodom.executor import Work, check_workers, results, scheduled
 from kittiodom.labels import camera_to_lidar, lidar_to_camera
-from kittiodom.provenance import header, read_header
+from kittiodom.provenance import header, read_header, sha256_file
 from kittiodom.sim.config import SimConfig
 from kittiodom.sim.drive import procedural_drive
 from kittiodom.sim.world import World, build_world
@@ -107,13 +108,35 @@ def _trajectory_poses(path: Path, start: int, stop: int, Tr: np.ndarray) -> np.n
     return Q
 
 
+INPUT_FILES = {"trajectory": "--trajectory", "calib": "--calib"}
+"""The configuration's input files, whose content checksums the manifest records (``NAME_sha256``)."""
+
+
 def _manifest(config: SimConfig) -> dict:
-    return {"kittiodom_simulate": MANIFEST_VERSION, "config": config.to_dict()}
+    """What a rerun must match: the configuration and the checksums of its input files (a file
+    edited since, at the same path, would mix scans along the old poses with the new ones)."""
+    recorded = config.to_dict()
+    for name in INPUT_FILES:
+        path = getattr(config, name)
+        if path is not None:
+            recorded[f"{name}_sha256"] = sha256_file(path)
+    return {"kittiodom_simulate": MANIFEST_VERSION, "config": recorded}
 
 
-def _same_output(recorded: dict, config: SimConfig) -> bool:
-    """True if a recorded manifest describes the files ``config`` writes now."""
-    expected = _manifest(config)
+def _differences(recorded: dict, expected: dict) -> str:
+    """The settings in which a recorded manifest differs from the expected one, for a message."""
+    was = recorded.get("config") if isinstance(recorded.get("config"), dict) else {}
+    names = []
+    for key, value in expected["config"].items():
+        if was.get(key) != value:
+            option = INPUT_FILES.get(key.removesuffix("_sha256"))
+            names.append(f"the content of {option} {expected['config'][key.removesuffix('_sha256')]}"
+                         if key.endswith("_sha256") and option else key)
+    return ", ".join(names) or "version"
+
+
+def _same_output(recorded: dict, expected: dict) -> bool:
+    """True if a recorded manifest describes the files of the ``expected`` one (:func:`_manifest`)."""
     return {k: recorded.get(k) for k in expected} == expected
 
 
@@ -143,10 +166,9 @@ def _check_out(out_root: Path, seq: str, config: SimConfig) -> bool:
             raise InputError("written by an older kittiodom (no provenance header); use a fresh --out",
                              manifest) from None
         expected = _manifest(config)
-        if not _same_output(recorded, config):
-            diff = [k for k, v in expected["config"].items() if recorded.get("config", {}).get(k) != v]
+        if not _same_output(recorded, expected):
             raise InputError(
-                f"folder holds a simulation with another configuration (differs in: {', '.join(diff) or 'version'}); "
+                f"folder holds a simulation with another configuration (differs in: {_differences(recorded, expected)}); "
                 "use another --out or --sequence-id",
                 manifest,
             )
@@ -232,22 +254,14 @@ def _is_bookkeeping(path: Path) -> bool:
     return path.name in (MANIFEST, "calib.txt", "times.txt") or path.parent.name == "poses"
 
 
-def _remove_leftovers(folders: list[Path]) -> None:
-    """Remove the temporary files (``.NAME.tmp-*``) of a run that was killed; called under the output lock,
-    so that they cannot be a live run's."""
-    for folder in folders:
-        for stale in folder.glob(".*.tmp-*") if folder.is_dir() else ():
-            if stale.is_file():
-                stale.unlink(missing_ok=True)
-
-
 def _simulate(out_root: Path, config: SimConfig, workers: int, progress: bool, client) -> Path:
     seq = sequence_id(config.sequence_id)
     config = dataclasses.replace(config, sequence_id=seq, frames=tuple(int(f) for f in config.frames))
     seq_dir = out_root / "sequences" / seq
     Q, Tr = load_poses(config)
     complete = _check_out(out_root, seq, config)
-    _remove_leftovers([seq_dir, seq_dir / "velodyne", seq_dir / "labels", out_root / "poses"])
+    for folder in (seq_dir, seq_dir / "velodyne", seq_dir / "labels", out_root / "poses"):
+        remove_leftovers(folder)  # a killed run's temporary files (under the output lock: none is a live run's)
     if complete:
         n = len(Q)
         if all(_done(seq_dir, k) for k in range(n)):
