@@ -14,6 +14,10 @@ them changes a figure: they say when a figure is likely meaningless.
 - ``gaps``: the scans skip frames, so the run was scored as separate pieces.
 - ``repeated-pose`` / ``pose-count``: the ground truth repeats a line exactly, or holds another
   number of poses than ``times.txt`` has times: a duplicated or lost line shifts every later pose.
+- ``unscanned-frames``: the scans run from the ground truth's first frame without a gap but stop
+  before its last: scans lost at the end, or a sequence still being written.
+- ``incomplete-simulation``: ``simulate`` has not finished the sequence (its ``simulation.json``
+  says so): it is still writing, or was interrupted.
 """
 
 from __future__ import annotations
@@ -151,3 +155,31 @@ def ground_truth_pitfalls(gt: Trajectory, times: int | None) -> list[Pitfall]:
             found.append(Pitfall("pose-count", f"the ground truth has {len(gt)} poses, times.txt {times} times",
                                  "check both files: a line added or lost shifts every later pose"))
     return found
+
+
+def unscanned_pitfalls(gt_frames: np.ndarray, scan_frames: np.ndarray, estimated: np.ndarray) -> list[Pitfall]:
+    """``unscanned-frames`` when the scans run without a gap from the ground truth's first frame
+    but stop before its last (a truncated or still growing sequence), and the ``estimated`` frames
+    reach the last scan (a ``--frames`` range that stops earlier asks for no more). Scans that
+    skip frames are the ``gaps`` warning's."""
+    if not len(scan_frames) or not len(estimated) or not len(gt_frames):
+        return []
+    last = int(scan_frames[-1])
+    dense = last - int(scan_frames[0]) + 1 == len(scan_frames)
+    after = gt_frames[gt_frames > last]
+    if not (dense and scan_frames[0] == gt_frames[0] and len(after) and estimated[-1] >= last):
+        return []
+    return [Pitfall("unscanned-frames", f"the scans end at frame {last}, the ground truth goes on to frame "
+                    f"{int(gt_frames[-1])}: {len(after)} pose{'s' * (len(after) > 1)} without a scan, not scored",
+                    "add the missing scans if they were lost, or wait until the sequence is completely written; "
+                    "nothing to do if the subset is intended")]
+
+
+def simulation_pitfalls(complete: bool | None) -> list[Pitfall]:
+    """``incomplete-simulation`` when a simulated sequence's ``simulation.json`` says ``complete: false``
+    (``None``: not a simulated sequence)."""
+    if complete is None or complete:
+        return []
+    return [Pitfall("incomplete-simulation", "simulate has not finished this sequence (simulation.json says it is "
+                    "incomplete): it is still writing, or was interrupted, and its scans may be missing",
+                    "wait for simulate to end, or run the same simulate command again to complete it")]

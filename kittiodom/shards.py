@@ -251,6 +251,13 @@ def manifest_record(head: dict, sampling: dict, body: dict) -> dict:
     return {"format": FORMAT, **head, **LABELS, "sampling": {**sampling, **SAMPLING_METHODS}, **body}
 
 
+def same_content(recorded: dict | None, now: dict) -> bool:
+    """Whether a recorded :meth:`ShardDataset.content_record` (possibly with ``val_`` entries) matches
+    the shards' ``now``: every entry it holds (a record of an older version holds fewer) agrees."""
+    return isinstance(recorded, dict) and "labels_sha256" in recorded and all(
+        now.get(key) == value for key, value in recorded.items())
+
+
 def read_manifest(shards_dir: str | os.PathLike) -> dict:
     """The ``manifest.json`` of a shards folder; InputError if missing or corrupt."""
     path = Path(shards_dir) / MANIFEST
@@ -470,6 +477,31 @@ class ShardDataset:
             identity=bool(p["identity"][i]),
             repeats=int(self.repeats[i]),
         )
+
+    def content_record(self) -> dict:
+        """What identifies the pairs and points of this folder without reading the points (checked
+        before a training run is resumed on it): ``pairs``; ``labels_sha256``, of the labels'
+        float64 bytes; ``shards_sha256``, of the pair table's sequences, frames and repeats and of
+        each frame shard's ``key`` (the digest of the sampling settings and of the source scans'
+        sizes and times that ``prepare`` wrote the shard from)."""
+        import hashlib
+
+        import h5py
+
+        labels = hashlib.sha256(np.ascontiguousarray(self.labels, dtype=np.float64).tobytes()).hexdigest()
+        p = self._pairs
+        table = [self._sequence.tolist(), p["source_frame"].tolist(), p["target_frame"].tolist(),
+                 self.repeats.tolist()]
+        keys = []
+        for i in np.unique(self._frame_shard).tolist():
+            path = self._shard_paths[i]
+            try:
+                with h5py.File(path, "r") as f:
+                    keys.append([self.shards[i], str(f.attrs.get("key", ""))])
+            except OSError as exc:
+                raise InputError(f"cannot open shard ({_first_line(exc)})", path) from None
+        shards = hashlib.sha256(json.dumps([table, keys]).encode()).hexdigest()
+        return {"pairs": len(self), "labels_sha256": labels, "shards_sha256": shards}
 
     def pair_name(self, i: int) -> str:
         """``SEQ/SOURCE->TARGET`` frames of pair ``i``, e.g. ``00/000002->000003``, for messages."""

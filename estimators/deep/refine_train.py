@@ -40,6 +40,7 @@ from kittiodom.estimators.deep.train_common import (
     write_metrics,
 )
 from kittiodom.progress import progress
+from kittiodom.shards import same_content
 
 KIND = "train-refine"
 LAST = "last.pt"
@@ -176,14 +177,9 @@ def validate(model: Refiner, pairs, config: RefineTrainConfig, weights: str = "l
 
 
 def _data_record(ds, val) -> dict:
-    """What identifies the training and validation pairs (their counts and a digest of their labels),
-    checked on resume."""
-    import hashlib
-
-    def digest(d) -> str:
-        return hashlib.sha256(np.ascontiguousarray(d.labels, dtype=np.float64).tobytes()).hexdigest()
-
-    return {"pairs": len(ds), "labels_sha256": digest(ds), "val_pairs": len(val), "val_labels_sha256": digest(val)}
+    """What identifies the training and validation pairs (:meth:`~kittiodom.shards.ShardDataset.content_record`
+    of each, the validation one's entries prefixed ``val_``), checked on resume."""
+    return {**ds.content_record(), **{f"val_{k}": v for k, v in val.content_record().items()}}
 
 
 def train_refine(shards: str | Path, out: str | Path, config: RefineConfig, train: RefineTrainConfig,
@@ -220,7 +216,7 @@ def train_refine(shards: str | Path, out: str | Path, config: RefineConfig, trai
             if train.epochs < int(state["epoch"]):
                 raise InputError(f"--resume: the run has done {state['epoch']} epochs, more than --epochs {train.epochs}",
                                  out / LAST)
-            if state.get("data") != _data_record(ds, val):
+            if not same_content(state.get("data"), _data_record(ds, val)):
                 raise InputError("--resume: these shards are not the ones the run trained on (other pairs or labels)",
                                  out / LAST)
             model.load_state_dict(state["model"])

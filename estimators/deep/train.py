@@ -49,6 +49,7 @@ from kittiodom.estimators.deep.train_common import (
 from kittiodom.labels import relative_errors, residual
 from kittiodom.progress import progress
 from kittiodom.provenance import header
+from kittiodom.shards import same_content
 
 PROVENANCE_KIND = "kittiodom-train"
 """The ``kind`` of a training run's provenance header (``run.json``)."""
@@ -180,6 +181,11 @@ class Trainer:
         run = run_folder.open_run(self.out, resume, self.config, self.model_config, self.sampling,
                                   self.replicas.world, self.main, inputs=[self.shards_path, self.val_path, self.init_dir])
         self._fresh = run is None
+        data = {**self.ds.content_record(),
+                **({f"val_{k}": v for k, v in self.val.content_record().items()} if self.val is not None else {})}
+        if run is not None:
+            self._check_same_shards(run, data)
+            run.update(shards=self.shards_path, val_shards=self.val_path, data=data)  # where they are now
         self.summary = run if run is not None else {
             "format": ckpt.RUN_FORMAT,
             "provenance": header(PROVENANCE_KIND, self.command),
@@ -189,10 +195,29 @@ class Trainer:
             "shards": self.shards_path,
             "val_shards": self.val_path,
             "train_sequences": sorted(set(self.ds.pair_table["sequence"].astype(str))),
+            "data": data,
             "iterations": [],
             "complete": False,
             **self.replicas.run_fields(),
         }
+
+    def _check_same_shards(self, run: dict, data: dict) -> None:
+        """Refuse, in one line naming both, to resume ``run`` on shards (or validation shards) other
+        than those it was trained on (:meth:`~kittiodom.shards.ShardDataset.content_record`). A
+        ``run.json`` of an older version records none: nothing to compare."""
+        recorded = run.get("data")
+        if recorded is None:
+            return
+        train_part = {k: v for k, v in recorded.items() if not k.startswith("val_")} if isinstance(recorded, dict) \
+            else recorded
+        if not same_content(train_part, data):
+            raise InputError(f"cannot resume: these shards are not the ones the run in {self.out} was trained on "
+                             f"({run.get('shards')}): other pairs, labels or sampled scans", self.shards_path)
+        if not same_content(recorded, data):
+            raise InputError(f"cannot resume: the run in {self.out} was validated on other shards "
+                             f"({run.get('val_shards') or 'a split of its --shards'}) than these "
+                             f"({self.val_path or 'a split of --shards'}); give the same --val-shards",
+                             self.val_path or self.shards_path)
 
     def create_out(self) -> None:
         """Create and mark a fresh run folder (the main process, once every process has checked it)."""

@@ -10,6 +10,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
@@ -19,7 +20,8 @@ from kittiodom.errors import InputError, KittiodomError
 
 def open_shards(path: str | Path, role: str = "--shards"):
     """A labelled :class:`~kittiodom.shards.ShardDataset`; InputError when unusable for training."""
-    from kittiodom.shards import MANIFEST, ShardDataset
+    from kittiodom.shards import INDEX, MANIFEST, ShardDataset
+    from kittiodom.transforms import is_rigid, rigidity_error
 
     ds = ShardDataset(path)
     if len(ds) == 0:
@@ -30,6 +32,13 @@ def open_shards(path: str | Path, role: str = "--shards"):
             "training needs labelled pairs",
             Path(path) / MANIFEST,
         )
+    rigid = is_rigid(ds.labels)
+    if not rigid.all():
+        i = int(np.flatnonzero(~rigid)[0])
+        raise InputError(f"{role}: the label of pair {ds.pair_name(i)} is not a rigid transform (rotation block "
+                         f"{float(rigidity_error(ds.labels[i])):.2g} from orthonormal, or last row not 0 0 0 1; "
+                         f"{int((~rigid).sum())} such pair(s)): edited or damaged; prepare the shards again",
+                         Path(path) / INDEX)
     return ds
 
 

@@ -15,6 +15,7 @@ interrupted run resumes; the results are written into a temporary folder that re
 from __future__ import annotations
 
 import dataclasses
+import json
 import re
 import shutil
 import sys
@@ -100,16 +101,27 @@ class Plan:
     sequences: list[Sequence]
     methods: list[Method]
     frames: tuple[int, int] | None
+    _key: str | None = field(default=None, repr=False, compare=False)
 
     def state_key(self) -> str:
-        """Identifies the cached estimates: the same estimators, data and frames resume."""
-        state = {
-            "estimators": [[m.spec, m.params] for m in self.methods],
-            "dataset": dataset_ref(self.request.dataset),
-            "frames": self.request.frames,
-            "keep_going": self.request.keep_going,
-        }
-        return sha256_json(state)[:16]
+        """Identifies the cached estimates: the same estimators, data and frames resume.
+
+        Beside the request it covers what else changes an estimate: each estimator's resolved
+        configuration (defaults included), its package's and kittiodom's versions, and the content
+        (SHA-256, read once per run) of the files it reads besides the scans
+        (:meth:`~kittiodom.estimators.base.Configurable.input_files`: a deep model's checkpoints and
+        refinement, a file a parameter names). The scans and calibration are keyed per sequence
+        (:func:`estimate`)."""
+        if self._key is None:
+            state = {
+                "estimators": [[m.spec, m.params] for m in self.methods],
+                "dataset": dataset_ref(self.request.dataset),
+                "frames": self.request.frames,
+                "keep_going": self.request.keep_going,
+                "producers": [producer_state(m.producer) for m in self.methods if not m.reads_files],
+            }
+            self._key = sha256_json(state)[:16]
+        return self._key
 
 
 @dataclass
@@ -212,10 +224,38 @@ def plan(request: EvaluateRequest) -> Plan:
     if any(not m.reads_files for m in methods):
         for seq in sequences:
             _ = seq.Tr
+    if "tum" in request.save_format:
+        for seq in sequences:
+            _check_increasing_times(seq)
     return Plan(request, out, sequences, methods, frames)
 
 
+def _check_increasing_times(seq: Sequence) -> None:
+    """Refuse a ``times.txt`` whose timestamps do not increase (written into ``NN.tum``, they would
+    make a file that TUM tools misread)."""
+    times = seq.times
+    if not seq.times_file.is_file() or len(times) < 2:
+        return
+    bad = np.flatnonzero(np.diff(times) <= 0)
+    if len(bad):
+        i = int(bad[0])
+        raise InputError(f"line {i + 2}: timestamp {times[i + 1]:g} s is not after the previous line's "
+                         f"{times[i]:g} s; --save-format tum needs increasing times", seq.times_file)
+
+
 # --- 2. estimate ----------------------------------------------------------------------------
+
+
+def producer_state(producer: Any) -> dict[str, Any]:
+    """What of an estimator decides its estimates, for the resume key: its resolved configuration,
+    the versions of kittiodom and of the package it wraps, and the content of its input files."""
+    from kittiodom import __version__
+    from kittiodom.estimators.registry import package_version
+
+    files = {str(p): sha256_file(p) for p in sorted({Path(p).resolve() for p in producer.input_files()})}
+    return {"name": producer.name, "config": producer.describe_config(), "kittiodom": __version__,
+            "package": package_version(producer.name), "files": files}
+
 
 
 class EstimateCache:
@@ -281,7 +321,7 @@ def estimate(method: Method, seq: Sequence, plan_: Plan, cache: EstimateCache) -
         if len(sel) < 2:
             raise InputError(f"sequence {seq.id}: fewer than two scans in frames {plan_.request.frames}", seq.velodyne_dir)
     # the resume key covers the inputs' identity: scans (or the calibration) replaced since are estimated afresh
-    inputs = files_identity([*(seq.scan_file(int(f)) for f in sel), seq.calib_file])
+    inputs = files_identity([*(seq.scan_file(int(f)) for f in sel), seq.calib_file, seq.times_file])
     cached = cache.get(method.label, seq.id, inputs)
     if cached is not None:
         return cached
@@ -346,16 +386,32 @@ def pitfalls_of(estimate_: Estimate, seq: Sequence, values: dict[str, Any]) -> l
     from kittiodom.folder_dataset import FolderSequence
 
     est = estimate_.trajectory
+    simulated = pitfalls.simulation_pitfalls(_simulation_complete(seq))
     if not values.get("ground_truth"):
-        found = pitfalls.time_span_pitfalls(estimate_.association) + pitfalls.gap_pitfalls(estimate_.gaps)
+        found = simulated + pitfalls.time_span_pitfalls(estimate_.association) + pitfalls.gap_pitfalls(estimate_.gaps)
         return found if isinstance(seq, FolderSequence) else found + pitfalls.missing_ground_truth_pitfalls(
             seq.id, seq.poses_file)
-    found = (pitfalls.time_span_pitfalls(estimate_.association) + pitfalls.frame_pitfalls(est, seq.ground_truth)
+    found = (simulated + pitfalls.time_span_pitfalls(estimate_.association)
+             + pitfalls.frame_pitfalls(est, seq.ground_truth)
              + pitfalls.short_drive_pitfalls(values["path_length_m"]) + pitfalls.gap_pitfalls(estimate_.gaps)
              + pitfalls.ground_truth_pitfalls(seq.ground_truth, _times_count(seq)))
+    if estimate_.source_file is None:  # an estimator ran on the scans
+        found += pitfalls.unscanned_pitfalls(seq.ground_truth.frames, seq.scan_frames, est.frames)
     if estimate_.source_file is not None:
         found += pitfalls.rotation_pitfalls(est)
     return found
+
+
+def _simulation_complete(seq: Sequence) -> bool | None:
+    """``complete`` of a simulated KITTI sequence's ``simulation.json`` (``None``: not simulated, or unreadable)."""
+    folder = getattr(seq, "dir", None)
+    if folder is None or not (Path(folder) / "simulation.json").is_file():
+        return None
+    try:
+        value = json.loads((Path(folder) / "simulation.json").read_text()).get("complete")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return value if isinstance(value, bool) else None
 
 
 def _times_count(seq: Sequence) -> int | None:
