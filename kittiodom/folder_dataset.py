@@ -297,9 +297,12 @@ class FolderDataset:
 
 
 def dataset_root(spec: str | os.PathLike) -> Path:
-    """The folder a ``--dataset`` spec names (a KITTI_ROOT, the scans of ``folder:PATH``, or ``kitti360:ROOT``)."""
-    from kittiodom import kitti360_dataset
+    """The folder a ``--dataset`` spec names (a KITTI_ROOT, the scans of ``folder:PATH``, ``kitti360:ROOT``, or
+    the folder of ``bag:PATH``: :func:`kittiodom.bag_dataset.bag_root`)."""
+    from kittiodom import bag_dataset, kitti360_dataset
 
+    if str(spec).startswith(bag_dataset.PREFIX):
+        return bag_dataset.bag_root(str(spec))
     for prefix in (PREFIX, kitti360_dataset.PREFIX):
         if str(spec).startswith(prefix):
             return Path(str(spec)[len(prefix):])
@@ -308,23 +311,27 @@ def dataset_root(spec: str | os.PathLike) -> Path:
 
 def open_dataset(spec: str | os.PathLike) -> KittiOdometry | FolderDataset:
     """``folder:PATH`` → :class:`FolderDataset`; ``kitti360:ROOT`` → a
-    :class:`kittiodom.kitti360_dataset.Kitti360Dataset`; anything else a KITTI_ROOT (:class:`KittiOdometry`)."""
-    from kittiodom import kitti360_dataset
+    :class:`kittiodom.kitti360_dataset.Kitti360Dataset`; ``bag:PATH[?…]`` → a
+    :class:`kittiodom.bag_dataset.BagDataset`; anything else a KITTI_ROOT (:class:`KittiOdometry`)."""
+    from kittiodom import bag_dataset, kitti360_dataset
 
     text = os.fspath(spec)
     if text.startswith(PREFIX):
         return FolderDataset(text[len(PREFIX):])
     if text.startswith(kitti360_dataset.PREFIX):
         return kitti360_dataset.Kitti360Dataset(text[len(kitti360_dataset.PREFIX):])
+    if text.startswith(bag_dataset.PREFIX):
+        return bag_dataset.BagDataset(text)
     return KittiOdometry(text)
 
 
 def select_sequences(dataset: KittiOdometry | FolderDataset, specs: list[str] | str | None) -> list[str]:
     """Sequence ids to process: ``specs`` parsed (``00-10``); for a folder its one sequence by default; for
-    ``kitti360:ROOT`` drive numbers (:meth:`kittiodom.kitti360_dataset.Kitti360Dataset.select`), every drive by default."""
-    from kittiodom import kitti360_dataset
+    ``kitti360:ROOT`` drive numbers (:meth:`kittiodom.kitti360_dataset.Kitti360Dataset.select`), every drive by default;
+    for ``bag:PATH`` its one sequence (:meth:`kittiodom.bag_dataset.BagDataset.select`)."""
+    from kittiodom import bag_dataset, kitti360_dataset
 
-    if isinstance(dataset, kitti360_dataset.Kitti360Dataset):
+    if isinstance(dataset, (kitti360_dataset.Kitti360Dataset, bag_dataset.BagDataset)):
         return dataset.select(specs)
     if isinstance(dataset, FolderDataset):
         if not specs:

@@ -38,7 +38,7 @@ if ! python -c "import torch" >/dev/null 2>&1; then
 fi
 pipq install -q --disable-pip-version-check -e ".[deep,cluster,test]"
 if [ "${KITTIODOM_TEST_DEPS:-0}" = "1" ]; then   # the optional systems, so that the tests exercise them
-  pipq install -q --disable-pip-version-check -e ".[systems]"
+  pipq install -q --disable-pip-version-check -e ".[systems,bags]"
 fi
 python -c "import open3d, kiss_icp, pypatchworkpp, fpsample, h5py, torch, distributed" \
   || { echo "setup: an installed package fails to import" >&2; exit 1; }
