@@ -89,6 +89,18 @@ class Configurable:
         described = jsonable(self.config)
         return described if isinstance(described, dict) else {}
 
+    def input_files(self) -> list[Path]:
+        """Files besides the scans whose content the estimates depend on (a model's weights, an initial
+        guess): a resumed ``kittiodom evaluate`` reuses an estimate only while their content is the same.
+        The default: the existing files that string parameters name; a folder's own files are for the
+        class to list (``deep`` lists the checkpoints it loaded)."""
+        described = self.describe_config()
+        found = []
+        for value in described.values():
+            if isinstance(value, str) and value and Path(value).expanduser().is_file():
+                found.append(Path(value).expanduser())
+        return found
+
 
 @dataclass
 class Frame:

@@ -23,8 +23,9 @@ from typing import Any
 import numpy as np
 from genz_icp.config.config import AdaptiveThresholdConfig, DataConfig, MappingConfig, RegistrationConfig
 
+from kittiodom.config import MAX_ITERATIONS
 from kittiodom.estimators.base import Estimator, Field, Frame, Registration, configuration, require_points
-from kittiodom.estimators.kiss import azimuth_times, scan_xyz
+from kittiodom.estimators.kiss import MIN_INITIAL_THRESHOLD, MIN_VOXEL_SIZE, azimuth_times, scan_xyz
 from kittiodom.transforms import inverse
 
 KITTI_PRESET: dict[str, Any] = {
@@ -51,7 +52,7 @@ SECTIONS: dict[str, tuple[str, ...]] = {
 class GenZConfig:
     """genz-icp settings (defaults: its KITTI preset), metres."""
 
-    max_range: float = Field(KITTI_PRESET["max_range"], gt=0)
+    max_range: float = Field(KITTI_PRESET["max_range"], gt=0, le=1000)
     """Points farther than this from the sensor are dropped, metres."""
     min_range: float = Field(KITTI_PRESET["min_range"], ge=0)
     """Points nearer than this are dropped, metres (below ``max_range``)."""
@@ -59,23 +60,24 @@ class GenZConfig:
     """Motion-compensate each scan, per-point times from the azimuth (KITTI's scans already are)."""
     correct_scan: bool = True
     """Apply genz-icp's KITTI scan correction (vertical angle) to every scan, as its KITTI loader does."""
-    voxel_size: float = Field(KITTI_PRESET["voxel_size"], gt=0)
-    """Map voxel size, metres."""
+    voxel_size: float = Field(KITTI_PRESET["voxel_size"], ge=MIN_VOXEL_SIZE, le=10)
+    """Map voxel size, metres (at least 0.25, as for kiss-icp: correspondences are searched in neighbouring voxels)."""
     map_cleanup_radius: float = Field(_MAPPING.map_cleanup_radius, gt=0)
     """Map voxels farther than this from the sensor are dropped, metres."""
-    desired_num_voxelized_points: int = Field(KITTI_PRESET["desired_num_voxelized_points"], ge=1)
+    desired_num_voxelized_points: int = Field(KITTI_PRESET["desired_num_voxelized_points"], ge=1, le=1_000_000)
     """Target number of points of the adaptively voxelized scan."""
     planarity_threshold: float = Field(KITTI_PRESET["planarity_threshold"], gt=0)
     """Neighbourhoods flatter than this count as planar (point-to-plane), the rest point-to-point."""
-    max_points_per_voxel: int = Field(KITTI_PRESET["max_points_per_voxel"], ge=1)
+    max_points_per_voxel: int = Field(KITTI_PRESET["max_points_per_voxel"], ge=1, le=1000)
     """Points kept per map voxel."""
-    initial_threshold: float = Field(KITTI_PRESET["initial_threshold"], gt=0)
-    """Correspondence threshold before the adaptive threshold has seen any motion, metres."""
+    initial_threshold: float = Field(KITTI_PRESET["initial_threshold"], ge=MIN_INITIAL_THRESHOLD, le=20)
+    """Correspondence threshold before the adaptive threshold has seen any motion, metres (at least
+    0.5, as for kiss-icp: 3 × it must exceed the first frames' motion)."""
     min_motion_th: float = Field(KITTI_PRESET["min_motion_th"], ge=0)
     """Motions below this (metres) do not update the adaptive threshold."""
-    max_num_iterations: int = Field(KITTI_PRESET["max_num_iterations"], ge=1)
+    max_num_iterations: int = Field(KITTI_PRESET["max_num_iterations"], ge=1, le=MAX_ITERATIONS)
     """Most ICP iterations per scan."""
-    convergence_criterion: float = Field(KITTI_PRESET["convergence_criterion"], gt=0)
+    convergence_criterion: float = Field(KITTI_PRESET["convergence_criterion"], gt=0, le=1)
     """ICP stops when the update is smaller than this."""
 
     def __post_init__(self) -> None:
@@ -139,6 +141,9 @@ class GenZICPEstimator(Estimator):
         non_planar, planar = self.pipeline.register_frame(xyz, azimuth_times(xyz) if c.deskew else None)
         if first:
             return None
+        # genz-icp hands back the scan itself when its registration matched no point
+        matched = 0 if len(planar) == 0 and non_planar is xyz else len(planar) + len(non_planar)
+        require_points(matched, "points genz-icp matched to its map", "raise initial_threshold or voxel_size")
         T = inverse(self.pipeline.last_pose) @ previous
         return Registration(T, seconds=time.perf_counter() - t0,
                             info={"planar_points": len(planar), "non_planar_points": len(non_planar)})

@@ -23,6 +23,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from kittiodom.config import MAX_ITERATIONS, MAX_THREADS
 from kittiodom.estimators.base import Estimator, Field, Registration, configuration, require_points
 
 
@@ -32,21 +33,22 @@ class SmallGICPConfig:
 
     registration_type: Literal["GICP", "VGICP", "ICP", "PLANE_ICP"] = "GICP"
     """small_gicp's registration: generalized ICP, voxelized GICP, point-to-point or point-to-plane ICP."""
-    downsampling_resolution: float = Field(0.25, gt=0)
-    """Voxel-grid downsampling of every scan, metres."""
-    num_neighbors: int = Field(10, ge=5)
+    downsampling_resolution: float = Field(0.25, ge=0.01, le=10)
+    """Voxel-grid downsampling of every scan, metres (below 1 cm small_gicp's voxel coordinates overflow
+    and the alignment is wrong without an error)."""
+    num_neighbors: int = Field(10, ge=5, le=1000)
     """Nearest neighbours of the covariance and normal estimation (small_gicp needs at least 5)."""
-    voxel_resolution: float = Field(1.0, gt=0)
+    voxel_resolution: float = Field(1.0, ge=0.01, le=10)
     """Voxel of the target's Gaussian voxel map (VGICP only), metres."""
-    max_correspondence_distance: float = Field(1.0, gt=0)
+    max_correspondence_distance: float = Field(1.0, gt=0, le=100)
     """Pairs farther apart than this (metres) are not matched."""
-    max_iterations: int = Field(20, ge=1)
+    max_iterations: int = Field(20, ge=1, le=MAX_ITERATIONS)
     """Most optimizer iterations per pair."""
     rotation_epsilon: float = Field(0.1 * np.pi / 180.0, gt=0)
     """Convergence: rotation change below this (radians)."""
     translation_epsilon: float = Field(1e-3, gt=0)
     """Convergence: translation change below this (metres)."""
-    num_threads: int = Field(1, ge=1)
+    num_threads: int = Field(1, ge=1, le=MAX_THREADS)
     """Threads of preprocessing and alignment; 1 is bit-for-bit deterministic."""
     init: Literal["constant-velocity", "identity"] = "constant-velocity"
     """Initial guess within a sequence: the previous estimate (small_gicp's KITTI example), or no motion."""
@@ -108,6 +110,9 @@ class SmallGICPEstimator(Estimator):
         inliers = int(result.num_inliers)
         require_points(inliers, f"small_gicp inliers within {c.max_correspondence_distance} m",
                        "raise max_correspondence_distance or give --init")
+        if not result.converged:
+            raise ValueError(f"small_gicp did not converge in max_iterations={c.max_iterations} (its last update "
+                             "was above rotation_epsilon / translation_epsilon): raise max_iterations")
         return Registration(np.asarray(result.T_target_source), fitness=inliers / len(src),
                             seconds=time.perf_counter() - t0,
                             info={"converged": bool(result.converged), "iterations": int(result.iterations),

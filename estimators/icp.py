@@ -22,8 +22,17 @@ from typing import Any, Literal
 
 import numpy as np
 
+from kittiodom.config import MAX_ITERATIONS
 from kittiodom.errors import InputError
 from kittiodom.estimators.base import Estimator, Field, Registration, configuration, require_points
+from kittiodom.validate import MAX_SEED
+
+MIN_NORMAL_SPREAD = 1e-3
+"""Point-to-plane needs the target's normals at the correspondences to point in three directions:
+the smallest eigenvalue of their mean outer product ``Σ n nᵀ / n`` (which sums to 1) must reach
+this. Real KITTI scans at the defaults give 0.12–0.26; a ``normal_radius`` below the point spacing
+leaves every normal at Open3D's fallback ``(0, 0, 1)`` (0.0), and ICP then slides in x and y
+(``normal_radius=0.01``: 1 cm of the 47 cm motion, at fitness 0.92)."""
 
 
 @configuration
@@ -34,21 +43,23 @@ class ICPConfig:
     """Point-to-plane (normals of the target) or point-to-point error."""
     input: Literal["voxel", "sampled", "points"] = "voxel"
     """``voxel``: voxel-downsampled full scan; ``sampled``: the paper's sampled clouds; ``points``: as given."""
-    voxel_size: float = Field(0.3, gt=0)
-    """Voxel edge for ``input=voxel``, metres (ignored otherwise)."""
-    max_correspondence_distance: float = Field(1.0, gt=0)
+    voxel_size: float = Field(0.3, ge=0.01, le=10)
+    """Voxel edge for ``input=voxel``, metres (ignored otherwise; below 1 cm Open3D's voxel grid overflows)."""
+    max_correspondence_distance: float = Field(1.0, gt=0, le=100)
     """Pairs farther apart than this (metres) are not matched."""
-    max_iterations: int = Field(100, ge=1)
+    max_iterations: int = Field(100, ge=1, le=MAX_ITERATIONS)
     """Most ICP iterations per pair."""
     tolerance: float = Field(1e-6, gt=0, lt=1)
     """Stop when fitness and inlier RMSE change by less than this (relative; Open3D's default)."""
-    normal_radius: float = Field(1.0, gt=0)
-    """Search radius (metres, at most 30 neighbours) of the normals for point-to-plane."""
+    normal_radius: float = Field(1.0, gt=0, le=100)
+    """Search radius (metres, at most 30 neighbours) of the normals for point-to-plane; it must reach
+    past the point spacing (about ``voxel_size`` for ``input=voxel``), or the normals are undefined and
+    the pair fails (:data:`MIN_NORMAL_SPREAD`)."""
     init: Literal["constant-velocity", "identity"] = "constant-velocity"
     """Initial guess within a sequence: the previous estimate, or no motion."""
     sampling: str = "8k4k"
     """Sampling configuration for ``input=sampled`` (see ``kittiodom.sampling.SamplingConfig.parse``)."""
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, le=MAX_SEED)
     """Seed of the farthest-point-sampling start points (``input=sampled``); in a sequence each frame uses
     ``kittiodom.sampling.frame_seed(seed, frame.index)``, as ``kittiodom prepare`` does."""
 
@@ -129,6 +140,8 @@ class ICPEstimator(Estimator):
         result = reg.registration_icp(src, tgt, float(c.max_correspondence_distance), guess, estimation, criteria)
         require_points(len(result.correspondence_set), f"ICP correspondences within {c.max_correspondence_distance} m",
                        "raise max_correspondence_distance or give --init")
+        if c.method == "point-to-plane":
+            check_normals(tgt, result.correspondence_set, c.normal_radius)
         return Registration(
             np.asarray(result.transformation), fitness=result.fitness, inlier_rmse=result.inlier_rmse,
             seconds=time.perf_counter() - t0, info={"correspondences": len(result.correspondence_set)},
@@ -140,3 +153,19 @@ class ICPEstimator(Estimator):
         if self.config.init == "constant-velocity" and last is not None:
             return last.transformation
         return None
+
+
+def normal_spread(target: Any, correspondences: Any) -> float:
+    """The smallest eigenvalue of ``Σ n nᵀ / n`` over the target normals ``n`` of the correspondences
+    (0: all parallel, 1/3: evenly in every direction)."""
+    normals = np.asarray(target.normals)[np.asarray(correspondences)[:, 1]]
+    return float(np.linalg.eigvalsh(normals.T @ normals / len(normals))[0])
+
+
+def check_normals(target: Any, correspondences: Any, radius: float) -> None:
+    """``ValueError`` (a failed pair) when point-to-plane ICP rested on degenerate normals (:data:`MIN_NORMAL_SPREAD`)."""
+    spread = normal_spread(target, correspondences)
+    if spread < MIN_NORMAL_SPREAD:
+        raise ValueError(f"point-to-plane ICP is degenerate: the target's normals point in fewer than three directions "
+                         f"(spread {spread:.1e} < {MIN_NORMAL_SPREAD:g}); normal_radius={radius:g} m finds too few "
+                         "neighbours: raise it above the point spacing (default 1.0)")

@@ -34,8 +34,17 @@ from typing import Any
 import numpy as np
 from kiss_slam.config import KissSLAMConfig
 
-from kittiodom.estimators.base import Estimator, Field, Frame, Registration, configuration, require_points
-from kittiodom.estimators.kiss import azimuth_times, correct_kitti_scan, scan_xyz
+from kittiodom.config import MAX_ITERATIONS, MAX_THREADS
+from kittiodom.estimators.base import MIN_POINTS, Estimator, Field, Frame, Registration, configuration, require_points
+from kittiodom.estimators.kiss import (
+    MIN_INITIAL_THRESHOLD,
+    MIN_VOXEL_SIZE,
+    azimuth_times,
+    correct_kitti_scan,
+    no_match,
+    overlap,
+    scan_xyz,
+)
 from kittiodom.transforms import inverse
 
 _D = KissSLAMConfig()
@@ -62,7 +71,7 @@ SECTIONS: dict[str, tuple[tuple[str, str], ...]] = {
 class KissSLAMSettings:
     """kiss-slam settings (defaults: kiss-slam's own; KITTI scan handling as kiss-icp's KITTI loader), metres."""
 
-    max_range: float = Field(_ODOM.preprocessing.max_range, gt=0)
+    max_range: float = Field(_ODOM.preprocessing.max_range, gt=0, le=1000)
     """Points farther than this from the sensor are dropped, metres."""
     min_range: float = Field(_ODOM.preprocessing.min_range, ge=0)
     """Points nearer than this are dropped, metres (below ``max_range``)."""
@@ -70,21 +79,21 @@ class KissSLAMSettings:
     """Motion-compensate each scan, per-point times from the azimuth (off, as kiss-icp's KITTI loader)."""
     correct_scan: bool = True
     """Apply kiss-icp's KITTI scan correction (vertical angle) to every scan, as its KITTI loader does."""
-    voxel_size: float | None = Field(_ODOM.mapping.voxel_size, gt=0)
+    voxel_size: float | None = Field(_ODOM.mapping.voxel_size, ge=MIN_VOXEL_SIZE, le=10)
     """Odometry map voxel, metres; none: kiss-slam's rule ``max_range / 100``."""
-    max_points_per_voxel: int = Field(_ODOM.mapping.max_points_per_voxel, ge=1)
+    max_points_per_voxel: int = Field(_ODOM.mapping.max_points_per_voxel, ge=1, le=1000)
     """Points kept per odometry map voxel."""
-    initial_threshold: float = Field(_ODOM.adaptive_threshold.initial_threshold, gt=0)
+    initial_threshold: float = Field(_ODOM.adaptive_threshold.initial_threshold, ge=MIN_INITIAL_THRESHOLD, le=20)
     """Correspondence threshold before the adaptive threshold has seen any motion, metres."""
     min_motion_th: float = Field(_ODOM.adaptive_threshold.min_motion_th, ge=0)
     """Motions below this (metres) do not update the adaptive threshold."""
-    max_num_iterations: int = Field(_ODOM.registration.max_num_iterations, ge=1)
+    max_num_iterations: int = Field(_ODOM.registration.max_num_iterations, ge=1, le=MAX_ITERATIONS)
     """Most ICP iterations per scan."""
-    convergence_criterion: float = Field(_ODOM.registration.convergence_criterion, gt=0)
+    convergence_criterion: float = Field(_ODOM.registration.convergence_criterion, gt=0, le=1)
     """ICP stops when the update is smaller than this."""
-    max_num_threads: int = Field(_ODOM.registration.max_num_threads, ge=0)
+    max_num_threads: int = Field(_ODOM.registration.max_num_threads, ge=0, le=MAX_THREADS)
     """0: kiss-icp picks the number of threads (poses agree to about 1e-14 between runs); 1: bit-identical."""
-    local_map_voxel_size: float = Field(_D.local_mapper.voxel_size, gt=0)
+    local_map_voxel_size: float = Field(_D.local_mapper.voxel_size, gt=0, le=100)
     """Voxel of the local maps that loop closures match, metres."""
     splitting_distance: float = Field(_D.local_mapper.splitting_distance, gt=0)
     """A new local map starts after this many metres of travel."""
@@ -94,11 +103,11 @@ class KissSLAMSettings:
     """MapClosures' density-image pixel, metres."""
     density_threshold: float = Field(_D.loop_closer.detector.density_threshold, ge=0, le=1)
     """MapClosures: density-image pixels below this are empty."""
-    hamming_distance_threshold: int = Field(_D.loop_closer.detector.hamming_distance_threshold, ge=0)
+    hamming_distance_threshold: int = Field(_D.loop_closer.detector.hamming_distance_threshold, ge=0, le=256)
     """MapClosures: most Hamming distance of matched ORB descriptors."""
-    inliers_threshold: int = Field(_D.loop_closer.detector.inliers_threshold, ge=1)
+    inliers_threshold: int = Field(_D.loop_closer.detector.inliers_threshold, ge=1, le=100_000)
     """MapClosures: fewest RANSAC inliers of a closure candidate."""
-    pgo_max_iterations: int = Field(_D.pose_graph_optimizer.max_iterations, ge=1)
+    pgo_max_iterations: int = Field(_D.pose_graph_optimizer.max_iterations, ge=1, le=MAX_ITERATIONS)
     """Most iterations of each pose-graph optimization."""
 
     def __post_init__(self) -> None:
@@ -175,6 +184,8 @@ class KissSLAMEstimator(Estimator):
         super().__init__(config)
         self.slam: Any = None
         self.frames_stepped = 0
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
+        """The last scan's points and its odometry pose (the check of :meth:`step`)."""
 
     def new_pipeline(self) -> Any:
         """A fresh ``kiss_slam.slam.KissSLAM`` with this estimator's settings."""
@@ -190,6 +201,7 @@ class KissSLAMEstimator(Estimator):
         super().reset()
         self.slam = None
         self.frames_stepped = 0
+        self._last = None
 
     def step(self, frame: Frame) -> Registration | None:
         """Feed ``frame`` to kiss-slam; its odometry ``T_{prev,this}``, ``None`` for the first frame."""
@@ -200,11 +212,18 @@ class KissSLAMEstimator(Estimator):
         first = self.slam is None
         if first:
             self.slam = self.new_pipeline()
+        odometry = self.slam.odometry
+        prediction, sigma = odometry.last_pose @ odometry.last_delta, odometry.adaptive_threshold.get_threshold()
         with silenced():
             self.slam.process_scan(xyz, azimuth_times(xyz) if c.deskew else np.zeros(0))
         self.frames_stepped += 1
         if first:
+            self._last = (xyz, odometry.last_pose.copy())
             return None
+        registered, self._last = self._last, (xyz, odometry.last_pose.copy())
+        if np.array_equal(odometry.last_pose, prediction) and overlap(xyz, odometry.last_pose, *registered,
+                                                                      3 * sigma) < MIN_POINTS:
+            no_match(self.name, sigma, c)  # its ICP matched no point: the pose is the motion model's guess
         T = inverse(self.slam.odometry.last_delta)
         return Registration(T, seconds=time.perf_counter() - t0, info={"closures": len(self.slam.closures)})
 

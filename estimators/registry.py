@@ -11,7 +11,7 @@ import importlib.util
 from importlib.metadata import entry_points
 from typing import Any
 
-from kittiodom.errors import InputError
+from kittiodom.errors import InputError, interrupted, missing_dependency
 from kittiodom.estimators.base import Estimator, TrajectorySource
 
 ENTRY_POINT_GROUP = "kittiodom.estimators"
@@ -96,6 +96,10 @@ def load(name: str) -> type[Estimator] | type[TrajectorySource]:
     try:
         cls = getattr(importlib.import_module(module_name), attr)
     except (ImportError, AttributeError) as exc:
+        if interrupted(exc):  # a Ctrl-C while a compiled module initialized (pybind11's "initialization failed")
+            raise KeyboardInterrupt from None
+        if isinstance(exc, ImportError) and missing_dependency(exc):
+            raise  # a package kittiodom declares: the command line names it and its install command
         raise InputError(f"estimator {name!r} cannot be loaded from {targets[name]}: {exc}") from None
     if not (isinstance(cls, type) and issubclass(cls, (Estimator, TrajectorySource))):
         raise InputError(

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from kittiodom.dataset import Sequence
-from kittiodom.errors import KittiodomError
+from kittiodom.errors import KittiodomError, clean_message, interrupted
 from kittiodom.estimators.base import Estimator, Frame, Registration, TrajectorySource
 from kittiodom.labels import integrate, lidar_to_camera
 from kittiodom.progress import progress
@@ -79,6 +79,8 @@ def run_sequence(
     Only an :class:`~kittiodom.estimators.base.Estimator` runs; a trajectory source gives its
     trajectory directly (``source.trajectory(sequence)``).
 
+    A Ctrl-C (also one a library turned into its own error) raises ``KeyboardInterrupt`` and an
+    ``ImportError`` propagates as it is, with or without ``keep_going``: neither is a frame's failure.
     Without ``keep_going`` the first failure raises :class:`EstimatorFailure` (or the scan's
     :class:`~kittiodom.errors.InputError`) naming the frame. With it, a failed frame is
     recorded and its motion is taken as the previous one (constant velocity); after a scan that
@@ -131,10 +133,15 @@ def run_sequence(
                     raise TypeError(f"step() returned {type(registration).__name__}, not a Registration or None")
                 T = check_transform(registration.transformation)
         except Exception as exc:  # an estimator's bug or numeric failure must name the frame
-            message = f"estimator {estimator.name!r} failed on sequence {sequence.id} frame {frame}: {exc}"
+            if interrupted(exc):  # a Ctrl-C that a library turned into its own error: the run stops
+                raise KeyboardInterrupt from None
+            if isinstance(exc, ImportError):  # a missing or broken package fails every frame alike: not a frame's
+                raise
+            error = clean_message(str(exc))
+            message = f"estimator {estimator.name!r} failed on sequence {sequence.id} frame {frame}: {error}"
             if not keep_going:
                 raise EstimatorFailure(message) from exc
-            failures.append({"frame": frame, "stage": "estimate", "error": str(exc)})
+            failures.append({"frame": frame, "stage": "estimate", "error": error})
             T = last if k > 0 else None
         t2 = time.perf_counter()
         load_s[k], step_s[k] = t1 - t0, t2 - t1

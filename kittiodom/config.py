@@ -27,9 +27,17 @@ from pydantic import ConfigDict, Field, TypeAdapter, ValidationError
 from kittiodom.errors import InputError
 
 __all__ = [
-    "CONFIG_RULES", "Field", "NoConfig", "Parameter", "build_config", "config_error", "configuration", "parameters",
-    "read_params",
+    "CONFIG_RULES", "MAX_ITERATIONS", "MAX_THREADS", "Field", "NoConfig", "Parameter", "build_config", "config_error",
+    "configuration", "parameters", "read_params",
 ]
+
+MAX_THREADS = 1024
+"""Most threads any thread-count parameter accepts (``threads``, ``num_threads``, ``max_num_threads``, and
+the ``--threads`` options): a fixed bound, the same on every machine, so that a recorded configuration
+stays valid elsewhere; far above any core count, far below what crashes a library (small_gicp and
+torch segfault at 100 000)."""
+MAX_ITERATIONS = 100_000
+"""Most iterations any iteration-count parameter accepts (the libraries hold it in a 32-bit integer)."""
 
 CONFIG_RULES = ConfigDict(extra="forbid", allow_inf_nan=False, use_attribute_docstrings=True)
 """Every configuration: unknown keys are refused, floats must be finite, and the docstring under a
@@ -191,6 +199,16 @@ def _reason(message: str) -> str:
     return message[:1].lower() + message[1:]
 
 
+def _shown(value: Any) -> Any:
+    """A value as a message shows it: a NumPy scalar as the plain number (``0.3``, not ``np.float64(0.3)``)."""
+    if type(value).__module__ == "numpy" and hasattr(value, "item"):
+        try:
+            return value.item()
+        except (TypeError, ValueError):
+            return value
+    return value
+
+
 def config_error(config_cls: type, exc: ValidationError, owner: str) -> InputError:
     """One-line :class:`InputError` for a failed validation of ``config_cls`` (``owner`` prefixes it)."""
     parts = []
@@ -204,7 +222,7 @@ def config_error(config_cls: type, exc: ValidationError, owner: str) -> InputErr
             parts.append(_reason(err["msg"]))
             continue
         param = _field_parameter(config_cls, loc)
-        value = err.get("input")
+        value = _shown(err.get("input"))
         if param is not None and param.choices:
             parts.append(f"invalid {key}={value!r}: choose one of {', '.join(param.choices)}")
         elif err["type"] == "missing" or err["type"] == "missing_argument":

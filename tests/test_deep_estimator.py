@@ -241,7 +241,7 @@ def test_deep_parameters_are_validated_before_loading(tmp_path):
         ({"iterations": "0"}, "invalid iterations='0': iterations must be an integer >= 1 or none"),
         ({"device": "gpu"}, "invalid device='gpu': device must be a string matching"),
         ({"preset": "huge"}, "invalid preset='huge': choose one of paper, 4k2k, 6k, small, tiny"),
-        ({"icp_voxel_size": "inf"}, "invalid icp_voxel_size='inf': icp_voxel_size must be a finite number > 0"),
+        ({"icp_voxel_size": "inf"}, "invalid icp_voxel_size='inf': icp_voxel_size must be a finite number >= 0.01"),
     ]:
         with pytest.raises(InputError, match=re.escape(message)):
             create(f"deep+icp:{missing}", params)

@@ -173,11 +173,11 @@ def test_bad_parameter_values():
 
 @pytest.mark.parametrize("value", ["inf", "-inf", "nan"])
 @pytest.mark.parametrize(("name", "key", "valid"), [
-    ("icp", "voxel_size", "a finite number > 0"),
-    ("icp", "max_correspondence_distance", "a finite number > 0"),
+    ("icp", "voxel_size", "a finite number >= 0.01, <= 10"),
+    ("icp", "max_correspondence_distance", "a finite number > 0, <= 100"),
     ("icp", "tolerance", "a finite number > 0, < 1"),
-    ("kiss-icp", "max_range", "a finite number > 0"),
-    ("kiss-icp", "voxel_size", "a finite number > 0 or none"),
+    ("kiss-icp", "max_range", "a finite number > 0, <= 1000"),
+    ("kiss-icp", "voxel_size", "a finite number >= 0.25, <= 10 or none"),
     ("constant-velocity", "speed", "a finite number"),
 ])
 def test_non_finite_parameters_are_refused_in_one_line(name, key, value, valid):
@@ -201,7 +201,8 @@ def test_one_configuration_from_strings_files_and_code(tmp_path):
     assert from_code == from_strings == from_json == from_toml
     assert ICPEstimator({"voxel_size": 0.5, "method": "point-to-point", "max_iterations": 30}).config == from_code
     # code is validated the same way, with the same one-line error
-    with pytest.raises(InputError, match=r"^ICPConfig: invalid voxel_size=inf: voxel_size must be a finite number > 0$"):
+    with pytest.raises(InputError,
+                       match=r"^ICPConfig: invalid voxel_size=inf: voxel_size must be a finite number >= 0.01, <= 10$"):
         ICPConfig(voxel_size=float("inf"))
     with pytest.raises(InputError, match="a parameter file holds one object"):
         (tmp_path / "list.json").write_text("[1, 2]")

@@ -28,9 +28,9 @@ def test_verbose_lists_parameters_with_defaults(capsys):
     assert "kind: estimator, pairwise" in out
     assert "shipped models: deep:pretrained" in out  # the shipped model (kittiodom/data/pretrained)
     voxel = next(ln for ln in out.splitlines() if ln.split()[:1] == ["voxel_size"] and "0.3" in ln)
-    assert voxel.split()[1:] == ["float", "default", "0.3", ">", "0"]  # name, type, default, range
+    assert voxel.split()[1:] == ["float", "default", "0.3", ">=", "0.01,", "<=", "10"]  # name, type, default, range
     assert "Voxel edge for ``input=voxel``" in out  # the field's docstring
-    assert "> 0 or none" in out  # kiss-icp's optional voxel_size
+    assert ">= 0.25, <= 10 or none" in out  # kiss-icp's optional voxel_size
 
 
 def test_json(capsys):
@@ -41,8 +41,8 @@ def test_json(capsys):
     assert icp["origin"] == "built-in" and icp["kind"] == "estimator" and icp["pairwise"] is True
     voxel = icp["parameters"]["voxel_size"]
     assert {k: voxel[k] for k in ("type", "default", "range", "optional")} == {
-        "type": "float", "default": 0.3, "range": "> 0", "optional": False}
-    assert icp["parameters"]["max_iterations"]["range"] == ">= 1"
+        "type": "float", "default": 0.3, "range": ">= 0.01, <= 10", "optional": False}
+    assert icp["parameters"]["max_iterations"]["range"] == ">= 1, <= 100000"
     assert icp["parameters"]["method"]["type"] == "point-to-plane|point-to-point"
     kiss = entries["kiss-icp"]
     assert kiss["pairwise"] is True  # a fresh pipeline registers two scans; in a sequence it keeps its map

@@ -20,6 +20,8 @@ from kittiodom.estimators.runner import EstimatorFailure, run_sequence
 DATA = Path(__file__).parent / "data" / "kitti"
 BAD_FRAME = 3
 N_FRAMES = 6
+POINT_TO_POINT = {"method": "point-to-point"}
+"""ICP on the scattered synthetic clouds below: too sparse for normals (point-to-plane refuses them)."""
 
 
 class RaisingEstimator(Estimator):
@@ -135,9 +137,9 @@ def test_scan_failing_to_load_mid_sequence(root):
     path = corrupt(root)
     seq = KittiOdometry(root)["00"]
     with pytest.raises(InputError) as info:
-        run_sequence(registry.create("icp"), seq, show_progress=False)
+        run_sequence(registry.create("icp", POINT_TO_POINT), seq, show_progress=False)
     assert str(path) in str(info.value) or path.name in str(info.value)
-    result = run_sequence(registry.create("icp"), seq, keep_going=True, show_progress=False)
+    result = run_sequence(registry.create("icp", POINT_TO_POINT), seq, keep_going=True, show_progress=False)
     assert [(f["frame"], f["stage"]) for f in result.failures] == [(BAD_FRAME, "load"), (BAD_FRAME + 1, "estimate")]
     assert len(result.trajectory) == N_FRAMES  # the lost frame and the one after it are filled by constant velocity
     assert np.isfinite(result.trajectory.poses).all()
@@ -190,7 +192,8 @@ def test_evaluate_cli_unknown_estimator_and_parameter(root, tmp_path, capsys):
 
 def test_evaluate_cli_corrupt_scan(root, tmp_path, capsys):
     path = corrupt(root)
-    args = ["evaluate", "--estimator", "icp", "--dataset", str(root), "--sequences", "00", "--no-plots", "--quiet"]
+    args = ["evaluate", "--estimator", "icp", "--param", "method=point-to-point", "--dataset", str(root), "--sequences",
+            "00", "--no-plots", "--quiet"]
     assert main([*args, "--out", str(tmp_path / "stop")]) == 2
     err = capsys.readouterr().err
     assert str(path) in err and "16" in err

@@ -83,7 +83,7 @@ def test_register_params_file(tmp_path, capsys):
     assert code == 0 and json.loads(out)["params"]["voxel_size"] == 0.6
     params.write_text("voxel_size = -1\n")
     code, _, err = run_cli(args, capsys)
-    assert code == 2 and "invalid voxel_size=-1: voxel_size must be a finite number > 0" in err
+    assert code == 2 and "invalid voxel_size=-1: voxel_size must be a finite number >= 0.01, <= 10" in err
 
 
 def test_register_ply_and_pcd(tmp_path, capsys):
@@ -148,7 +148,7 @@ def test_register_bad_init_and_params(tmp_path, capsys):
     for value in ("inf", "nan"):
         code, out, err = run_cli(["--param", f"voxel_size={value}", src, tgt], capsys)
         assert code == 2 and out == "" and len(err.strip().splitlines()) == 1
-        assert f"invalid voxel_size='{value}': voxel_size must be a finite number > 0" in err
+        assert f"invalid voxel_size='{value}': voxel_size must be a finite number >= 0.01, <= 10" in err
     code, _, err = run_cli(["--estimator", "ndt", src, tgt], capsys)
     assert code == 2 and "unknown estimator 'ndt'" in err and "kiss-icp" in err
 

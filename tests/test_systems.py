@@ -107,7 +107,7 @@ def test_sequence_pipelines_refuse_pairwise_registration(name, capsys):
 @pytest.mark.parametrize(("name", "params", "message"), [
     ("small-gicp", {"registration_type": "NDT"}, "choose one of GICP, VGICP, ICP, PLANE_ICP"),
     ("small-gicp", {"num_neighbors": "3"}, "num_neighbors must be an integer >= 5"),
-    ("small-gicp", {"downsampling_resolution": "inf"}, "must be a finite number > 0"),
+    ("small-gicp", {"downsampling_resolution": "inf"}, "must be a finite number >= 0.01, <= 10"),
     ("genz-icp", {"min_range": "200"}, "need min_range < max_range"),
     ("genz-icp", {"planarity_threshold": "0"}, "planarity_threshold must be a finite number > 0"),
     ("kiss-slam", {"overlap_threshold": "2"}, "overlap_threshold must be a finite number > 0, <= 1"),

@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import warnings
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any
@@ -84,12 +85,21 @@ def save(path: str | os.PathLike, payload: dict[str, Any]) -> None:
 
 
 def _refusal(exc: Exception) -> str:
-    """One line for a failed ``torch.load``."""
+    """One line for a failed ``torch.load``; never torch's advice to load with ``weights_only=False``.
+
+    Whatever torch's wording (2.4: "Unsupported global: GLOBAL x", 2.13: "Trying to load unsupported
+    GLOBAL x whose module y is blocked"), a refusal of the weights-only unpickler is an
+    ``UnpicklingError`` that says "weights only" / ``weights_only``."""
+    import pickle
+
     text = str(exc)
-    unsafe = re.search(r"Unsupported global: GLOBAL (\S+)", text)
+    unsafe = re.search(r"GLOBAL ([\w.]+)", text)
     if unsafe:
         return (f"refused: the checkpoint holds a pickled {unsafe.group(1)} object, not only tensors and plain "
-                "values (it is read with weights_only=True and is not from kittiodom, or was tampered with)")
+                "values (it is read with weights_only=True; it is not from kittiodom, or was tampered with)")
+    if isinstance(exc, pickle.UnpicklingError) or re.search(r"weights[ _]only", text, re.I):
+        return ("unreadable checkpoint (not a torch file of tensors and plain values: weights_only=True cannot "
+                "read it)")
     first = next((line.strip() for line in text.splitlines() if line.strip()), "")
     return f"unreadable checkpoint ({type(exc).__name__}: {first[:300]})"
 
@@ -101,7 +111,9 @@ def load(path: str | os.PathLike, map_location: str | torch.device = "cpu", fmt:
     if not path.is_file():
         raise InputError("checkpoint not found", path)
     try:
-        payload = torch.load(path, map_location=map_location, weights_only=True)
+        with warnings.catch_warnings():  # torch's notes on a foreign file's pickle protocol: the refusal says it
+            warnings.simplefilter("ignore")
+            payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises assorted errors for truncated, foreign or unsafe files
         raise InputError(_refusal(exc), path) from None
     if not isinstance(payload, dict) or payload.get("format") != fmt:

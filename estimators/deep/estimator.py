@@ -27,10 +27,12 @@ from typing import Any, Literal
 
 import numpy as np
 
+from kittiodom.config import MAX_ITERATIONS, MAX_THREADS
 from kittiodom.errors import InputError
 from kittiodom.estimators.base import Estimator, Field, Registration, configuration
 from kittiodom.estimators.deep.config import DEVICE_PATTERN, PresetName
 from kittiodom.estimators.icp import ICPConfig, ICPEstimator
+from kittiodom.validate import MAX_SEED
 
 
 @configuration
@@ -46,7 +48,7 @@ class DeepConfig:
     """If set, the run's model preset must be this one (a guard against using the wrong run)."""
     device: str = Field("cpu", pattern=DEVICE_PATTERN)
     """``cpu``, ``cuda`` or ``cuda:N``."""
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, le=MAX_SEED)
     """Seed of the farthest-point-sampling start points when sampling raw scans."""
     samples: int = Field(1, ge=1, le=64)
     """Test-time sampling ensemble: register this many FPS samplings of each raw pair (sample 0
@@ -54,7 +56,7 @@ class DeepConfig:
     inside a sequence, ``[seed, k]`` for a lone pair),
     in one batch, and average their estimates (chordal mean rotation, mean translation). The
     network's cost grows about linearly with it."""
-    threads: int = Field(0, ge=0, le=1024)
+    threads: int = Field(0, ge=0, le=MAX_THREADS)
     """CPU threads for torch (0: torch's default)."""
     level: Literal["none", "ground"] = "none"
     """``ground``: take roll and pitch from the road planes of the two raw scans
@@ -91,11 +93,11 @@ class DeepICPConfig(DeepConfig):
     """``sampled``: ICP on the sampled clouds the network saw (the paper's); ``voxel``: the full scan."""
     icp_method: Literal["point-to-plane", "point-to-point"] = "point-to-plane"
     """ICP error metric (``icp`` ``method``)."""
-    icp_voxel_size: float = Field(0.3, gt=0)
+    icp_voxel_size: float = Field(0.3, ge=0.01, le=10)
     """Voxel edge for ``icp_input=voxel``, metres."""
-    icp_max_correspondence_distance: float = Field(1.0, gt=0)
+    icp_max_correspondence_distance: float = Field(1.0, gt=0, le=100)
     """ICP's correspondence distance, metres."""
-    icp_max_iterations: int = Field(100, ge=1)
+    icp_max_iterations: int = Field(100, ge=1, le=MAX_ITERATIONS)
     """Most ICP iterations per pair."""
 
 
@@ -169,6 +171,7 @@ class DeepEstimator(Estimator):
         if not c.checkpoint:
             raise InputError(f"estimator {self.name!r} needs a run folder: --estimator {self.name}:RUN_DIR "
                              f"or the shipped model --estimator {self.name}:pretrained")
+        self.device = torch_device(self.name, c.device, c.threads)  # before the modules that import torch
         from kittiodom.estimators.deep import pretrained
 
         run_dir = pretrained.run_dir(c.checkpoint)
@@ -177,8 +180,9 @@ class DeepEstimator(Estimator):
         from kittiodom.estimators.deep import checkpoint as ckpt
         from kittiodom.sampling import SamplingConfig
 
-        self.device = torch_device(self.name, c.device, c.threads)
         self.chain, payloads = ckpt.load_chain(run_dir, c.iterations, self.device)
+        self.files = [ckpt.iteration_dir(run_dir, i) / "best.pt" for i in range(1, len(self.chain) + 1)]
+        """The checkpoints the estimates come from (:meth:`input_files`)."""
         first = payloads[0]
         model_name = first["model_config"]["name"]
         if c.preset and c.preset != model_name:
@@ -226,6 +230,13 @@ class DeepEstimator(Estimator):
         if c.refine_steps is not None:
             refiner.config = dc.replace(refiner.config, steps=c.refine_steps)
         self.refiner, self.refine_dir = refiner.double(), folder
+        from kittiodom.estimators.deep.refine import BEST
+
+        self.files.append(folder / BEST)
+
+    def input_files(self) -> list:
+        """The best checkpoint of each iteration loaded and the refinement's (``RUN_DIR/refine``)."""
+        return list(self.files)
 
     def describe_config(self) -> dict[str, Any]:
         """The configuration, with ``iterations`` the number of iterations actually loaded and

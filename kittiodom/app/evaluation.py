@@ -101,16 +101,27 @@ class Plan:
     sequences: list[Sequence]
     methods: list[Method]
     frames: tuple[int, int] | None
+    _key: str | None = field(default=None, repr=False, compare=False)
 
     def state_key(self) -> str:
-        """Identifies the cached estimates: the same estimators, data and frames resume."""
-        state = {
-            "estimators": [[m.spec, m.params] for m in self.methods],
-            "dataset": dataset_ref(self.request.dataset),
-            "frames": self.request.frames,
-            "keep_going": self.request.keep_going,
-        }
-        return sha256_json(state)[:16]
+        """Identifies the cached estimates: the same estimators, data and frames resume.
+
+        Beside the request it covers what else changes an estimate: each estimator's resolved
+        configuration (defaults included), its package's and kittiodom's versions, and the content
+        (SHA-256, read once per run) of the files it reads besides the scans
+        (:meth:`~kittiodom.estimators.base.Configurable.input_files`: a deep model's checkpoints and
+        refinement, a file a parameter names). The scans and calibration are keyed per sequence
+        (:func:`estimate`)."""
+        if self._key is None:
+            state = {
+                "estimators": [[m.spec, m.params] for m in self.methods],
+                "dataset": dataset_ref(self.request.dataset),
+                "frames": self.request.frames,
+                "keep_going": self.request.keep_going,
+                "producers": [producer_state(m.producer) for m in self.methods if not m.reads_files],
+            }
+            self._key = sha256_json(state)[:16]
+        return self._key
 
 
 @dataclass
@@ -235,6 +246,18 @@ def _check_increasing_times(seq: Sequence) -> None:
 # --- 2. estimate ----------------------------------------------------------------------------
 
 
+def producer_state(producer: Any) -> dict[str, Any]:
+    """What of an estimator decides its estimates, for the resume key: its resolved configuration,
+    the versions of kittiodom and of the package it wraps, and the content of its input files."""
+    from kittiodom import __version__
+    from kittiodom.estimators.registry import package_version
+
+    files = {str(p): sha256_file(p) for p in sorted({Path(p).resolve() for p in producer.input_files()})}
+    return {"name": producer.name, "config": producer.describe_config(), "kittiodom": __version__,
+            "package": package_version(producer.name), "files": files}
+
+
+
 class EstimateCache:
     """Finished estimates of an interrupted run, in ``.OUT_DIR.partial-KEY`` beside ``OUT_DIR``."""
 
@@ -298,7 +321,7 @@ def estimate(method: Method, seq: Sequence, plan_: Plan, cache: EstimateCache) -
         if len(sel) < 2:
             raise InputError(f"sequence {seq.id}: fewer than two scans in frames {plan_.request.frames}", seq.velodyne_dir)
     # the resume key covers the inputs' identity: scans (or the calibration) replaced since are estimated afresh
-    inputs = files_identity([*(seq.scan_file(int(f)) for f in sel), seq.calib_file])
+    inputs = files_identity([*(seq.scan_file(int(f)) for f in sel), seq.calib_file, seq.times_file])
     cached = cache.get(method.label, seq.id, inputs)
     if cached is not None:
         return cached

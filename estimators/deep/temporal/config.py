@@ -12,6 +12,7 @@ from dataclasses import asdict
 from typing import Any, Literal
 
 from kittiodom.config import Field, build_config, configuration
+from kittiodom.validate import MAX_SEED
 
 Level = Literal["fclf", "posf", "pref"]
 """Feature levels of the frozen registration model (paper Section 4.3):
@@ -36,13 +37,13 @@ class TemporalConfig:
     """Frames per window (the paper's 5): ``window − 1`` consecutive pairs, the last one predicted."""
     fc: tuple[int, int] = (64, 128)
     """The two fully connected layers before the LSTM."""
-    hidden: int = Field(64, ge=1)
+    hidden: int = Field(64, ge=1, le=4096)
     """Hidden units of each direction of the two bidirectional LSTM layers."""
-    lstm_layers: int = Field(2, ge=1)
+    lstm_layers: int = Field(2, ge=1, le=16)
     activation: Literal["softsign", "tanh"] = "softsign"
     """The LSTM's cell and output activation: ``softsign`` (the paper's) or ``tanh`` (torch's
     ``nn.LSTM``, cuDNN on CUDA)."""
-    fc_out: int = Field(64, ge=1)
+    fc_out: int = Field(64, ge=1, le=4096)
     """The fully connected layer after the LSTM."""
     dropout: float = Field(0.4, ge=0, lt=1)
     """Dropout after each layer (the paper gives no rate; 0.4 is the base model's keep 0.6)."""
@@ -67,22 +68,23 @@ class TemporalConfig:
 class TemporalTrainConfig:
     """Training of the temporal model; the loss family and OHEM are the registration model's."""
 
-    epochs: int = Field(20, ge=1)
-    batch_size: int = Field(32, ge=1)
+    epochs: int = Field(20, ge=1, le=100_000)
+    batch_size: int = Field(32, ge=1, le=4096)
     """Windows per batch."""
     lr: float = Field(1e-3, gt=0, le=1)
-    lr_step: int = Field(8, ge=1)
+    lr_step: int = Field(8, ge=1, le=100_000)
     lr_gamma: float = Field(0.5, gt=0, le=1)
     weight_decay: float = Field(0.0, ge=0)
     loss: Literal["comp", "indiv"] = "comp"
     ohem_start: float = Field(0.5, gt=0, le=1)
     ohem_ramp: float = Field(0.5, ge=0, le=1)
     grad_clip: float = Field(10.0, ge=0)
-    run_length: int = Field(4, ge=1)
+    run_length: int = Field(4, ge=1, le=4096)
     """Consecutive pairs an epoch keeps together (see ``features.epoch_order``): a batch's windows
     then share their pairs and the ``posf`` / ``pref`` fronts run once per distinct pair; 1: a
     plain shuffle."""
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, le=MAX_SEED)
+    """Random seed (NumPy and torch seed with 32-bit words)."""
     device: str = Field("cpu", pattern=r"^(cpu|cuda(:\d+)?)$")
 
     def to_dict(self) -> dict[str, Any]:

@@ -17,9 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
+from kittiodom.config import MAX_THREADS
 from kittiodom.errors import InputError
 from kittiodom.estimators.base import Estimator, Field, Frame, Registration, configuration
 from kittiodom.estimators.deep.config import DEVICE_PATTERN
+from kittiodom.validate import MAX_SEED
 
 
 @configuration
@@ -30,9 +32,9 @@ class DeepTemporalConfig:
     """Output folder of ``kittiodom train-temporal`` (``TEMPORAL_DIR``)."""
     device: str = Field("cpu", pattern=DEVICE_PATTERN)
     """``cpu``, ``cuda`` or ``cuda:N``."""
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, le=MAX_SEED)
     """Seed of the farthest-point-sampling start points when sampling raw scans."""
-    threads: int = Field(0, ge=0, le=1024)
+    threads: int = Field(0, ge=0, le=MAX_THREADS)
     """CPU threads for torch (0: torch's default)."""
 
 
@@ -62,6 +64,8 @@ class DeepTemporalEstimator(Estimator):
         from kittiodom.sampling import SamplingConfig
 
         self.net, self.base, payload = load_temporal(folder, self.device)
+        self.files = [folder / "best.pt"]
+        """The checkpoint the estimates come from (it holds the frozen base too)."""
         self.level = self.net.config.level
         self.steps = self.net.config.steps
         self.min_frames = self.net.config.window
@@ -69,6 +73,10 @@ class DeepTemporalEstimator(Estimator):
         sampling = payload["base"]["sampling"]
         self.sampling = SamplingConfig.from_dict({k: v for k, v in sampling.items() if k in fields})
         self.reset()
+
+    def input_files(self) -> list[Path]:
+        """The temporal model's best checkpoint (:meth:`Estimator.input_files`)."""
+        return list(self.files)
 
     def reset(self) -> None:
         super().reset()

@@ -31,6 +31,7 @@ last pair: the window of pair ``i`` appears ``repeats[i]`` times an epoch.
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -184,6 +185,23 @@ def build_cache(base: Base, ds, level: str, cache_dir: str | os.PathLike, split:
     _write_cache(path, key, level, level_shapes(base.config, level), n, compute, batch_size,
                  f"{split}: {level} features" if show_progress else None)
     return path
+
+
+CACHE_NAME = re.compile(r"(?:\.)?[a-z]+-(?:pref|posf|fclf)-[0-9a-f]{16}\.h5(?:\.tmp-.*)?")
+"""The names :func:`build_cache` writes into a cache folder (a temporary one while it writes)."""
+
+
+def check_cache_dir(folder: str | os.PathLike, option: str = "--cache") -> Path:
+    """``folder`` if it is absent, empty or holds only feature caches; one-line :class:`InputError`
+    otherwise (a dataset root or any other folder of the user's would be written into)."""
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise InputError(f"{option}: not a folder", folder)
+    foreign = sorted(p.name for p in folder.iterdir() if not CACHE_NAME.fullmatch(p.name)) if folder.is_dir() else []
+    if foreign:
+        raise InputError(f"{option}: the folder holds {foreign[0]!r}, which is not a train-temporal feature cache; "
+                         "give an empty or new folder, or one that holds only such caches", folder)
+    return folder
 
 
 def _valid_cache(path: Path, key: str) -> bool:

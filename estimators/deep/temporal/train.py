@@ -92,7 +92,7 @@ class TemporalTrainer:
         if self.val is not None:
             _check_sampling(self.base, self.val, "--val-shards")
             _check_lengths(self.val, config.window, "--val-shards")
-        self.cache_dir = Path(cache_dir) if cache_dir is not None else self.out / "cache"
+        self.cache_dir = tf.check_cache_dir(cache_dir) if cache_dir is not None else self.out / "cache"
         self.digest = tf.base_digest(self.base)
         # the shards as the user gave them: the folder records no machine's absolute paths
         self.summary = self._prepare_out(resume, str(shards), str(val_shards) if val_shards is not None else None)

@@ -123,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from kittiodom.config import read_params
-    from kittiodom.errors import KittiodomError
+    from kittiodom.errors import KittiodomError, clean_message, interrupted
     from kittiodom.estimators.runner import check_transform
     from kittiodom.parsing import parse_key_values
     from kittiodom.provenance import jsonable
@@ -138,10 +138,13 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = estimator.register(estimator.preprocess(source), estimator.preprocess(target), init=init)
         T = check_transform(result.transformation)
-    except KittiodomError:
-        raise
+    except (KittiodomError, ImportError):
+        raise  # an ImportError: the command line names the missing package and its install command
     except Exception as exc:
-        raise KittiodomError(f"estimator {estimator.name!r} failed on {args.source} -> {args.target}: {exc}") from exc
+        if interrupted(exc):
+            raise KeyboardInterrupt from None
+        raise KittiodomError(f"estimator {estimator.name!r} failed on {args.source} -> {args.target}: "
+                             f"{clean_message(str(exc))}") from exc
     seconds = time.perf_counter() - t0
     if args.json:
         out = {

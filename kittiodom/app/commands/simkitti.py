@@ -60,12 +60,18 @@ def run(args: argparse.Namespace) -> int:
     from kittiodom.sim import simulate
 
     configs = proto.configs(poses_root, seqs)
+    val = proto.validation_config(poses_root)
+    val_root = None
+    if val is not None and (seqs is None or val.sequence_id in seqs):
+        val_root = args.validation_out or args.out.with_name(args.out.name + "-validation")
+        out, other = Path(args.out).resolve(), Path(val_root).resolve()
+        if out == other or out in other.parents or other in out.parents:
+            raise InputError(f"--validation-out {val_root} and --out {args.out} overlap: the validation sequence "
+                             f"{val.sequence_id} is another world than the test one; give two separate folders")
     for config in configs:
         seq_dir = simulate(args.out, config, workers=args.workers, progress=not args.no_progress)
         print(f"wrote {seq_dir} ({config.frames[1] - config.frames[0]} scans, seed {config.seed})")
-    val = proto.validation_config(poses_root)
-    if val is not None and (seqs is None or val.sequence_id in seqs):
-        val_root = args.validation_out or args.out.with_name(args.out.name + "-validation")
+    if val_root is not None:
         seq_dir = simulate(val_root, val, workers=args.workers, progress=not args.no_progress)
         print(f"wrote {seq_dir} (validation, {val.frames[1] - val.frames[0]} scans, seed {val.seed})")
     written = {c.sequence_id for c in configs}
