@@ -21,7 +21,8 @@ Ctrl-C with a process pool: only the main process handles it. A terminal sends S
 process of the foreground group; the workers are started inside :func:`workers_ignore_interrupts`
 and never see it. A Ctrl-C that reaches the main process while they start is held back until every
 worker is registered with the pool, then ends the run: the queued tasks are cancelled and the
-running ones ended.
+running ones ended. A worker also ends when its parent dies, even by SIGKILL
+(:func:`_die_with_parent`), instead of finishing the queued tasks for no one.
 """
 
 from __future__ import annotations
@@ -31,7 +32,9 @@ import contextlib
 import os
 import re
 import signal
+import sys
 import threading
+import time
 import uuid
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
@@ -111,6 +114,61 @@ def _context(start: str, preload: Sequence[str]):
     return ctx
 
 
+PARENT_POLL_S = 1.0
+"""Seconds between a worker's checks that its parent still lives (:func:`_die_with_parent`)."""
+
+
+def _die_with_parent(main_pid: int) -> None:
+    """In a worker process: end it when its parent dies, however the parent died (a SIGKILL gives
+    the pool no chance to stop its workers, which would otherwise finish their queued tasks, minutes
+    of writing files no run will use). ``main_pid``: the process that started the pool.
+
+    On Linux the kernel sends SIGKILL to the process when its parent exits (``prctl``
+    ``PR_SET_PDEATHSIG``); SIGKILL, since a worker ignores or blocks the softer signals. That has
+    no equivalent elsewhere (macOS, BSD), and it fires only for a parent that is still there when
+    it is set; so a daemon thread also checks every :data:`PARENT_POLL_S` s that ``os.getppid()``
+    is still the parent seen at start (a process is given another parent, init or a subreaper, the
+    moment its own exits) and that ``main_pid`` still exists. The parent is the main process for
+    ``spawn``, multiprocessing's fork server for ``forkserver``, which exits as soon as the main
+    process is gone.
+    """
+    parent = os.getppid()
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        with contextlib.suppress(OSError, AttributeError):
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # 1: PR_SET_PDEATHSIG
+
+    def orphaned() -> bool:
+        if os.getppid() != parent:
+            return True
+        try:
+            os.kill(main_pid, 0)
+        except ProcessLookupError:
+            return True
+        except OSError:
+            pass  # exists, owned by someone else: not ours to judge
+        return False
+
+    if orphaned():  # the parent died before prctl took effect
+        os._exit(1)
+
+    def watch() -> None:
+        while not orphaned():
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="kittiodom-parent-watch", daemon=True).start()
+
+
+def _start_worker(main_pid: int, initializer: Callable[..., None] | None, initargs: tuple) -> None:
+    """A pool worker's initializer: :func:`_die_with_parent`, then the work's own."""
+    _die_with_parent(main_pid)
+    if initializer is not None:
+        initializer(*initargs)
+
+
 POLL_S = 0.5
 """Seconds the main thread waits on a worker at a time: between waits it handles a Ctrl-C that a
 native thread (Open3D, TBB, BLAS) received, which would otherwise wait for the task to end."""
@@ -157,7 +215,8 @@ def _pool(work: Work, tasks: Sequence, workers: int, ordered: bool, chunksize: i
     # of being respawned forever
     ctx = _context(start, preload)
     starting = workers_ignore_interrupts()
-    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=work.initializer, initargs=work.initargs)
+    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_start_worker,
+                               initargs=(os.getpid(), work.initializer, work.initargs))
     try:
         with starting:  # the workers start here; a Ctrl-C meanwhile waits until each is registered
             if ordered:

@@ -4,6 +4,13 @@ For each of ``simulate``, ``prepare``, ``evaluate`` and ``train`` (tiny simulate
 script runs the command once without interruption (the reference), then ``--trials`` times:
 starts it, sends SIGKILL to its whole process group (workers included) after a random delay
 within the reference's duration, reruns the same command (``train`` with ``--resume``) and checks
+the points below. The commands with worker processes (``--workers 2``: simulate, prepare,
+evaluate) are killed a second way in each trial: SIGKILL to the main process alone, once its
+workers run, as when the kernel's out-of-memory killer picks it; then also
+
+- no worker process is alive :data:`ORPHAN_WAIT_S` seconds later (they end with their parent);
+
+and for both ways:
 
 - the rerun exits 0;
 - the output holds the same files as the reference, byte-identical except the timestamps and
@@ -37,6 +44,8 @@ from pathlib import Path
 
 VOLATILE = {
     "created",  # the provenance header of every record (manifest.json, run.json, simulation.json, ...): when written
+    "command",  # the provenance header's command line: train's rerun has --resume, which it records as a fresh
+    # run's when the killed run had finished no epoch
     "runtime_ms_per_frame", "fps",  # evaluate's metrics.json / metrics.csv / comparison.*: measured speed
     "step_s", "load_s",  # evaluate's NN_timings.csv: measured durations
     "seconds", "best_seconds",  # train's metrics.csv, run.json and checkpoint histories: epoch durations
@@ -47,6 +56,11 @@ TOLERANT = {"evaluate"}
 """Commands whose figures are compared within :data:`RTOL` (they run Open3D's ICP)."""
 
 LEFTOVER_PATTERNS = ("*.tmp-*", ".*.lock", ".*.partial-*", ".*.old-*")
+
+WITH_WORKERS = ("simulate", "prepare", "evaluate")
+"""Commands run with ``--workers 2``: also killed in their main process alone."""
+ORPHAN_WAIT_S = 10.0
+"""Seconds the workers of a main process killed alone may take to end."""
 
 
 def _env() -> dict:
@@ -65,7 +79,7 @@ def commands(data: Path) -> dict[str, tuple[list[str], list[str] | None]]:
         "prepare": ([*k, "prepare", "--dataset", str(sim), "--sequences", "00", "--sampling", "512+256",
                      "--workers", "2", "--max-shard-mb", "0.01", "--out", "out"], None),
         "evaluate": ([*k, "evaluate", "--estimator", "icp", "--estimator", "constant-velocity", "--dataset", str(sim),
-                      "--sequences", "00", "--quiet", "--out", "out"], None),
+                      "--sequences", "00", "--workers", "2", "--quiet", "--out", "out"], None),
         "train": (train, [*train, "--resume"]),
     }
 
@@ -152,18 +166,66 @@ def leftovers(folder: Path) -> list[str]:
     return sorted({str(p.relative_to(folder)) for pattern in LEFTOVER_PATTERNS for p in folder.rglob(pattern)})
 
 
-def run(cmd: list[str], cwd: Path, kill_after: float | None = None) -> tuple[int, float, str]:
-    """Run ``cmd`` in ``cwd`` (its own process group); with ``kill_after`` SIGKILL the group then."""
+def _descendants(pid: int) -> list[tuple[int, str]]:
+    """``(pid, start time)`` of every process below ``pid`` (from /proc; the start time tells a
+    reused pid apart)."""
+    parents: dict[int, list[tuple[int, str]]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        parents.setdefault(int(fields[1]), []).append((int(stat.parent.name), fields[19]))
+    found, todo = [], [pid]
+    while todo:
+        children = parents.get(todo.pop(), [])
+        found += children
+        todo += [c for c, _ in children]
+    return found
+
+
+def _alive(process: tuple[int, str]) -> bool:
+    """Whether the process ``(pid, start time)`` runs (a zombie does not)."""
+    try:
+        fields = Path(f"/proc/{process[0]}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return False
+    return fields[0] != "Z" and fields[19] == process[1]
+
+
+def run(cmd: list[str], cwd: Path, kill_after: float | None = None,
+        parent_only: bool = False) -> tuple[int, float, str, list | None, float | None]:
+    """Run ``cmd`` in ``cwd`` (its own process group); with ``kill_after`` SIGKILL the group then,
+    or with ``parent_only`` the main process alone, once it has started its workers. Returns the
+    exit code, the seconds, stderr, (``parent_only``) the processes below it still alive
+    :data:`ORPHAN_WAIT_S` s after the kill (then killed) or None when it ended before the kill, and
+    the second of the kill."""
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=cwd, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             start_new_session=True)
-    if kill_after is not None:
+    survivors, killed_at = None, None
+    if kill_after is not None and parent_only:
+        while proc.poll() is None and (len(_descendants(proc.pid)) < 3 or time.perf_counter() - t0 < kill_after):
+            time.sleep(0.02)  # the resource tracker and two workers (or the fork server and a worker)
+        below = _descendants(proc.pid)
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+            killed_at = time.perf_counter() - t0
+            proc.wait()
+            deadline = time.monotonic() + ORPHAN_WAIT_S
+            while time.monotonic() < deadline and any(_alive(p) for p in below):
+                time.sleep(0.1)
+            survivors = [p for p in below if _alive(p)]
+            for p in survivors:
+                os.kill(p[0], signal.SIGKILL)
+    elif kill_after is not None:
         try:
             proc.wait(timeout=kill_after)
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
+            killed_at = kill_after
     _, err = proc.communicate()
-    return proc.returncode, time.perf_counter() - t0, err.decode(errors="replace").strip()
+    return proc.returncode, time.perf_counter() - t0, err.decode(errors="replace").strip(), survivors, killed_at
 
 
 def make_inputs(data: Path) -> None:
@@ -193,20 +255,24 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             ref = work / name / "ref"
             ref.mkdir(parents=True)
-            code, seconds, err = run(cmd, ref)
+            code, seconds, err, _, _ = run(cmd, ref)
             if code != 0:
                 print(f"{name}: reference run failed ({code}): {err}")
                 return 1
             expected = files(ref / "out")
-            for trial in range(args.trials):
-                folder = work / name / f"trial{trial}"
+            ways = ("group", "parent") if name in WITH_WORKERS else ("group",)
+            for trial, way in ((t, w) for t in range(args.trials) for w in ways):
+                folder = work / name / f"trial{trial}-{way}"
                 folder.mkdir()
                 delay = rng.uniform(0.05, 0.95) * seconds
-                killed_code, _, _ = run(cmd, folder, kill_after=delay)
+                killed_code, _, _, survivors, killed_at = run(cmd, folder, kill_after=delay, parent_only=way == "parent")
                 killed = killed_code == -signal.SIGKILL
-                code, _, err = run(rerun or cmd, folder)
+                code, _, err, _, _ = run(rerun or cmd, folder)
                 got = files(folder / "out") if (folder / "out").is_dir() else {}
                 problems = []
+                if survivors:
+                    problems.append(f"{len(survivors)} worker process(es) alive {ORPHAN_WAIT_S:g} s after the main "
+                                    "process was killed")
                 if code != 0:
                     problems.append(f"rerun exit {code}: {err[-300:]}")
                 if set(got) != set(expected):
@@ -223,11 +289,15 @@ def main(argv: list[str] | None = None) -> int:
                     problems.append(f"leftovers: {left[:5]}")
                 failures += bool(problems)
                 state = "killed" if killed else f"finished before the kill (exit {killed_code})"
-                print(f"{name:<8} trial {trial}: kill -9 at {delay:5.2f} s of {seconds:5.2f} s ({state}); "
-                      f"{len(got)} files: " + ("; ".join(problems) if problems else
-                                               (f"identical ({len(close)} icp file(s) within {RTOL:g}: "
-                                                f"{', '.join(close[:3])})" if close else "identical")
-                                               + ", no leftovers"),
+                target = "the main process alone" if way == "parent" else "the process group"
+                ended = ((f", {len(survivors)} worker(s) left" if survivors else ", no worker left")
+                         if survivors is not None else "")
+                moment = delay if killed_at is None else killed_at
+                print(f"{name:<8} trial {trial}: kill -9 of {target} at {moment:5.2f} s of {seconds:5.2f} s "
+                      f"({state}{ended}); {len(got)} files: " + ("; ".join(problems) if problems else
+                                                                 (f"identical ({len(close)} icp file(s) within "
+                                                                  f"{RTOL:g}: {', '.join(close[:3])})" if close
+                                                                  else "identical") + ", no leftovers"),
                       flush=True)
         print(f"{'FAILED' if failures else 'OK'}: {failures} failed trial(s)")
         return 1 if failures else 0

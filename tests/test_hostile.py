@@ -7,6 +7,7 @@ once per module; each case copies what it damages into its own folder.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -144,6 +145,21 @@ def _no_tr(case):
     calib.write_bytes(calib.read_bytes().replace(b"Tr:", b"Tx:"))
 
 
+def _non_rigid_label(case):
+    def fn(f):
+        T = f["pairs"]["T"][...]
+        T[1, :3, :3] *= 1.5  # a scaled rotation: finite, and no motion at all
+        f["pairs"]["T"][...] = T
+    _h5_edit(case / "shards" / "index.h5", fn)
+
+
+def _times_swapped(case):
+    times = case / "sim" / "sequences" / "00" / "times.txt"
+    lines = times.read_text().splitlines(keepends=True)
+    lines[2], lines[3] = lines[3], lines[2]
+    times.write_text("".join(lines))
+
+
 T = ["--preset", "tiny", "--epochs", "1", "--iterations", "1"]
 S = ["--frames", "0:3", "--azimuth-steps", "300", "--workers", "1", "--no-progress"]
 E = ["--dataset", "{sim}", "--sequences", "00", "--quiet", "--no-plots"]
@@ -199,6 +215,8 @@ CASES = [
     ("train-edited-sampling", ["shards"], lambda c: _json_edit(
         c / "shards" / "manifest.json", lambda d: d["sampling"].update(name="4k4k", nonground=4000, ground=4000)),
      ["train", "--shards", "{shards}", "--out", "{out}", *T], "manifest says"),
+    ("train-non-rigid-label", ["shards"], _non_rigid_label, ["train", "--shards", "{shards}", "--out", "{out}", *T],
+     "not a rigid transform"),
     ("train-shard-outside", ["shards"], _escape_shard_name, ["train", "--shards", "{shards}", "--out", "{out}", *T],
      "not a plain file name"),
     ("train-resume-iter2-in-iter1", ["shards", "run"], _iter2_into_iter1,
@@ -214,6 +232,9 @@ CASES = [
                                                 "--out", "{out}"], "too few points"),
     ("evaluate-voxel-inf", ["sim"], None, ["evaluate", "--estimator", "icp", "--param", "voxel_size=inf", *E,
                                            "--out", "{out}"], "voxel_size"),
+    ("evaluate-times-not-increasing", ["sim"], _times_swapped, ["evaluate", "--estimator", "constant-velocity", *E,
+                                                               "--save-format", "tum", "--out", "{out}"],
+     "needs increasing times"),
     ("evaluate-no-tr", ["sim"], _no_tr, ["evaluate", "--estimator", "icp", *E, "--out", "{out}"], "Tr"),
     ("register-voxel-nan", ["sim"], None, ["register", "{scan0}", "{scan1}", "--param", "voxel_size=nan"], "voxel_size"),
     ("register-folder", ["sim"], None, ["register", "{sim}", "{scan1}"], "is a folder"),
@@ -314,8 +335,8 @@ def test_simulate_holds_the_output_lock_and_removes_its_leftovers(tmp_path, caps
     assert main(args) == 0
     velo = out / "sequences" / "00" / "velodyne"
     (velo / "000001.bin").unlink()  # as if killed while writing frame 1
-    (velo / ".000001.bin.tmp-abc123").write_bytes(b"\0" * 100)
-    (out / "sequences" / "00" / "labels" / ".000001.label.tmp-xyz").write_bytes(b"\0" * 8)
+    (velo / ".000001.bin.tmp-kittiodom-abc123").write_bytes(b"\0" * 100)
+    (out / "sequences" / "00" / "labels" / ".000001.label.tmp-kittiodom-xyz").write_bytes(b"\0" * 8)
     assert main(args) == 0
     assert not list(out.rglob("*.tmp-*"))
     assert (velo / "000001.bin").is_file()
@@ -533,9 +554,12 @@ def test_ctrl_c_while_workers_start_ends_the_run_without_doing_the_queued_work(b
 
 
 def test_evaluate_and_report_remove_the_staging_folders_of_a_killed_run(base, tmp_path):
-    for name in (".ev.tmp-killed1", ".rep.tmp-killed2"):
+    from kittiodom.atomic import STAGING_KIND, mark_output_dir
+
+    for name in (".ev.tmp-kittiodom-killed1", ".rep.tmp-kittiodom-killed2", ".ev.old-kittiodom-killed3"):
         (tmp_path / name / "plots").mkdir(parents=True)
-        (tmp_path / name / "plots" / ".00_trajectory.png.tmp-x").write_bytes(b"half")
+        (tmp_path / name / "plots" / ".00_trajectory.png.tmp-kittiodom-x").write_bytes(b"half")
+        mark_output_dir(tmp_path / name, STAGING_KIND)  # as atomic_dir marks a staging folder first
     assert main(["evaluate", "--estimator", "constant-velocity", "--dataset", str(base / "sim"), "--sequences", "00",
                  "--out", str(tmp_path / "ev"), "--quiet", "--no-plots"]) == 0
     assert main(["report", str(tmp_path / "ev"), "--out", str(tmp_path / "rep")]) == 0
@@ -589,3 +613,197 @@ def test_an_input_inside_the_output_it_would_replace_is_refused(base, tmp_path, 
     err = capsys.readouterr().err.strip()
     assert err.startswith(f"error: {inner}: an input lies inside the output folder") and "\n" not in err, err
     assert _snapshot(out) == before
+
+
+def _user_files(folder: Path, names: list[str]) -> None:
+    """The user's own files and folders at ``names`` (relative to ``folder``), named like kittiodom's leftovers."""
+    for name in names:
+        path = folder / name
+        if name.endswith("/"):
+            path.mkdir(parents=True)
+            (path / "notes.txt").write_text("mine\n")
+        else:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text("mine\n")
+
+
+@pytest.mark.parametrize("command", ["simulate", "prepare", "train", "evaluate", "report"])
+def test_only_leftovers_kittiodom_made_are_removed(base, tmp_path, command):
+    """Beside and inside an output, the user's files named like temporary ones (``.OUT.tmp-*``,
+    ``.OUT.old-*``, ``.OUT.lock``, ``.*.tmp-*`` among the scans or shards) survive a rerun, checksums
+    intact; what a killed run left (the program's tag, a staging folder's marker) is removed."""
+    from kittiodom.atomic import OUTPUT_MARKER
+
+    out = tmp_path / "out"
+    argv = {
+        "simulate": ["simulate", "--out", str(out), *S],
+        "prepare": ["prepare", "--dataset", str(base / "sim"), "--sequences", "00", "--sampling", SAMPLING,
+                    "--out", str(out)],
+        "evaluate": ["evaluate", "--estimator", "constant-velocity", "--dataset", str(base / "sim"), "--sequences",
+                     "00", "--out", str(out), "--quiet", "--no-plots"],
+        "train": ["train", "--shards", str(base / "shards"), "--out", str(out), *T],
+        "report": ["report", str(base / "ev"), "--out", str(out)],
+    }[command]
+    assert main(argv) == 0
+    argv += ["--resume"] if command == "train" else []
+    inner = {"simulate": "out/sequences/00/velodyne/", "prepare": "out/frames/", "train": "out/iter_1/"}.get(command, "")
+    mine = [".out.tmp-mine/", ".out.old-123/", ".out.tmp-kittiodom-unmarked/", ".out.lock", ".out.tmp-x",
+            *([f"{inner}.notes.tmp-1", f"{inner}.000001.bin.tmp-abc"] if inner else [])]
+    _user_files(tmp_path, mine)
+    name = {"simulate": "000001.bin", "prepare": "00_000000.h5", "train": "metrics.csv"}.get(command)
+    ours = [f"{inner}.{name}.tmp-kittiodom-a1b2"] if inner else []
+    for name in ours:
+        (tmp_path / name).write_bytes(b"half a file")
+    if command in ("evaluate", "report"):
+        for name in (".out.tmp-kittiodom-k1", ".out.old-kittiodom-k2"):
+            (tmp_path / name / "plots").mkdir(parents=True)
+            (tmp_path / name / OUTPUT_MARKER).write_text('{"kind": "staging"}')  # as atomic_dir marks one first
+            ours.append(name)
+    before = {k: v for k, v in _snapshot(tmp_path).items() if not k.startswith("out/") or k.startswith(inner or "-")}
+    assert main(argv) == 0
+    after = _snapshot(tmp_path)
+    kept = {k: v for k, v in before.items() if not any(k.startswith(o) for o in ours)}
+    changed = [k for k, v in kept.items() if after.get(k) != v]
+    assert not changed, f"changed or deleted: {changed}"
+    assert not [o for o in ours if (tmp_path / o).exists()], "a killed run's leftover was kept"
+
+
+def _edit_numbers(path: Path, line: int, index: int, delta: float) -> None:
+    lines = path.read_text().splitlines(keepends=True)
+    head, _, rest = lines[line].rpartition(":") if ":" in lines[line] else ("", "", lines[line])
+    values = rest.split()
+    values[index] = repr(float(values[index]) + delta)
+    lines[line] = (f"{head}: " if head else "") + " ".join(values) + "\n"
+    path.write_text("".join(lines))
+
+
+@pytest.mark.parametrize("state", ["interrupted", "complete"])
+@pytest.mark.parametrize("edited", ["trajectory", "calib"])
+def test_simulate_notices_an_edited_input_file(base, tmp_path, capsys, edited, state):
+    """A simulation along ``--trajectory`` (with ``--calib``) is not resumed, nor taken as done, after
+    the file was edited in place: one line naming it; the scans along the old path stay as they were."""
+    traj, calib = tmp_path / "traj.txt", tmp_path / "calib.txt"
+    shutil.copy(base / "sim" / "poses" / "00.txt", traj)
+    shutil.copy(base / "sim" / "sequences" / "00" / "calib.txt", calib)
+    out = tmp_path / "out"
+    args = ["simulate", "--out", str(out), "--trajectory", str(traj), "--calib", str(calib), *S]
+    assert main(args) == 0
+    seq = out / "sequences" / "00"
+    if state == "interrupted":  # killed after frame 0
+        for frame in (1, 2):
+            (seq / "velodyne" / f"{frame:06d}.bin").unlink()
+            (seq / "labels" / f"{frame:06d}.label").unlink()
+        _json_edit(seq / "simulation.json", lambda d: d.update(complete=False))
+    if edited == "trajectory":
+        _edit_numbers(traj, 2, 11, 0.3)  # frame 2 moves 0.3 m further forward (camera z)
+    else:
+        tr = next(i for i, line in enumerate(calib.read_text().splitlines()) if line.startswith("Tr:"))
+        _edit_numbers(calib, tr, 3, 0.05)
+    before = _snapshot(tmp_path)
+    capsys.readouterr()
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("error: ") and f"the content of --{edited}" in err, err
+    assert _snapshot(tmp_path) == before
+
+
+@pytest.mark.parametrize("other", ["another drive", "another seed"])
+def test_train_resume_refuses_other_shards_of_the_same_sampling(base, tmp_path, capsys, other):
+    """``train --resume`` on shards other than the run's (same sampling: another drive, or the same
+    scans sampled with another seed) is one line naming both; the run is unchanged. The same shards
+    moved elsewhere resume, and the run records where they are now."""
+    shards = tmp_path / "other"
+    if other == "another drive":
+        assert main(["simulate", "--out", str(tmp_path / "sim2"), "--frames", "0:5", "--azimuth-steps", "300",
+                     "--workers", "1", "--no-progress", "--seed", "3"]) == 0
+        dataset, seed = tmp_path / "sim2", "0"
+    else:
+        dataset, seed = base / "sim", "1"
+    assert main(["prepare", "--dataset", str(dataset), "--sequences", "00", "--sampling", SAMPLING, "--seed", seed,
+                 "--out", str(shards)]) == 0
+    run = tmp_path / "run"
+    shutil.copytree(base / "run", run)
+    args = ["train", "--out", str(run), "--preset", "tiny", "--epochs", "1", "--iterations", "2", "--resume"]
+    before = _snapshot(run)
+    capsys.readouterr()
+    assert main([*args, "--shards", str(shards)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith(f"error: {shards}: cannot resume"), err
+    assert str(base / "shards") in err, err
+    assert _snapshot(run) == before
+    moved = tmp_path / "moved"
+    shutil.copytree(base / "shards", moved)
+    assert main([*args, "--shards", str(moved)]) == 0
+    assert json.loads((run / "run.json").read_text())["shards"] == str(moved)
+
+
+def test_evaluate_warns_while_simulate_has_not_finished_the_sequence(base, tmp_path, capsys):
+    """A sequence whose simulation is unfinished (the last scan not yet written) is scored with two
+    warnings: the simulation is incomplete, and ground-truth frames have no scan."""
+    data = tmp_path / "sim"
+    shutil.copytree(base / "sim", data)
+    seq = data / "sequences" / "00"
+    _json_edit(seq / "simulation.json", lambda d: d.update(complete=False))
+    (seq / "velodyne" / "000004.bin").unlink()
+    (seq / "labels" / "000004.label").unlink()
+    argv = ["evaluate", "--estimator", "constant-velocity", "--sequences", "00", "--quiet", "--no-plots"]
+    capsys.readouterr()
+    assert main([*argv, "--dataset", str(data), "--out", str(tmp_path / "ev")]) == 0
+    err = capsys.readouterr().err
+    assert "simulate has not finished this sequence" in err, err
+    assert "the scans end at frame 3, the ground truth goes on to frame 4: 1 pose without a scan" in err, err
+    codes = {w["code"] for w in json.loads((tmp_path / "ev" / "metrics.json").read_text())["sequences"]["00"]["warnings"]}
+    assert {"incomplete-simulation", "unscanned-frames"} <= codes
+    assert main([*argv, "--dataset", str(base / "sim"), "--frames", "0:3", "--out", str(tmp_path / "whole")]) == 0
+    assert "unscanned" not in (tmp_path / "whole" / "metrics.json").read_text()  # a subset asked for is no loss
+    assert "simulate has not finished" not in capsys.readouterr().err
+
+
+def _descendants(pid: int) -> list[int]:
+    found, todo = [], [pid]
+    while todo:
+        children = _children(todo.pop())
+        found += children
+        todo += children
+    return found
+
+
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (a zombie, dead and not yet reaped, does not)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
+@pytest.mark.parametrize("command", ["simulate", "prepare", "evaluate"])
+def test_workers_end_when_only_their_parent_is_killed(base, tmp_path, command):
+    """kill -9 of the main process alone (not its group): its worker processes end within seconds
+    instead of finishing their queued work (minutes, writing files)."""
+    argv = _long_job_with_workers(base, tmp_path, command, {"simulate": 400, "prepare": 2000, "evaluate": 2000}[command])
+    proc = subprocess.Popen([sys.executable, "-m", "kittiodom", *argv], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True,
+                            env={**os.environ, "KITTIODOM_NO_PROGRESS": "1"})
+    # the resource tracker, the fork server (simulate), and the two workers
+    wanted = 4 if command == "simulate" else 3
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and proc.poll() is None and len(_descendants(proc.pid)) < wanted:
+            time.sleep(0.1)
+        time.sleep(1.0)  # the workers at their tasks
+        workers = _descendants(proc.pid)
+        assert proc.poll() is None and len(workers) >= wanted, "the run did not start its workers"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline and any(_alive(p) for p in workers):
+            time.sleep(0.1)
+        survivors = [p for p in workers if _alive(p)]
+        assert not survivors, f"{command}: {len(survivors)} process(es) alive 15 s after their parent was killed"
+    finally:
+        for p in [proc.pid, *workers]:
+            with contextlib.suppress(ProcessLookupError):
+                if _alive(p):
+                    os.kill(p, signal.SIGKILL)
+        proc.wait()

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from kittiodom.atomic import claim_output_dir, mark_output_dir, output_lock, write_json
+from kittiodom.atomic import claim_output_dir, mark_output_dir, output_lock, remove_leftovers, write_json
 from kittiodom.errors import InputError
 from kittiodom.estimators.deep import checkpoint as ckpt
 from kittiodom.estimators.deep.refine import BEST, FORMAT, RefineConfig, Refiner, se3_exp_left
@@ -225,6 +225,7 @@ def train_refine(shards: str | Path, out: str | Path, config: RefineConfig, trai
             set_rng_state(state["rng"], torch.device("cpu"))
         out.mkdir(parents=True, exist_ok=True)
         mark_output_dir(out, KIND)
+        remove_leftovers(out)  # a killed run's temporary files (under the output lock: none is a live run's)
         untrained = validate(Refiner(config), val, train, weights="uniform")
         data = motion_pairs(ds)
         payload_base = {"format": FORMAT, "config": config.to_dict(), "train_config": train.to_dict(),

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from kittiodom import __version__
-from kittiodom.atomic import discard_if_unused, output_lock, write_json, write_text
+from kittiodom.atomic import discard_if_unused, output_lock, remove_leftovers, write_json, write_text
 from kittiodom.errors import InputError
 from kittiodom.estimators.deep import checkpoint as ckpt
 from kittiodom.estimators.deep import resume as run_folder
@@ -223,6 +223,9 @@ class Trainer:
         """Create and mark a fresh run folder (the main process, once every process has checked it)."""
         if self._fresh and self.main:
             run_folder.create_run(self.out, self.summary)
+        if self.main:  # a killed run's temporary files (under the output lock: none is a live run's)
+            for folder in (self.out, *sorted(self.out.glob("iter_*"))):
+                remove_leftovers(folder)
 
     def _write_summary(self) -> None:
         if self.main:
