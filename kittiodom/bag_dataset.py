@@ -249,8 +249,12 @@ class BagSequence(Sequence):
     """The one sequence of a bag (see the module docstring): :class:`kittiodom.dataset.Sequence`'s
     interface, so ``evaluate`` runs and scores it as any other."""
 
-    pose_frame = "scanner"
-    """The frame of the poses (:data:`kittiodom.eval.style.POSE_FRAMES`): the LiDAR's own (``Tr`` = I)."""
+    odometry_benchmark = False
+
+    @property
+    def pose_frame(self) -> str:
+        """The frame of the poses (:data:`kittiodom.eval.style.POSE_FRAMES`): the LiDAR's own (``Tr`` = I)."""
+        return "scanner"
 
     def __init__(self, path: Path, options: dict[str, str] | None = None):
         self.options = dict(options or {})

@@ -54,6 +54,15 @@ def parse_sequences(specs: list[str] | str) -> list[str]:
 class Sequence:
     """One odometry sequence; every file is read on first use."""
 
+    odometry_benchmark = True
+    """A sequence of the KITTI odometry layout: its id names the benchmark's sequence (public ground
+    truth for 00–10) and its ``times.txt`` holds one time per scan. Other datasets' sequences say ``False``."""
+
+    @property
+    def pose_frame(self) -> str:
+        """The frame of the poses (:data:`kittiodom.eval.style.POSE_FRAMES`): KITTI's camera-0."""
+        return "camera-0"
+
     def __init__(self, root: Path, sequence_id: str):
         self.root = Path(root)
         self.id = f"{int(sequence_id):02d}"

@@ -102,6 +102,13 @@ def _stamp(name: str) -> float | None:
 class FolderSequence(Sequence):
     """The one sequence of a scan folder (see the module docstring for the layout)."""
 
+    odometry_benchmark = False
+
+    @property
+    def pose_frame(self) -> str:
+        """camera-0 with a ``calib.txt``; the scanner's own without one (``Tr`` = I)."""
+        return "camera-0" if self.calib_file.is_file() else "scanner"
+
     def __init__(self, root: Path, manifest: dict | None = None):
         self.manifest = dict(manifest or {})
         self.root = Path(root)

@@ -247,6 +247,8 @@ def drive_number(spec: str | int) -> str:
 class Kitti360Sequence(Sequence):
     """One KITTI-360 drive (see the module docstring for the layout and the frames)."""
 
+    odometry_benchmark = False
+
     def __init__(self, root: Path, drive: str):
         m = DRIVE_NAME.match(drive)
         if not m:

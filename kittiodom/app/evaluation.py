@@ -157,11 +157,20 @@ class Scored:
 
 
 def dataset_ref(spec: str) -> str:
-    """``--dataset`` as recorded: the absolute KITTI_ROOT, or ``folder:`` and the absolute scan folder."""
+    """``--dataset`` as recorded: the absolute KITTI_ROOT, or the prefix (``folder:``, ``kitti360:``, ``bag:``)
+    and the absolute path (with a bag's ``?options``)."""
+    from kittiodom import bag_dataset, kitti360_dataset
     from kittiodom.folder_dataset import PREFIX
 
-    if spec.startswith(PREFIX):
-        return PREFIX + str(Path(spec[len(PREFIX):]).resolve())
+    if spec.startswith(bag_dataset.PREFIX):
+        path, options = bag_dataset.parse_spec(spec)
+        if "tum" in options:
+            options["tum"] = str(Path(options["tum"]).resolve())
+        query = "&".join(f"{k}={v}" for k, v in options.items())
+        return bag_dataset.PREFIX + str(path.resolve()) + (f"?{query}" if query else "")
+    for prefix in (PREFIX, kitti360_dataset.PREFIX):
+        if spec.startswith(prefix):
+            return prefix + str(Path(spec[len(prefix):]).resolve())
     return str(Path(spec).resolve())
 
 
@@ -383,13 +392,12 @@ def score(estimate_: Estimate, seq: Sequence, align: str, devkit: str = "float64
 def pitfalls_of(estimate_: Estimate, seq: Sequence, values: dict[str, Any]) -> list:
     """The :mod:`kittiodom.eval.pitfalls` that one scored estimate raises (docs/interop.md, "Warnings")."""
     from kittiodom.eval import pitfalls
-    from kittiodom.folder_dataset import FolderSequence
 
     est = estimate_.trajectory
     simulated = pitfalls.simulation_pitfalls(_simulation_complete(seq))
     if not values.get("ground_truth"):
         found = simulated + pitfalls.time_span_pitfalls(estimate_.association) + pitfalls.gap_pitfalls(estimate_.gaps)
-        return found if isinstance(seq, FolderSequence) else found + pitfalls.missing_ground_truth_pitfalls(
+        return found if not seq.odometry_benchmark else found + pitfalls.missing_ground_truth_pitfalls(
             seq.id, seq.poses_file)
     found = (simulated + pitfalls.time_span_pitfalls(estimate_.association)
              + pitfalls.frame_pitfalls(est, seq.ground_truth)
@@ -415,10 +423,8 @@ def _simulation_complete(seq: Sequence) -> bool | None:
 
 
 def _times_count(seq: Sequence) -> int | None:
-    """Lines of a KITTI sequence's ``times.txt`` (``None`` without one, or for a scan folder)."""
-    from kittiodom.folder_dataset import FolderSequence
-
-    if isinstance(seq, FolderSequence) or not seq.times_file.is_file():
+    """Lines of a KITTI sequence's ``times.txt`` (``None`` without one, or for another dataset's sequence)."""
+    if not seq.odometry_benchmark or not seq.times_file.is_file():
         return None
     return len(seq.times)
 
@@ -461,10 +467,8 @@ def write_trajectory(folder: Path, name: str, traj: Trajectory, seq: Sequence, f
 
 def pose_frame(seq: Sequence) -> str:
     """The frame of ``seq``'s poses (:data:`kittiodom.eval.style.POSE_FRAMES`): camera-0 for KITTI, or
-    a scan folder with a ``calib.txt``; the scanner's own for a folder without one (``Tr`` = I)."""
-    from kittiodom.folder_dataset import FolderSequence
-
-    return "scanner" if isinstance(seq, FolderSequence) and not seq.calib_file.is_file() else "camera-0"
+    a scan folder with a ``calib.txt``; the scanner's own for a folder without one and a bag (``Tr`` = I)."""
+    return seq.pose_frame
 
 
 def _gt_info(seq: Sequence) -> dict:

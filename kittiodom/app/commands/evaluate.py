@@ -59,7 +59,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="name of the --estimator before it in results and reports (default: from its spec)",
     )
     p.add_argument("--dataset", required=True, metavar="KITTI_ROOT",
-                   help="folder holding poses/ and sequences/, or folder:PATH, a folder of .bin/.pcd/.ply scans")
+                   help="folder holding poses/ and sequences/; folder:PATH, a folder of .bin/.pcd/.ply scans; "
+                        "kitti360:ROOT; or 'bag:PATH[?topic=…&poses=…]', a ROS 1/2 bag or MCAP file (docs/interop.md)")
     p.add_argument("--sequences", nargs="+", metavar="SEQ",
                    help="ids or ranges: 09 10, 00-10 (required for a KITTI_ROOT; a scan folder is one sequence)")
     p.add_argument("--align", default="none", choices=("none", "se3", "sim3", "scale"), help="alignment (default none)")
