@@ -265,8 +265,13 @@ def test_a_file_estimate_of_the_bags_scans_scores_alike(drive, bags, tmp_path):
                      "--out", str(again), "--no-plots", "--quiet"]) == 0
         for key in SCORES:
             assert _metrics(again)["00"][key] == pytest.approx(_metrics(first)["00"][key], rel=1e-9, abs=1e-12)
-    assert main(["report", str(first), "--out", str(tmp_path / "report")]) == 0
+    assert main(["report", str(first), "--out", str(tmp_path / "report"), "--intervals", "none"]) == 0
     assert "Sequence 00" in (tmp_path / "report" / "report.md").read_text()
+    run = json.loads((first / "run.json").read_text())
+    assert run["dataset"]["root"].startswith("bag:/") and run["dataset"]["root"].endswith(Path(bags["ros1"][4:]).name)
+    assert run["dataset"]["sequences"]["00"]["pose_frame"] == "scanner"  # the LiDAR's poses, drawn as a top view
+    codes = {w["code"] for w in _metrics(first)["00"].get("warnings", [])}
+    assert "no-ground-truth" not in codes  # no 'KITTI 00 has public ground truth' warning for a bag
 
 
 # --- time matching ----------------------------------------------------------------------------
