@@ -367,6 +367,14 @@ class ShardDataset:
             sequence_key(seq, index_path)
         labelled = self._pairs["has_label"].astype(bool)
         check_finite(self._pairs["T"][labelled], "labels of the pair table", index_path)
+        from kittiodom.rebalance import MAX_MEAN_REPEATS
+
+        if len(self.repeats) and self.repeats.min() < 0:
+            k = int(np.argmin(self.repeats))
+            raise InputError(f"pair table: pair {k} has {int(self.repeats[k])} repeats (a count: 0 or more)", index_path)
+        if len(self.repeats) and int(self.repeats.sum()) > MAX_MEAN_REPEATS * len(self.repeats):
+            raise InputError(f"pair table: {int(self.repeats.sum())} repeats an epoch for {len(self.repeats)} pairs, more "
+                             f"than {MAX_MEAN_REPEATS} a pair on average (edited index?)", index_path)
         import h5py
 
         used = np.unique(self._frame_shard)

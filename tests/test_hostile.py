@@ -153,6 +153,14 @@ def _non_rigid_label(case):
     _h5_edit(case / "shards" / "index.h5", fn)
 
 
+def _negative_repeats(case):
+    def fn(f):
+        repeats = f["pairs"]["repeats"][...]
+        repeats[0] = -3
+        f["pairs"]["repeats"][...] = repeats
+    _h5_edit(case / "shards" / "index.h5", fn)
+
+
 def _times_swapped(case):
     times = case / "sim" / "sequences" / "00" / "times.txt"
     lines = times.read_text().splitlines(keepends=True)
@@ -217,6 +225,8 @@ CASES = [
      ["train", "--shards", "{shards}", "--out", "{out}", *T], "manifest says"),
     ("train-non-rigid-label", ["shards"], _non_rigid_label, ["train", "--shards", "{shards}", "--out", "{out}", *T],
      "not a rigid transform"),
+    ("train-negative-repeats", ["shards"], _negative_repeats, ["train", "--shards", "{shards}", "--out", "{out}", *T],
+     "-3 repeats"),
     ("train-shard-outside", ["shards"], _escape_shard_name, ["train", "--shards", "{shards}", "--out", "{out}", *T],
      "not a plain file name"),
     ("train-resume-iter2-in-iter1", ["shards", "run"], _iter2_into_iter1,
