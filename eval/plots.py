@@ -2,8 +2,9 @@
 
 The top view plots the poses' ground plane, in metres: x (right) against z (forward) for KITTI's
 camera-0 poses, x (forward) against y (left) for a scanner's own poses. The look — colours
-(one per estimator label, :func:`kittiodom.eval.style.colour_map`), resolution, axis labels — is
-:mod:`kittiodom.eval.style`, shared with the report's figures.
+and dash (one per estimator label, :func:`kittiodom.eval.style.line_styles`), legends outside the
+axes, drift axes from 0, resolution, axis labels — is :mod:`kittiodom.eval.style`, shared with the
+report's figures. ``evaluate`` writes PNG only; the report writes PDF and SVG beside it.
 """
 
 from __future__ import annotations
@@ -25,9 +26,9 @@ def plot_trajectories(path: Path, sequence: str, gt: np.ndarray | None, estimate
     start = gt if gt is not None else next(iter(estimates.values()))
     if gt is not None:
         ax.plot(gt[:, h, 3], gt[:, v, 3], color=style.GT_COLOUR, lw=2.0, label="ground truth")
-    colours = style.colour_map(list(estimates))
+    looks = style.line_styles(estimates)
     for label, poses in estimates.items():
-        ax.plot(poses[:, h, 3], poses[:, v, 3], color=colours[label], lw=1.3, label=label)
+        ax.plot(poses[:, h, 3], poses[:, v, 3], lw=1.3, label=label, **looks[label])
     ax.plot(start[0, h, 3], start[0, v, 3], "o", color=style.GT_COLOUR, ms=5, label="start")
     style.finish_top_view(ax, f"Sequence {sequence}: trajectory (top view, {frame} frame)", frame)
     style.save_figure(fig, path)
@@ -37,14 +38,14 @@ def plot_drift(path: Path, sequence: str, curves: dict[str, list[tuple]], by: st
     """Devkit drift curves {label: [(x, t_rel_pct, r_rel_deg_per_100m, n), …]} by ``length`` or ``speed``."""
     fig = style.new_figure((10, 4))
     ax_t, ax_r = fig.subplots(1, 2)
-    colours = style.colour_map(list(curves))
+    looks = style.line_styles(curves)
     for label, rows in curves.items():
         if not rows:
             continue
         x, t, r = (np.array([row[i] for row in rows]) for i in range(3))
         if by == "speed":
             x = x * style.MPS_TO_KMH
-        line = dict(color=colours[label], marker="o", ms=4, label=label)
+        line = dict(marker="o", ms=4, label=label, **looks[label])
         ax_t.plot(x, t, **line)
         ax_r.plot(x, r, **line)
     xlabel = style.PATH_LENGTH_M if by == "length" else style.SPEED_KMH
@@ -54,9 +55,9 @@ def plot_drift(path: Path, sequence: str, curves: dict[str, list[tuple]], by: st
     ax_r.set_ylabel(style.R_REL_DEG)
     for ax in (ax_t, ax_r):
         ax.grid(True, alpha=style.GRID_ALPHA)
-        if ax.lines:
-            ax.legend(loc="best", fontsize=style.LEGEND_FONTSIZE)
-        else:
+        ax.set_ylim(bottom=0.0)
+        if not ax.lines:
             ax.text(0.5, 0.5, "no segment long enough", ha="center", va="center", transform=ax.transAxes)
     fig.suptitle(f"Sequence {sequence}: drift per {'segment length' if by == 'length' else 'speed'}")
+    style.figure_legend(fig)
     style.save_figure(fig, path)
