@@ -36,6 +36,36 @@ OPTIONAL: dict[str, tuple[str, str, str]] = {
 They are available only when the module can be found; otherwise :func:`not_installed` lists them."""
 
 
+WRAPPED: dict[str, tuple[str, ...]] = {
+    "icp": ("open3d",),
+    "kiss-icp": ("kiss-icp",),
+    "deep": ("torch",),
+    "deep+icp": ("torch", "open3d"),
+    "deep-temporal": ("torch",),
+}
+"""The distributions a built-in estimator runs on (the optional ones: :data:`OPTIONAL`)."""
+
+
+def wrapped_packages(name: str) -> tuple[str, ...]:
+    """The distributions whose code computes the estimates of estimator ``name`` (none for the floors
+    and ``file``, whose trajectories kittiodom computes or only reads)."""
+    if name in OPTIONAL:
+        return (OPTIONAL[name][2],)
+    return WRAPPED.get(name, ())
+
+
+def installed_packages(name: str) -> str | None:
+    """``"open3d 0.20.0"``, ``"torch 2.13.0, open3d 0.20.0"``: the installed versions of
+    :func:`wrapped_packages` (``None`` when it wraps none or one is missing)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        found = [f"{d} {version(d)}" for d in wrapped_packages(name)]
+    except PackageNotFoundError:
+        return None
+    return ", ".join(found) or None
+
+
 def package_version(name: str) -> str | None:
     """``"genz-icp 0.3.2"``: the package an :data:`OPTIONAL` estimator wraps and its installed version (``None``
     for other estimators or when it is missing); what a result row records beside the parameters."""

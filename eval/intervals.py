@@ -623,32 +623,60 @@ def _trajectory_inputs(gt, estimates: list, names: list[str]) -> list[tuple[np.n
     return out
 
 
-def trajectory_intervals(
+@dataclass(frozen=True)
+class TrajectoryReplicates:
+    """The trajectory bootstrap's draws for one method over one or more sequences, kept per sequence
+    so that intervals of any subset of the sequences (one, all, micro or macro) come from the same draws.
+
+    Per sequence i: ``point[stat][i]`` is the run's own ``(sum, count)`` (drift: ``t_err`` / ``r_err``
+    summed over the devkit segments, count the segments; ``ate``: squared position errors summed over
+    the frames, count the frames); ``sums[stat][i]`` (resamples,) the same sums of each replayed run.
+    """
+
+    config: BootstrapConfig
+    point: dict[str, list[tuple[float, float]]]
+    sums: dict[str, list[np.ndarray]]
+    counts: dict[str, list[float]]
+
+    def __len__(self) -> int:
+        return len(self.point["t_rel"])
+
+    def intervals(self, pooling: Pooling = "micro", sequences: Sequence[int] | None = None) -> dict[str, Interval]:
+        """Basic intervals of ``t_rel_pct`` (%), ``r_rel_deg_per_100m`` and ``ate_m`` (m) over the
+        sequences at positions ``sequences`` (default: all), pooled as :func:`drift_interval` says."""
+        _check_pooling(pooling)
+        which = list(range(len(self))) if sequences is None else list(sequences)
+        if not which:
+            raise ValueError("no sequence to pool")
+        resamples = self.config.resamples
+        out = {}
+        for stat, key, scale, transform, n_key in (("t_rel", "t_rel_pct", _DRIFT_SCALE["t_rel"], None, "t_rel"),
+                                                   ("r_rel", "r_rel_deg_per_100m", _DRIFT_SCALE["r_rel"], None, "t_rel"),
+                                                   ("ate", "ate_m", 1.0, np.sqrt, "ate")):
+            counts = [np.full(resamples, self.counts[n_key][i]) for i in which]
+            reps = _means([self.sums[stat][i] for i in which], counts, pooling, transform)
+            estimate = _means([np.array([self.point[stat][i][0]]) for i in which],
+                              [np.array([self.point[stat][i][1]]) for i in which], pooling, transform)[0]
+            interval = _interval(estimate * scale, _reflected(estimate * scale, reps * scale), self.config)
+            out[key] = replace(interval, low=max(interval.low, 0.0))  # drift and ATE are never negative
+        return out
+
+
+def trajectory_replicates(
     gt: np.ndarray | Trajectory | Sequence[np.ndarray | Trajectory],
     est: np.ndarray | Trajectory | Sequence[np.ndarray | Trajectory],
     config: BootstrapConfig | None = None,
-    pooling: Pooling = "micro",
     alignment: str = "none",
     lengths: tuple[float, ...] = LENGTHS,
-) -> dict[str, Interval]:
-    """Trajectory-bootstrap intervals of ``t_rel_pct`` (%), ``r_rel_deg_per_100m`` and ``ate_m`` (m).
-
-    ``gt[i]`` / ``est[i]``: camera-0 poses (N, 4, 4) of the same N consecutive frames of sequence i,
-    as scored (e.g. ``SequenceMetrics.gt_aligned`` / ``est_aligned``, or the poses as read for
-    ``alignment="none"``). The estimates are those of :func:`kittiodom.eval.drift.segment_errors`
-    (devkit arithmetic) and of :func:`kittiodom.eval.metrics.evaluate_sequence`'s ATE (true rotations,
-    ``alignment`` fitted). Each resample draws circular blocks of ``config.block_frames`` per-frame
-    error motions, rebuilds the trajectory on the ground-truth motions, recomputes the devkit
-    segments and refits ``alignment`` for the ATE. ``pooling`` as in :func:`drift_interval`; for ATE
-    ``micro`` is the RMSE over all frames, ``macro`` the mean of the sequences' RMSEs.
-    """
+) -> TrajectoryReplicates:
+    """The trajectory bootstrap's replayed runs of ``est`` (inputs as :func:`trajectory_intervals`),
+    one random stream over the sequences in order, for :meth:`TrajectoryReplicates.intervals`."""
     config = config or BootstrapConfig()
-    _check_pooling(pooling)
     if alignment not in ALIGNMENTS:
         raise ValueError(f"unknown alignment {alignment!r}; choose one of {', '.join(ALIGNMENTS)}")
     rng = np.random.default_rng(config.seed)
     sums: dict[str, list[np.ndarray]] = {"t_rel": [], "r_rel": [], "ate": []}
-    counts: dict[str, list[np.ndarray]] = {"t_rel": [], "ate": []}
+    counts: dict[str, list[float]] = {"t_rel": [], "ate": []}
     point: dict[str, list[tuple[float, float]]] = {"t_rel": [], "r_rel": [], "ate": []}
     for g, (e,) in _trajectory_inputs(gt, [est], ["estimate"]):
         drive = _Drive.of(g, lengths)
@@ -672,18 +700,32 @@ def trajectory_intervals(
         sums["t_rel"].append(t_sum)
         sums["r_rel"].append(r_sum)
         sums["ate"].append(ate_sum)
-        counts["t_rel"].append(np.full(config.resamples, n_seg))
-        counts["ate"].append(np.full(config.resamples, float(len(g))))
-    out = {}
-    for stat, key, scale, transform, n_key in (("t_rel", "t_rel_pct", _DRIFT_SCALE["t_rel"], None, "t_rel"),
-                                               ("r_rel", "r_rel_deg_per_100m", _DRIFT_SCALE["r_rel"], None, "t_rel"),
-                                               ("ate", "ate_m", 1.0, np.sqrt, "ate")):
-        reps = _means(sums[stat], counts[n_key], pooling, transform)
-        estimate = _means([np.array([s]) for s, _ in point[stat]], [np.array([n]) for _, n in point[stat]], pooling,
-                          transform)[0]
-        interval = _interval(estimate * scale, _reflected(estimate * scale, reps * scale), config)
-        out[key] = replace(interval, low=max(interval.low, 0.0))  # drift and ATE are never negative
-    return out
+        counts["t_rel"].append(n_seg)
+        counts["ate"].append(float(len(g)))
+    return TrajectoryReplicates(config, point, sums, counts)
+
+
+def trajectory_intervals(
+    gt: np.ndarray | Trajectory | Sequence[np.ndarray | Trajectory],
+    est: np.ndarray | Trajectory | Sequence[np.ndarray | Trajectory],
+    config: BootstrapConfig | None = None,
+    pooling: Pooling = "micro",
+    alignment: str = "none",
+    lengths: tuple[float, ...] = LENGTHS,
+) -> dict[str, Interval]:
+    """Trajectory-bootstrap intervals of ``t_rel_pct`` (%), ``r_rel_deg_per_100m`` and ``ate_m`` (m).
+
+    ``gt[i]`` / ``est[i]``: camera-0 poses (N, 4, 4) of the same N consecutive frames of sequence i,
+    as scored (e.g. ``SequenceMetrics.gt_aligned`` / ``est_aligned``, or the poses as read for
+    ``alignment="none"``). The estimates are those of :func:`kittiodom.eval.drift.segment_errors`
+    (devkit arithmetic) and of :func:`kittiodom.eval.metrics.evaluate_sequence`'s ATE (true rotations,
+    ``alignment`` fitted). Each resample draws circular blocks of ``config.block_frames`` per-frame
+    error motions, rebuilds the trajectory on the ground-truth motions, recomputes the devkit
+    segments and refits ``alignment`` for the ATE. ``pooling`` as in :func:`drift_interval`; for ATE
+    ``micro`` is the RMSE over all frames, ``macro`` the mean of the sequences' RMSEs.
+    """
+    _check_pooling(pooling)
+    return trajectory_replicates(gt, est, config, alignment, lengths).intervals(pooling)
 
 
 def _circular_index(starts: np.ndarray, block_lengths: np.ndarray, span: int) -> np.ndarray:

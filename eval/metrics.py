@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from kittiodom.eval.align import align
-from kittiodom.eval.ate import ate_rmse
+from kittiodom.eval.ate import ate_rmse, frame_pose_errors
 from kittiodom.eval.devkit32 import segment_errors32
 from kittiodom.eval.drift import LENGTHS, Segments, pool, segment_errors
 from kittiodom.eval.rpe import frame_errors
@@ -30,7 +30,13 @@ DEVKIT_MODES: tuple[str, ...] = ("float64", "float32")
 """Drift arithmetic: the devkit's definition in float64, or the official binary's float32."""
 
 METRIC_KEYS = ("t_rel_pct", "r_rel_deg_per_100m", "ate_m", "rte_m", "rte_rmse_m", "rre_deg", "rre_rmse_deg", "frames",
-               "segments", "path_length_m")
+               "segments", "path_length_m",
+               "rte_median_m", "rte_std_m", "rte_max_m", "rre_median_deg", "rre_std_deg", "rre_max_deg",
+               "ate_mean_m", "ate_median_m", "ate_std_m", "ate_max_m", "ate_rot_deg", "ate_rot_max_deg")
+"""Every figure of a sequence. ``ate_m`` is the RMSE of the aligned positions' distances (m);
+``ate_rot_deg`` the RMSE of the angle of ``G_i⁻¹ Ĝ_i`` between aligned ground-truth and estimated
+rotations (deg, as evo's APE ``angle_deg``); ``*_std_*`` are population standard deviations
+(ddof 0); medians and maxima over the frames (ATE) or the consecutive frame pairs (RTE, RRE)."""
 
 
 @dataclass
@@ -43,6 +49,10 @@ class SequenceMetrics:
     """Source frame index of each scored consecutive pair."""
     rte_m: np.ndarray
     rre_deg: np.ndarray
+    ate_errors_m: np.ndarray
+    """Distance (m) between the aligned ground-truth and estimated position of each scored frame."""
+    ate_rot_errors_deg: np.ndarray
+    """Angle (deg) of ``G_i⁻¹ Ĝ_i`` between the aligned rotations of each scored frame."""
     gt_aligned: Trajectory
     est_aligned: Trajectory
     alignment: dict
@@ -76,14 +86,13 @@ def evaluate_sequence(
 
 
 def _values(segments: Segments, ate_m: float, rte: np.ndarray, rre: np.ndarray, frames: int,
-            path_length_m: float) -> dict[str, float]:
-    """The :data:`METRIC_KEYS` entries from the segments, ATE, the per-pair errors and the counts."""
-    def mean(x: np.ndarray) -> float:
-        return float(x.mean()) if len(x) else float("nan")
+            path_length_m: float, ate_err: np.ndarray, ate_rot: np.ndarray) -> dict[str, float]:
+    """The :data:`METRIC_KEYS` entries from the segments, ATE, the per-pair and per-frame errors and the counts."""
+    def stat(fn):
+        return lambda x: float(fn(x)) if len(x) else float("nan")
 
-    def rms(x: np.ndarray) -> float:
-        return float(np.sqrt((x**2).mean())) if len(x) else float("nan")
-
+    mean, median, std, top = stat(np.mean), stat(np.median), stat(np.std), stat(np.max)
+    rms = stat(lambda x: np.sqrt((x**2).mean()))
     return {
         "t_rel_pct": segments.t_rel_pct,
         "r_rel_deg_per_100m": segments.r_rel_deg_per_100m,
@@ -95,6 +104,18 @@ def _values(segments: Segments, ate_m: float, rte: np.ndarray, rre: np.ndarray, 
         "frames": int(frames),
         "segments": int(len(segments)),
         "path_length_m": path_length_m,
+        "rte_median_m": median(rte),
+        "rte_std_m": std(rte),
+        "rte_max_m": top(rte),
+        "rre_median_deg": median(rre),
+        "rre_std_deg": std(rre),
+        "rre_max_deg": top(rre),
+        "ate_mean_m": mean(ate_err),
+        "ate_median_m": median(ate_err),
+        "ate_std_m": std(ate_err),
+        "ate_max_m": top(ate_err),
+        "ate_rot_deg": rms(ate_rot),
+        "ate_rot_max_deg": top(ate_rot),
     }
 
 
@@ -134,12 +155,14 @@ def _evaluate_pieces(gt: Trajectory, est: Trajectory, alignment: str, lengths: t
     rre = np.concatenate([m.rre_deg for _, m in parts])
     frames = np.concatenate([m.gt_aligned.frames + first for first, m in parts])
     sq = sum(m.values["ate_m"] ** 2 * m.values["frames"] for _, m in parts)
+    ate_err = np.concatenate([m.ate_errors_m for _, m in parts])
+    ate_rot = np.concatenate([m.ate_rot_errors_deg for _, m in parts])
 
     def placed(first: int, poses: np.ndarray) -> np.ndarray:  # a piece drawn where its ground truth starts
         return world @ gt.poses[np.searchsorted(gt.frames, first)] @ poses
 
     values = _values(segments, float(np.sqrt(sq / len(frames))), rte, rre, len(frames),
-                     float(sum(m.values["path_length_m"] for _, m in parts)))
+                     float(sum(m.values["path_length_m"] for _, m in parts)), ate_err, ate_rot)
     values["pieces"] = len(parts)
     return SequenceMetrics(
         values,
@@ -147,6 +170,8 @@ def _evaluate_pieces(gt: Trajectory, est: Trajectory, alignment: str, lengths: t
         np.concatenate([m.pair_frames + first for first, m in parts]),
         rte,
         rre,
+        ate_err,
+        ate_rot,
         Trajectory(np.concatenate([placed(f, m.gt_aligned.poses) for f, m in parts]), frames),
         Trajectory(np.concatenate([placed(f, m.est_aligned.poses) for f, m in parts]), frames),
         {**parts[0][1].alignment, "pieces": [m.alignment for _, m in parts]},
@@ -180,14 +205,17 @@ def _evaluate_whole(gt: Trajectory, est: Trajectory, alignment: str, lengths: tu
     consecutive = np.diff(frames) == 1
     gt_rigid, est_rigid, _ = align(nearest_rigid(gt.poses[frames]), nearest_rigid(est.poses), alignment)
     rte, rre = frame_errors(gt_rigid, est_rigid, consecutive)
+    ate_err, ate_rot = frame_pose_errors(gt_rigid, est_rigid)
     values = _values(segments, ate_rmse(gt_rigid, est_rigid), rte, rre, len(frames),
-                     float(Trajectory.dense(gt_full[frames[0]:frames[-1] + 1]).path_length()))
+                     float(Trajectory.dense(gt_full[frames[0]:frames[-1] + 1]).path_length()), ate_err, ate_rot)
     return SequenceMetrics(
         values,
         segments,
         frames[:-1][consecutive],
         rte,
         rre,
+        ate_err,
+        ate_rot,
         Trajectory(gt_common, frames),
         Trajectory(est_common, frames),
         info,

@@ -208,9 +208,9 @@ def test_a_scan_folder_is_drawn_in_the_scanners_frame(tmp_path, monkeypatch):
         kitti.write_scan(folder / f"{i:06d}.bin", cloud)
     figures, save = {}, style.save_figure
 
-    def keep(fig, path):
+    def keep(fig, path, *args, **kwargs):
         figures[f"{Path(path).parent.parent.name}/{Path(path).name}"] = fig
-        save(fig, path)
+        save(fig, path, *args, **kwargs)
 
     monkeypatch.setattr(style, "save_figure", keep)
     out = tmp_path / "out"

@@ -87,7 +87,7 @@ def test_evaluate_and_report_show_an_overall_bar_that_stays(tmp_path, monkeypatc
     """One bar over every (estimator, sequence) run of evaluate, and one over the report's figures,
     both left on screen when done (``leave=True``); the bars of a run's scans vanish."""
     import kittiodom.app.evaluation as evaluation
-    import kittiodom.app.report.build as build
+    import kittiodom.app.report.figures as figures
     from kittiodom import progress as real
 
     bars = []
@@ -98,7 +98,7 @@ def test_evaluate_and_report_show_an_overall_bar_that_stays(tmp_path, monkeypatc
         return real.progress(items, desc, total, unit, leave)
 
     monkeypatch.setattr(evaluation, "progress", spy)
-    monkeypatch.setattr(build, "progress", spy)
+    monkeypatch.setattr(figures, "progress", spy)
     results = tmp_path / "orb"
     results.mkdir()
     orb = (KITTI.parent / "trajectories" / "kitti00_orb_slam2.txt").read_bytes()

@@ -77,7 +77,7 @@ def metrics_of(results: Path, label: str) -> dict:
 
 def report(tmp_path: Path, *inputs: Path, literature: bool = False, name: str = "report") -> tuple[Path, str]:
     out = tmp_path / name
-    argv = ["report", *map(str, inputs), "--out", str(out)]
+    argv = ["report", *map(str, inputs), "--out", str(out), "--resamples", "100"]
     if literature:
         argv += ["--literature", "paper"]
     assert main(argv) == 0
@@ -93,15 +93,17 @@ def test_drift_table_equals_metrics_and_quoted_columns_stay_quoted(tmp_path, eva
     assert header == ["Sequence", *LABELS, *quoted]
     assert not any("quoted" in h for h in header[1:3])
     rows = {r[0]: r for r in body}
-    assert list(rows) == ["09", "10", "mean 09–10"]
+    assert list(rows) == ["09", "10", "mean (macro)", "pooled (micro)"]
     for col, label in enumerate(LABELS, start=1):
         m = metrics_of(evaluated, label)
         for seq in ("09", "10"):
             t, r = pair(rows[seq][col])
             assert close(t, m["sequences"][seq]["t_rel_pct"], 2)
             assert close(r, m["sequences"][seq]["r_rel_deg_per_100m"], 2)
-        t, r = pair(rows["mean 09–10"][col])
+        t, r = pair(rows["mean (macro)"][col])
         assert close(t, m["mean"]["t_rel_pct"], 2) and close(r, m["mean"]["r_rel_deg_per_100m"], 2)
+        t, r = pair(rows["pooled (micro)"][col])
+        assert close(t, m["pooled"]["t_rel_pct"], 2) and close(r, m["pooled"]["r_rel_deg_per_100m"], 2)
     for col, method in enumerate(lit["methods"], start=3):
         for seq in ("09", "10"):
             assert pair(rows[seq][col]) == tuple(method["values"][seq])
@@ -122,11 +124,12 @@ def test_drift_table_equals_metrics_and_quoted_columns_stay_quoted(tmp_path, eva
 
 def test_csv_tables_keep_full_precision(tmp_path, evaluated):
     out, md = report(tmp_path, evaluated, literature=True)
-    # the LaTeX table holds the same cells as the Markdown one
+    # the LaTeX table holds the same figures as the Markdown one, t_rel and r_rel in columns of their own
     tex = (out / "tables" / "drift.tex").read_text()
     for row in md_table(md, "Drift per sequence")[1]:
-        cells = [re.sub(r"\*\*(.+?)\*\*", r"\\textbf{\1}", c).replace("–", "--") for c in row]
-        assert " & ".join(cells) + r" \\" in tex
+        cells = [row[0].replace("–", "--")] + [half for cell in row[1:] for half in cell.split(" / ")]
+        cells = [re.sub(r"^\*\*(.+?)\*\*$", r"\\bfseries \1", c).replace("—", "{--}") for c in cells]
+        assert " & ".join(cells) + r" \\" in tex, cells
     drift = pd.read_csv(out / "tables" / "drift.csv", dtype={"sequence": str})
     for label in LABELS:
         m = metrics_of(evaluated, label)
@@ -143,18 +146,24 @@ def test_csv_tables_keep_full_precision(tmp_path, evaluated):
 
 def test_error_table_equals_metrics(tmp_path, evaluated):
     _, md = report(tmp_path, evaluated)
-    header, body = md_table(md, "Absolute and frame-to-frame errors")
-    keys = {"ATE (m)": ("ate_m", 3), "RTE mean (m)": ("rte_m", 4), "RTE RMSE (m)": ("rte_rmse_m", 4),
-            "RRE mean (°)": ("rre_deg", 4), "RRE RMSE (°)": ("rre_rmse_deg", 4)}
-    assert len(body) == 6
-    for row in body:
-        cells = dict(zip(header, row, strict=True))
-        m = metrics_of(evaluated, cells["Estimator"])
-        src = m["mean"] if cells["Sequence"].startswith("mean") else m["sequences"][cells["Sequence"]]
-        for col, (key, decimals) in keys.items():
-            assert close(num(cells[col]), src[key], decimals), (cells, key)
-        assert int(cells["frames"]) == src["frames"]
-    assert "## Runtime" not in md  # trajectories read from files have no runtime
+    for heading, keys in (("Absolute trajectory error", {"ATE RMSE (m)": ("ate_m", 3), "median (m)": ("ate_median_m", 3),
+                                                          "rotational ATE RMSE (°)": ("ate_rot_deg", 3)}),
+                          ("Frame-to-frame errors", {"RTE mean (m)": ("rte_m", 4), "RMSE (m)": ("rte_rmse_m", 4),
+                                                     "RRE mean (°)": ("rre_deg", 4), "RMSE (°)": ("rre_rmse_deg", 4)})):
+        header, body = md_table(md, heading)
+        assert len(body) == 8  # 2 estimators × (09, 10, mean, pooled)
+        for row in body:
+            cells = dict(zip(header, row, strict=True))
+            if cells["Sequence"].startswith("pooled"):
+                continue  # tests/test_report_statistics.py
+            m = metrics_of(evaluated, cells["Estimator"])
+            src = m["mean"] if cells["Sequence"].startswith("mean") else m["sequences"][cells["Sequence"]]
+            for col, (key, decimals) in keys.items():
+                assert close(num(cells[col]), src[key], decimals), (cells, key)
+            if "frames" in cells:
+                assert int(cells["frames"]) == src["frames"]
+    header, body = md_table(md, "Benchmark")
+    assert [r[header.index("runtime (ms/frame)")] for r in body] == ["—", "—"]  # files have no runtime
     assert "## Training" not in md and "## Ablation" not in md  # no training logs, no variants
 
 
@@ -167,10 +176,13 @@ def test_runtime_table_when_timed(tmp_path, evaluated):
         for v in [*m["sequences"].values(), m["mean"]]:
             v["runtime_ms_per_frame"], v["fps"] = ms, 1000.0 / ms
         path.write_text(json.dumps(m))
-    _, md = report(tmp_path, copy)
-    header, body = md_table(md, "Runtime")
-    assert header == ["Estimator", "runtime (ms/frame)", "frames/s", "frames"]
-    assert [r[:3] for r in body] == [[LABELS[0], "12.5", "80.00"], [LABELS[1], "40.0", "25.00"]]
+    out, md = report(tmp_path, copy)
+    header, body = md_table(md, "Benchmark")
+    assert header[:4] == ["Estimator", "method", "packages", "parameters"]
+    assert [(r[0], r[1], r[3], r[header.index("runtime (ms/frame)")]) for r in body] == [
+        (LABELS[0], "file", "defaults", "12.5"), (LABELS[1], "file", "defaults", "40.0")]
+    bench = pd.read_csv(out / "tables" / "benchmark.csv")
+    assert bench["fps"].tolist() == [80.0, 25.0]
 
 
 def test_single_estimator_folders_with_the_same_label_are_told_apart(tmp_path):
@@ -202,15 +214,16 @@ def test_sequence_without_ground_truth(tmp_path):
     _, body = md_table(md, "Drift per sequence")
     rows = {r[0]: r[1] for r in body}
     assert rows["11"] == "— / —" and "11 has no ground truth" in md
-    assert pair(rows["mean 09"]) == pair(rows["09"])
+    assert pair(rows["mean (macro)"]) == pair(rows["09"]) == pair(rows["pooled (micro)"])
     assert close(pair(rows["09"])[0], m["sequences"]["09"]["t_rel_pct"], 2)
     assert (out / "plots" / "11_trajectory.png").is_file()  # the estimate alone
 
 
 def test_mean_row_prefers_test_sequences():
-    assert mean_sequences(["00", "09", "10"]) == (["09", "10"], "mean 09–10")
-    assert mean_sequences(["00", "09"]) == (["09"], "mean 09")
-    assert mean_sequences(["00", "01"]) == (["00", "01"], "mean")
+    assert mean_sequences(["00", "09", "10"]) == (["09", "10"], "mean 09–10 (macro)")
+    assert mean_sequences(["00", "09"]) == (["09"], "mean 09 (macro)")
+    assert mean_sequences(["00", "01"]) == (["00", "01"], "mean (macro)")
+    assert mean_sequences(["09", "10"]) == (["09", "10"], "mean (macro)")
 
 
 def _colour_pixels(png: Path, hex_colour: str) -> int:
@@ -226,8 +239,9 @@ def test_plots_use_one_colour_per_estimator(tmp_path, evaluated):
     colours = json.loads((out / "tables" / "colours.json").read_text())
     assert list(colours) == LABELS and len(set(colours.values())) == len(LABELS)
     pngs = sorted((out / "plots").glob("*.png"))
-    assert {p.name for p in pngs} == {f"{s}_{k}.png" for s in ("09", "10") for k in ("trajectory", "drift",
-                                                                                       "errors_hist")}
+    assert {p.name for p in pngs} == {f"{s}_{k}.png" for s in ("09", "10") for k in (
+        "trajectory", "elevation", "error_map", "drift", "errors_hist")} | {"drift_pooled.png", "errors_box.png",
+                                                                           "intervals.png"}
     for png in pngs:
         assert f"(plots/{png.name})" in md
         for label, colour in colours.items():
@@ -390,7 +404,7 @@ def test_own_literature_file_and_unknown_set(tmp_path, evaluated, capsys):
     out = tmp_path / "own"
     assert main(["report", str(evaluated), "--out", str(out), "--literature", str(mine)]) == 0
     header, body = md_table((out / "report.md").read_text(), "Drift per sequence")
-    assert header[-1] == "LabNet [quoted]" and [r[-1] for r in body] == ["1.50 / 0.50", "— / —", "— / —"]
+    assert header[-1] == "LabNet [quoted]" and [r[-1] for r in body] == ["1.50 / 0.50", "— / —", "— / —", "— / —"]
     _fails(["report", str(evaluated), "--out", str(tmp_path / "x"), "--literature", "nope"], capsys,
            "unknown literature set")
     mine.write_text('{"methods": [{"label": "x"}]}')
@@ -432,7 +446,7 @@ def test_paths_are_written_as_given(tmp_path, evaluated, monkeypatch):
     md = (tmp_path / "reports" / "mine" / "report.md").read_text()
     assert "Evaluation `results/deep`" in md and "### Training run runs/train_run" in md
     assert "Full record: `runs/train_run/run.json`" in md
-    assert "`kittiodom report results/deep --out reports/mine`" in md
+    assert "`kittiodom report results/deep --out reports/mine --intervals" in md
     assert str(tmp_path) not in md and str(tmp_path.resolve()) not in md
 
 
@@ -452,3 +466,23 @@ def test_the_run_folder_reader_agrees_with_the_trainers():
     assert (DeepEstimator.name, DeepICPEstimator.name) == runfolder.REGISTRATION_ESTIMATORS
     assert DeepTemporalEstimator.name == runfolder.TEMPORAL_ESTIMATOR
     assert {DeepEstimator.spec_param, DeepTemporalEstimator.spec_param} == {runfolder.CHECKPOINT_PARAM}
+
+
+def test_user_text_cannot_inject_markdown(tmp_path, evaluated):
+    """A title with line breaks, a link and HTML, and a result folder whose name holds a backtick, are
+    shown as written: no extra heading, table row or link, and the code span of the folder holds."""
+    folder = tmp_path / "we`ird [x](y)"
+    shutil.copytree(evaluated, folder)
+    title = "My run\n# injected heading\n| a | b |\n[click](http://example.com) <b>x</b>"
+    out = tmp_path / "rep"
+    assert main(["report", str(folder), "--out", str(out), "--title", title, "--intervals", "none"]) == 0
+    md = (out / "report.md").read_text()
+    first = md.splitlines()[0]
+    assert first.startswith("# My run # injected heading")
+    assert not any(line.startswith("# injected") for line in md.splitlines())
+    assert "[click\\](http://example.com)" in md and "&lt;b&gt;" in md
+    outside_code = re.sub(r"`` .*? ``|`[^`]*`", "", md)
+    assert "](http://example.com)" not in outside_code.replace("\\](http://example.com)", "")
+    assert "`` " + str(folder) in md or "`` " + folder.name in md  # the backtick stays inside the code span
+    html_text = (out / "report.html").read_text()
+    assert "<a " not in html_text and "<b>x</b>" not in html_text

@@ -501,6 +501,7 @@ def write_results(folder: Path, method: Method, scored: list[Scored], plan_: Pla
     """Every file of one method's results (README, "Evaluate"); returns its metrics document."""
     import pandas as pd
 
+    from kittiodom.estimators.registry import installed_packages
     from kittiodom.eval.drift import pool
     from kittiodom.eval.results import RUN_KIND, write_csv, write_metrics, write_run, write_sequence_tables
 
@@ -532,7 +533,8 @@ def write_results(folder: Path, method: Method, scored: list[Scored], plan_: Pla
     write_run(folder, {
         "provenance": header(RUN_KIND, plan_.request.command),
         "estimator": {"name": method.producer.name, "label": method.label, "spec": method.spec,
-                      "params": method.params, "config": method.producer.describe_config()},
+                      "params": method.params, "config": method.producer.describe_config(),
+                      "packages": installed_packages(method.producer.name)},
         "align": plan_.request.align, "frames": plan_.request.frames, "devkit": plan_.request.devkit,
         "save_format": list(plan_.request.save_format),
         "dataset": {"root": dataset_ref(plan_.request.dataset),
@@ -542,9 +544,10 @@ def write_results(folder: Path, method: Method, scored: list[Scored], plan_: Pla
 
 
 def write_comparison(folder: Path, docs: dict[str, dict], scored: dict[str, list[Scored]], plan_: Plan) -> None:
-    """``comparison.json``, ``comparison.csv`` and the overlaid plots of several methods."""
+    """``comparison.json``, ``comparison.csv``, ``benchmark.csv`` and the overlaid plots of several methods."""
     import pandas as pd
 
+    from kittiodom.app.benchmark import benchmark_frame
     from kittiodom.eval.results import ALL_KEYS, COMPARISON_KIND, write_csv
     from kittiodom.eval.results import write_comparison as comparison_record
 
@@ -563,6 +566,9 @@ def write_comparison(folder: Path, docs: dict[str, dict], scored: dict[str, list
         "estimators": list(docs), "sequences": [s.id for s in plan_.sequences], "align": plan_.request.align,
         "best_t_rel": best, "mean": {label: d["mean"] for label, d in docs.items()},
     })
+    from kittiodom.eval.results import load_evaluation
+
+    write_csv(folder / "benchmark.csv", benchmark_frame(load_evaluation(folder)))
     if plan_.request.plots:
         for seq in plan_.sequences:
             _plot_sequence(folder / "plots", seq,

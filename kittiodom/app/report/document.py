@@ -1,7 +1,9 @@
-"""A tiny document model rendered both as GitHub-flavoured Markdown and as self-contained HTML.
+r"""A tiny document model rendered both as GitHub-flavoured Markdown and as self-contained HTML.
 
-Inline text supports ``**bold**`` and ```code``` only; everything else is literal (escaped for
-HTML, ``|`` escaped inside Markdown tables). Images are files beside the report; the HTML
+Inline text supports ``**bold**``, ``*emphasis*`` and ```code``` (:func:`code` for any text) only;
+everything else is literal: escaped for HTML, and for Markdown kept on one line with ``\``, ``<``,
+``>``, ``&`` and the bracket that would close a link escaped (``|`` too inside tables), so that text
+from the inputs never becomes a link, a heading, a table or HTML. Images are files beside the report; the HTML
 embeds them as base64 ``data:`` URIs so that it needs neither the files nor a network.
 """
 
@@ -41,6 +43,8 @@ class Table:
     """Optional header row above the columns (HTML only): ``[(label, columns spanned)]``."""
     muted_from: int | None = None
     """Columns from this index on are shown muted (HTML only; e.g. quoted figures)."""
+    name: str | None = None
+    """File stem of the table's CSV and LaTeX in ``tables/`` (``None``: not written on its own)."""
 
 
 @dataclass
@@ -66,33 +70,58 @@ class Document:
         self.blocks.extend(blocks)
 
 
-_INLINE = re.compile(r"\*\*(.+?)\*\*|`([^`]+)`|\*([^*\s][^*]*)\*")
+_INLINE = re.compile(r"\*\*(?P<bold>.+?)\*\*|`` (?P<code2>.+?) ``|`(?P<code>[^`]+)`|\*(?P<em>[^*\s][^*]*)\*")
+
+
+def code(text: str) -> str:
+    """``text`` as an inline code span (a label, a path, a command), whatever it holds: a text with a
+    backtick gets a double-backtick span (CommonMark), line breaks become spaces."""
+    text = " ".join(str(text).splitlines())
+    return f"`` {text} ``" if "`" in text else f"`{text}`"
+
+
+def _code_of(m: re.Match) -> str | None:
+    return m.group("code2") if m.group("code2") is not None else m.group("code")
 
 
 def _inline_html(text: str) -> str:
     out, pos = [], 0
     for m in _INLINE.finditer(text):
         out.append(html.escape(text[pos:m.start()]))
-        if m.group(1) is not None:
-            out.append(f"<strong>{html.escape(m.group(1))}</strong>")
-        elif m.group(2) is not None:
-            out.append(f"<code>{html.escape(m.group(2))}</code>")
+        if m.group("bold") is not None:
+            out.append(f"<strong>{html.escape(m.group('bold'))}</strong>")
+        elif _code_of(m) is not None:
+            out.append(f"<code>{html.escape(_code_of(m))}</code>")
         else:
-            out.append(f"<em>{html.escape(m.group(3))}</em>")
+            out.append(f"<em>{html.escape(m.group('em'))}</em>")
         pos = m.end()
     out.append(html.escape(text[pos:]))
     return "".join(out)
 
 
+_MD_ACTIVE = re.compile(r"(\\|\](?=[(\[]))")
+
+
+def _md_plain(text: str) -> str:
+    """Text outside code spans for Markdown: one line; ``&``, ``<``, ``>`` as entities, backslashes and the
+    ``]`` of ``](`` / ``][`` escaped, so that text from the inputs (a title, a label) is shown as written,
+    never run as HTML, a link, an image, a heading or a table row by a Markdown viewer."""
+    return _MD_ACTIVE.sub(r"\\\1", html.escape(" ".join(text.splitlines()), quote=False))
+
+
 def _md_text(text: str) -> str:
-    """Inline text for Markdown: ``&``, ``<`` and ``>`` outside code spans as HTML entities, so that
-    text from the inputs (a title, a label) is shown, never run as HTML by a Markdown viewer."""
+    """Inline text for Markdown: code spans as they are, everything else through :func:`_md_plain`."""
     out, pos = [], 0
     for m in _INLINE.finditer(text):
-        out.append(html.escape(text[pos:m.start()], quote=False))
-        out.append(m.group(0) if m.group(2) is not None else html.escape(m.group(0), quote=False))
+        out.append(_md_plain(text[pos:m.start()]))
+        if _code_of(m) is not None:
+            out.append(" ".join(m.group(0).splitlines()))
+        elif m.group("bold") is not None:
+            out.append(f"**{_md_plain(m.group('bold'))}**")
+        else:
+            out.append(f"*{_md_plain(m.group('em'))}*")
         pos = m.end()
-    out.append(html.escape(text[pos:], quote=False))
+    out.append(_md_plain(text[pos:]))
     return "".join(out)
 
 
@@ -127,7 +156,8 @@ def to_markdown(doc: Document) -> str:
             if b.caption:
                 lines += [f"*{_md_text(b.caption)}*", ""]
         elif isinstance(b, Code):
-            lines += [f"```{b.language}", b.text.rstrip("\n"), "```", ""]
+            fence = "`" * max(3, 1 + max((len(run) for run in re.findall("`+", b.text)), default=0))
+            lines += [f"{fence}{b.language}", b.text.rstrip("\n"), fence, ""]
         else:  # pragma: no cover - programming error
             raise TypeError(f"unknown block {b!r}")
     return "\n".join(lines).rstrip("\n") + "\n"
@@ -135,7 +165,8 @@ def to_markdown(doc: Document) -> str:
 
 _LATEX_SPECIAL = {"&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_", "{": r"\{", "}": r"\}",
                   "~": r"\textasciitilde{}", "^": r"\textasciicircum{}", "\\": r"\textbackslash{}",
-                  "°": r"\textdegree{}", "–": "--", "—": "--"}
+                  "°": r"\textdegree{}", "–": "--", "—": "--", "±": r"\ensuremath{\pm}", "−": "-",
+                  "†": r"\textsuperscript{\dag}"}
 
 
 def _latex_inline(text: str) -> str:
@@ -145,23 +176,101 @@ def _latex_inline(text: str) -> str:
     out, pos = [], 0
     for m in _INLINE.finditer(text):
         out.append(esc(text[pos:m.start()]))
-        if m.group(1) is not None:
-            out.append(r"\textbf{" + esc(m.group(1)) + "}")
-        elif m.group(2) is not None:
-            out.append(r"\texttt{" + esc(m.group(2)) + "}")
+        if m.group("bold") is not None:
+            out.append(r"\textbf{" + esc(m.group("bold")) + "}")
+        elif _code_of(m) is not None:
+            out.append(r"\texttt{" + esc(_code_of(m)) + "}")
         else:
-            out.append(r"\emph{" + esc(m.group(3)) + "}")
+            out.append(r"\emph{" + esc(m.group("em")) + "}")
         pos = m.end()
     out.append(esc(text[pos:]))
     return "".join(out)
 
 
+_LATEX_NUMBER = re.compile(r"^(\*\*)?(-?\d+(?:\.\d+)?)(\*\*)?$")
+_LATEX_INTERVAL = re.compile(r"^(-?\d+(?:\.\d+)?) (\[[^\]]*\][†]?)$")
+_DASHES = ("—", "–", "-", "")
+LATEX_PACKAGES = (r"% requires \usepackage{booktabs} and \usepackage{siunitx}; "
+                  r"bold numbers: \sisetup{detect-weight=true} (siunitx 2) or "
+                  r"\sisetup{reset-text-series=false, text-series-to-math=true, propagate-math-font=true} (siunitx 3)")
+
+
+def _column_kind(cells: list[str]) -> str:
+    """``number`` (every cell a number, maybe bold, or a dash), ``interval`` (``x [lo, hi]``) or ``text``."""
+    present = [c for c in cells if c.strip() not in _DASHES]
+    if present and all(_LATEX_NUMBER.match(c) for c in present):
+        return "number"
+    if present and all(_LATEX_INTERVAL.match(c) for c in present):
+        return "interval"
+    return "text"
+
+
+def _table_format(numbers: list[str]) -> str:
+    """siunitx ``table-format`` of numbers such as ``-12.345``: sign, integer and decimal digits."""
+    digits = [n.lstrip("-").split(".") for n in numbers]
+    integer = max(len(d[0]) for d in digits)
+    decimals = max((len(d[1]) if len(d) > 1 else 0) for d in digits)
+    sign = "-" if any(n.startswith("-") for n in numbers) else ""
+    return f"{sign}{integer}.{decimals}" if decimals else f"{sign}{integer}"
+
+
+def _latex_number(cell: str) -> str:
+    m = _LATEX_NUMBER.match(cell)
+    if not m:
+        return "{--}"
+    return (r"\bfseries " if m.group(1) else "") + m.group(2)
+
+
 def table_to_latex(table: Table, caption: str = "") -> str:
-    """A booktabs ``tabular`` of ``table`` (bold kept), ready to paste into a paper."""
-    spec = "".join("r" if a == "r" else "l" for a in _aligns(table))
-    lines = [r"\begin{table}[t]", r"\centering", r"\begin{tabular}{" + spec + "}", r"\toprule",
-             " & ".join(_latex_inline(h) for h in table.header) + r" \\", r"\midrule"]
-    lines += [" & ".join(_latex_inline(c) for c in row) + r" \\" for row in table.rows]
+    """A booktabs ``tabular`` of ``table``, ready to paste into a paper: number columns as siunitx ``S``
+    columns aligned on the decimal point (bold kept), ``x [lo, hi]`` cells as an ``S`` column and the
+    interval beside it, other cells as text; the group header row (if any) over booktabs rules."""
+    n = len(table.header)
+    columns = [[row[j] for row in table.rows] for j in range(n)]
+    kinds = ["text"] + [_column_kind(c) for c in columns[1:]]
+    spec, head, widths = [], [], []
+    for j, (kind, align) in enumerate(zip(kinds, _aligns(table), strict=True)):
+        header = _latex_inline(table.header[j])
+        if kind == "number":
+            numbers = [m.group(2) for c in columns[j] if (m := _LATEX_NUMBER.match(c))]
+            spec.append(f"S[table-format={_table_format(numbers)}]")
+            head.append("{" + header + "}")
+            widths.append(1)
+        elif kind == "interval":
+            estimates = [m.group(1) for c in columns[j] if (m := _LATEX_INTERVAL.match(c))]
+            spec += [f"S[table-format={_table_format(estimates)}]", "l"]
+            head += [r"\multicolumn{2}{c}{" + header + "}"]
+            widths.append(2)
+        else:
+            spec.append("r" if align == "r" else "l")
+            head.append(header)
+            widths.append(1)
+    lines = [LATEX_PACKAGES, r"\begin{table}[t]", r"\centering", r"\begin{tabular}{" + "".join(spec) + "}", r"\toprule"]
+    if table.groups:
+        cells, rules, col = [], [], 1
+        j = 0
+        for label, span in table.groups:
+            width = sum(widths[j:j + span])
+            cells.append(r"\multicolumn{" + str(width) + "}{c}{" + _latex_inline(label) + "}" if label else
+                         " & ".join([""] * width))
+            if label:
+                rules.append(r"\cmidrule(lr){" + f"{col}-{col + width - 1}" + "}")
+            col += width
+            j += span
+        lines += [" & ".join(cells) + r" \\", " ".join(rules)]
+    lines.append(" & ".join(head) + r" \\")
+    lines.append(r"\midrule")
+    for row in table.rows:
+        out = []
+        for kind, cell in zip(kinds, row, strict=True):
+            if kind == "number":
+                out.append(_latex_number(cell))
+            elif kind == "interval":
+                m = _LATEX_INTERVAL.match(cell)
+                out += [m.group(1), _latex_inline(m.group(2))] if m else ["{--}", ""]
+            else:
+                out.append(_latex_inline(cell))
+        lines.append(" & ".join(out) + r" \\")
     lines += [r"\bottomrule", r"\end{tabular}"]
     if caption:
         lines.append(r"\caption{" + _latex_inline(caption) + "}")

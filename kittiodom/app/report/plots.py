@@ -29,6 +29,7 @@ from kittiodom.eval import style
 from kittiodom.eval.align import align
 from kittiodom.eval.drift import LENGTHS, Segments, path_distances, pool
 from kittiodom.kitti import read_poses
+from kittiodom.trajectory import Trajectory
 
 GT_COLOUR = style.GT_COLOUR
 MPS_TO_KMH = style.MPS_TO_KMH
@@ -93,30 +94,38 @@ def _poses(path: Path):
     return _read(str(path), (st.st_mtime_ns, st.st_size))
 
 
-def _aligned_positions(gt: np.ndarray, result: EstimatorResult, est_file: Path) -> np.ndarray:
+def _rows(gt: Trajectory, est_file: Path) -> np.ndarray:
+    """Rows of ``gt`` holding the frames of the estimate in ``est_file`` (both may be a ``--frames`` range
+    or sparse: rows and frame numbers differ)."""
+    frames = np.asarray(_poses(est_file).frames, dtype=int)
+    rows = np.searchsorted(gt.frames, frames)
+    if len(frames) == 0 or rows[-1] >= len(gt.frames) or np.any(gt.frames[np.minimum(rows, len(gt) - 1)] != frames):
+        raise InputError(f"estimate has frames the ground truth ({len(gt)} poses) does not", est_file)
+    return rows
+
+
+def _aligned_positions(gt: Trajectory, result: EstimatorResult, est_file: Path) -> np.ndarray:
     """Estimated positions as scored: aligned to the ground truth the way ``evaluate`` did it
-    (re-anchored at the first common frame, then ``--align``), in the frame of ``gt[0]``."""
-    est = _poses(est_file)
-    frames = np.asarray(est.frames, dtype=int)
-    if len(frames) == 0 or frames[-1] >= len(gt):
-        raise InputError(f"estimate has frames beyond the ground truth ({len(gt)} poses)", est_file)
-    _, aligned, _ = align(gt[frames], est.poses, result.align)
-    anchor = np.linalg.inv(gt[0]) @ gt[frames[0]]
+    (re-anchored at the first common frame, then ``--align``), in the frame of the ground truth's first pose."""
+    rows = _rows(gt, est_file)
+    _, aligned, _ = align(gt.poses[rows], _poses(est_file).poses, result.align)
+    anchor = np.linalg.inv(gt.poses[0]) @ gt.poses[rows[0]]
     return (anchor @ aligned)[:, :3, 3]
 
 
-def position_errors(gt: np.ndarray, result: EstimatorResult, est_file: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(frames, positions, errors)`` of an estimate: its frame numbers, its positions as scored
+def position_errors(gt: Trajectory, result: EstimatorResult, est_file: Path
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(rows, positions, errors)`` of an estimate: the rows of ``gt`` it has, its positions as scored
     (:func:`_aligned_positions`) and their distance to the ground truth's, ``|p_est − p_gt|`` (m)."""
-    frames = np.asarray(_poses(est_file).frames, dtype=int)
+    rows = _rows(gt, est_file)
     p = _aligned_positions(gt, result, est_file)
-    g = (np.linalg.inv(gt[0]) @ gt[frames])[:, :3, 3]
-    return frames, p, np.linalg.norm(p - g, axis=1)
+    g = (np.linalg.inv(gt.poses[0]) @ gt.poses[rows])[:, :3, 3]
+    return rows, p, np.linalg.norm(p - g, axis=1)
 
 
-def _ground_truth(results: list[EstimatorResult], sequence: str) -> np.ndarray | None:
+def _ground_truth(results: list[EstimatorResult], sequence: str) -> Trajectory | None:
     gt_file = next((f for r in results if (f := r.ground_truth_file(sequence))), None)
-    return _poses(gt_file).poses if gt_file is not None else None
+    return _poses(gt_file) if gt_file is not None else None
 
 
 def _estimates(results: list[EstimatorResult], sequence: str) -> list[tuple[EstimatorResult, Path]]:
@@ -156,7 +165,7 @@ def trajectory_plot(results: list[EstimatorResult], sequence: str, colours: dict
     ax = fig.add_subplot()
     gt = _ground_truth(results, sequence)
     if gt is not None:
-        p = (np.linalg.inv(gt[0]) @ gt)[:, :3, 3]
+        p = (np.linalg.inv(gt.poses[0]) @ gt.poses)[:, :3, 3]
         ax.plot(p[:, h], p[:, v], color=GT_COLOUR, lw=2.0, label="ground truth")
     else:
         ax.text(0.02, 0.02, "no ground truth", transform=ax.transAxes)
@@ -183,14 +192,14 @@ def elevation_plot(results: list[EstimatorResult], sequence: str, colours: dict,
         return False
     frame = estimates[0][0].pose_frame(sequence)
     k, sign = style.up_axis(frame)
-    g = (np.linalg.inv(gt[0]) @ gt)[:, :3, 3]
-    dist = path_distances(gt)
+    g = (np.linalg.inv(gt.poses[0]) @ gt.poses)[:, :3, 3]
+    dist = path_distances(gt.poses)
     fig = style.new_figure((9.0, 3.8))
     ax = fig.add_subplot()
     ax.plot(dist, sign * g[:, k], color=GT_COLOUR, lw=2.0, label="ground truth")
     for r, f in estimates:
-        frames, p, _ = position_errors(gt, r, f)
-        ax.plot(dist[frames], sign * p[:, k], lw=1.3, label=r.label, **style.line_style(colours, r.label))
+        rows, p, _ = position_errors(gt, r, f)
+        ax.plot(dist[rows], sign * p[:, k], lw=1.3, label=r.label, **style.line_style(colours, r.label))
     ax.set_xlabel(style.DISTANCE_GT_M)
     ax.set_ylabel(style.axis_label(f"elevation, {'−' if sign < 0 else ''}{'xyz'[k]}", "m"))
     ax.set_title(f"Sequence {sequence}: elevation along the drive ({frame} frame)")
@@ -216,7 +225,7 @@ def error_along_trajectory_plot(results: list[EstimatorResult], sequence: str, c
         return False
     frame = estimates[0][0].pose_frame(sequence)
     h, v = style.top_view_axes(frame)
-    g = (np.linalg.inv(gt[0]) @ gt)[:, :3, 3]
+    g = (np.linalg.inv(gt.poses[0]) @ gt.poses)[:, :3, 3]
     paths = [(r, *position_errors(gt, r, f)[1:]) for r, f in estimates]
     top = max((float(np.nanmax(e)) for _, _, e in paths if np.isfinite(e).any()), default=0.0)
     norm, cmap = Normalize(0.0, top if top > 0 else 1.0), colormaps[ERROR_CMAP].resampled(ERROR_LEVELS)

@@ -11,7 +11,7 @@ import json
 import os
 from pathlib import Path
 
-from kittiodom.app.report.document import Bullets, Code, Heading, Paragraph, Table
+from kittiodom.app.report.document import Bullets, Code, Heading, Paragraph, Table, code
 from kittiodom.app.report.runs import EstimatorResult
 from kittiodom.errors import InputError
 from kittiodom.estimators.deep.runfolder import RunFolder
@@ -42,7 +42,7 @@ def provenance_blocks(
 ) -> list:
     """The report's Provenance section; ``header`` is the report's own provenance header."""
     blocks: list = [Heading("Provenance")]
-    blocks.append(Paragraph(f"Report written {header['created']} by `{command_line(header['command'])}`."))
+    blocks.append(Paragraph(f"Report written {header['created']} by {code(command_line(header['command']))}."))
     blocks.append(Table(header=["package", "version (report)"], rows=[[k, v] for k, v in header["versions"].items()],
                         align=["l", "l"]))
 
@@ -53,9 +53,9 @@ def provenance_blocks(
     for s in sequences:
         info = seq_info.get(s) or {}
         sha = first.ground_truth_sha256(s)
-        rows.append([s, str(info.get("frames", first.value(s, "frames") or "—")), f"`{sha}`" if sha else "—"])
+        rows.append([s, str(info.get("frames", first.value(s, "frames") or "—")), f"{code(sha)}" if sha else "—"])
     shown = display_path(root) if root else "—"
-    blocks.append(Paragraph(f"Dataset `{shown}` (every result was checked to use the same ground truth):"))
+    blocks.append(Paragraph(f"Dataset {code(shown)} (every result was checked to use the same ground truth):"))
     blocks.append(Table(header=["sequence", "frames", "ground truth sha256"], rows=rows, align=["l", "r", "l"]))
 
     groups: dict[str, list[EstimatorResult]] = {}
@@ -64,9 +64,9 @@ def provenance_blocks(
     for source, members in groups.items():
         first = members[0]
         head = recorded_header(first.run, first.run_path)
-        blocks.append(Heading(f"Evaluation `{source}`", 3))
+        blocks.append(Heading(f"Evaluation {code(source)}", 3))
         items = [f"evaluated {head.get('created', '—')} with kittiodom {head.get('version', '—')}, "
-                 f"alignment `{first.align}`" + (f", frames `{first.run['frames']}`" if first.run.get("frames") else "")]
+                 f"alignment {code(first.align)}" + (f", frames {code(first.run['frames'])}" if first.run.get("frames") else "")]
         if head.get("versions"):
             items.append("versions: " + ", ".join(f"{k} {v}" for k, v in head["versions"].items()))
         blocks.append(Bullets(items))
@@ -78,7 +78,7 @@ def provenance_blocks(
             est = r.estimator
             params = json.dumps(est.get("params") or {}, default=str)
             config = json.dumps(est.get("config") or {}, default=str)
-            rows.append([r.label, f"`{est.get('spec', r.name)}`", f"`{params}`", f"`{config}`"])
+            rows.append([r.label, f"{code(est.get('spec', r.name))}", f"{code(params)}", f"{code(config)}"])
         blocks.append(Table(header=["estimator", "spec", "--param", "configuration"], rows=rows,
                             align=["l", "l", "l", "l"]))
 
@@ -87,7 +87,7 @@ def provenance_blocks(
         command = recorded_header(run.summary, run.record).get("command")
         if command:
             blocks.append(Code("$ " + command_line(command), "console"))
-        blocks.append(Paragraph(f"Full record: `{run.shown}/{run.record.name}`."))
+        blocks.append(Paragraph(f"Full record: {code(f'{run.shown}/{run.record.name}')}."))
         blocks.append(Code(json.dumps(run.compact(), indent=2, default=str), "json"))
         for role, shards in run.shards().items():
             blocks += _manifest_blocks(role, shards)
@@ -100,23 +100,23 @@ def _manifest_blocks(role: str, shards: str) -> list:
     try:
         manifest = read_manifest(shards)
     except InputError:
-        return [Paragraph(f"{role}: `{shown}` (manifest not readable)")]
+        return [Paragraph(f"{role}: {code(shown)} (manifest not readable)")]
     head = recorded_header(manifest, Path(shards))
     counts = manifest.get("counts") or {}
     sampling = (manifest.get("sampling") or {}).get("name", "—")
     dataset = manifest.get("dataset")
     items = [
-        f"{role}: `{shown}`, prepared {head.get('created', '—')} from `{display_path(dataset) if dataset else '—'}`",
-        f"sampling `{sampling}`, {counts.get('frames', '—')} frames, {counts.get('pairs', '—')} pairs, "
+        f"{role}: {code(shown)}, prepared {head.get('created', '—')} from {code(display_path(dataset) if dataset else '—')}",
+        f"sampling {code(sampling)}, {counts.get('frames', '—')} frames, {counts.get('pairs', '—')} pairs, "
         f"augmentation {json.dumps(manifest.get('augmentation', {}))}",
     ]
     if head.get("command"):
-        items.append(f"command: `{command_line(head['command'])}`")
+        items.append(f"command: {code(command_line(head['command']))}")
     rows = []
     for seq, info in sorted((manifest.get("sequences") or {}).items()):
         for kind, src in sorted(((info or {}).get("sources") or {}).items()):
             if isinstance(src, dict) and src.get("sha256"):
-                rows.append([seq, kind, f"`{src['sha256']}`"])
+                rows.append([seq, kind, f"{code(src['sha256'])}"])
     blocks: list = [Bullets(items)]
     if rows:
         blocks.append(Table(header=["sequence", "source", "sha256"], rows=rows, align=["l", "l", "l"]))

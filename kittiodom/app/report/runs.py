@@ -113,12 +113,31 @@ def load_results(paths: list[str | Path]) -> tuple[list[EstimatorResult], list[s
     return results, sequences
 
 
+MACRO_ROW = "mean (macro)"
+"""Title of the row of the unweighted mean over all sequences of each sequence's figure."""
+MICRO_ROW = "pooled (micro)"
+"""Title of the row over every item of every sequence pooled (for the drift: the devkit's pooled mean)."""
+
+
 def mean_sequences(sequences: list[str]) -> tuple[list[str], str]:
-    """The sequences the summary row averages (the test sequences 09–10 where present) and its title."""
+    """The sequences a single summary row averages (the test sequences 09–10 where present) and its title."""
     test = [s for s in sequences if s in TEST_SEQUENCES]
-    if not test:
-        return list(sequences), "mean"
-    return test, "mean " + ("–".join([test[0], test[-1]]) if len(test) > 1 else test[0])
+    if not test or len(test) == len(sequences):
+        return list(sequences), MACRO_ROW
+    return test, "mean " + ("–".join([test[0], test[-1]]) if len(test) > 1 else test[0]) + " (macro)"
+
+
+def summary_rows(sequences: list[str]) -> list[tuple[str, list[str], str]]:
+    """``(title, sequences, pooling)`` of every row of a table: each sequence; then, over several, the
+    test sequences' mean (when 09–10 are among others), the mean over all (``macro``) and the pooled
+    figure over all (``micro``)."""
+    rows = [(s, [s], "micro") for s in sequences]
+    if len(sequences) > 1:
+        over, title = mean_sequences(sequences)
+        if title != MACRO_ROW:
+            rows.append((title, over, "macro"))
+        rows += [(MACRO_ROW, list(sequences), "macro"), (MICRO_ROW, list(sequences), "micro")]
+    return rows
 
 
 def summary_value(result: EstimatorResult, key: str, over: list[str]) -> float | None:
