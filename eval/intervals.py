@@ -64,7 +64,7 @@ DRIFT_KEYS = {"t_rel": "t_rel_pct", "r_rel": "r_rel_deg_per_100m"}
 """The :data:`kittiodom.eval.metrics.METRIC_KEYS` name of each drift statistic."""
 _DRIFT_SCALE = {"t_rel": 100.0, "r_rel": float(np.degrees(1.0)) * 100.0}
 """Fraction → %, and rad/m → deg/100 m."""
-_CHUNK_BYTES = 128 * 2**20
+_CHUNK_BYTES = 256 * 2**20
 """Memory of one chunk of resampled trajectories in the trajectory bootstrap."""
 
 
@@ -536,31 +536,50 @@ class _Drive:
         return inverse(self.motions) @ (inverse(e[:-1]) @ e[1:])
 
     def chunk(self, resamples: int) -> int:
-        """Resampled trajectories computed at once (poses of every frame, segment ends)."""
-        return max(1, min(resamples, _CHUNK_BYTES // (8 * (12 * len(self.gt) + 24 * len(self.first)))))
+        """Resampled trajectories computed at once (positions of every frame, poses at segment starts)."""
+        starts = len(np.unique(self.first))
+        return max(1, min(resamples, _CHUNK_BYTES // (8 * (3 * len(self.gt) + 12 * starts + 64))))
 
     def replay(self, rot_errors: np.ndarray, t_errors: np.ndarray, index: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Sums over the segments of ``t_err`` and ``r_err`` (R,), and the positions (N, R, 3), of the R
         trajectories driven by the ground-truth motions with error motions ``index`` (N-1, R) of the
-        error rotations ``rot_errors`` (M, 3, 3) and translations ``t_errors`` (M, 3)."""
+        error rotations ``rot_errors`` (M, 3, 3) and translations ``t_errors`` (M, 3).
+
+        The poses are composed frame by frame; a segment's error is taken when its last frame is
+        reached, from the pose kept at its first frame, so only the poses at segment starts are kept."""
         n, r = len(self.gt), index.shape[1]
         m_rot, m_t = self.motions[:, :3, :3], self.motions[:, :3, 3]
-        rot = np.empty((n, r, 3, 3))
-        rot[0] = np.eye(3)
+        starts, slot_of_segment = np.unique(self.first, return_inverse=True)
+        slot_at = np.full(n, -1)
+        slot_at[starts] = np.arange(len(starts))
+        kept_rot, kept_pos = np.empty((len(starts), r, 3, 3)), np.empty((len(starts), r, 3))
+        order = np.argsort(self.last, kind="stable")
+        bounds = np.searchsorted(self.last[order], np.arange(n + 1))
+        t_sum, r_sum = np.zeros(r), np.zeros(r)
         pos = np.zeros((n, r, 3))
-        for i in range(n - 1):
-            turned = rot[i] @ m_rot[i]  # P̂*_i · R(P_i⁻¹ P_{i+1}), then the error motion
-            np.matmul(turned, rot_errors[index[i]], out=rot[i + 1])
-            pos[i + 1] = pos[i] + rot[i] @ m_t[i] + (turned @ t_errors[index[i], :, None])[..., 0]
-        # the segment error (P̂_a⁻¹ P̂_b)⁻¹ Δ = P̂_b⁻¹ (P̂_a Δ) has the translation norm ‖t(P̂_a Δ) − t_b‖ and
-        # the rotation trace Σ R_b ⊙ R(P̂_a Δ)
-        rot_a = rot[self.first]
-        moved_t = (rot_a @ self.delta[:, None, :3, 3, None])[..., 0] + pos[self.first]
-        t_err = np.linalg.norm(moved_t - pos[self.last], axis=-1) / self.length[:, None]
-        cos = 0.5 * ((rot[self.last] * (rot_a @ self.delta[:, None, :3, :3])).sum(axis=(-1, -2)) - 1.0)
-        r_err = np.arccos(np.clip(cos, -1.0, 1.0)) / self.length[:, None]
-        return t_err.sum(axis=0), r_err.sum(axis=0), pos
+        rot = np.broadcast_to(np.eye(3), (r, 3, 3)).copy()
+        turned, nxt = np.empty((r, 3, 3)), np.empty((r, 3, 3))
+        for i in range(n):
+            if slot_at[i] >= 0:
+                kept_rot[slot_at[i]], kept_pos[slot_at[i]] = rot, pos[i]
+            for k in order[bounds[i]:bounds[i + 1]]:  # the segments that end here
+                # the segment error (P̂_a⁻¹ P̂_b)⁻¹ Δ = P̂_b⁻¹ (P̂_a Δ) has the translation norm
+                # ‖t(P̂_a Δ) − t_b‖ and the rotation trace Σ R_b ⊙ R(P̂_a Δ) = Σ R_a ⊙ (R_b R(Δ)ᵀ)
+                rot_a, delta = kept_rot[slot_of_segment[k]], self.delta[k]
+                moved_t = (rot_a.reshape(-1, 3) @ delta[:3, 3]).reshape(r, 3) + kept_pos[slot_of_segment[k]]
+                t_sum += np.sqrt(((moved_t - pos[i]) ** 2).sum(axis=1)) / self.length[k]
+                cos = 0.5 * ((rot_a * (rot.reshape(-1, 3) @ delta[:3, :3].T).reshape(r, 3, 3)).sum(axis=(1, 2)) - 1.0)
+                r_sum += np.arccos(np.clip(cos, -1.0, 1.0)) / self.length[k]
+            if i == n - 1:
+                break
+            # P̂*_i · R(P_i⁻¹ P_{i+1}) as one (3R × 3)·(3 × 3) product, then the error motion
+            np.matmul(rot.reshape(-1, 3), m_rot[i], out=turned.reshape(-1, 3))
+            np.matmul(turned, rot_errors[index[i]], out=nxt)
+            pos[i + 1] = pos[i] + (rot.reshape(-1, 3) @ m_t[i]).reshape(r, 3)
+            pos[i + 1] += np.einsum("rab,rb->ra", turned, t_errors[index[i]])
+            rot, nxt = nxt, rot
+        return t_sum, r_sum, pos
 
 
 def _aligned_sq_errors(gt: np.ndarray, est: np.ndarray, alignment: str) -> np.ndarray:

@@ -440,7 +440,8 @@ def interval_plot(frame: pd.DataFrame, colours: dict, path: Path) -> bool:
             above = np.clip(e["high"].to_numpy(float) - y, 0.0, None)
             st = style.line_style(colours, estimator)
             solid = st["linestyle"] == "-"
-            bars = ax.errorbar(e["row"].map(position).to_numpy(float) - 0.4 + width * (j + 0.5), y, yerr=[below, above],
+            bars = ax.errorbar(e["row"].map(position).to_numpy(float) - 0.4 + width * (j + 0.5), y,
+                               yerr=np.vstack([below, above]),
                                fmt="o" if solid else "s", color=st["color"], mfc=st["color"] if solid else "white",
                                ms=5, capsize=3, elinewidth=1.4, label=estimator)
             for line in bars.lines[2]:

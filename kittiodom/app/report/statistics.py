@@ -137,13 +137,9 @@ def figure_intervals(scored: Scored, settings: StatisticsSettings) -> pd.DataFra
     records: list[dict] = []
     if settings.scheme == "none":
         return pd.DataFrame(records, columns=_INTERVAL_COLUMNS)
+    all_replicates = _trajectory_replicates(scored, config) if settings.scheme == "trajectory" else {}
     for label, per_seq in scored.items.items():
-        replicates = None
-        if settings.scheme == "trajectory":
-            usable = [s for s in scored.sequences if per_seq[s] is not None and per_seq[s].poses is not None]
-            if usable:
-                replicates = (usable, iv.trajectory_replicates([per_seq[s].poses[0] for s in usable],
-                                                               [per_seq[s].poses[1] for s in usable], config))
+        replicates = all_replicates.get(label)
         for row, over, pooling in summary_rows(scored.sequences):
             items = [per_seq[s] for s in over]
             if any(x is None for x in items):
@@ -166,6 +162,44 @@ def figure_intervals(scored: Scored, settings: StatisticsSettings) -> pd.DataFra
     frame = pd.DataFrame(records, columns=_INTERVAL_COLUMNS[:-2])
     frame["block_frames"], frame["seed"] = config.block_frames, config.seed
     return frame
+
+
+PARALLEL_FROM = 20_000
+"""Frames × resamples / 1000 from which the methods' trajectory bootstraps run in worker processes."""
+WORKERS = 2
+
+
+def _replicates_of(poses: list[tuple[np.ndarray, np.ndarray]], config: iv.BootstrapConfig) -> iv.TrajectoryReplicates:
+    return iv.trajectory_replicates([g for g, _ in poses], [e for _, e in poses], config)
+
+
+def _trajectory_replicates(scored: Scored, config: iv.BootstrapConfig
+                           ) -> dict[str, tuple[list[str], iv.TrajectoryReplicates]]:
+    """Each method's trajectory-bootstrap draws over the sequences it applies to (one stream per method,
+    so the result does not depend on how many processes computed it); the methods in worker processes
+    (forked: they start with numpy imported) when the work is large and there are several."""
+    import multiprocessing
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    jobs = {}
+    for label, per_seq in scored.items.items():
+        usable = [s for s in scored.sequences if per_seq[s] is not None and per_seq[s].poses is not None]
+        if usable:
+            jobs[label] = (usable, [per_seq[s].poses for s in usable])
+    work = sum(len(g) for _, poses in jobs.values() for g, _ in poses) * config.resamples / 1000
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cpus = os.cpu_count() or 1
+    workers = min(WORKERS, cpus, len(jobs))
+    if workers < 2 or work < PARALLEL_FROM:
+        return {label: (usable, _replicates_of(poses, config)) for label, (usable, poses) in jobs.items()}
+    methods = multiprocessing.get_all_start_methods()
+    context = multiprocessing.get_context("fork" if "fork" in methods else None)
+    with ProcessPoolExecutor(workers, mp_context=context) as pool:
+        futures = {label: pool.submit(_replicates_of, poses, config) for label, (_, poses) in jobs.items()}
+        return {label: (jobs[label][0], future.result()) for label, future in futures.items()}
 
 
 _INTERVAL_COLUMNS = ["row", "estimator", "statistic", "estimate", "low", "high", "level", "scheme", "resamples",
