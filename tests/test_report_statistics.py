@@ -274,3 +274,20 @@ def test_benchmark_rows_record_packages_parameters_and_runtime(tmp_path):
     shown = {r[0]: dict(zip(header, r, strict=True)) for r in body}
     assert shown["icp"]["packages"] == f"open3d {version('open3d')}"
     assert float(shown["icp"]["runtime (ms/frame)"]) == pytest.approx(rows["icp"].runtime_ms_per_frame, abs=0.05)
+
+
+def test_the_committed_simkitti_runs_are_reported_as_runs(tmp_path):
+    """The three FPS draws of the shipped model on SimKITTI 09–10 committed in reports/evaluations
+    (reports/simkitti-runs is their report) form one group of 3 runs whose mean is the runs' mean."""
+    root = Path(__file__).resolve().parents[1] / "reports" / "evaluations"
+    folders = [root / f"simkitti-deep-seed{k}" for k in range(3)]
+    md = report(tmp_path / "r", *folders, extra=["--intervals", "none"])
+    _, body = md_table(md, "Several runs")
+    rows = {r[1]: r for r in body if r[0] == "deep-pretrained"}
+    assert set(rows) == {"09", "10", "mean (macro)", "pooled (micro)"} and all(r[2] == "3" for r in rows.values())
+    seeds = [json.loads((f / "run.json").read_text())["estimator"]["params"]["seed"] for f in folders]
+    assert sorted(int(x) for x in seeds) == [0, 1, 2]  # three FPS draws of one model
+    for seq in ("09", "10"):
+        values = [json.loads((f / "metrics.json").read_text())["sequences"][seq]["t_rel_pct"] for f in folders]
+        assert float(rows[seq][3].split(" ± ")[0]) == pytest.approx(np.mean(values), abs=0.005)
+        assert len(set(values)) == 3  # the draws differ
