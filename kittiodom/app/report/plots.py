@@ -128,6 +128,16 @@ def _ground_truth(results: list[EstimatorResult], sequence: str) -> Trajectory |
     return _poses(gt_file) if gt_file is not None else None
 
 
+def _scored(results: list[EstimatorResult], sequence: str):
+    """``(ground truth, estimates, pose frame, ground-truth positions from its first pose)`` of a
+    sequence, or ``None`` without ground truth or estimates."""
+    gt = _ground_truth(results, sequence)
+    estimates = _estimates(results, sequence)
+    if gt is None or not estimates:
+        return None
+    return gt, estimates, estimates[0][0].pose_frame(sequence), (np.linalg.inv(gt.poses[0]) @ gt.poses)[:, :3, 3]
+
+
 def _estimates(results: list[EstimatorResult], sequence: str) -> list[tuple[EstimatorResult, Path]]:
     return [(r, f) for r in results if (f := r.trajectory_file(sequence))]
 
@@ -186,13 +196,11 @@ def elevation_plot(results: list[EstimatorResult], sequence: str, colours: dict,
     """Side view: the elevation (m; −y in camera-0, z in a scanner's frame) of the ground truth and
     of every estimate as scored, against the distance travelled along the ground truth (m) at the
     same frame. Needs ground truth."""
-    gt = _ground_truth(results, sequence)
-    estimates = _estimates(results, sequence)
-    if gt is None or not estimates:
+    scored = _scored(results, sequence)
+    if scored is None:
         return False
-    frame = estimates[0][0].pose_frame(sequence)
+    gt, estimates, frame, g = scored
     k, sign = style.up_axis(frame)
-    g = (np.linalg.inv(gt.poses[0]) @ gt.poses)[:, :3, 3]
     dist = path_distances(gt.poses)
     fig = style.new_figure((9.0, 3.8))
     ax = fig.add_subplot()
@@ -219,13 +227,11 @@ def error_along_trajectory_plot(results: list[EstimatorResult], sequence: str, c
     from matplotlib.collections import LineCollection
     from matplotlib.colors import Normalize
 
-    gt = _ground_truth(results, sequence)
-    estimates = _estimates(results, sequence)
-    if gt is None or not estimates:
+    scored = _scored(results, sequence)
+    if scored is None:
         return False
-    frame = estimates[0][0].pose_frame(sequence)
+    gt, estimates, frame, g = scored
     h, v = style.top_view_axes(frame)
-    g = (np.linalg.inv(gt.poses[0]) @ gt.poses)[:, :3, 3]
     paths = [(r, *position_errors(gt, r, f)[1:]) for r, f in estimates]
     top = max((float(np.nanmax(e)) for _, _, e in paths if np.isfinite(e).any()), default=0.0)
     norm, cmap = Normalize(0.0, top if top > 0 else 1.0), colormaps[ERROR_CMAP].resampled(ERROR_LEVELS)
