@@ -323,6 +323,9 @@ def test_training_curves_and_iteration_ablation(tmp_path, evaluated):
     assert close(num(body[0][4]), metrics_of(evaluated, LABELS[0])["mean"]["rte_m"], 4)
     assert close(num(body[1][5]), metrics_of(evaluated, LABELS[1])["mean"]["rre_deg"], 4)
     assert (out / "plots" / "ablation_1.png").is_file() and (out / "tables" / "ablation_1.csv").is_file()
+    for name in ("training_1", "ablation_1"):  # every table also as LaTeX
+        tex = (out / "tables" / f"{name}.tex").read_text()
+        assert r"\toprule" in tex and r"\bottomrule" in tex and "S[table-format=" in tex
 
 
 def test_sampling_ablation_reads_the_training_runs(tmp_path, evaluated):

@@ -325,8 +325,10 @@ def _training_section(doc, root, runs: list[RunFolder]) -> None:
                          fmt(best_rte, 4), fmt(best_rre, 4)])
             csv_frame = df.assign(iteration=k)
             _csv(root, f"training_{i}_iter_{k}.csv", csv_frame)
-        blocks.append(Table(header=["iteration", "epochs", "final training loss", "best val RTE (m)",
-                                    "best val RRE (°)"], rows=rows, caption=f"Training run {code(name)}."))
+        table = Table(header=["iteration", "epochs", "final training loss", "best val RTE (m)", "best val RRE (°)"],
+                      rows=rows, caption=f"Training run {code(name)}.", name=f"training_{i}")
+        _tex(root, table, f"Training run {name}: final loss and best validation errors per iteration.")
+        blocks.append(table)
     if blocks:
         doc.add(Heading("Training"), *blocks)
 
@@ -350,8 +352,10 @@ def _ablation_section(doc, root, results, sequences, runs, colours) -> None:
         header = ["Estimator"] + ab.headers + ["t_rel (%)", "r_rel (deg/100 m)", "RTE mean (m)", "RRE mean (°)"]
         doc.add(Paragraph(f"{code(ab.name)} variants differing in {', '.join(f'{code(k)}' for k in ab.headers)}; figures: "
                           f"{title}."))
-        doc.add(Table(header=header, rows=rows, align=["l"] * (1 + len(ab.keys)) + ["r"] * 4))
+        table = Table(header=header, rows=rows, align=["l"] * (1 + len(ab.keys)) + ["r"] * 4, name=f"ablation_{i}")
+        doc.add(table)
         _csv(root, f"ablation_{i}.csv", pd.DataFrame.from_records(records))
+        _tex(root, table, f"Ablation of {ab.name} over {', '.join(ab.headers)} ({title}).")
         rel = f"plots/ablation_{i}.png"
         variants = [(r.label, ab.value(v)) for r, v in ab.variants]
         if plots.ablation_plot(variants, values, ab.setting, colours, root / rel):
@@ -365,12 +369,14 @@ def _temporal_section(doc, root, results, sequences, runs) -> None:
     header, rows, records = table
     digits = (2, 2, 4, 4, 1)
     shown = [row[:3] + [fmt(v, d) for v, d in zip(row[3:], digits, strict=True)] for row in rows]
+    table = Table(header=header, rows=shown, align=["l", "l", "l"] + ["r"] * 5, name="temporal")
     doc.add(Heading("Temporal model"),
             Paragraph("The paper's temporal ablation (Section 4.3): the temporal model over each feature level of "
                       "the frozen registration network (iteration 1), beside the registration network after each "
                       "iteration."),
-            Table(header=header, rows=shown, align=["l", "l", "l"] + ["r"] * 5))
+            table)
     _csv(root, "temporal.csv", pd.DataFrame.from_records(records))
+    _tex(root, table, "The temporal model beside the registration network.")
 
 
 def write_report(
