@@ -35,8 +35,10 @@ FT_EPOCHS=2 FT_LR=2.5e-4   # stage 2: where stage 1's schedule (1e-3 halved each
 REFINE_EPOCHS=3            # the fine-level refinement (train-refine)
 # temporal model (FULL=1), per level: epochs, lr step, extra options (each level within about 45 min on one core)
 TEMPORAL=("fclf 10 4 --param run_length=1" "posf 5 2" "pref 2 1")
+SAMPLED_ICP=""   # extra --params of ICP on the sampled clouds
 if [ "${TOY:-0}" = "1" ]; then
   PROTOCOL=simkitti-toy SAMPLING=256+128 PRESET=tiny EPOCHS=1 THREADS=1 WORKERS=1 FT_EPOCHS=1 SAMPLES=2 REFINE_EPOCHS=1
+  SAMPLED_ICP="--param normal_radius=5"   # 384 points: a 1 m ball holds too few for a normal
   TEMPORAL=("fclf 1 1" "posf 1 1" "pref 1 1")
 fi
 DATA="$WORK/data" VAL="$WORK/data-validation" SHARDS="$WORK/shards" RUN="$WORK/model" EVAL="$WORK/eval"
@@ -56,7 +58,7 @@ evaluate_once() {
   if [ -f "$out.args" ] && [ "$(cat "$out.args")" = "$*" ] && [ -f "$out/comparison.json" ]; then
     echo "$out: already evaluated with these arguments"; return 0
   fi
-  $K evaluate "$@" --out "$out"
+  $K evaluate "$@" --out "$out" || return 1
   printf '%s' "$*" > "$out.args"
 }
 stage1() {   # stage1 ITERATIONS
@@ -86,7 +88,7 @@ step stage1-iteration1
 # scan with the default 1 m correspondence gate, with a 0.3 m gate, and on the paper's sampled clouds
 ICP=()
 for v in "icp:" "icp-gate0.3:--param max_correspondence_distance=0.3" \
-         "icp-sampled:--param input=sampled --param sampling=$SAMPLING"; do
+         "icp-sampled:--param input=sampled --param sampling=$SAMPLING $SAMPLED_ICP"; do
   NAME=${v%%:*} OPTS=${v#*:}
   # shellcheck disable=SC2206
   ICP+=(--estimator icp $OPTS --label "$NAME" --estimator icp $OPTS --param init=identity --label "$NAME-from-identity")

@@ -44,7 +44,7 @@ def test_demo_without_deep_model_writes_a_report(workspace, capsys):
     md = (report / "report.md").read_text()
     header, body = md_table(md, "Drift per sequence")
     assert header == ["Sequence", *BASELINES] and [r[0] for r in body] == ["09"]
-    header, body = md_table(md, "Absolute and frame-to-frame errors")
+    header, body = md_table(md, "Absolute trajectory error")
     assert [r[1] for r in body] == BASELINES and all(r[-2] == FRAMES for r in body)
     metrics = json.loads((work / "results" / "baselines" / "icp" / "metrics.json").read_text())
     # icp registers the simulated scans far better than standing still

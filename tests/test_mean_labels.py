@@ -32,6 +32,11 @@ def test_table_and_report_label_both_means(tmp_path, capsys):
     rep = tmp_path / "report"
     assert main(["report", str(out), "--out", str(rep)]) == 0
     md = (rep / "report.md").read_text()
-    assert "is the **per-sequence mean**" in md and "KISS-ICP" in md
-    assert "**Devkit pooled mean** over every segment" in md and "drift arithmetic float32" in md
-    assert f"{doc['pooled']['t_rel_pct']:.2f} / {doc['pooled']['r_rel_deg_per_100m']:.2f}" in md
+    assert "Row *mean (macro)* is the unweighted mean of each sequence's figure" in md and "KISS-ICP" in md
+    assert "row *pooled (micro)* pools every item of every sequence" in md and "drift arithmetic float32" in md
+    rows: dict[str, str] = {}
+    for line in md.splitlines():  # the first table is the drift table
+        if line.startswith("| "):
+            rows.setdefault(line.split(" | ")[0].lstrip("| "), line)
+    assert f"{doc['pooled']['t_rel_pct']:.2f} / {doc['pooled']['r_rel_deg_per_100m']:.2f}" in rows["pooled (micro)"]
+    assert f"{doc['mean']['t_rel_pct']:.2f} / {doc['mean']['r_rel_deg_per_100m']:.2f}" in rows["mean (macro)"]
