@@ -47,7 +47,6 @@ FRAME_COLUMNS = [
     ("rre_std_deg", "std (°)", 4),
     ("rre_max_deg", "max (°)", 4),
 ]
-ERROR_COLUMNS = ATE_COLUMNS + FRAME_COLUMNS
 SUMMARISED = (("t_rel_pct", "t_rel (%)", 2), ("r_rel_deg_per_100m", "r_rel (deg/100 m)", 2), ("ate_m", "ATE (m)", 3),
               ("rte_m", "RTE mean (m)", 4), ("rre_deg", "RRE mean (°)", 4))
 """(metrics key, header, decimals) of the headline figures: shown with intervals, summarised over runs."""
