@@ -54,6 +54,7 @@ from kittiodom.app.report.statistics import (
     paired_comparisons,
 )
 from kittiodom.app.report.tables import (
+    DAGGER_KEYS,
     QUOTED_SUFFIX,
     benchmark_table,
     drift_table,
@@ -187,7 +188,7 @@ def _settings_text(settings: StatisticsSettings) -> str:
 def _intervals_section(doc, root, results, sequences, scored: Scored, settings: StatisticsSettings,
                        colours) -> pd.DataFrame:
     frame = figure_intervals(scored, settings)
-    table = interval_table(frame, results, sequences)
+    table = interval_table(frame, results, sequences, settings.scheme)
     if table is None:
         return frame
     csv = _csv(root, "intervals.csv", frame)
@@ -203,8 +204,8 @@ def _intervals_section(doc, root, results, sequences, scored: Scored, settings: 
         f"({_settings_text(settings)}; each sequence resampled on its own). t_rel, r_rel and ATE: {drift_how}. "
         "RTE and RRE: the item bootstrap of the frame pairs in blocks of their frame (percentile interval)."
         + (" † the trajectory bootstrap does not apply (gaps, or frames missing from the estimate): item bootstrap."
-           if scheme == "trajectory" and (frame["scheme"] == "item").any()
-           and frame[frame["statistic"].isin(["t_rel_pct", "r_rel_deg_per_100m"])]["scheme"].eq("item").any() else "")
+           if scheme == "trajectory" and (frame["statistic"].isin(DAGGER_KEYS) & (frame["scheme"] == "item")).any()
+           else "")
         + (" The trajectory bootstrap assumes errors that do not depend on where they occur: for loop-closing SLAM "
            "use `--intervals item` (docs/report.md)." if scheme == "trajectory" else "")
         + " The ATE of the pooled row is the RMSE over all frames."

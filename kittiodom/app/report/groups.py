@@ -85,7 +85,7 @@ def group_frame(groups: list[Group], rows: list[tuple[str, list[str], str]], lev
     for g in groups:
         for row, over, pooling in rows:
             for key, _, _ in SUMMARISED:
-                values = [row_value(r, key, over, pooling, scored, row) for r in g.members]
+                values = [row_value(r, key, over, pooling, scored) for r in g.members]
                 if all(v is None for v in values):
                     continue
                 s = summary([v for v in values if v is not None], level)

@@ -115,12 +115,12 @@ def _pooled(r: EstimatorResult, key: str, over: list[str], scored: Scored | None
     return None
 
 
-def row_value(r: EstimatorResult, key: str, over: list[str], pooling: str, scored: Scored | None = None,
-              title: str = "") -> float | None:
+def row_value(r: EstimatorResult, key: str, over: list[str], pooling: str, scored: Scored | None = None
+              ) -> float | None:
     """The figure ``key`` of a table row: one sequence's, the macro mean, or pooled (micro)."""
     if len(over) == 1:
         return r.value(over[0], key)
-    if title == MICRO_ROW or pooling == "micro":
+    if pooling == "micro":
         return _pooled(r, key, over, scored)
     return _mean(r, key, over)
 
@@ -146,8 +146,8 @@ def drift_table(
     split_header = ["Sequence"] + ["t_rel (%)", "r_rel (deg/100 m)"] * (len(header) - 1)
     rows, split_rows, records = [], [], []
     for title, over, pooling in summary_rows(sequences):
-        t = [row_value(r, T_KEY, over, pooling, title=title) for r in results]
-        rr = [row_value(r, R_KEY, over, pooling, title=title) for r in results]
+        t = [row_value(r, T_KEY, over, pooling) for r in results]
+        rr = [row_value(r, R_KEY, over, pooling) for r in results]
         bt, br = _bold_min(t, 2), _bold_min(rr, 2)
         cells = [f"{a} / {b}" for a, b in zip(bt, br, strict=True)]
         split = [c for pair in zip(bt, br, strict=True) for c in pair]
@@ -177,7 +177,7 @@ def _errors(results: list[EstimatorResult], sequences: list[str], columns: list[
     header = ["Sequence", "Estimator"] + [h for _, h, _ in columns] + (["frames", "failed frames"] if counts else [])
     rows, records = [], []
     for title, over, pooling in summary_rows(sequences):
-        values = {key: [row_value(r, key, over, pooling, scored, title) for r in results] for key, _, _ in columns}
+        values = {key: [row_value(r, key, over, pooling, scored) for r in results] for key, _, _ in columns}
         shown = {key: _bold_min(values[key], d) for key, _, d in columns}
         for i, r in enumerate(results):
             frames = sum(int(r.value(s, "frames") or 0) for s in over)
@@ -204,8 +204,15 @@ def frame_errors_table(results: list[EstimatorResult], sequences: list[str],
     return _errors(results, sequences, FRAME_COLUMNS, "errors", scored, counts=False)
 
 
-def interval_table(frame: pd.DataFrame, results: list[EstimatorResult], sequences: list[str]) -> Table | None:
-    """The headline figures with their intervals: rows (row, estimator), cells ``estimate [low, high]``."""
+DAGGER_KEYS = (T_KEY, R_KEY)
+"""The figures whose cell is marked † where the item bootstrap stood in for the trajectory bootstrap
+(the ATE then has no interval: its item bootstrap needs the positions)."""
+
+
+def interval_table(frame: pd.DataFrame, results: list[EstimatorResult], sequences: list[str],
+                   scheme: str = "trajectory") -> Table | None:
+    """The headline figures with their intervals: rows (row, estimator), cells ``estimate [low, high]``;
+    with ``scheme`` ``trajectory``, † marks drift and ATE cells the trajectory bootstrap could not give."""
     if frame.empty:
         return None
     by = {(row.row, row.estimator, row.statistic): row for row in frame.itertuples()}
@@ -217,8 +224,7 @@ def interval_table(frame: pd.DataFrame, results: list[EstimatorResult], sequence
             for key, _, decimals in INTERVAL_COLUMNS:
                 x = by.get((title, r.label, key))
                 cells.append(DASH if x is None else fmt_interval(x.estimate, x.low, x.high, decimals)
-                             + ("†" if x.scheme == "item" and key in (T_KEY, R_KEY, "ate_m")
-                                and (frame["scheme"] == "trajectory").any() else ""))
+                             + ("†" if scheme == "trajectory" and x.scheme == "item" and key in DAGGER_KEYS else ""))
             if any(c != DASH for c in cells):
                 rows.append([title, r.label] + cells)
     return Table(header=header, rows=rows, align=["l", "l"] + ["r"] * len(INTERVAL_COLUMNS), name="intervals")
