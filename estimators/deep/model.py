@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from kittiodom.estimators.deep.config import ModelConfig
+from kittiodom.estimators.deep.config import POSITION_SCALE, ModelConfig, SAConfig
 from kittiodom.estimators.deep.layers import FlowEmbedding, SetAbstraction
 from kittiodom.estimators.deep.runtime import configure_threads
 
@@ -30,6 +30,21 @@ class Encoded:
     """(B, P, 3) ground centres first, then non-ground (metres, velodyne frame)."""
     features: torch.Tensor
     """(B, P, C)."""
+
+
+def set_abstraction(config: ModelConfig, layer: SAConfig, in_channels: int) -> SetAbstraction:
+    """The set abstraction ``layer`` of a model ``config`` (its grouping and geometry scaling)."""
+    scale = layer.radius if config.scaled_geometry else 1.0
+    return SetAbstraction(layer.npoint, layer.radius, layer.nsample, in_channels, layer.mlp,
+                          grouping=config.grouping, offset_scale=scale)
+
+
+def flow_embedding(config: ModelConfig, in_channels: int) -> FlowEmbedding:
+    """The flow embedding of a model ``config`` on features of ``in_channels``."""
+    c = config
+    offset_scale, position_scale = (c.nonground2.radius, POSITION_SCALE) if c.scaled_geometry else (1.0, 1.0)
+    return FlowEmbedding(c.flow_k, in_channels, c.flow_mlp, c.flow_corr, c.flow_position,
+                         offset_scale=offset_scale, position_scale=position_scale)
 
 
 def _head(in_features: int, hidden: int, out: int) -> nn.Sequential:
@@ -53,16 +68,11 @@ class OdometryNet(nn.Module):
         configure_threads()
         self.config = config
         c = config
-        self.ground = (
-            SetAbstraction(c.ground.npoint, c.ground.radius, c.ground.nsample, 0, c.ground.mlp) if c.split else None
-        )
-        self.sa1 = SetAbstraction(c.nonground1.npoint, c.nonground1.radius, c.nonground1.nsample, 0, c.nonground1.mlp)
-        self.sa2 = SetAbstraction(
-            c.nonground2.npoint, c.nonground2.radius, c.nonground2.nsample, self.sa1.out_channels, c.nonground2.mlp
-        )
-        width = self.sa2.out_channels
-        self.flow = FlowEmbedding(c.flow_k, width, c.flow_mlp, c.flow_corr, c.flow_position)
-        self.post = SetAbstraction(c.post.npoint, c.post.radius, c.post.nsample, self.flow.out_channels, c.post.mlp)
+        self.ground = set_abstraction(c, c.ground, 0) if c.split else None
+        self.sa1 = set_abstraction(c, c.nonground1, 0)
+        self.sa2 = set_abstraction(c, c.nonground2, self.sa1.out_channels)
+        self.flow = flow_embedding(c, self.sa2.out_channels)
+        self.post = set_abstraction(c, c.post, self.flow.out_channels)
         self.dropout = nn.Dropout(p=1.0 - c.keep_prob)
         self.rotation_head = _head(c.flat_features, c.fc, rotation_outputs)
         self.translation_head = _head(c.flat_features, c.fc, 3)

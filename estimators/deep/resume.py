@@ -107,9 +107,12 @@ def open_run(
         raise InputError("a training run already exists here; pass --resume to continue it", out)
     run = ckpt.read_run(out)
     compare_configs(run["train_config"], config.to_dict(), run_file)
-    if ModelConfig.from_dict(run["model_config"], run_file) != model_config:
-        raise InputError(f"cannot resume: the run's model configuration ({run['model_config']['name']!r}) differs "
-                         f"from the requested preset {model_config.name!r}", run_file)
+    recorded = ModelConfig.from_dict(run["model_config"], run_file)
+    if recorded != model_config:
+        old, new = recorded.to_dict(), model_config.to_dict()
+        changed = ", ".join(f"{k} is {old[k]!r} in the run but {new[k]!r} was asked" for k in old if old[k] != new[k])
+        raise InputError(f"cannot resume: the run's model configuration differs from the requested one: {changed}",
+                         run_file)
     if run["sampling"] != sampling:
         raise InputError(f"cannot resume: the run was trained on sampling {run['sampling'].get('name')!r}, the "
                          f"shards are sampled as {sampling.get('name')!r}", run_file)

@@ -33,7 +33,7 @@ from kittiodom.estimators.deep.augment import augmentation_rng
 from kittiodom.estimators.deep.config import ModelConfig, TrainConfig, preset
 from kittiodom.estimators.deep.distributed import SINGLE, Replicas
 from kittiodom.estimators.deep.inference import Chain, batch_clouds, predict, resolve_device
-from kittiodom.estimators.deep.loss import LabelCodec, LabelStats, UncertaintyLoss, ohem_fraction
+from kittiodom.estimators.deep.loss import LEVER_ARM, LabelCodec, LabelStats, UncertaintyLoss, ohem_fraction
 from kittiodom.estimators.deep.model import OdometryNet
 from kittiodom.estimators.deep.runfolder import METRIC_FIELDS
 from kittiodom.estimators.deep.train_common import (
@@ -50,9 +50,21 @@ from kittiodom.labels import relative_errors, residual
 from kittiodom.progress import progress
 from kittiodom.provenance import header
 from kittiodom.shards import same_content
+from kittiodom.transforms import to_vector
 
 PROVENANCE_KIND = "kittiodom-train"
 """The ``kind`` of a training run's provenance header (``run.json``)."""
+
+
+BEST_BY = {"loss": "val_error", "rre": "val_rre_mean", "rte": "val_rte_mean", "displacement": "val_displacement_mean"}
+"""``TrainConfig.best_by`` → the validation column (:data:`METRIC_FIELDS`) whose lowest value picks ``best.pt``."""
+
+
+def _yaw_errors(T_gt: np.ndarray, T_est: np.ndarray) -> np.ndarray:
+    """Absolute yaw errors (°) of estimated velodyne-frame labels (B, 4, 4): the difference of the
+    rotations about z (``gamma`` of :func:`~kittiodom.transforms.to_vector`), wrapped to ±180°."""
+    d = to_vector(T_est)[:, 2] - to_vector(T_gt)[:, 2]
+    return np.abs(np.degrees(np.angle(np.exp(1j * d))))
 
 
 def chain_priors(
@@ -379,7 +391,7 @@ class Trainer:
                 scheduler.step()
                 if val_set is not None:
                     row.update(self.replicas.on_main(lambda: self._validate(net, chain, codec, val_set, val_priors, k)))
-                best, improved = close_epoch(history, row, t0, train_error, best)
+                best, improved = close_epoch(history, row, t0, train_error, best, BEST_BY[cfg.best_by])
                 payload = dict(
                     base, model=net.state_dict(), loss=criterion.state_dict(), optimizer=optimizer.state_dict(),
                     scheduler=scheduler.state_dict(), scaler=scaler.state_dict(), epoch=epoch + 1,
@@ -429,7 +441,8 @@ class Trainer:
             rot_t, trans_t = (torch.from_numpy(a).float().to(self.device) for a in codec.encode(target))
             with torch.autocast(device_type=self.device.type, dtype=torch.float16, enabled=use_amp):
                 rot, trans = net(*clouds)
-            loss, error = self.replicas.loss(criterion, rot, trans, rot_t, trans_t, keep)
+            rank = codec.displacement(rot, trans, rot_t, trans_t) if self.config.ohem_rank == "displacement" else None
+            loss, error = self.replicas.loss(criterion, rot, trans, rot_t, trans_t, keep, rank)
             if not bool(torch.isfinite(loss)):
                 raise diverged(desc, loss, [self.ds.pair_name(int(i)) for i in idx], self.config.lr,
                                "the batch of pairs", ", or check these pairs' shards")
@@ -451,7 +464,7 @@ class Trainer:
     @torch.no_grad()
     def _validate(self, net, chain: Chain, codec, val_set, priors, k: int) -> dict:
         net.eval()
-        errors, rte, rre = [], [], []
+        errors, rte, rre, yaw = [], [], [], []
         labels = self.val.labels
         for batch in data_loader(val_set, self.config.batch_size, None, self.config.num_workers):
             idx = batch["index"].numpy()
@@ -463,11 +476,14 @@ class Trainer:
             t_err, r_err = relative_errors(labels[idx], estimate)
             rte.append(t_err)
             rre.append(r_err)
+            yaw.append(_yaw_errors(labels[idx], estimate))
         rte_a, rre_a = np.concatenate(rte), np.concatenate(rre)
         return {
             "val_error": float(np.concatenate(errors).mean()),
             "val_rte_mean": float(rte_a.mean()), "val_rte_rmse": float(np.sqrt((rte_a**2).mean())),
             "val_rre_mean": float(rre_a.mean()), "val_rre_rmse": float(np.sqrt((rre_a**2).mean())),
+            "val_yaw_mean": float(np.concatenate(yaw).mean()),
+            "val_displacement_mean": float((rte_a + LEVER_ARM * np.radians(rre_a)).mean()),
         }
 
 

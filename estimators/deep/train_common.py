@@ -96,13 +96,15 @@ def tensorboard(log_dir: Path):
     return SummaryWriter(str(log_dir))
 
 
-def close_epoch(history: list[dict], row: dict, t0: float, error: float, best: dict) -> tuple[dict, bool]:
+def close_epoch(
+    history: list[dict], row: dict, t0: float, error: float, best: dict, key: str = "val_error"
+) -> tuple[dict, bool]:
     """Finish an epoch's ``row``: its wall time since ``t0`` (``time.perf_counter``, s), appended to
-    ``history``. Returns the best epoch so far, ``{"epoch", "score"}`` (the lowest validation error,
-    or training ``error`` without validation), and whether it is this one."""
+    ``history``. Returns the best epoch so far, ``{"epoch", "score"}`` (the lowest ``row[key]``, a
+    validation figure, or training ``error`` without validation), and whether it is this one."""
     row["seconds"] = round(time.perf_counter() - t0, 3)
     history.append(row)
-    score = row.get("val_error", error)
+    score = row.get(key, error)
     if score < best["score"]:
         return {"epoch": row["epoch"], "score": float(score)}, True
     return best, False

@@ -20,8 +20,7 @@ import torch
 from torch import nn
 
 from kittiodom.estimators.deep.config import ModelConfig
-from kittiodom.estimators.deep.layers import FlowEmbedding, SetAbstraction
-from kittiodom.estimators.deep.model import OdometryNet
+from kittiodom.estimators.deep.model import OdometryNet, flow_embedding, set_abstraction
 from kittiodom.estimators.deep.temporal.config import TemporalConfig
 
 
@@ -88,11 +87,9 @@ class TemporalNet(nn.Module):
         take = config.init == "base" and base is not None
         if c.level == "pref":
             width = b.nonground2.mlp[-1]
-            self.flow = copy.deepcopy(base.flow) if take else FlowEmbedding(
-                b.flow_k, width, b.flow_mlp, b.flow_corr, b.flow_position)
+            self.flow = copy.deepcopy(base.flow) if take else flow_embedding(b, width)
         if c.level in ("pref", "posf"):
-            self.post = copy.deepcopy(base.post) if take else SetAbstraction(
-                b.post.npoint, b.post.radius, b.post.nsample, b.flow_mlp[-1], b.post.mlp)
+            self.post = copy.deepcopy(base.post) if take else set_abstraction(b, b.post, b.flow_mlp[-1])
         for name in ("flow", "post"):  # copies of the frozen base's layers learn again
             if hasattr(self, name):
                 getattr(self, name).requires_grad_(True)

@@ -44,6 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
                         help="any training parameter (e.g. weight_decay=1e-4, grad_clip=0), repeatable")
     parser.add_argument("--params", metavar="FILE", help="training parameters from a JSON object or TOML table")
+    parser.add_argument("--model-param", action="append", default=[], metavar="KEY=VALUE",
+                        help="change a model setting of the preset (e.g. grouping=knn, scaled_geometry=true, "
+                             "keep_prob=0.8; docs/deep.md), repeatable; recorded in the run's model configuration")
     parser.add_argument("--val-shards", default=None, metavar="DIR", help="validation shards (RTE/RRE per epoch)")
     parser.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR exactly where it stopped")
     parser.add_argument("--threads", default="1", metavar="N",
@@ -68,11 +71,25 @@ def config_from_args(args: argparse.Namespace):
     return train_config(preset, **values)
 
 
+def model_config_from_args(args: argparse.Namespace, preset_name: str):
+    """The preset's :class:`ModelConfig` with ``--model-param`` changes, validated
+    (:class:`InputError` naming a bad key or value)."""
+    from kittiodom.estimators.deep.config import ModelConfig, preset
+    from kittiodom.parsing import parse_key_values
+
+    base = preset(preset_name)
+    changes = parse_key_values(args.model_param)
+    if not changes:
+        return base
+    return ModelConfig.from_dict({**base.to_dict(), **changes}, "--model-param")
+
+
 def run(args: argparse.Namespace) -> int:
     from kittiodom.validate import check_number
 
     threads = check_number("--threads", args.threads, 0, 1024, integer=True)
     config = config_from_args(args)
+    model_config = model_config_from_args(args, config.preset)
     try:
         import torch
     except ImportError:
@@ -89,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
     replicas.start(replicas.device(resolve_device(config.device)))
     try:
         summary = train(args.shards, args.out, config, val_shards=args.val_shards, resume=args.resume,
-                        replicas=replicas, command=getattr(args, "_argv", None))
+                        replicas=replicas, command=getattr(args, "_argv", None), model_config=model_config)
     finally:
         replicas.stop()
     if not replicas.main:
