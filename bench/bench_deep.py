@@ -20,6 +20,13 @@ after one warm-up; ``anchor`` is a 2048³ float32 matrix product timed in the sa
 before each of them (median of as many), and ``/anchor`` divides the time per pair by it, so runs
 on different or busy machines compare. ``old/new`` is the old ``/anchor`` over the new one.
 
+Mode ``plan`` times the network's index selection alone (:meth:`OdometryNet.plan`: FPS, ball
+queries, kNN; weight-independent), ``step-planned`` a training step given that plan, as
+``kittiodom train`` runs it on CPU: the trainer computes the next batch's plan in a background
+thread while this batch's step runs.
+
+    python bench/bench_deep.py --modes forward step plan step-planned --backends auto --threads 1
+
 Modes ``refine`` and ``refine-step`` time the fine-level refinement
 (:mod:`kittiodom.estimators.deep.refine`, an extension) on the preset's clouds: ``refine`` is its
 inference cost per frame (the new frame's normals and one refinement of 3 Gauss–Newton steps, in
@@ -135,10 +142,12 @@ def measure(
         with torch.no_grad(), torch.autocast(device.type, dtype=torch.float16, enabled=use_amp):
             inference(*clouds)
 
+    plan = net.plan(*clouds) if mode == "step-planned" else None
+
     def step():
         net.train()
         with torch.autocast(device.type, dtype=torch.float16, enabled=use_amp):
-            rot, trans = net(*clouds)
+            rot, trans = net(*clouds, plan=plan)
         loss, _ = crit(rot, trans, target, target)
         opt.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
@@ -147,7 +156,9 @@ def measure(
 
     if mode.startswith("refine"):
         forward, step = _refinement(clouds, device)
-    seconds, anchor = _timed(forward if mode in ("forward", "refine") else step, device, repeats, a, b)
+    if mode == "plan":
+        forward = lambda: net.plan(*clouds)  # noqa: E731
+    seconds, anchor = _timed(forward if mode in ("forward", "refine", "plan") else step, device, repeats, a, b)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - base_rss
     result = {
         "preset": preset, "mode": mode, "backend": backend, "batch": batch, "device": device_name, "amp": use_amp,
@@ -202,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--batch", type=int, nargs="+", default=[4])
     p.add_argument("--modes", nargs="+", default=["forward", "step"],
-                   choices=("forward", "step", "refine", "refine-step"))
+                   choices=("forward", "step", "plan", "step-planned", "refine", "refine-step"))
     p.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=list(BACKENDS),
                    help="torch: the previous layers (old); auto: the current ones (new)")
     p.add_argument("--repeats", type=int, default=3)
@@ -221,8 +232,8 @@ def main(argv: list[str] | None = None) -> int:
         for batch in args.batch:
             for mode in args.modes:
                 for backend in args.backends:
-                    if mode.startswith("refine") and backend != "auto":
-                        continue  # the refinement has one implementation
+                    if (mode.startswith("refine") or mode in ("plan", "step-planned")) and backend != "auto":
+                        continue  # the refinement and the plan have one implementation
                     cmd = [sys.executable, __file__, "--preset", preset, "--device", args.device, "--repeats",
                            str(args.repeats), "--threads", str(args.threads), "--one", mode, str(batch), backend]
                     if args.amp:

@@ -27,8 +27,9 @@ def set_abstraction(sa: SetAbstraction, xyz: torch.Tensor, features: torch.Tenso
     return centres, sa.mlp(grouped).max(dim=2).values
 
 
-def flow_embedding(fe: FlowEmbedding, xyz1: torch.Tensor, f1: torch.Tensor, xyz2: torch.Tensor, f2: torch.Tensor):
-    """``fe``'s output by the definition: (B, S1, C)."""
+def flow_embedding(fe: FlowEmbedding, xyz1: torch.Tensor, f1: torch.Tensor, xyz2: torch.Tensor, f2: torch.Tensor,
+                   idx: torch.Tensor | None = None):
+    """``fe``'s output by the definition: (B, S1, C) (its own neighbours, whatever ``idx``)."""
     _, idx = knn(xyz2, xyz1, fe.k, backend="torch")
     offsets = (index_points(xyz2, idx) - xyz1.unsqueeze(2)).to(f1.dtype)
     g2 = index_points(f2, idx)

@@ -268,3 +268,23 @@ def test_cuda_mixed_precision_training_and_resume(shards, tmp_path):
     assert resumed["complete"]
     for it in resumed["iterations"]:
         assert np.isfinite(it["best_val_rte_mean"])
+
+
+def test_planning_ahead_trains_bit_identical_weights(shards, tmp_path, monkeypatch):
+    """The index selection computed one batch ahead in a thread (the default on CPU) changes no weight."""
+    from kittiodom.estimators.deep.model import OdometryNet
+    from kittiodom.estimators.deep.train import Trainer
+
+    calls = []
+    real_plan = OdometryNet.plan
+    monkeypatch.setattr(OdometryNet, "plan", lambda self, *a: calls.append(1) or real_plan(self, *a))
+    cfg = train_config("tiny", epochs=2, iterations=1, batch_size=2, augment=1.0)
+    weights = {}
+    for ahead in (False, True):
+        monkeypatch.setattr(Trainer, "plan_ahead", ahead)
+        train(shards, tmp_path / str(ahead), cfg, val_shards=shards, show_progress=False)
+        weights[ahead] = ckpt.load(tmp_path / str(ahead) / "iter_1" / "last.pt")["model"]
+        assert bool(calls) == ahead  # the planned run used its plans, the other computed them in the step
+    assert weights[True].keys() == weights[False].keys()
+    for name, value in weights[False].items():
+        assert torch.equal(value, weights[True][name]), name

@@ -253,10 +253,19 @@ class FlowEmbedding(nn.Module):
         self.mlp = shared_mlp(c_in, mlp)
         self.out_channels = mlp[-1]
 
-    def forward(self, xyz1: torch.Tensor, f1: torch.Tensor, xyz2: torch.Tensor, f2: torch.Tensor) -> torch.Tensor:
+    def select(self, xyz1: torch.Tensor, xyz2: torch.Tensor) -> torch.Tensor:
+        """Index selection only: the ``k`` nearest points of frame 2 to each point of frame 1, (B, S, k)."""
+        return knn(xyz2, xyz1, self.k)[1]
+
+    def forward(
+        self, xyz1: torch.Tensor, f1: torch.Tensor, xyz2: torch.Tensor, f2: torch.Tensor,
+        idx: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """``idx``: :meth:`select`'s result, if already computed."""
         B, S, _ = xyz1.shape
         N2, K, C = xyz2.shape[1], self.k, self.in_channels
-        _, idx = knn(xyz2, xyz1, K)
+        if idx is None:
+            idx = self.select(xyz1, xyz2)
         flat = flat_index(idx, N2)
         offsets = gather_rows(xyz2, flat).view(B, S, K, 3) - xyz1.unsqueeze(2)
         if self.offset_scale != 1.0:

@@ -23,6 +23,23 @@ from kittiodom.estimators.deep.runtime import configure_threads
 
 
 @dataclass
+class Plan:
+    """Every index the network selects for one batch of pairs (:meth:`OdometryNet.plan`).
+
+    They depend on the points' coordinates only, never on the weights, so they can be computed
+    before the step that uses them (by another thread, while the previous step runs); the
+    network given a plan computes the same numbers as without one.
+    """
+
+    encoder: dict[str, tuple[torch.Tensor, torch.Tensor]]
+    """The set abstractions' (centres, groups) of both frames stacked (2B first axis: sources, then targets)."""
+    flow: torch.Tensor
+    """(B, P, k) the flow embedding's nearest target points of every source point."""
+    post: tuple[torch.Tensor, torch.Tensor]
+    """The final set abstraction's (centres, groups) over the source's embedded points."""
+
+
+@dataclass
 class Encoded:
     """One frame's points and features entering the flow embedding (PREF)."""
 
@@ -106,22 +123,42 @@ class OdometryNet(nn.Module):
     def _batch_statistics(self) -> bool:
         return any(m.training for m in self.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm))
 
-    def _encode_both(self, src_ng, src_g, tgt_ng, tgt_g) -> tuple[Encoded, Encoded]:
+    def _stackable(self, src_ng, src_g, tgt_ng, tgt_g) -> bool:
+        return self.stack_frames and src_ng.shape == tgt_ng.shape and (
+            (src_g is None and tgt_g is None) or (src_g is not None and tgt_g is not None and src_g.shape == tgt_g.shape)
+        )
+
+    @torch.no_grad()
+    def plan(self, source_nonground, source_ground, target_nonground, target_ground) -> Plan:
+        """Every index :meth:`forward` would select for these clouds (same-shaped frames), as a
+        :class:`Plan` to give to :meth:`forward`."""
+        if not self._stackable(source_nonground, source_ground, target_nonground, target_ground):
+            raise ValueError("a plan needs frames of the same shape")
+        B = source_nonground.shape[0]
+        ng = torch.cat([source_nonground, target_nonground])
+        g = None if source_ground is None else torch.cat([source_ground, target_ground])
+        sel = self.select(ng, g)
+        xyz = sel["sa2"][0] if self.ground is None else torch.cat([sel["ground"][0], sel["sa2"][0]], 1)
+        src, tgt = xyz[:B], xyz[B:]
+        return Plan(sel, self.flow.select(src, tgt), self.post.select(src))
+
+    def _encode_both(self, src_ng, src_g, tgt_ng, tgt_g, plan: Plan | None = None) -> tuple[Encoded, Encoded]:
         """Both frames' PREF. With the fast layers and same-shaped frames, the frames are stacked
         along the batch: at inference the whole encoder runs once; in training (batch norm
         statistics are per frame, as in separate passes) only the index selection is shared."""
-        same = src_ng.shape == tgt_ng.shape and (
-            (src_g is None and tgt_g is None) or (src_g is not None and tgt_g is not None and src_g.shape == tgt_g.shape)
-        )
-        if not (self.stack_frames and same):
+        if not self._stackable(src_ng, src_g, tgt_ng, tgt_g):
             return self.encode(src_ng, src_g), self.encode(tgt_ng, tgt_g)
         B = src_ng.shape[0]
-        ng = torch.cat([src_ng, tgt_ng])
-        g = None if src_g is None else torch.cat([src_g, tgt_g])
-        if not self._batch_statistics():
+        if plan is None and not self._batch_statistics():
+            ng = torch.cat([src_ng, tgt_ng])
+            g = None if src_g is None else torch.cat([src_g, tgt_g])
             both = self.encode(ng, g)
             return (Encoded(both.xyz[:B], both.features[:B]), Encoded(both.xyz[B:], both.features[B:]))
-        sel = self.select(ng, g)
+        if plan is None:
+            ng = torch.cat([src_ng, tgt_ng])
+            sel = self.select(ng, None if src_g is None else torch.cat([src_g, tgt_g]))
+        else:
+            sel = plan.encoder
         halves = [{k: (c[part], i[part]) for k, (c, i) in sel.items()} for part in (slice(0, B), slice(B, None))]
         return self.encode(src_ng, src_g, halves[0]), self.encode(tgt_ng, tgt_g, halves[1])
 
@@ -132,12 +169,15 @@ class OdometryNet(nn.Module):
         target_nonground: torch.Tensor,
         target_ground: torch.Tensor | None,
         return_features: bool = False,
+        plan: Plan | None = None,
     ):
         """``(rotation (B, 3|9), translation (B, 3))``; with ``return_features`` also a dict
-        ``{"PREF": (source Encoded, target Encoded), "POSF": (B, P, C), "FCLF": (B, flat)}``."""
-        src, tgt = self._encode_both(source_nonground, source_ground, target_nonground, target_ground)
-        embedded = self.flow(src.xyz, src.features, tgt.xyz, tgt.features)
-        _, reduced = self.post(src.xyz, embedded)
+        ``{"PREF": (source Encoded, target Encoded), "POSF": (B, P, C), "FCLF": (B, flat)}``.
+        ``plan``: :meth:`plan` of these clouds, computed beforehand (the same result, without
+        selecting indices here)."""
+        src, tgt = self._encode_both(source_nonground, source_ground, target_nonground, target_ground, plan)
+        embedded = self.flow(src.xyz, src.features, tgt.xyz, tgt.features, None if plan is None else plan.flow)
+        _, reduced = self.post(src.xyz, embedded, selection=None if plan is None else plan.post)
         flat = reduced.flatten(1)
         x = self.dropout(flat)
         rotation, translation = self.rotation_head(x), self.translation_head(x)

@@ -17,7 +17,8 @@ from __future__ import annotations
 import contextlib
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -88,8 +89,46 @@ def _summary_row(history: list[dict], best_epoch: int | None) -> dict:
     return dict(rows[0]) if rows else {}
 
 
+def planner_of(net: torch.nn.Module, device: torch.device) -> Callable | None:
+    """The function computing a batch's :class:`~kittiodom.estimators.deep.model.Plan` from its
+    prepared ``(idx, prior, clouds)`` for ``net`` (an :class:`OdometryNet`, or DDP around one),
+    or None where planning ahead gains nothing: on CUDA the selection runs on the GPU, in the
+    step's own stream."""
+    if device.type != "cpu":
+        return None
+    module = getattr(net, "module", net)
+    return lambda item: module.plan(*item[2])
+
+
+def planned(items: Iterable, planner: Callable | None) -> Iterator[tuple[Any, Any]]:
+    """``(item, plan)`` for each of ``items`` in order, ``planner(item)`` (or None without a
+    planner) computed in a background thread one item ahead: the next batch's index selection
+    (KD-trees, FPS) runs while this batch's step does, on another core. The items are drawn in
+    the same order as without planning, so random draws made while preparing them are the same."""
+    if planner is None:
+        for item in items:
+            yield item, None
+        return
+    with ThreadPoolExecutor(1, thread_name_prefix="kittiodom-plan") as pool:
+        it = iter(items)
+        current = next(it, _END)
+        future = pool.submit(planner, current) if current is not _END else None
+        while current is not _END:
+            following = next(it, _END)
+            ahead = pool.submit(planner, following) if following is not _END else None
+            yield current, future.result()
+            current, future = following, ahead
+
+
+_END = object()
+
+
 class Trainer:
     """Trains all iterations of one run folder (see the module docstring)."""
+
+    plan_ahead = True
+    """Compute each batch's index selection one batch ahead in a background thread (CPU); the
+    weights are bit-identical either way (tested)."""
 
     def __init__(
         self,
@@ -430,17 +469,22 @@ class Trainer:
         total_loss = total_error = 0.0
         count = 0
         bar = progress(loader, desc, unit="batch") if self.show_progress else loader
-        for batch in bar:
-            idx = batch["index"].numpy()
-            prior = priors[idx]
-            if motions is not None:
-                rng, std, scale = motions
-                prior = self.replicas.motions(rng, len(idx), std, scale) @ prior
-            clouds = batch_clouds(batch, self.device, prior)
+
+        def prepared():
+            for batch in bar:
+                idx = batch["index"].numpy()
+                prior = priors[idx]
+                if motions is not None:
+                    rng, std, scale = motions
+                    prior = self.replicas.motions(rng, len(idx), std, scale) @ prior
+                yield idx, prior, batch_clouds(batch, self.device, prior)
+
+        planner = planner_of(net, self.device) if self.plan_ahead else None
+        for (idx, prior, clouds), plan in planned(prepared(), planner):
             target = residual(labels[idx], [prior])
             rot_t, trans_t = (torch.from_numpy(a).float().to(self.device) for a in codec.encode(target))
             with torch.autocast(device_type=self.device.type, dtype=torch.float16, enabled=use_amp):
-                rot, trans = net(*clouds)
+                rot, trans = net(*clouds, plan=plan)
             rank = codec.displacement(rot, trans, rot_t, trans_t) if self.config.ohem_rank == "displacement" else None
             loss, error = self.replicas.loss(criterion, rot, trans, rot_t, trans_t, keep, rank)
             if not bool(torch.isfinite(loss)):
