@@ -47,25 +47,19 @@ from kittiodom.estimators.deep.train_common import (
     tensorboard,
     write_metrics,
 )
+from kittiodom.estimators.deep.validation import drift, yaw_errors
 from kittiodom.labels import relative_errors, residual
 from kittiodom.progress import progress
 from kittiodom.provenance import header
 from kittiodom.shards import same_content
-from kittiodom.transforms import to_vector
 
 PROVENANCE_KIND = "kittiodom-train"
 """The ``kind`` of a training run's provenance header (``run.json``)."""
 
 
-BEST_BY = {"loss": "val_error", "rre": "val_rre_mean", "rte": "val_rte_mean", "displacement": "val_displacement_mean"}
+BEST_BY = {"loss": "val_error", "rre": "val_rre_mean", "rte": "val_rte_mean", "displacement": "val_displacement_mean",
+           "drift": "val_t_rel"}
 """``TrainConfig.best_by`` → the validation column (:data:`METRIC_FIELDS`) whose lowest value picks ``best.pt``."""
-
-
-def _yaw_errors(T_gt: np.ndarray, T_est: np.ndarray) -> np.ndarray:
-    """Absolute yaw errors (°) of estimated velodyne-frame labels (B, 4, 4): the difference of the
-    rotations about z (``gamma`` of :func:`~kittiodom.transforms.to_vector`), wrapped to ±180°."""
-    d = to_vector(T_est)[:, 2] - to_vector(T_gt)[:, 2]
-    return np.abs(np.degrees(np.angle(np.exp(1j * d))))
 
 
 def chain_priors(
@@ -168,6 +162,11 @@ class Trainer:
                     f"--val-shards are sampled as {self.val.sampling} but --shards as {self.ds.sampling}",
                     Path(val_shards) / MANIFEST,
                 )
+        if config.best_by == "drift" and self.val is not None:
+            labels = self.val.labels
+            if drift(self.val.pair_table, labels, labels)[1] == 0:
+                raise InputError("--param best_by=drift needs validation pairs that chain over 100 m at least "
+                                 "(consecutive frames of one sequence); pick best_by=rre or rte", val_shards)
         self.shards_path = str(shards)  # as the user gave them: a run folder records no machine's absolute paths
         self.val_path = str(val_shards) if val_shards is not None else None
         self.stop_after = stop_after
@@ -508,7 +507,7 @@ class Trainer:
     @torch.no_grad()
     def _validate(self, net, chain: Chain, codec, val_set, priors, k: int) -> dict:
         net.eval()
-        errors, rte, rre, yaw = [], [], [], []
+        errors, rte, rre, yaw, estimates = [], [], [], [], []
         labels = self.val.labels
         for batch in data_loader(val_set, self.config.batch_size, None, self.config.num_workers):
             idx = batch["index"].numpy()
@@ -520,14 +519,17 @@ class Trainer:
             t_err, r_err = relative_errors(labels[idx], estimate)
             rte.append(t_err)
             rre.append(r_err)
-            yaw.append(_yaw_errors(labels[idx], estimate))
+            yaw.append(yaw_errors(labels[idx], estimate))
+            estimates.append(estimate)
         rte_a, rre_a = np.concatenate(rte), np.concatenate(rre)
+        t_rel, _ = drift(self.val.pair_table, labels, np.concatenate(estimates))
         return {
             "val_error": float(np.concatenate(errors).mean()),
             "val_rte_mean": float(rte_a.mean()), "val_rte_rmse": float(np.sqrt((rte_a**2).mean())),
             "val_rre_mean": float(rre_a.mean()), "val_rre_rmse": float(np.sqrt((rre_a**2).mean())),
             "val_yaw_mean": float(np.concatenate(yaw).mean()),
             "val_displacement_mean": float((rte_a + LEVER_ARM * np.radians(rre_a)).mean()),
+            "val_t_rel": t_rel,
         }
 
 
