@@ -109,8 +109,8 @@ def test_ohem_keeps_the_examples_ranked_highest():
 
 
 def test_validation_drift_chains_consecutive_pairs_and_equals_the_devkit():
-    from kittiodom.eval.drift import segment_errors
     from kittiodom.estimators.deep.validation import drift, yaw_errors
+    from kittiodom.eval.drift import segment_errors
     from kittiodom.labels import frame_to_frame
 
     rng = np.random.default_rng(0)
