@@ -108,38 +108,14 @@ def test_ohem_keeps_the_examples_ranked_highest():
     assert float(by_rank) == pytest.approx(float(per[[1, 2]].mean()))
 
 
-def test_validation_drift_chains_consecutive_pairs_and_equals_the_devkit():
-    from kittiodom.estimators.deep.validation import drift, yaw_errors
-    from kittiodom.eval.drift import segment_errors
-    from kittiodom.labels import frame_to_frame
+def test_yaw_error_is_the_wrapped_difference_of_the_rotations_about_z():
+    from kittiodom.estimators.deep.validation import yaw_errors
 
-    rng = np.random.default_rng(0)
-    steps = from_vector(np.column_stack([np.zeros((400, 2)), rng.normal(0, 0.01, 400), np.full(400, 1.0),
-                                         np.zeros((400, 2))]))
-    Q = np.empty((401, 4, 4))
-    Q[0] = np.eye(4)
-    for i, s in enumerate(steps):
-        Q[i + 1] = Q[i] @ s
-    T = frame_to_frame(Q)
-    noisy = T @ from_vector(np.column_stack([np.zeros((400, 2)), rng.normal(0, 0.002, 400), np.zeros((400, 3))]))
-    table = {"sequence": np.array(["00"] * 400), "source_frame": np.arange(400), "target_frame": np.arange(1, 401)}
-    t_rel, n = drift(table, T, noisy)
-    from kittiodom.labels import integrate
-    assert n > 0 and t_rel == pytest.approx(segment_errors(integrate(T), integrate(noisy)).t_rel_pct, rel=1e-12)
-    assert drift(table, T, T)[0] == pytest.approx(0.0, abs=1e-9)
-    # two sequences are two trajectories; shuffled (non-consecutive) pairs give no segment
-    split = {**table, "sequence": np.array(["00"] * 200 + ["01"] * 200)}
-    assert drift(split, T, noisy)[1] < n
-    shuffled = {k: v[rng.permutation(400)] for k, v in table.items()}
-    assert drift(shuffled, T, noisy) == (pytest.approx(float("nan"), nan_ok=True), 0)
-    assert yaw_errors(T[:1], from_vector(np.array([[0, 0, np.radians(179.0) + to_yaw(T[0]), 1, 0, 0]])))[0] \
-        == pytest.approx(179.0)
-
-
-def to_yaw(T):
-    from kittiodom.transforms import to_vector
-
-    return to_vector(T)[2]
+    truth = from_vector(np.array([[0.01, 0.0, math.radians(179.5), 1.0, 0.0, 0.0]]))
+    wrong = from_vector(np.array([[0.01, 0.0, math.radians(-179.5), 1.0, 0.0, 0.0]]))
+    tilted = from_vector(np.array([[0.01, 0.05, math.radians(179.5), 1.0, 0.0, 0.0]]))
+    assert yaw_errors(truth, wrong)[0] == pytest.approx(1.0)
+    assert yaw_errors(truth, tilted)[0] == pytest.approx(0.0, abs=1e-9)
 
 
 def _metrics(run):
@@ -147,19 +123,12 @@ def _metrics(run):
         return list(csv.DictReader(f))
 
 
-@pytest.fixture(scope="module")
-def drive(tmp_path_factory):
-    """130 frames, about 130 m: validation pairs with devkit segments."""
-    return make_shards(tmp_path_factory.mktemp("cond") / "drive", frames=130, nonground=384, ground=128, seed=3)
-
-
 @pytest.mark.parametrize("best_by, column", [("rre", "val_rre_mean"), ("displacement", "val_displacement_mean"),
-                                             ("loss", "val_error"), ("drift", "val_t_rel")])
-def test_best_checkpoint_is_the_epoch_lowest_in_the_chosen_validation_figure(shards, drive, tmp_path, best_by,
-                                                                              column):
+                                             ("loss", "val_error")])
+def test_best_checkpoint_is_the_epoch_lowest_in_the_chosen_validation_figure(shards, tmp_path, best_by, column):
     cfg = train_config("tiny", epochs=4, iterations=1, lr=3e-3, batch_size=4, best_by=best_by,
                        ohem_rank="displacement")
-    summary = train(shards, tmp_path / "run", cfg, val_shards=drive, show_progress=False)
+    summary = train(shards, tmp_path / "run", cfg, val_shards=shards, show_progress=False)
     rows = _metrics(tmp_path / "run")
     values = [float(r[column]) for r in rows]
     best = int(np.argmin(values)) + 1
@@ -168,7 +137,6 @@ def test_best_checkpoint_is_the_epoch_lowest_in_the_chosen_validation_figure(sha
     for r in rows:  # the columns are what they say: displacement from RTE and RRE, yaw below RRE-ish bounds
         assert float(r["val_displacement_mean"]) >= float(r["val_rte_mean"])
         assert 0.0 <= float(r["val_yaw_mean"]) <= 180.0
-        assert float(r["val_t_rel"]) > 0.0  # the 130 m drive holds devkit segments
 
 
 def test_cli_model_params_train_record_and_reload(shards, tmp_path, capsys):
@@ -188,8 +156,7 @@ def test_cli_model_params_train_record_and_reload(shards, tmp_path, capsys):
     assert "grouping" in capsys.readouterr().err
     for bad, words in ((["--model-param", "grouping=radius"], "grouping"),
                        (["--model-param", "colour=red"], "colour"),
-                       (["--param", "best_by=height"], "best_by"),
-                       (["--param", "best_by=drift", "--val-shards", str(shards)], "100 m")):
+                       (["--param", "best_by=drift"], "best_by")):
         assert main(["train", "--shards", str(shards), "--out", str(tmp_path / "bad"), "--preset", "tiny"] + bad) == 2
         err = capsys.readouterr().err
         assert words in err and "Traceback" not in err and len(err.strip().splitlines()) == 1

@@ -241,12 +241,12 @@ class TrainConfig:
     in normalized label units) or ``displacement`` (its error in metres at a point
     :data:`~kittiodom.estimators.deep.loss.LEVER_ARM` away, ``LEVER_ARM·|Δθ| + |Δt|``, so that the
     kept half is the one worst in what the drift measures)."""
-    best_by: Literal["loss", "rre", "rte", "displacement", "drift"] = "loss"
+    best_by: Literal["loss", "rre", "rte", "displacement"] = "loss"
     """The validation figure that picks each iteration's ``best.pt``: ``loss`` (the normalized error
     ``‖Δrotation‖ + ‖Δtranslation‖``, the loss's own units), ``rre`` (mean rotation error, °, which
-    yaw dominates), ``rte`` (mean translation error, m), ``displacement`` (mean
-    ``LEVER_ARM·RRE + RTE``, m) or ``drift`` (the devkit t_rel of the chained validation pairs,
-    which needs 100 m of consecutive pairs). Without validation shards: the training error."""
+    yaw dominates, and with it the drift), ``rte`` (mean translation error, m) or
+    ``displacement`` (mean ``LEVER_ARM·RRE + RTE``, m). Without validation shards: the training
+    error."""
     normalization: Literal["component", "shared"] = "component"
     """Label scaling: ``component`` divides each of the six numbers by its own standard deviation
     (the paper's reading); ``shared`` uses one for the three angles and one for the three

@@ -38,13 +38,11 @@ LAST_CHECKPOINT = "last.pt"
 METRICS_FILE = "metrics.csv"
 METRIC_FIELDS = (
     "epoch", "train_loss", "train_error", "val_error", "val_rte_mean", "val_rte_rmse", "val_rre_mean",
-    "val_rre_rmse", "val_yaw_mean", "val_displacement_mean", "val_t_rel", "lr", "ohem_fraction", "w", "seconds",
+    "val_rre_rmse", "val_yaw_mean", "val_displacement_mean", "lr", "ohem_fraction", "w", "seconds",
 )
 """The columns of a training iteration's ``metrics.csv``, in order (validation errors in m / degrees;
 ``val_yaw_mean`` the mean absolute yaw error, °; ``val_displacement_mean`` the mean
-``LEVER_ARM·RRE + RTE``, m; ``val_t_rel`` the devkit drift of the chained validation pairs, %,
-NaN without 100 m of consecutive pairs; all three empty in the rows of runs trained before
-they were recorded)."""
+``LEVER_ARM·RRE + RTE``, m; both empty in the rows of runs trained before they were recorded)."""
 TEMPORAL_SUMMARY = "temporal.json"
 TEMPORAL_METRIC_FIELDS = ("epoch", "train_loss", "train_error", "val_error", "val_rte_mean", "val_rre_mean", "lr",
                           "ohem_fraction", "seconds")

@@ -47,7 +47,7 @@ from kittiodom.estimators.deep.train_common import (
     tensorboard,
     write_metrics,
 )
-from kittiodom.estimators.deep.validation import drift, yaw_errors
+from kittiodom.estimators.deep.validation import yaw_errors
 from kittiodom.labels import relative_errors, residual
 from kittiodom.progress import progress
 from kittiodom.provenance import header
@@ -57,8 +57,7 @@ PROVENANCE_KIND = "kittiodom-train"
 """The ``kind`` of a training run's provenance header (``run.json``)."""
 
 
-BEST_BY = {"loss": "val_error", "rre": "val_rre_mean", "rte": "val_rte_mean", "displacement": "val_displacement_mean",
-           "drift": "val_t_rel"}
+BEST_BY = {"loss": "val_error", "rre": "val_rre_mean", "rte": "val_rte_mean", "displacement": "val_displacement_mean"}
 """``TrainConfig.best_by`` → the validation column (:data:`METRIC_FIELDS`) whose lowest value picks ``best.pt``."""
 
 
@@ -162,11 +161,6 @@ class Trainer:
                     f"--val-shards are sampled as {self.val.sampling} but --shards as {self.ds.sampling}",
                     Path(val_shards) / MANIFEST,
                 )
-        if config.best_by == "drift" and self.val is not None:
-            labels = self.val.labels
-            if drift(self.val.pair_table, labels, labels)[1] == 0:
-                raise InputError("--param best_by=drift needs validation pairs that chain over 100 m at least "
-                                 "(consecutive frames of one sequence); pick best_by=rre or rte", val_shards)
         self.shards_path = str(shards)  # as the user gave them: a run folder records no machine's absolute paths
         self.val_path = str(val_shards) if val_shards is not None else None
         self.stop_after = stop_after
@@ -507,7 +501,7 @@ class Trainer:
     @torch.no_grad()
     def _validate(self, net, chain: Chain, codec, val_set, priors, k: int) -> dict:
         net.eval()
-        errors, rte, rre, yaw, estimates = [], [], [], [], []
+        errors, rte, rre, yaw = [], [], [], []
         labels = self.val.labels
         for batch in data_loader(val_set, self.config.batch_size, None, self.config.num_workers):
             idx = batch["index"].numpy()
@@ -520,16 +514,13 @@ class Trainer:
             rte.append(t_err)
             rre.append(r_err)
             yaw.append(yaw_errors(labels[idx], estimate))
-            estimates.append(estimate)
         rte_a, rre_a = np.concatenate(rte), np.concatenate(rre)
-        t_rel, _ = drift(self.val.pair_table, labels, np.concatenate(estimates))
         return {
             "val_error": float(np.concatenate(errors).mean()),
             "val_rte_mean": float(rte_a.mean()), "val_rte_rmse": float(np.sqrt((rte_a**2).mean())),
             "val_rre_mean": float(rre_a.mean()), "val_rre_rmse": float(np.sqrt((rre_a**2).mean())),
             "val_yaw_mean": float(np.concatenate(yaw).mean()),
             "val_displacement_mean": float((rte_a + LEVER_ARM * np.radians(rre_a)).mean()),
-            "val_t_rel": t_rel,
         }
 
 
