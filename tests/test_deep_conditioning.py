@@ -1,5 +1,5 @@
-"""The conditioning settings the paper leaves open (docs/deep.md, conditioning): kNN grouping,
-geometry at unit scale, OHEM ranked by displacement, the checkpoint picked by a validation figure."""
+"""Settings the paper leaves open (docs/deep.md, conditioning): kNN grouping, the checkpoint
+picked by a validation figure, the validation's yaw error."""
 
 import csv
 import json
@@ -15,8 +15,7 @@ from test_deep_shards_fixture import make_shards  # noqa: E402
 from kittiodom.app.cli import main  # noqa: E402
 from kittiodom.estimators.deep import checkpoint as ckpt  # noqa: E402
 from kittiodom.estimators.deep import layers  # noqa: E402
-from kittiodom.estimators.deep.config import POSITION_SCALE, ModelConfig, preset, train_config  # noqa: E402
-from kittiodom.estimators.deep.loss import LEVER_ARM, LabelCodec, LabelStats, UncertaintyLoss  # noqa: E402
+from kittiodom.estimators.deep.config import ModelConfig, preset, train_config  # noqa: E402
 from kittiodom.estimators.deep.model import OdometryNet  # noqa: E402
 from kittiodom.estimators.deep.train import train  # noqa: E402
 from kittiodom.transforms import from_vector  # noqa: E402
@@ -49,63 +48,13 @@ def test_knn_grouping_takes_the_nearest_distinct_points_where_a_ball_repeats_its
         layers.SetAbstraction(64, 0.5, 8, 0, (8,), grouping="radius")
 
 
-def test_scaled_offsets_equal_metres_with_the_weights_scaled():
-    """Dividing the offsets by s is the same network as metres with the offset weights divided by s."""
-    xyz, feats = _sparse_cloud(), torch.randn(1, 400, 5)
-    metres = layers.SetAbstraction(32, 4.0, 8, 5, (8, 6)).eval()
-    scaled = layers.SetAbstraction(32, 4.0, 8, 5, (8, 6), offset_scale=4.0).eval()
-    scaled.load_state_dict(metres.state_dict())
-    with torch.no_grad():
-        scaled.mlp.first.weight[:, :3] *= 4.0
-        a, b = metres(xyz, feats)[1], scaled(xyz, feats)[1]
-    torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
-    # the flow embedding: offsets by the radius, positions by POSITION_SCALE
-    x2 = xyz + 0.3
-    f1, f2 = torch.randn(1, 400, 6), torch.randn(1, 400, 6)
-    fm = layers.FlowEmbedding(8, 6, (16, 12)).eval()
-    fs = layers.FlowEmbedding(8, 6, (16, 12), offset_scale=2.0, position_scale=POSITION_SCALE).eval()
-    fs.load_state_dict(fm.state_dict())
-    with torch.no_grad():
-        fs.mlp.first.weight[:, :3] *= 2.0
-        fs.mlp.first.weight[:, -3:] *= POSITION_SCALE
-        torch.testing.assert_close(fm(xyz, f1, x2, f2), fs(xyz, f1, x2, f2), rtol=1e-4, atol=1e-4)
-
-
-def test_model_settings_reach_every_layer_and_old_configurations_read_as_the_paper():
-    cfg = ModelConfig.from_dict({**preset("small").to_dict(), "grouping": "knn", "scaled_geometry": "true"})
-    net = OdometryNet(cfg)
-    for sa in (net.ground, net.sa1, net.sa2, net.post):
-        assert sa.grouping == "knn" and sa.offset_scale == sa.radius
-    assert net.flow.offset_scale == cfg.nonground2.radius and net.flow.position_scale == POSITION_SCALE
+def test_grouping_reaches_every_set_abstraction_and_old_configurations_read_as_the_paper():
+    net = OdometryNet(ModelConfig.from_dict({**preset("small").to_dict(), "grouping": "knn"}))
+    assert all(sa.grouping == "knn" for sa in (net.ground, net.sa1, net.sa2, net.post))
     old = preset("small").to_dict()
-    del old["grouping"], old["scaled_geometry"]  # a checkpoint saved before the settings existed
+    del old["grouping"]  # a checkpoint saved before the setting existed
     paper = OdometryNet(ModelConfig.from_dict(old))
-    assert paper.sa1.grouping == "ball" and paper.sa1.offset_scale == 1.0 and paper.flow.position_scale == 1.0
-
-
-def test_displacement_is_metres_at_the_lever_arm_for_both_label_encodings():
-    stats = LabelStats(np.zeros(6), np.array([0.002, 0.002, 0.02, 0.3, 0.01, 0.01]))
-    truth = from_vector(np.array([[0.0, 0.0, 0.01, 1.0, 0.0, 0.0]]))
-    wrong = from_vector(np.array([[0.0, 0.0, 0.01 + math.radians(0.3), 1.05, 0.0, 0.0]]))
-    expected = LEVER_ARM * math.radians(0.3) + 0.05  # 0.131 m + 0.05 m
-    for kind in ("euler", "tmat"):
-        codec = LabelCodec(kind, stats)
-        (r, t), (rt, tt) = codec.encode(wrong), codec.encode(truth)
-        got = codec.displacement(*(torch.from_numpy(a) for a in (r, t, rt, tt)))
-        assert float(got[0]) == pytest.approx(expected, rel=2e-3), kind
-
-
-def test_ohem_keeps_the_examples_ranked_highest():
-    crit = UncertaintyLoss("comp").requires_grad_(False)
-    rot = torch.tensor([[3.0, 0, 0], [0.1, 0, 0], [0.2, 0, 0], [0.0, 0, 0]])
-    trans = torch.tensor([[0.0, 0, 0], [0.0, 0, 0], [0.0, 0, 0], [2.0, 0, 0]])
-    zero = torch.zeros(4, 3)
-    per, _ = crit.per_example(rot, trans, zero, zero)
-    by_loss, _ = crit(rot, trans, zero, zero, 0.5)
-    assert float(by_loss) == pytest.approx(float(per[[0, 3]].mean()))
-    rank = torch.tensor([0.0, 5.0, 4.0, 0.0])  # e.g. the examples worst in metres, not in normalized units
-    by_rank, _ = crit(rot, trans, zero, zero, 0.5, rank)
-    assert float(by_rank) == pytest.approx(float(per[[1, 2]].mean()))
+    assert all(sa.grouping == "ball" for sa in (paper.ground, paper.sa1, paper.sa2, paper.post))
 
 
 def test_yaw_error_is_the_wrapped_difference_of_the_rotations_about_z():
@@ -126,8 +75,7 @@ def _metrics(run):
 @pytest.mark.parametrize("best_by, column", [("rre", "val_rre_mean"), ("displacement", "val_displacement_mean"),
                                              ("loss", "val_error")])
 def test_best_checkpoint_is_the_epoch_lowest_in_the_chosen_validation_figure(shards, tmp_path, best_by, column):
-    cfg = train_config("tiny", epochs=4, iterations=1, lr=3e-3, batch_size=4, best_by=best_by,
-                       ohem_rank="displacement")
+    cfg = train_config("tiny", epochs=4, iterations=1, lr=3e-3, batch_size=4, best_by=best_by)
     summary = train(shards, tmp_path / "run", cfg, val_shards=shards, show_progress=False)
     rows = _metrics(tmp_path / "run")
     values = [float(r[column]) for r in rows]
@@ -142,20 +90,22 @@ def test_best_checkpoint_is_the_epoch_lowest_in_the_chosen_validation_figure(sha
 def test_cli_model_params_train_record_and_reload(shards, tmp_path, capsys):
     out = tmp_path / "run"
     args = ["train", "--shards", str(shards), "--out", str(out), "--preset", "tiny", "--iterations", "1",
-            "--epochs", "1", "--model-param", "grouping=knn", "--model-param", "scaled_geometry=true",
-            "--param", "ohem_rank=displacement", "--param", "best_by=rre"]
+            "--epochs", "1", "--model-param", "grouping=knn", "--model-param", "keep_prob=0.8",
+            "--param", "best_by=rre"]
     assert main(args) == 0
     run = json.loads((out / "run.json").read_text())
-    assert run["model_config"]["grouping"] == "knn" and run["model_config"]["scaled_geometry"] is True
-    assert run["train_config"]["ohem_rank"] == "displacement" and run["train_config"]["best_by"] == "rre"
+    assert run["model_config"]["grouping"] == "knn" and run["model_config"]["keep_prob"] == 0.8
+    assert run["train_config"]["best_by"] == "rre"
     net, _ = ckpt.build_model(ckpt.load(out / "iter_1" / "best.pt"))
-    assert net.sa1.grouping == "knn" and net.flow.position_scale == POSITION_SCALE
+    assert net.sa1.grouping == "knn" and net.dropout.p == pytest.approx(0.2)
     # a resume with other model settings is refused
     other = [a if a != "grouping=knn" else "grouping=ball" for a in args]
     assert main(other + ["--resume"]) == 2
     assert "grouping" in capsys.readouterr().err
     for bad, words in ((["--model-param", "grouping=radius"], "grouping"),
                        (["--model-param", "colour=red"], "colour"),
+                       (["--model-param", "scaled_geometry=true"], "scaled_geometry"),
+                       (["--param", "ohem_rank=displacement"], "ohem_rank"),
                        (["--param", "best_by=drift"], "best_by")):
         assert main(["train", "--shards", str(shards), "--out", str(tmp_path / "bad"), "--preset", "tiny"] + bad) == 2
         err = capsys.readouterr().err

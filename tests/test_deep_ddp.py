@@ -42,19 +42,16 @@ def torchrun(args: list[str], cwd: Path, timeout: int = 300) -> subprocess.Compl
     return proc
 
 
-@pytest.mark.parametrize("ohem_rank", ["loss", "displacement"])
-def test_two_processes_match_one_with_the_double_batch_and_resume_exactly(shards, tmp_path, ohem_rank):
+def test_two_processes_match_one_with_the_double_batch_and_resume_exactly(shards, tmp_path):
     """2 ranks × batch 2 with --sync-bn, no dropout: after 4 steps (2 epochs) the weights equal one
-    process's with batch 4 to float rounding; an interrupted 2-rank run resumes bit for bit. OHEM
-    keeps the same examples of the global batch whether it ranks them by loss or by displacement."""
-    config = {**CONFIG, "ohem_rank": ohem_rank}
-    spec = {"shards": str(shards), "config": {**config, "batch_size": 2}, "keep_prob": 1.0,
+    process's with batch 4 to float rounding; an interrupted 2-rank run resumes bit for bit."""
+    spec = {"shards": str(shards), "config": {**CONFIG, "batch_size": 2}, "keep_prob": 1.0,
             "runs": [{"out": str(tmp_path / "ddp")},
                      {"out": str(tmp_path / "part"), "stop_after": 1},
                      {"out": str(tmp_path / "part"), "resume": True}]}
     torchrun([str(HERE / "ddp_job.py"), json.dumps(spec)], tmp_path)
     model = dataclasses.replace(preset("tiny"), keep_prob=1.0)
-    train(shards, tmp_path / "one", train_config("tiny", **config, batch_size=4), model_config=model,
+    train(shards, tmp_path / "one", train_config("tiny", **CONFIG, batch_size=4), model_config=model,
           show_progress=False)
     one = ckpt.load(tmp_path / "one" / "iter_1" / "last.pt")
     ddp = ckpt.load(tmp_path / "ddp" / "iter_1" / "last.pt")

@@ -27,11 +27,6 @@ GROUP_SIZE = 32
 """Points per ball-query group; the paper does not say, PointNet++ uses 32."""
 
 
-POSITION_SCALE = 50.0
-"""Metres: with ``scaled_geometry`` the flow embedding's positions are divided by this (the crop's
-half-width, so that they fall in [−1, 1])."""
-
-
 PresetName = Literal["paper", "4k2k", "6k", "small", "tiny"]
 """The model presets (:data:`PRESETS`)."""
 
@@ -72,14 +67,8 @@ class ModelConfig:
     grouping: Literal["ball", "knn"] = "ball"
     """How every set abstraction groups points around its centres: ``ball`` (the first ``nsample``
     points within the radius, PointNet++; a sparse ball repeats its first member) or ``knn`` (the
-    ``nsample`` nearest points, as many distinct ones at any density; the radius then only sets the
-    offsets' scale under ``scaled_geometry``). Not in the paper: ``docs/deep.md``, conditioning."""
-    scaled_geometry: bool = False
-    """Geometry at unit scale in the first layers: set-abstraction offsets divided by their radius,
-    the flow embedding's offsets by the embedding level's radius (``nonground2.radius``) and its
-    positions by :data:`POSITION_SCALE`. False (the paper): metres, up to ±50 m beside features
-    of order 1. Not in the paper: ``docs/deep.md``, conditioning."""
-
+    ``nsample`` nearest points, as many distinct ones at any density; the radius is then unused).
+    Not in the paper: ``docs/deep.md``, conditioning."""
     def __post_init__(self) -> None:
         if self.ground is not None and self.ground.mlp[-1] != self.nonground2.mlp[-1]:
             raise ValueError("ground and non-ground branches must end with the same width to be concatenated")
@@ -236,11 +225,6 @@ class TrainConfig:
     """``comp`` (one learned weight for rotation, one for translation) or ``indiv`` (one per output)."""
     labels: Literal["euler", "tmat"] = "euler"
     """``euler`` (normalized [α, β, γ, tx, ty, tz]) or ``tmat`` (the 12 numbers of the 3x4 matrix)."""
-    ohem_rank: Literal["loss", "displacement"] = "loss"
-    """What OHEM ranks the examples of a batch by: ``loss`` (the paper: each example's weighted loss
-    in normalized label units) or ``displacement`` (its error in metres at a point
-    :data:`~kittiodom.estimators.deep.loss.LEVER_ARM` away, ``LEVER_ARM·|Δθ| + |Δt|``, so that the
-    kept half is the one worst in what the drift measures)."""
     best_by: Literal["loss", "rre", "rte", "displacement"] = "loss"
     """The validation figure that picks each iteration's ``best.pt``: ``loss`` (the normalized error
     ``‖Δrotation‖ + ‖Δtranslation‖``, the loss's own units), ``rre`` (mean rotation error, °, which

@@ -152,22 +152,19 @@ class Ddp:
 
         return random_motions(rng, n * self.world, std, scale)[self.rank :: self.world]
 
-    def loss(self, criterion, rot, trans, rot_t, trans_t, keep: float,
-             rank: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def loss(self, criterion, rot, trans, rot_t, trans_t, keep: float) -> tuple[torch.Tensor, torch.Tensor]:
         """``(loss, error)`` of this rank such that DDP's gradient average is the gradient of the
-        global batch's OHEM loss: the ``ceil(keep · N)`` hardest of all N examples (by loss, or
-        by ``rank`` when given)."""
+        global batch's OHEM loss: the ``ceil(keep · N)`` hardest of all N examples."""
         import torch.distributed as dist
 
         per, error = criterion.per_example(rot, trans, rot_t, trans_t)
-        score = (per if rank is None else rank).detach().float().contiguous()
-        gathered = [torch.empty_like(score) for _ in range(self.world)]
-        dist.all_gather(gathered, score)
+        gathered = [torch.empty_like(per) for _ in range(self.world)]
+        dist.all_gather(gathered, per.detach().contiguous())
         every = torch.cat(gathered)
         k = max(1, math.ceil(keep * len(every) - 1e-9))
         if k < len(every):
             threshold = every.topk(k).values[-1]
-            per = per * (score >= threshold)
+            per = per * (per.detach() >= threshold)
         return per.sum() * (self.world / k), error.mean()
 
     def after_backward(self, criterion: nn.Module) -> None:
@@ -252,9 +249,8 @@ class Single:
 
         return random_motions(rng, n, std, scale)
 
-    def loss(self, criterion, rot, trans, rot_t, trans_t, keep: float,
-             rank: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        return criterion(rot, trans, rot_t, trans_t, keep, rank)
+    def loss(self, criterion, rot, trans, rot_t, trans_t, keep: float) -> tuple[torch.Tensor, torch.Tensor]:
+        return criterion(rot, trans, rot_t, trans_t, keep)
 
     def after_backward(self, criterion: nn.Module) -> None:
         pass

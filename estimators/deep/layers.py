@@ -142,22 +142,21 @@ class SetAbstraction(nn.Module):
 
     Input: ``xyz`` (B, N, 3) and optional ``features`` (B, N, C). Output: the ``npoint`` centres
     (B, npoint, 3) and their features (B, npoint, mlp[-1]). Each group member is described by
-    its offset from the centre in metres divided by ``offset_scale`` (1: metres, the paper),
-    followed by its input features. ``grouping``: ``ball`` (ball query of ``radius``) or ``knn``
-    (the ``nsample`` nearest points).
+    its offset from the centre in metres, followed by its input features. ``grouping``: ``ball``
+    (ball query of ``radius``) or ``knn`` (the ``nsample`` nearest points).
     """
 
     GROUPINGS = ("ball", "knn")
 
     def __init__(
         self, npoint: int, radius: float, nsample: int, in_channels: int, mlp: tuple[int, ...],
-        grouping: str = "ball", offset_scale: float = 1.0,
+        grouping: str = "ball",
     ):
         super().__init__()
         if grouping not in self.GROUPINGS:
             raise ValueError(f"set abstraction grouping must be one of {self.GROUPINGS}, not {grouping!r}")
         self.npoint, self.radius, self.nsample = npoint, radius, nsample
-        self.grouping, self.offset_scale = grouping, float(offset_scale)
+        self.grouping = grouping
         self.in_channels = in_channels
         self.mlp = shared_mlp(in_channels + 3, mlp)
         self.out_channels = mlp[-1]
@@ -191,8 +190,6 @@ class SetAbstraction(nn.Module):
         S, K = self.npoint, self.nsample
         flat = flat_index(group, N)
         offsets = (gather_rows(xyz, flat).view(B, S, K, 3) - centres.unsqueeze(2)).view(-1, 3)
-        if self.offset_scale != 1.0:
-            offsets = offsets / self.offset_scale
         lin = self.mlp.first
         w_xyz = lin.weight[:, :3]
         per_point = None
@@ -226,8 +223,7 @@ class FlowEmbedding(nn.Module):
     With ``position`` the source point's own coordinates ``x1_i`` (metres) are appended to every
     pair. Set-abstraction features hold only offsets relative to their centres, so without them no
     later layer knows *where* a displacement happens, and a rotation (displacement ∝ position)
-    cannot be told apart from its mirror image. Offsets are divided by ``offset_scale`` and
-    positions by ``position_scale`` (1: metres).
+    cannot be told apart from its mirror image.
     """
 
     CORRELATIONS = ("cosine", "cosine_concat")
@@ -240,14 +236,11 @@ class FlowEmbedding(nn.Module):
         mlp: tuple[int, ...],
         corr: str = "cosine_concat",
         position: bool = True,
-        offset_scale: float = 1.0,
-        position_scale: float = 1.0,
     ):
         super().__init__()
         if corr not in self.CORRELATIONS:
             raise ValueError(f"flow embedding correlation must be one of {self.CORRELATIONS}, not {corr!r}")
         self.k, self.corr, self.position = k, corr, position
-        self.offset_scale, self.position_scale = float(offset_scale), float(position_scale)
         self.in_channels = in_channels
         c_in = 3 + 1 + (2 * in_channels if corr == "cosine_concat" else 0) + (3 if position else 0)
         self.mlp = shared_mlp(c_in, mlp)
@@ -268,8 +261,6 @@ class FlowEmbedding(nn.Module):
             idx = self.select(xyz1, xyz2)
         flat = flat_index(idx, N2)
         offsets = gather_rows(xyz2, flat).view(B, S, K, 3) - xyz1.unsqueeze(2)
-        if self.offset_scale != 1.0:
-            offsets = offsets / self.offset_scale
         # cosine of every (i, j) pair by one batched product of unit vectors (float32, as cosine_similarity
         # under autocast), then the k neighbours' entries
         with torch.autocast(device_type=f1.device.type, enabled=False):
@@ -285,8 +276,7 @@ class FlowEmbedding(nn.Module):
             per_target = _linear_part(f2, w[:, 4 + C : 4 + 2 * C]).reshape(B * N2, -1)
             bias = None
         if self.position:
-            position = xyz1 if self.position_scale == 1.0 else xyz1 / self.position_scale
-            at_source = _linear_part(position.to(w.dtype), w[:, -3:], bias)
+            at_source = _linear_part(xyz1.to(w.dtype), w[:, -3:], bias)
             per_source = at_source if per_source is None else per_source + at_source
             bias = None
         if per_source is not None:

@@ -27,7 +27,7 @@ from kittiodom.transforms import from_rt, from_vector, to_vector
 
 LEVER_ARM = 25.0
 """Metres: the range at which a rotation error is turned into a displacement (``LEVER_ARM·|Δθ| +
-|Δt|``, :meth:`LabelCodec.displacement`); the median range of the embedding level's centres on
+|Δt|``, the validation's ``val_displacement_mean``); the median range of the embedding level's centres on
 KITTI, where a 0.3° yaw moves a point by 13 cm."""
 
 STD_FLOOR = np.array([1e-4, 1e-4, 1e-4, 1e-3, 1e-3, 1e-3])
@@ -90,22 +90,6 @@ class LabelCodec:
             return (v[:, :3] - self.stats.mean[:3]) / self.stats.std[:3], t
         return ((T[:, :3, :3] - np.eye(3)) / self.rotation_scale).reshape(-1, 9), t
 
-    def displacement(
-        self, rotation: torch.Tensor, translation: torch.Tensor, rotation_target: torch.Tensor,
-        translation_target: torch.Tensor,
-    ) -> torch.Tensor:
-        """Each example's error in metres, ``LEVER_ARM·|Δθ| + |Δt|`` (B,), from normalized outputs
-        and targets: ``|Δθ|`` is the norm of the Euler-angle error (radians; for ``tmat`` the
-        Frobenius norm of the rotation-entry error over √2, the same to first order)."""
-        std = torch.as_tensor(self.stats.std, dtype=torch.float32, device=rotation.device)
-        dt = (translation.float() - translation_target.float()) * std[3:]
-        dr = rotation.float() - rotation_target.float()
-        if self.kind == "euler":
-            angle = (dr * std[:3]).norm(dim=1)
-        else:
-            angle = dr.norm(dim=1) * (self.rotation_scale / math.sqrt(2.0))
-        return LEVER_ARM * angle + dt.norm(dim=1)
-
     def decode(self, rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
         """Rigid transforms (B, 4, 4) float64 from network outputs."""
         rotation = np.asarray(rotation, dtype=np.float64)
@@ -162,13 +146,12 @@ class UncertaintyLoss(nn.Module):
 
     def forward(
         self, rotation: torch.Tensor, translation: torch.Tensor, rotation_target: torch.Tensor,
-        translation_target: torch.Tensor, keep_fraction: float = 1.0, rank: torch.Tensor | None = None,
+        translation_target: torch.Tensor, keep_fraction: float = 1.0,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(loss, error)`` scalars: the mean loss over the hardest ``ceil(keep_fraction · B)``
-        examples, and the mean error over all of them. Hardest: the highest loss, or the highest
-        ``rank`` (B,) when given (e.g. :meth:`LabelCodec.displacement`)."""
+        examples, and the mean error over all of them."""
         loss, error = self.per_example(rotation, translation, rotation_target, translation_target)
         k = max(1, math.ceil(keep_fraction * len(loss) - 1e-9))
         if k < len(loss):
-            loss = loss.topk(k).values if rank is None else loss[rank.detach().topk(k).indices]
+            loss = loss.topk(k).values
         return loss.mean(), error.mean()

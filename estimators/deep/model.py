@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from kittiodom.estimators.deep.config import POSITION_SCALE, ModelConfig, SAConfig
+from kittiodom.estimators.deep.config import ModelConfig, SAConfig
 from kittiodom.estimators.deep.layers import FlowEmbedding, SetAbstraction
 from kittiodom.estimators.deep.runtime import configure_threads
 
@@ -50,18 +50,14 @@ class Encoded:
 
 
 def set_abstraction(config: ModelConfig, layer: SAConfig, in_channels: int) -> SetAbstraction:
-    """The set abstraction ``layer`` of a model ``config`` (its grouping and geometry scaling)."""
-    scale = layer.radius if config.scaled_geometry else 1.0
-    return SetAbstraction(layer.npoint, layer.radius, layer.nsample, in_channels, layer.mlp,
-                          grouping=config.grouping, offset_scale=scale)
+    """The set abstraction ``layer`` of a model ``config`` (with its grouping)."""
+    return SetAbstraction(layer.npoint, layer.radius, layer.nsample, in_channels, layer.mlp, grouping=config.grouping)
 
 
 def flow_embedding(config: ModelConfig, in_channels: int) -> FlowEmbedding:
     """The flow embedding of a model ``config`` on features of ``in_channels``."""
     c = config
-    offset_scale, position_scale = (c.nonground2.radius, POSITION_SCALE) if c.scaled_geometry else (1.0, 1.0)
-    return FlowEmbedding(c.flow_k, in_channels, c.flow_mlp, c.flow_corr, c.flow_position,
-                         offset_scale=offset_scale, position_scale=position_scale)
+    return FlowEmbedding(c.flow_k, in_channels, c.flow_mlp, c.flow_corr, c.flow_position)
 
 
 def _head(in_features: int, hidden: int, out: int) -> nn.Sequential:

@@ -478,8 +478,7 @@ class Trainer:
             rot_t, trans_t = (torch.from_numpy(a).float().to(self.device) for a in codec.encode(target))
             with torch.autocast(device_type=self.device.type, dtype=torch.float16, enabled=use_amp):
                 rot, trans = net(*clouds, plan=plan)
-            rank = codec.displacement(rot, trans, rot_t, trans_t) if self.config.ohem_rank == "displacement" else None
-            loss, error = self.replicas.loss(criterion, rot, trans, rot_t, trans_t, keep, rank)
+            loss, error = self.replicas.loss(criterion, rot, trans, rot_t, trans_t, keep)
             if not bool(torch.isfinite(loss)):
                 raise diverged(desc, loss, [self.ds.pair_name(int(i)) for i in idx], self.config.lr,
                                "the batch of pairs", ", or check these pairs' shards")

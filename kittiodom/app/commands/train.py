@@ -45,8 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="any training parameter (e.g. weight_decay=1e-4, grad_clip=0), repeatable")
     parser.add_argument("--params", metavar="FILE", help="training parameters from a JSON object or TOML table")
     parser.add_argument("--model-param", action="append", default=[], metavar="KEY=VALUE",
-                        help="change a model setting of the preset (e.g. grouping=knn, scaled_geometry=true, "
-                             "keep_prob=0.8; docs/deep.md), repeatable; recorded in the run's model configuration")
+                        help="change a model setting of the preset (e.g. grouping=knn, keep_prob=0.8, flow_k=16; "
+                             "docs/deep.md), repeatable; recorded in the run's model configuration")
     parser.add_argument("--val-shards", default=None, metavar="DIR", help="validation shards (RTE/RRE per epoch)")
     parser.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR exactly where it stopped")
     parser.add_argument("--threads", default="1", metavar="N",
