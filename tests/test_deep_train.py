@@ -288,3 +288,23 @@ def test_planning_ahead_trains_bit_identical_weights(shards, tmp_path, monkeypat
     assert weights[True].keys() == weights[False].keys()
     for name, value in weights[False].items():
         assert torch.equal(value, weights[True][name]), name
+
+
+def test_a_run_saved_before_settings_were_added_resumes_and_grows(shards, tmp_path):
+    """A run.json and checkpoints without the settings added since (``best_by``, the model's
+    ``grouping``) read as those settings' old behaviour: the run resumes and trains another
+    iteration."""
+    run = tmp_path / "old"
+    cfg = train_config("tiny", epochs=2, iterations=1, batch_size=2)
+    train(shards, run, cfg, show_progress=False, stop_after=1)
+    summary = json.loads((run / "run.json").read_text())
+    del summary["train_config"]["best_by"], summary["model_config"]["grouping"]
+    (run / "run.json").write_text(json.dumps(summary))
+    for name in ("last.pt", "best.pt"):
+        payload = ckpt.load(run / "iter_1" / name)
+        del payload["train_config"]["best_by"], payload["model_config"]["grouping"]
+        ckpt.save(run / "iter_1" / name, payload)
+    assert train(shards, run, cfg, resume=True, show_progress=False)["complete"]
+    grown = train(shards, run, train_config("tiny", epochs=2, iterations=2, batch_size=2), resume=True,
+                  show_progress=False)
+    assert grown["complete"] and len(ckpt.load_chain(run)[0]) == 2

@@ -97,7 +97,7 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any], where: object = None) -> ModelConfig:
         """The configuration saved by :meth:`to_dict` (a checkpoint, ``run.json``), validated."""
-        return build_config(cls, without_retired(d, "model configuration", where), "model configuration")
+        return build_config(cls, as_current(d, "model configuration", where), "model configuration")
 
     def check_sampling(self, sampling: dict[str, Any], where: object = None) -> None:
         """Raise :class:`InputError` unless clouds sampled as ``sampling`` (the shards' manifest
@@ -133,11 +133,19 @@ RETIRED: dict[str, dict[str, Any]] = {
 """Settings removed from kittiodom, with the value that made each a no-op: a saved configuration
 (a run's ``run.json``, a checkpoint) that holds one at that value reads as without it."""
 
+ADDED: dict[str, dict[str, Any]] = {
+    "model configuration": {"grouping": "ball"},
+    "training configuration": {"best_by": "loss"},
+}
+"""Settings added to kittiodom after runs were saved, with the value that is the behaviour before
+them: a saved configuration without one reads as holding that value (so an older run resumes)."""
 
-def without_retired(values: dict[str, Any], owner: str, where: object = None) -> dict[str, Any]:
-    """``values`` (a saved ``owner`` configuration, ``owner`` a key of :data:`RETIRED`) without its
-    retired settings; :class:`InputError` when one is set to anything but its no-op value (the
-    run used an experiment kittiodom no longer has)."""
+
+def as_current(values: dict[str, Any], owner: str, where: object = None) -> dict[str, Any]:
+    """``values`` (a saved ``owner`` configuration, ``owner`` a key of :data:`RETIRED`) as this
+    version reads it: without its retired settings, with each added one it lacks at its old
+    behaviour (:data:`ADDED`); :class:`InputError` when a retired one is set to anything but its
+    no-op value (the run used an experiment kittiodom no longer has)."""
     retired = RETIRED[owner]
     out = {}
     for key, value in values.items():
@@ -146,7 +154,7 @@ def without_retired(values: dict[str, Any], owner: str, where: object = None) ->
         elif json.loads(json.dumps(value)) != retired[key]:
             raise InputError(f"{owner}: {key} = {value!r} is a setting kittiodom no longer has "
                              f"(only its no-op value {retired[key]!r} is read)", where)
-    return out
+    return {**ADDED[owner], **out}
 
 
 def _paper(**changes: Any) -> ModelConfig:
@@ -229,8 +237,8 @@ class TrainConfig:
     """The validation figure that picks each iteration's ``best.pt``: ``loss`` (the normalized error
     ``‖Δrotation‖ + ‖Δtranslation‖``, the loss's own units), ``rre`` (mean rotation error, °, which
     yaw dominates, and with it the drift), ``rte`` (mean translation error, m) or
-    ``displacement`` (mean ``LEVER_ARM·RRE + RTE``, m). Without validation shards: the training
-    error."""
+    ``displacement`` (mean ``RTE + 25 m·RRE``, m; ``validation.displacement_errors``). Without
+    validation shards: the training error."""
     normalization: Literal["component", "shared"] = "component"
     """Label scaling: ``component`` divides each of the six numbers by its own standard deviation
     (the paper's reading); ``shared`` uses one for the three angles and one for the three
@@ -291,7 +299,7 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any], where: object = None) -> TrainConfig:
         """The configuration saved by :meth:`to_dict` (``run.json``), validated."""
-        return build_config(cls, without_retired(d, "training configuration", where), "training configuration")
+        return build_config(cls, as_current(d, "training configuration", where), "training configuration")
 
 
 TRAIN_DEFAULTS: dict[str, dict[str, Any]] = {

@@ -25,11 +25,6 @@ from torch import nn
 
 from kittiodom.transforms import from_rt, from_vector, to_vector
 
-LEVER_ARM = 25.0
-"""Metres: the range at which a rotation error is turned into a displacement (``LEVER_ARM·|Δθ| +
-|Δt|``, the validation's ``val_displacement_mean``); the median range of the embedding level's centres on
-KITTI, where a 0.3° yaw moves a point by 13 cm."""
-
 STD_FLOOR = np.array([1e-4, 1e-4, 1e-4, 1e-3, 1e-3, 1e-3])
 """Smallest standard deviation used for normalization: radians for angles, metres for translations."""
 

@@ -15,7 +15,7 @@ from typing import Any
 from kittiodom.atomic import claim_output_dir, mark_output_dir, write_json
 from kittiodom.errors import InputError
 from kittiodom.estimators.deep import checkpoint as ckpt
-from kittiodom.estimators.deep.config import ModelConfig, TrainConfig, without_retired
+from kittiodom.estimators.deep.config import ModelConfig, TrainConfig, as_current
 
 OUTPUT_KIND = "train"
 """The output-folder kind of a training run (:func:`kittiodom.atomic.claim_output_dir`)."""
@@ -49,7 +49,8 @@ def _plain(value: Any) -> Any:
 def differing_settings(saved: dict, wanted: dict, where: Path) -> list[str]:
     """Training settings that differ between a saved configuration and a wanted one (one either
     lacks differs), but for :data:`RESUME_IGNORED`."""
-    saved = without_retired(saved, "training configuration", where)
+    saved = as_current(saved, "training configuration", where)
+    wanted = as_current(wanted, "training configuration", where)
     keys = sorted((set(saved) | set(wanted)) - set(RESUME_IGNORED))
     return [key for key in keys if key not in saved or key not in wanted or _plain(saved[key]) != _plain(wanted[key])]
 
@@ -60,7 +61,7 @@ def check_checkpoint(payload: dict, k: int, run: dict, path: Path) -> None:
     payload = {key: _plain(payload.get(key)) for key in ("iteration", "model_config", "sampling", "train_config")}
     run = {key: _plain(run.get(key)) for key in ("model_config", "sampling", "train_config")}
     for record, where in ((payload, path), (run, path.parent.parent / ckpt.RUN_FILE)):
-        record["model_config"] = without_retired(record["model_config"] or {}, "model configuration", where)
+        record["model_config"] = as_current(record["model_config"] or {}, "model configuration", where)
     if payload.get("iteration") != k:
         raise InputError(f"cannot resume: the checkpoint is of iteration {payload.get('iteration')!r}, "
                          f"but it lies in the folder of iteration {k}", path)
@@ -119,8 +120,8 @@ def open_run(
     if run.get("world_size", 1) != world:
         raise InputError(f"cannot resume exactly: the run was trained by {run.get('world_size', 1)} "
                          f"processes, this launch has {world} (the batches would differ)", run_file)
-    run["train_config"] = without_retired(run["train_config"], "training configuration", run_file)
-    run["model_config"] = without_retired(run["model_config"], "model configuration", run_file)
+    run["train_config"] = as_current(run["train_config"], "training configuration", run_file)
+    run["model_config"] = as_current(run["model_config"], "model configuration", run_file)
     if run["train_config"]["iterations"] != config.iterations:  # more (or fewer) iterations may be asked
         run["train_config"]["iterations"] = config.iterations
         run["complete"] = False

@@ -42,7 +42,7 @@ METRIC_FIELDS = (
 )
 """The columns of a training iteration's ``metrics.csv``, in order (validation errors in m / degrees;
 ``val_yaw_mean`` the mean absolute yaw error, °; ``val_displacement_mean`` the mean
-``LEVER_ARM·RRE + RTE``, m; both empty in the rows of runs trained before they were recorded)."""
+``RTE + 25 m·RRE``, m; both empty in the rows of runs trained before they were recorded)."""
 TEMPORAL_SUMMARY = "temporal.json"
 TEMPORAL_METRIC_FIELDS = ("epoch", "train_loss", "train_error", "val_error", "val_rte_mean", "val_rre_mean", "lr",
                           "ohem_fraction", "seconds")

@@ -34,7 +34,7 @@ from kittiodom.estimators.deep.augment import augmentation_rng
 from kittiodom.estimators.deep.config import ModelConfig, TrainConfig, preset
 from kittiodom.estimators.deep.distributed import SINGLE, Replicas
 from kittiodom.estimators.deep.inference import Chain, batch_clouds, predict, resolve_device
-from kittiodom.estimators.deep.loss import LEVER_ARM, LabelCodec, LabelStats, UncertaintyLoss, ohem_fraction
+from kittiodom.estimators.deep.loss import LabelCodec, LabelStats, UncertaintyLoss, ohem_fraction
 from kittiodom.estimators.deep.model import OdometryNet
 from kittiodom.estimators.deep.runfolder import METRIC_FIELDS
 from kittiodom.estimators.deep.train_common import (
@@ -47,7 +47,7 @@ from kittiodom.estimators.deep.train_common import (
     tensorboard,
     write_metrics,
 )
-from kittiodom.estimators.deep.validation import yaw_errors
+from kittiodom.estimators.deep.validation import displacement_errors, yaw_errors
 from kittiodom.labels import relative_errors, residual
 from kittiodom.progress import progress
 from kittiodom.provenance import header
@@ -519,7 +519,7 @@ class Trainer:
             "val_rte_mean": float(rte_a.mean()), "val_rte_rmse": float(np.sqrt((rte_a**2).mean())),
             "val_rre_mean": float(rre_a.mean()), "val_rre_rmse": float(np.sqrt((rre_a**2).mean())),
             "val_yaw_mean": float(np.concatenate(yaw).mean()),
-            "val_displacement_mean": float((rte_a + LEVER_ARM * np.radians(rre_a)).mean()),
+            "val_displacement_mean": float(displacement_errors(rte_a, rre_a).mean()),
         }
 
 
