@@ -20,6 +20,10 @@ after one warm-up; ``anchor`` is a 2048³ float32 matrix product timed in the sa
 before each of them (median of as many), and ``/anchor`` divides the time per pair by it, so runs
 on different or busy machines compare. ``old/new`` is the old ``/anchor`` over the new one.
 
+Training steps on CPU (``step``, ``step-planned``, ``refine-step``) run with the allocator setting
+the trainers use (:func:`~kittiodom.estimators.deep.runtime.keep_freed_memory`); ``--malloc
+default`` times them without it.
+
 Mode ``plan`` times the network's index selection alone (:meth:`OdometryNet.plan`: FPS, ball
 queries, kNN; weight-independent), ``step-planned`` a training step given that plan, as
 ``kittiodom train`` runs it on CPU: the trainer computes the next batch's plan in a background
@@ -105,7 +109,8 @@ def _timed(fn, device, repeats: int, a, b) -> tuple[float, float]:
 
 
 def measure(
-    preset: str, mode: str, batch: int, device_name: str, repeats: int, amp: bool, threads: int, backend: str = "auto"
+    preset: str, mode: str, batch: int, device_name: str, repeats: int, amp: bool, threads: int, backend: str = "auto",
+    malloc: str = "kept",
 ) -> dict:
     """One measurement in this process (see the module docstring)."""
     import torch
@@ -115,9 +120,12 @@ def measure(
     from kittiodom.estimators.deep.config import preset as get_preset
     from kittiodom.estimators.deep.loss import UncertaintyLoss
     from kittiodom.estimators.deep.model import OdometryNet
-    from kittiodom.estimators.deep.runtime import fold_batchnorm
+    from kittiodom.estimators.deep.runtime import fold_batchnorm, keep_freed_memory
 
     device = torch.device(device_name)
+    kept = malloc == "kept" and device.type == "cpu" and mode in ("step", "step-planned", "refine-step")
+    if kept:
+        kept = keep_freed_memory()  # as kittiodom train and train-refine do on CPU
     clouds = [c.to(device) for c in _clouds(preset, batch)]
     a, b = torch.randn(2048, 2048, device=device), torch.randn(2048, 2048, device=device)
     torch.manual_seed(0)
@@ -164,7 +172,7 @@ def measure(
         "preset": preset, "mode": mode, "backend": backend, "batch": batch, "device": device_name, "amp": use_amp,
         "threads": torch.get_num_threads(), "repeats": repeats, "seconds_per_batch": seconds,
         "seconds_per_pair": seconds / batch, "anchor_seconds": anchor, "per_pair_over_anchor": seconds / batch / anchor,
-        "peak_cpu_mb": round(max(peak, 0.0), 1),
+        "peak_cpu_mb": round(max(peak, 0.0), 1), "freed_memory_kept": kept,
     }
     if device.type == "cuda":
         result["peak_gpu_mb"] = round((torch.cuda.max_memory_allocated() - base_gpu) / 2**20, 1)
@@ -219,12 +227,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--amp", action="store_true", help="float16 autocast on CUDA")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (0: torch's default)")
+    p.add_argument("--malloc", default="kept", choices=("kept", "default"),
+                   help="CPU training steps: with the trainers' allocator setting (kept) or glibc's default")
     p.add_argument("--json", default=None, help="also write the results here")
     p.add_argument("--one", nargs=3, metavar=("MODE", "BATCH", "BACKEND"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.one:
         print(json.dumps(measure(args.preset[0], args.one[0], int(args.one[1]), args.device, args.repeats, args.amp,
-                                 args.threads, args.one[2])))
+                                 args.threads, args.one[2], args.malloc)))
         return 0
     results = []
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -235,7 +245,8 @@ def main(argv: list[str] | None = None) -> int:
                     if (mode.startswith("refine") or mode in ("plan", "step-planned")) and backend != "auto":
                         continue  # the refinement and the plan have one implementation
                     cmd = [sys.executable, __file__, "--preset", preset, "--device", args.device, "--repeats",
-                           str(args.repeats), "--threads", str(args.threads), "--one", mode, str(batch), backend]
+                           str(args.repeats), "--threads", str(args.threads), "--malloc", args.malloc,
+                           "--one", mode, str(batch), backend]
                     if args.amp:
                         cmd.append("--amp")
                     out = subprocess.run(cmd, capture_output=True, text=True, env=env)

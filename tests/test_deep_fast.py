@@ -9,6 +9,11 @@ border (ball query), or two candidates within TOL of each other across the k-th 
 The CPU path has no such exception.
 """
 
+import os
+import platform
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -408,6 +413,44 @@ def test_thread_settings(monkeypatch):
     finally:
         torch.set_num_threads(before)
     assert runtime.available_cpus() >= 1
+
+
+_FREED_MEMORY = """
+import os, sys, threading
+import torch
+from kittiodom.estimators.deep import runtime
+def rss():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+kept = runtime.keep_freed_memory() if sys.argv[1] == "keep" else False
+before = rss()
+x = torch.ones(64 * 2**20)  # 256 MB, freed at once
+del x
+held = rss() - before
+in_thread = []  # the trainer plans batches in another thread (another malloc arena)
+t = threading.Thread(target=lambda: in_thread.append(float(torch.ones(64 * 2**20).sum())))
+t.start(); t.join()
+print(kept, held, in_thread[0] == 64 * 2**20)
+"""
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="the setting is glibc's")
+@pytest.mark.parametrize("how", ["keep", "default", "user-set"])
+def test_freed_memory_is_kept_for_reuse_by_training_processes(how):
+    """A freed 256 MB tensor stays in the process for the next step (without the setting glibc
+    unmaps it, and the next step faults its pages in again); a user's own malloc setting wins."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    if how == "user-set":
+        env["MALLOC_MMAP_MAX_"] = "65536"
+    out = subprocess.run([sys.executable, "-c", _FREED_MEMORY, "default" if how == "default" else "keep"],
+                         capture_output=True, text=True, env=env, check=True).stdout.split()
+    kept, held, thread_ok = out[0] == "True", float(out[1]), out[2] == "True"
+    assert kept == (how == "keep")
+    assert thread_ok
+    if how == "keep":
+        assert held > 200
+    else:
+        assert held < 50
 
 
 def test_unknown_backends_are_refused():

@@ -134,6 +134,17 @@ def _linear_part(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | Non
     return nn.functional.linear(x, weight, bias)
 
 
+def _narrow_part(weight: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """``weight.T`` (in, out) of a slice of few input columns (the offsets'), copied row-major.
+
+    Autograd gives the gradient of a product's transposed (column-major) operand in that layout,
+    which for a 3-column slice is a (width × rows) by (rows × 3) product that runs at a few
+    percent of the machine's speed (7× slower on CPU than the (3 × rows) by (rows × width) one it
+    computes for a row-major operand).
+    """
+    return weight.t().to(dtype).contiguous()
+
+
 # --- set abstraction and flow embedding --------------------------------------------------------------
 
 
@@ -192,6 +203,7 @@ class SetAbstraction(nn.Module):
         offsets = (gather_rows(xyz, flat).view(B, S, K, 3) - centres.unsqueeze(2)).view(-1, 3)
         lin = self.mlp.first
         w_xyz = lin.weight[:, :3]
+        w_offsets = _narrow_part(w_xyz, offsets.dtype)
         per_point = None
         if features is not None:  # the features' part of the first Linear, once per point: (B·N, width)
             per_point = _linear_part(features, lin.weight[:, 3:], lin.bias).reshape(B * N, -1)
@@ -199,9 +211,10 @@ class SetAbstraction(nn.Module):
         def first(g0: int, g1: int) -> torch.Tensor:
             rows = slice(g0 * K, g1 * K)
             if per_point is None:
-                return _linear_part(offsets[rows], w_xyz, lin.bias)
+                h = offsets[rows] @ w_offsets
+                return h if lin.bias is None else h.add_(lin.bias)
             h = per_point.index_select(0, flat[rows])
-            return h.addmm_(offsets[rows].to(h.dtype), w_xyz.t().to(h.dtype))
+            return h.addmm_(offsets[rows].to(h.dtype), w_offsets.to(h.dtype))
 
         return centres, self.mlp.pool_groups(first, B * S, K).view(B, S, -1)
 
@@ -282,13 +295,17 @@ class FlowEmbedding(nn.Module):
         if per_source is not None:
             per_source = per_source.reshape(B * S, -1)
 
+        w_pair = _narrow_part(w[:, :4], w.dtype)
+
         def first(g0: int, g1: int) -> torch.Tensor:
             rows = slice(g0 * K, g1 * K)
             if per_target is None:
-                h = _linear_part(pair[rows].to(w.dtype), w[:, :4], bias)
+                h = pair[rows].to(w.dtype) @ w_pair
+                if bias is not None:
+                    h = h.add_(bias)
             else:
                 h = per_target.index_select(0, flat[rows])
-                h.addmm_(pair[rows].to(h.dtype), w[:, :4].t().to(h.dtype))
+                h.addmm_(pair[rows].to(h.dtype), w_pair.to(h.dtype))
             if per_source is not None:
                 h.view(g1 - g0, K, -1).add_(per_source[g0:g1].unsqueeze(1).to(h.dtype))
             return h

@@ -30,6 +30,7 @@ from kittiodom.atomic import claim_output_dir, mark_output_dir, output_lock, rem
 from kittiodom.errors import InputError
 from kittiodom.estimators.deep import checkpoint as ckpt
 from kittiodom.estimators.deep.refine import BEST, FORMAT, RefineConfig, Refiner, se3_exp_left
+from kittiodom.estimators.deep.runtime import keep_freed_memory
 from kittiodom.estimators.deep.train_common import (
     close_epoch,
     data_loader,
@@ -200,6 +201,7 @@ def train_refine(shards: str | Path, out: str | Path, config: RefineConfig, trai
         ds = open_shards(shards)
         val = open_shards(val_shards, "--val-shards") if val_shards is not None else ds
         torch.manual_seed(train.seed)
+        keep_freed_memory()  # the refinement trains on CPU
         model = Refiner(config)
         optimizer = torch.optim.Adam(model.parameters(), lr=train.lr)
         history: list[dict] = []

@@ -1,15 +1,17 @@
-"""Where and how the deep model runs: torch's CPU threads, and the inference-only network.
+"""Where and how the deep model runs: torch's CPU threads, the allocator, and the inference-only network.
 
-:func:`configure_threads` sets torch's thread counts once per process; :func:`fold_batchnorm`
-merges batch norm into the weights of a network for inference (the same outputs to float
-rounding, faster).
+:func:`configure_threads` sets torch's thread counts once per process; :func:`keep_freed_memory`
+lets a CPU training process reuse the memory its steps free; :func:`fold_batchnorm` merges batch
+norm into the weights of a network for inference (the same outputs to float rounding, faster).
 """
 
 from __future__ import annotations
 
 import copy
+import ctypes
 import math
 import os
+import platform
 from pathlib import Path
 
 import torch
@@ -64,6 +66,32 @@ def configure_threads() -> int:
         except RuntimeError:  # already set, or inter-op work has started: keep what is there
             pass
     return torch.get_num_threads()
+
+
+_M_TRIM_THRESHOLD, _M_MMAP_MAX = -1, -4  # glibc's mallopt parameters (malloc.h)
+_kept_freed_memory: bool | None = None
+
+
+def keep_freed_memory() -> bool:
+    """Have glibc's malloc keep the memory this process frees, for its next allocations (CPU training).
+
+    A training step allocates and frees tensors of tens of MB (the activations of every group
+    member). glibc serves each such allocation with fresh ``mmap`` pages and unmaps them when
+    freed, so every step pays again for faulting in and zeroing them: a quarter of a ``paper``
+    step on CPU (``bench/bench_deep.py``). With ``mmap`` off and the heap never trimmed, freed
+    blocks are reused instead; the process's resident memory stays at its peak until it exits.
+    Process-wide, once; nothing when not on glibc or when the user set ``MALLOC_MMAP_MAX_`` or
+    ``MALLOC_TRIM_THRESHOLD_``. Returns whether the setting is in force.
+    """
+    global _kept_freed_memory
+    if _kept_freed_memory is None:
+        _kept_freed_memory = False
+        user_set = any(v in os.environ for v in ("MALLOC_MMAP_MAX_", "MALLOC_TRIM_THRESHOLD_"))
+        if not user_set and platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
+            libc = ctypes.CDLL(None)
+            trim = libc.mallopt(_M_TRIM_THRESHOLD, ctypes.c_int(2**31 - 1))
+            _kept_freed_memory = bool(trim and libc.mallopt(_M_MMAP_MAX, 0))
+    return _kept_freed_memory
 
 
 @torch.no_grad()

@@ -37,6 +37,7 @@ from kittiodom.estimators.deep.inference import Chain, batch_clouds, predict, re
 from kittiodom.estimators.deep.loss import LabelCodec, LabelStats, UncertaintyLoss, ohem_fraction
 from kittiodom.estimators.deep.model import OdometryNet
 from kittiodom.estimators.deep.runfolder import METRIC_FIELDS
+from kittiodom.estimators.deep.runtime import keep_freed_memory
 from kittiodom.estimators.deep.train_common import (
     close_epoch,
     data_loader,
@@ -147,6 +148,8 @@ class Trainer:
         self.replicas = replicas
         self.main = replicas.main
         self.device = replicas.device(resolve_device(config.device))
+        if self.device.type == "cpu":
+            keep_freed_memory()
         self.model_config = model_config or preset(config.preset)
         self.ds = open_shards(shards)
         from kittiodom.shards import MANIFEST
