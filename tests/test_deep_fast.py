@@ -427,7 +427,7 @@ before = rss()
 x = torch.ones(64 * 2**20)  # 256 MB, freed at once
 del x
 held = rss() - before
-in_thread = []  # the trainer plans batches in another thread (another malloc arena)
+in_thread = []  # the trainer plans batches in another thread: its allocations still work
 t = threading.Thread(target=lambda: in_thread.append(float(torch.ones(64 * 2**20).sum())))
 t.start(); t.join()
 print(kept, held, in_thread[0] == 64 * 2**20)
@@ -439,7 +439,7 @@ print(kept, held, in_thread[0] == 64 * 2**20)
 def test_freed_memory_is_kept_for_reuse_by_training_processes(how):
     """A freed 256 MB tensor stays in the process for the next step (without the setting glibc
     unmaps it, and the next step faults its pages in again); a user's own malloc setting wins."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k not in ("GLIBC_TUNABLES", "LD_PRELOAD")}
     if how == "user-set":
         env["MALLOC_MMAP_MAX_"] = "65536"
     out = subprocess.run([sys.executable, "-c", _FREED_MEMORY, "default" if how == "default" else "keep"],

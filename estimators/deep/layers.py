@@ -203,10 +203,10 @@ class SetAbstraction(nn.Module):
         offsets = (gather_rows(xyz, flat).view(B, S, K, 3) - centres.unsqueeze(2)).view(-1, 3)
         lin = self.mlp.first
         w_xyz = lin.weight[:, :3]
-        w_offsets = _narrow_part(w_xyz, offsets.dtype)
         per_point = None
         if features is not None:  # the features' part of the first Linear, once per point: (B·N, width)
             per_point = _linear_part(features, lin.weight[:, 3:], lin.bias).reshape(B * N, -1)
+        w_offsets = _narrow_part(w_xyz, offsets.dtype if per_point is None else per_point.dtype)
 
         def first(g0: int, g1: int) -> torch.Tensor:
             rows = slice(g0 * K, g1 * K)
@@ -214,7 +214,7 @@ class SetAbstraction(nn.Module):
                 h = offsets[rows] @ w_offsets
                 return h if lin.bias is None else h.add_(lin.bias)
             h = per_point.index_select(0, flat[rows])
-            return h.addmm_(offsets[rows].to(h.dtype), w_offsets.to(h.dtype))
+            return h.addmm_(offsets[rows].to(h.dtype), w_offsets)
 
         return centres, self.mlp.pool_groups(first, B * S, K).view(B, S, -1)
 

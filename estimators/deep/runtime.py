@@ -80,17 +80,21 @@ def keep_freed_memory() -> bool:
     freed, so every step pays again for faulting in and zeroing them: a quarter of a ``paper``
     step on CPU (``bench/bench_deep.py``). With ``mmap`` off and the heap never trimmed, freed
     blocks are reused instead; the process's resident memory stays at its peak until it exits.
-    Process-wide, once; nothing when not on glibc or when the user set ``MALLOC_MMAP_MAX_`` or
-    ``MALLOC_TRIM_THRESHOLD_``. Returns whether the setting is in force.
+    Process-wide and for the rest of the process, once; it covers the main thread's allocations
+    (other threads' of more than 64 MB are still mapped and unmapped). Nothing when not on glibc,
+    or when the user chose malloc settings (``MALLOC_MMAP_MAX_``, ``MALLOC_TRIM_THRESHOLD_``,
+    ``MALLOC_MMAP_THRESHOLD_``, ``glibc.malloc`` tunables). Returns whether the setting is in force.
     """
     global _kept_freed_memory
     if _kept_freed_memory is None:
         _kept_freed_memory = False
-        user_set = any(v in os.environ for v in ("MALLOC_MMAP_MAX_", "MALLOC_TRIM_THRESHOLD_"))
+        user_set = any(v in os.environ for v in ("MALLOC_MMAP_MAX_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_"))
+        user_set = user_set or "glibc.malloc" in os.environ.get("GLIBC_TUNABLES", "")
         if not user_set and platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
             libc = ctypes.CDLL(None)
             trim = libc.mallopt(_M_TRIM_THRESHOLD, ctypes.c_int(2**31 - 1))
-            _kept_freed_memory = bool(trim and libc.mallopt(_M_MMAP_MAX, 0))
+            no_mmap = libc.mallopt(_M_MMAP_MAX, ctypes.c_int(0))
+            _kept_freed_memory = bool(trim and no_mmap)
     return _kept_freed_memory
 
 
