@@ -2,6 +2,7 @@
 
     python bench/bench_train.py                    # small preset, 2k+1k clouds, 48 pairs, 2 epochs
     python bench/bench_train.py --preset paper --pairs 16 --threads 2
+    python bench/bench_train.py --preset paper --pairs 16 --batch 4 --malloc default
 
 Trains the same run twice per round, once with ``Trainer.plan_ahead`` (the next batch's
 :meth:`OdometryNet.plan` in a background thread while this batch's step runs) and once without
@@ -9,7 +10,9 @@ Trains the same run twice per round, once with ``Trainer.plan_ahead`` (the next 
 (``tests/test_deep_shards_fixture.make_shards``), and prints the pairs per second of each and
 their ratio (the epochs' own time, as ``metrics.csv`` records it, without the set-up). Each round
 times a 2048³ float32 matmul right before each run (``anchor``), so rounds on a busy machine
-compare; the weights of both runs are checked to be bit-identical.
+compare; the weights of both runs are checked to be bit-identical. ``--malloc default`` trains
+with glibc's own malloc behaviour instead of the memory the trainers keep for the next step
+(:func:`~kittiodom.estimators.deep.runtime.keep_freed_memory`); compare the two in separate runs.
 """
 
 from __future__ import annotations
@@ -42,6 +45,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads of the training step")
     p.add_argument("--rounds", type=int, default=2)
+    p.add_argument("--malloc", default="kept", choices=("kept", "default"),
+                   help="kept: the trainers' setting; default: glibc's own (process-wide, so one per run)")
     args = p.parse_args(argv)
 
     import torch
@@ -51,9 +56,14 @@ def main(argv: list[str] | None = None) -> int:
     from test_deep_shards_fixture import make_shards
 
     from kittiodom.estimators.deep import checkpoint as ckpt
+    from kittiodom.estimators.deep import runtime
     from kittiodom.estimators.deep.config import train_config
     from kittiodom.estimators.deep.train import Trainer, train
 
+    if args.malloc == "default":
+        # decided once per process: marking it decided leaves glibc's dynamic mmap threshold alone
+        # (setting a MALLOC_ variable instead would also switch that off and be slower still)
+        runtime._kept_freed_memory = False
     nonground, ground = SAMPLING[args.preset]
     rate: dict[bool, list[float]] = {True: [], False: []}
     with tempfile.TemporaryDirectory() as tmp:
@@ -77,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
                 return 1
     off, on = statistics.median(rate[False]), statistics.median(rate[True])
     print(f"preset {args.preset}, {args.pairs} pairs x {args.epochs} epochs, batch {args.batch}, "
-          f"{args.threads} step thread(s), median of {args.rounds} rounds; weights bit-identical")
+          f"{args.threads} step thread(s), malloc {args.malloc}, median of {args.rounds} rounds; weights bit-identical")
     print(f"{'selection':<22} {'pairs per anchor-second':>24}")
     print(f"{'in the step':<22} {off:>24.3f}")
     print(f"{'planned ahead':<22} {on:>24.3f}")
