@@ -12,7 +12,7 @@ their ratio (the epochs' own time, as ``metrics.csv`` records it, without the se
 times a 2048³ float32 matmul right before each run (``anchor``), so rounds on a busy machine
 compare; the weights of both runs are checked to be bit-identical. ``--malloc default`` trains
 with glibc's own malloc behaviour instead of the memory the trainers keep for the next step
-(:func:`~kittiodom.estimators.deep.runtime.keep_freed_memory`); compare the two in separate runs.
+(``Trainer.keep_memory``); compare the two in separate runs.
 """
 
 from __future__ import annotations
@@ -56,14 +56,11 @@ def main(argv: list[str] | None = None) -> int:
     from test_deep_shards_fixture import make_shards
 
     from kittiodom.estimators.deep import checkpoint as ckpt
-    from kittiodom.estimators.deep import runtime
     from kittiodom.estimators.deep.config import train_config
     from kittiodom.estimators.deep.train import Trainer, train
 
-    if args.malloc == "default":
-        # decided once per process: marking it decided leaves glibc's dynamic mmap threshold alone
-        # (setting a MALLOC_ variable instead would also switch that off and be slower still)
-        runtime._kept_freed_memory = False
+    # not a MALLOC_ variable for "default": setting one also switches off glibc's dynamic mmap threshold
+    Trainer.keep_memory = args.malloc == "kept"
     nonground, ground = SAMPLING[args.preset]
     rate: dict[bool, list[float]] = {True: [], False: []}
     with tempfile.TemporaryDirectory() as tmp:

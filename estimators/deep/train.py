@@ -124,6 +124,10 @@ class Trainer:
     """Compute each batch's index selection one batch ahead in a background thread (CPU); the
     weights are bit-identical either way (tested)."""
 
+    keep_memory = True
+    """On CPU, keep the memory a step frees for the next step (:func:`~kittiodom.estimators.deep.runtime.keep_freed_memory`;
+    process-wide, from the first trainer on); ``bench/bench_train.py --malloc default`` turns it off."""
+
     def __init__(
         self,
         shards: str | Path,
@@ -148,7 +152,7 @@ class Trainer:
         self.replicas = replicas
         self.main = replicas.main
         self.device = replicas.device(resolve_device(config.device))
-        if self.device.type == "cpu":
+        if self.device.type == "cpu" and self.keep_memory:
             keep_freed_memory()
         self.model_config = model_config or preset(config.preset)
         self.ds = open_shards(shards)
