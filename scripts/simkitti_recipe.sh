@@ -3,16 +3,16 @@
 #   SimKITTI-v1 (simulate) -> shards (prepare) -> the `small` model, 2 hierarchical iterations with
 #   motion augmentation (train, stage 1) -> 2 more epochs of each iteration at a quarter of the
 #   learning rate, without augmentation (train --init-from, stage 2: the shipped model's network) ->
-#   the fine-level refinement, an extension (train-refine, beside stage 1, once the baselines are
-#   evaluated; the shipped model's refine/) -> 09 and 10 with the baselines and the deep estimators,
+#   the fine-level refinement, an extension (train-refine, beside stage 2's iteration 2; the shipped
+#   model's refine/) -> 09 and 10 with the baselines and the deep estimators,
 #   the paper's network alone (refine=none) and refined (evaluate) -> reports/simkitti (report).
 #
 #   bash scripts/simkitti_recipe.sh [WORK_DIR] [REPORT_DIR]      (defaults runs/simkitti-v1, reports/simkitti)
 #
 # The two cores are kept busy by running what does not depend on each other side by side, one
 # thread each (so every training is exactly the single-threaded one that made the shipped model):
-#   core 1: stage 1 iteration 1 | stage 1 iteration 2 | stage 2 iteration 2      | deep rows of
-#   core 2: baselines' evaluation | stage 2 iteration 1 | iteration-1 deep rows | iterations 1+2
+#   core 1: stage 1 iteration 1   | stage 1 iteration 2 | stage 2 iteration 2                  | deep rows of
+#   core 2: baselines' evaluation | stage 2 iteration 1 | refinement, iteration-1 deep rows  | iterations 1+2
 # (stage 2's iteration 1 starts from stage 1's iteration 1 alone, so it need not wait for stage 1's
 # iteration 2; `train --iterations 1`, then `train --resume --iterations 2`, trains exactly what one
 # `train --iterations 2` would.)
@@ -93,11 +93,8 @@ for v in "icp:" "icp-gate0.3:--param max_correspondence_distance=0.3" \
   # shellcheck disable=SC2206
   ICP+=(--estimator icp $OPTS --label "$NAME" --estimator icp $OPTS --param init=identity --label "$NAME-from-identity")
 done
-# then the fine-level refinement (an extension: train-refine needs no network, only the shards' pairs)
-{ evaluate_once "$EVAL/baselines" --estimator identity --estimator constant-velocity "${ICP[@]}" \
-    --estimator kiss-icp --dataset "$DATA" --sequences 09 10 --workers 1 &&
-  $K train-refine --shards "$SHARDS/train" --val-shards "$SHARDS/val" --out "$REFINE" --epochs "$REFINE_EPOCHS" \
-    --threads "$THREADS" $(resume_flag_refine); } > "$WORK/baselines.log" 2>&1 &
+evaluate_once "$EVAL/baselines" --estimator identity --estimator constant-velocity "${ICP[@]}" \
+  --estimator kiss-icp --dataset "$DATA" --sequences 09 10 --workers 1 > "$WORK/baselines.log" 2>&1 &
 BASE_PID=$!
 
 stage1 1
@@ -123,7 +120,11 @@ fi
 # roll and pitch from the road planes (deep --param level=ground)
 IT1+=(--estimator "deep:$FINAL" --param iterations=1 --param level=ground --param refine=none --param "threads=$THREADS"
       --label deep-it1-level --estimator "deep:$RUN" --param refine=none --param "threads=$THREADS" --label deep-stage1)
-evaluate_once "$EVAL/deep-it1" "${IT1[@]}" --dataset "$DATA" --sequences 09 10 --workers 1 \
+# first the fine-level refinement (an extension: train-refine needs no network, only the shards' pairs)
+# shellcheck disable=SC2046
+{ $K train-refine --shards "$SHARDS/train" --val-shards "$SHARDS/val" --out "$REFINE" --epochs "$REFINE_EPOCHS" \
+    --threads "$THREADS" $(resume_flag_refine) &&
+  evaluate_once "$EVAL/deep-it1" "${IT1[@]}" --dataset "$DATA" --sequences 09 10 --workers 1; } \
   > "$WORK/evaluate-iteration1.log" 2>&1 &
 EVAL1_PID=$!
 stage2 2

@@ -45,7 +45,7 @@ def test_recipe_runs_end_to_end_at_toy_size_split_training_equals_one_run_and_fu
     assert _estimators(work / "eval" / "deep-it1") == ["deep-it1", "deep-it1-refined", "deep-it1-level", "deep-stage1"]
     assert _estimators(work / "eval" / "deep") == ["deep-it2", "deep-it2-refined", "deep-it2-level", "deep+icp",
                                                    "deep+icp-voxel", "deep+icp-gate0.3", "deep-refined+icp-gate0.3"]
-    refine = json.loads((work / "refine" / "run.json").read_text())  # the refinement, trained beside stage 1
+    refine = json.loads((work / "refine" / "run.json").read_text())  # the refinement, trained beside stage 2
     assert refine["complete"] and refine["validation"]["val_pairs"] > 0
     # the shipped stage is stage 1 fine-tuned: it starts from stage 1's weights
     final = json.loads((work / "model-finetuned" / "run.json").read_text())
