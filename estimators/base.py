@@ -127,6 +127,10 @@ class Registration:
     """RMS distance of the correspondences, metres, where the method has one."""
     seconds: float | None = None
     """Wall-clock seconds of the registration (``step`` fills it in when the method does not)."""
+    reused_seconds: float = 0.0
+    """Seconds of work an earlier estimator did for this registration and handed over instead of its
+    being redone (``deep`` rows of one evaluation share each pair's network estimate): ``run_sequence``
+    counts them in the frame's step time, so runtimes read as if everything was computed afresh."""
     info: dict[str, Any] = field(default_factory=dict)
     """Method-specific details (JSON-serializable through :func:`kittiodom.provenance.jsonable`)."""
 
@@ -136,10 +140,12 @@ class Registration:
             raise ValueError(f"returned a transformation of shape {T.shape}, not 4x4")
         T.flags.writeable = False
         object.__setattr__(self, "transformation", T)
-        for name in ("fitness", "inlier_rmse", "seconds"):
+        for name in ("fitness", "inlier_rmse", "seconds", "reused_seconds"):
             value = getattr(self, name)
             if value is not None:
                 object.__setattr__(self, name, float(value))
+        if not self.reused_seconds >= 0:
+            raise ValueError(f"reused_seconds must be a non-negative number, not {self.reused_seconds!r}")
         object.__setattr__(self, "info", dict(self.info))
 
 

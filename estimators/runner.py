@@ -34,7 +34,8 @@ class RunResult:
     trajectory: Trajectory
     """Camera-0 poses ``P̂_i`` (``P̂_0 = I`` at the first processed frame)."""
     step_seconds: np.ndarray | None = None
-    """Seconds spent in the estimator per frame (preprocessing included, scan loading excluded)."""
+    """Seconds spent in the estimator per frame (preprocessing included, scan loading excluded), with
+    the :attr:`~kittiodom.estimators.base.Registration.reused_seconds` of work handed over by another."""
     load_seconds: np.ndarray | None = None
     failures: list[dict] = field(default_factory=list)
     """``{"frame": i, "stage": "load" | "estimate", "error": "..."}`` per affected frame."""
@@ -128,10 +129,12 @@ def run_sequence(
         try:
             registration = estimator.step(Frame(frame, points, stamp))
             T = None
+            reused = 0.0
             if registration is not None:
                 if not isinstance(registration, Registration):
                     raise TypeError(f"step() returned {type(registration).__name__}, not a Registration or None")
                 T = check_transform(registration.transformation)
+                reused = registration.reused_seconds
         except Exception as exc:  # an estimator's bug or numeric failure must name the frame
             if interrupted(exc):  # a Ctrl-C that a library turned into its own error: the run stops
                 raise KeyboardInterrupt from None
@@ -143,8 +146,9 @@ def run_sequence(
                 raise EstimatorFailure(message) from exc
             failures.append({"frame": frame, "stage": "estimate", "error": error})
             T = last if k > 0 else None
+            reused = 0.0
         t2 = time.perf_counter()
-        load_s[k], step_s[k] = t1 - t0, t2 - t1
+        load_s[k], step_s[k] = t1 - t0, t2 - t1 + reused
         if k == 0:
             continue
         if T is None and gap:

@@ -15,6 +15,11 @@ small). Where ICP finds too few correspondences the network's estimate is return
 network's own estimate is always in ``info["network_transformation"]``. With ``samples=K`` the
 network's estimate is the mean over K samplings of each scan and ICP runs on sample 0's clouds.
 
+Rows of one ``kittiodom evaluate`` whose networks are the same (:meth:`DeepEstimator.network_key`:
+checkpoints, sampling seed and ensemble, device, threads) predict each pair once and share the
+estimate (:attr:`DeepEstimator.shared_network`); each row still levels, refines and runs ICP
+itself, and its step times include the network's seconds.
+
 Torch is imported only when an estimator is built.
 """
 
@@ -117,6 +122,9 @@ class DeepInput:
     """Whether :meth:`DeepEstimator.preprocess` looked for the road plane (``level=ground``)."""
     refine: Any = None
     """With a refinement: the frame's clouds and normals for it (:class:`kittiodom.estimators.deep.refine.Target`)."""
+    frame: int | None = None
+    """The frame's index in its sequence, when it came through :meth:`DeepEstimator.step` (the key of
+    :attr:`DeepEstimator.shared_network`)."""
 
 
 def _as_input(value: Any) -> DeepInput:
@@ -168,6 +176,13 @@ class DeepEstimator(Estimator):
         self.refine_dir = None
         self.refine_failures = 0
         """Pairs where the refinement's system was degenerate and the network's estimate was returned."""
+        self.shared_network: dict[tuple[int, int], tuple[np.ndarray, float]] | None = None
+        """Network estimates shared with other estimators of the same :meth:`network_key` on the sequence
+        being run, ``{(source frame, target frame): (T, seconds)}``: a pair found there is not predicted
+        again (its seconds are the registration's ``reused_seconds``), a pair predicted is added.
+        ``kittiodom evaluate`` sets it per sequence; ``None``: every pair is predicted."""
+        self._network_key: str | None = None
+        self._reused = 0.0
         if not c.checkpoint:
             raise InputError(f"estimator {self.name!r} needs a run folder: --estimator {self.name}:RUN_DIR "
                              f"or the shipped model --estimator {self.name}:pretrained")
@@ -234,6 +249,22 @@ class DeepEstimator(Estimator):
 
         self.files.append(folder / BEST)
 
+    def network_key(self) -> str:
+        """What decides the network's estimate of a pair of a sequence's frames, given their scans
+        and indices: the content of the checkpoints loaded, the sampling they were trained on (in
+        them), the sampling seed and ensemble, the device and the threads. Estimators of equal key
+        predict equal network estimates (before levelling, refinement and ICP, which differ)."""
+        if self._network_key is None:
+            from kittiodom.provenance import sha256_file, sha256_json
+
+            c = self.config
+            chain_files = self.files[: len(self.chain)]
+            self._network_key = sha256_json({
+                "checkpoints": [sha256_file(p) for p in chain_files], "seed": c.seed, "samples": c.samples,
+                "device": str(self.device), "threads": c.threads,
+            })
+        return self._network_key
+
     def input_files(self) -> list:
         """The best checkpoint of each iteration loaded and the refinement's (``RUN_DIR/refine``)."""
         return list(self.files)
@@ -266,6 +297,11 @@ class DeepEstimator(Estimator):
         if self.refiner is not None:
             frame.refine = self._refine_target(frame)
         return frame
+
+    def _preprocess_frame(self, frame) -> DeepInput:
+        prepared = super()._preprocess_frame(frame)
+        prepared.frame = int(frame.index)
+        return prepared
 
     def _refine_target(self, frame: DeepInput):
         """The refinement's view of a frame (sample 0's clouds, their normals), computed once."""
@@ -322,8 +358,18 @@ class DeepEstimator(Estimator):
         if self.config.level == "ground" and not all(c.level_fitted for c in (source, target)):
             raise InputError("level=ground needs raw scans: the road plane is fitted to all of a scan's ground "
                              "points, which sampled clouds no longer hold")
-        estimates = predict(self.chain, self._clouds(source, target))
-        T = estimates[0] if len(estimates) == 1 else mean_transform(estimates)
+        pair = (source.frame, target.frame)
+        shared = self.shared_network if None not in pair else None
+        self._reused = 0.0
+        if shared is not None and pair in shared:
+            T, self._reused = shared[pair]
+            T = T.copy()
+        else:
+            t0 = time.perf_counter()
+            estimates = predict(self.chain, self._clouds(source, target))
+            T = estimates[0] if len(estimates) == 1 else mean_transform(estimates)
+            if shared is not None:
+                shared[pair] = (T.copy(), time.perf_counter() - t0)
         info: dict[str, Any] = {"iterations": len(self.chain)}
         if self.config.level == "ground":
             levels = [c.level for c in (source, target)]
@@ -364,7 +410,7 @@ class DeepEstimator(Estimator):
         iteration was trained starting from the identity."""
         t0 = time.perf_counter()
         T, info = self._estimate(_as_input(source), _as_input(target))
-        return Registration(T, seconds=time.perf_counter() - t0, info=info)
+        return Registration(T, seconds=time.perf_counter() - t0, info=info, reused_seconds=self._reused)
 
 
 class DeepICPEstimator(DeepEstimator):
@@ -418,6 +464,8 @@ class DeepICPEstimator(DeepEstimator):
             refined = self.icp.register(clouds[0], clouds[1], init=start)
         except ValueError as exc:  # ICP found too few correspondences: keep the network's estimate
             self.icp_failures += 1
-            return Registration(start, seconds=time.perf_counter() - t0, info={**info, "icp_failed": str(exc)})
+            return Registration(start, seconds=time.perf_counter() - t0, info={**info, "icp_failed": str(exc)},
+                                reused_seconds=self._reused)
         return Registration(refined.transformation, refined.fitness, refined.inlier_rmse,
-                            seconds=time.perf_counter() - t0, info={**info, **refined.info})
+                            seconds=time.perf_counter() - t0, info={**info, **refined.info},
+                            reused_seconds=self._reused)

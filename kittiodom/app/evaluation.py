@@ -305,6 +305,19 @@ class EstimateCache:
         shutil.rmtree(self.folder, ignore_errors=True)
 
 
+_SHARED: dict[tuple[str, str, str], dict] = {}
+"""Network estimates shared by the rows of this process's evaluation (or task) with equal
+``network_key()``, per (key, sequence, scans' identity)
+(:attr:`~kittiodom.estimators.deep.estimator.DeepEstimator.shared_network`)."""
+
+
+def network_key(producer: Any) -> str | None:
+    """The producer's ``network_key()`` (rows of equal key share each pair's network estimate), or
+    ``None`` for an estimator without one."""
+    key = getattr(producer, "network_key", None)
+    return key() if callable(key) else None
+
+
 def estimate(method: Method, seq: Sequence, plan_: Plan, cache: EstimateCache) -> Estimate:
     """The estimate of ``seq``: read afresh from trajectory files, from the cache, or by running."""
     from kittiodom.estimators.runner import run_sequence
@@ -334,8 +347,15 @@ def estimate(method: Method, seq: Sequence, plan_: Plan, cache: EstimateCache) -
     cached = cache.get(method.label, seq.id, inputs)
     if cached is not None:
         return cached
-    result = run_sequence(method.producer, seq, sel, keep_going=plan_.request.keep_going,
-                          show_progress=plan_.request.progress)
+    key = network_key(method.producer)
+    if key is not None:
+        method.producer.shared_network = _SHARED.setdefault((key, seq.id, inputs), {})
+    try:
+        result = run_sequence(method.producer, seq, sel, keep_going=plan_.request.keep_going,
+                              show_progress=plan_.request.progress)
+    finally:
+        if key is not None:
+            method.producer.shared_network = None
     timings = np.stack([result.trajectory.frames, result.step_seconds, result.load_seconds], axis=1)
     return cache.put(method.label, seq.id, Estimate(result.trajectory, timings, result.failures, gaps=result.gaps),
                      inputs)
@@ -600,9 +620,16 @@ def _remove_empty_caches(out: Path) -> None:
 
 
 def _evaluate(request: EvaluateRequest) -> dict[str, dict]:
+    check_workers(request.workers, request.scheduler)
+    try:
+        return _evaluate_planned(request)
+    finally:
+        _SHARED.clear()
+
+
+def _evaluate_planned(request: EvaluateRequest) -> dict[str, dict]:
     from kittiodom.eval.results import format_table
 
-    check_workers(request.workers, request.scheduler)
     plan_ = plan(request)
     cache = EstimateCache(plan_.out, plan_.state_key())
     if request.workers > 1 or request.scheduler is not None:
@@ -626,23 +653,55 @@ def _evaluate(request: EvaluateRequest) -> dict[str, dict]:
 
 
 
-def estimate_task(task: tuple[EvaluateRequest, str, int, str, str, str]) -> str:
-    """Worker task ``(request, label, index, sequence id, out, cache key)``: the estimate of
-    estimator ``index`` (``label``) on one sequence over ``--frames``, written to the job's cache
-    (an odometry estimator is a chain over consecutive frames, so a sequence is not cut further)."""
+Rows = tuple[tuple[str, int], ...]
+"""The (label, estimator index) of each estimate of one worker task."""
+
+
+def estimate_task(task: tuple[EvaluateRequest, Rows, str, str, str]) -> str:
+    """Worker task ``(request, ((label, index), ...), sequence id, out, cache key)``: the estimates
+    of estimators ``index`` (``label``) on one sequence over ``--frames``, one after the other,
+    written to the job's cache (an odometry estimator is a chain over consecutive frames, so a
+    sequence is not cut further). The estimators of one task share a network
+    (:func:`tasks_of`): the first predicts each pair, the others reuse its estimates."""
     from kittiodom.estimators import registry
     from kittiodom.folder_dataset import open_dataset
 
-    request, label, index, seq_id, out, key = task
-    spec, params = request.estimators[index]
-    method = Method(label, spec, dict(params), registry.create(spec, params))
+    request, rows, seq_id, out, key = task
     seq = open_dataset(request.dataset).sequence(seq_id)
     frames = None
     if request.frames is not None:
         frames = parse_frame_range(request.frames, "--frames", open_ended=True, min_frames=2)
     quiet = dataclasses.replace(request, progress=False)
-    estimate(method, seq, Plan(quiet, Path(out), [seq], [method], frames), EstimateCache(Path(out), key))
-    return f"{label} {seq_id}"
+    try:
+        for label, index in rows:
+            spec, params = request.estimators[index]
+            method = Method(label, spec, dict(params), registry.create(spec, params))
+            estimate(method, seq, Plan(quiet, Path(out), [seq], [method], frames), EstimateCache(Path(out), key))
+    finally:
+        _SHARED.clear()
+    return " ".join(label for label, _ in rows) + f" {seq_id}"
+
+
+def tasks_of(todo: list[tuple[int, str, Sequence, str | None]], workers: int) -> list[tuple[Rows, Sequence]]:
+    """The worker tasks of ``todo`` ((index, label, sequence, network key) per estimate): the
+    estimates of one sequence by estimators of equal network key in one task (in ``todo``'s
+    order), every other estimate alone; a group is halved while there are fewer tasks than
+    ``workers``. Longest first (rows × frames), so that the last to finish is a short one."""
+    groups: dict[tuple, list[tuple[str, int]]] = {}
+    sequences: dict[str, Sequence] = {}
+    for index, label, seq, key in todo:
+        sequences[seq.id] = seq
+        groups.setdefault((seq.id, key if key is not None else f"row {index}"), []).append((label, index))
+    tasks = [(rows, sequences[seq_id]) for (seq_id, _), rows in groups.items()]
+    while len(tasks) < workers:
+        largest = max(range(len(tasks)), key=lambda t: len(tasks[t][0]), default=None)
+        if largest is None or len(tasks[largest][0]) < 2:
+            break
+        rows, seq = tasks.pop(largest)
+        half = (len(rows) + 1) // 2
+        tasks += [(rows[:half], seq), (rows[half:], seq)]
+    tasks.sort(key=lambda t: -len(t[0]) * len(t[1].scan_frames))
+    return [(tuple(rows), seq) for rows, seq in tasks]
 
 
 def _estimate_in_parallel(plan_: Plan, cache: EstimateCache) -> None:
@@ -652,12 +711,13 @@ def _estimate_in_parallel(plan_: Plan, cache: EstimateCache) -> None:
     from kittiodom.folder_dataset import dataset_root
 
     request = plan_.request
-    todo = [(i, m.label, seq) for i, m in enumerate(plan_.methods) if not m.reads_files
+    todo = [(i, m.label, seq, network_key(m.producer)) for i, m in enumerate(plan_.methods) if not m.reads_files
             for seq in plan_.sequences if cache.get(m.label, seq.id) is None]
-    for _, label, seq in todo:
+    for _, label, seq, _ in todo:
         if not seq.has_scans:  # the serial run's error, before any task starts
             raise InputError(f"sequence {seq.id} has no scans for estimator {label!r}", seq.velodyne_dir)
-    tasks = [(request, label, i, seq.id, str(plan_.out), plan_.state_key()) for i, label, seq in todo]
+    tasks = [(request, rows, seq.id, str(plan_.out), plan_.state_key())
+             for rows, seq in tasks_of(todo, request.workers)]
     shared = {"--dataset": (dataset_root(request.dataset), "dir"), "--out (write)": (plan_.out.parent, "dir")}
     with scheduled(request.scheduler if tasks else None, shared) as client, \
             results(Work(estimate_task), tasks, request.workers, desc="evaluate", unit="run",
