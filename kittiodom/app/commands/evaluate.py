@@ -85,7 +85,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--save-format", nargs="+", default=["kitti"], choices=("kitti", "tum"),
                    help="formats of the trajectories written: kitti (NN.txt), tum (NN.tum), or both (default kitti)")
     p.add_argument("--workers", type=int, default=1, help="processes running the estimates, one "
-                   "(estimator, sequence) each (default 1)")
+                   "(estimator, sequence) each, the rows of one deep network together (default 1)")
     from kittiodom.executor import SCHEDULER_HELP
 
     p.add_argument("--scheduler", metavar="ADDRESS|local:N", help=SCHEDULER_HELP)
