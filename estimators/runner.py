@@ -126,10 +126,10 @@ def run_sequence(
             continue
         t1 = time.perf_counter()
         stamp = float(times[frame]) if times is not None and frame < len(times) else 0.1 * frame
+        reused = 0.0  # seconds of work another estimator did for this frame (Registration.reused_seconds)
         try:
             registration = estimator.step(Frame(frame, points, stamp))
             T = None
-            reused = 0.0
             if registration is not None:
                 if not isinstance(registration, Registration):
                     raise TypeError(f"step() returned {type(registration).__name__}, not a Registration or None")
@@ -146,7 +146,6 @@ def run_sequence(
                 raise EstimatorFailure(message) from exc
             failures.append({"frame": frame, "stage": "estimate", "error": error})
             T = last if k > 0 else None
-            reused = 0.0
         t2 = time.perf_counter()
         load_s[k], step_s[k] = t1 - t0, t2 - t1 + reused
         if k == 0:
