@@ -31,6 +31,19 @@ thread while this batch's step runs.
 
     python bench/bench_deep.py --modes forward step plan step-planned --backends auto --threads 1
 
+``--every-slot`` runs set abstraction on every slot of its balls, a sparse ball's copies of its
+first member included, as before it ran on the distinct members only (the same network, for a
+comparison of the two).
+
+With ``--alternate`` every mode but ``forward`` is timed alternately with the preset's forward
+pass in its own process (anchor, the mode, the forward pass, in every round), and ``x fwd`` is the
+median of the rounds' ratios with their range. Across processes the same measurement varies by
+±15 % on a shared machine (the anchor too), so a ratio of two processes' medians is noisier than
+the ratio of neighbouring runs. In the step processes the forward pass runs with the trainers'
+allocator setting, which does not change its speed (at most the spread between processes).
+
+    python bench/bench_deep.py --modes forward step-planned --backends auto --alternate --repeats 9
+
 Modes ``refine`` and ``refine-step`` time the fine-level refinement
 (:mod:`kittiodom.estimators.deep.refine`, an extension) on the preset's clouds: ``refine`` is its
 inference cost per frame (the new frame's normals and one refinement of 3 Gauss–Newton steps, in
@@ -108,11 +121,24 @@ def _timed(fn, device, repeats: int, a, b) -> tuple[float, float]:
     return statistics.median(times), statistics.median(anchor)
 
 
+def _alternated(fn, forward, device, repeats: int, a, b) -> tuple[float, float, list[float]]:
+    """As :func:`_timed` for ``fn``, with ``forward`` timed right after it in every round: also
+    each round's ``fn`` time over its ``forward`` time (the same process, the same minute)."""
+    anchor, times, ratios = [], [], []
+    for i in range(repeats + 1):
+        anchor.append(_once(lambda: a @ b, device))
+        times.append(_once(fn, device))
+        ratios.append(times[-1] / _once(forward, device))
+        if i == 0:
+            anchor, times, ratios = [], [], []
+    return statistics.median(times), statistics.median(anchor), ratios
+
+
 def measure(
     preset: str, mode: str, batch: int, device_name: str, repeats: int, amp: bool, threads: int, backend: str = "auto",
-    malloc: str = "kept",
+    malloc: str = "kept", alternate: bool = False,
 ) -> dict:
-    """One measurement in this process (see the module docstring)."""
+    """One measurement in this process (see the module docstring); ``alternate``: see ``--alternate``."""
     import torch
 
     if threads:
@@ -162,11 +188,17 @@ def measure(
         scaler.step(opt)
         scaler.update()
 
+    iteration1 = forward
     if mode.startswith("refine"):
         forward, step = _refinement(clouds, device)
     if mode == "plan":
         forward = lambda: net.plan(*clouds)  # noqa: E731
-    seconds, anchor = _timed(forward if mode in ("forward", "refine", "plan") else step, device, repeats, a, b)
+    timed = forward if mode in ("forward", "refine", "plan") else step
+    rounds = None
+    if alternate and mode != "forward":
+        seconds, anchor, rounds = _alternated(timed, iteration1, device, repeats, a, b)
+    else:
+        seconds, anchor = _timed(timed, device, repeats, a, b)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - base_rss
     result = {
         "preset": preset, "mode": mode, "backend": backend, "batch": batch, "device": device_name, "amp": use_amp,
@@ -174,6 +206,8 @@ def measure(
         "seconds_per_pair": seconds / batch, "anchor_seconds": anchor, "per_pair_over_anchor": seconds / batch / anchor,
         "peak_cpu_mb": round(max(peak, 0.0), 1), "freed_memory_kept": kept,
     }
+    if rounds is not None:
+        result["over_forward_rounds"] = rounds
     if device.type == "cuda":
         result["peak_gpu_mb"] = round((torch.cuda.max_memory_allocated() - base_gpu) / 2**20, 1)
         result["gpu"] = torch.cuda.get_device_name(device)
@@ -229,12 +263,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (0: torch's default)")
     p.add_argument("--malloc", default="kept", choices=("kept", "default"),
                    help="CPU training steps: with the trainers' allocator setting (kept) or glibc's default")
+    p.add_argument("--alternate", action="store_true",
+                   help="time every mode but forward alternately with the preset's forward pass in its process, "
+                        "and give x fwd as the median of the rounds' ratios (with their range)")
+    p.add_argument("--every-slot", action="store_true",
+                   help="set abstraction on every slot of its balls, copies included (before distinct members)")
     p.add_argument("--json", default=None, help="also write the results here")
     p.add_argument("--one", nargs=3, metavar=("MODE", "BATCH", "BACKEND"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.one:
+        if args.every_slot:
+            from kittiodom.estimators.deep.layers import SetAbstraction
+
+            SetAbstraction.distinct_members = False
         print(json.dumps(measure(args.preset[0], args.one[0], int(args.one[1]), args.device, args.repeats, args.amp,
-                                 args.threads, args.one[2], args.malloc)))
+                                 args.threads, args.one[2], args.malloc, args.alternate)))
         return 0
     results = []
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -247,8 +290,7 @@ def main(argv: list[str] | None = None) -> int:
                     cmd = [sys.executable, __file__, "--preset", preset, "--device", args.device, "--repeats",
                            str(args.repeats), "--threads", str(args.threads), "--malloc", args.malloc,
                            "--one", mode, str(batch), backend]
-                    if args.amp:
-                        cmd.append("--amp")
+                    cmd += ["--amp"] * args.amp + ["--alternate"] * args.alternate + ["--every-slot"] * args.every_slot
                     out = subprocess.run(cmd, capture_output=True, text=True, env=env)
                     if out.returncode != 0:
                         print(out.stderr, file=sys.stderr)
@@ -262,6 +304,9 @@ def main(argv: list[str] | None = None) -> int:
         speedup = f"{old / r['per_pair_over_anchor']:.1f}x" if r["backend"] == "auto" and old else ""
         fwd = ratio.get((r["preset"], "forward", r["batch"], "auto"))
         vs_fwd = f"{r['per_pair_over_anchor'] / fwd:.2f}" if fwd and r["mode"] != "forward" else ""
+        if "over_forward_rounds" in r:
+            rounds = r["over_forward_rounds"]
+            vs_fwd = f"{statistics.median(rounds):.2f} ({min(rounds):.2f}-{max(rounds):.2f})"
         print(f"{r['preset']:<7} {r['device']:<6} {r['mode']:<11} {BACKENDS[r['backend']] + ' ' + r['backend']:<10} "
               f"{r['batch']:>5} {r['seconds_per_pair']:>8.3f} {r['per_pair_over_anchor']:>8.2f} {speedup:>8} "
               f"{vs_fwd:>6} {r['peak_cpu_mb']:>12.1f} {r.get('peak_gpu_mb', float('nan')):>12.1f}")

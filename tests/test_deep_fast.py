@@ -237,11 +237,15 @@ def _same_indices(*args):
 @pytest.mark.parametrize("train", [True, False])
 @pytest.mark.parametrize("with_features", [True, False])
 def test_set_abstraction_fast_equals_reference(train, with_features):
+    # in training, native float32 batch norm over every slot rounds about 10x more than the fast
+    # layers' statistics over distinct members (tests/test_deep_members.py): compare in float64
+    dtype = torch.float64 if train else torch.float32
     torch.manual_seed(0)
-    xyz = _cloud(2, 600, 11, 3.0)
-    feats = torch.randn(2, 600, 5, requires_grad=True) if with_features else None
-    fast = layers.SetAbstraction(64, 0.6, 16, 5 if with_features else 0, (8, 12, 10)).train(train)
-    ref = use_reference(layers.SetAbstraction(64, 0.6, 16, 5 if with_features else 0, (8, 12, 10))).train(train)
+    xyz = _cloud(2, 600, 11, 3.0).to(dtype)
+    feats = torch.randn(2, 600, 5, dtype=dtype, requires_grad=True) if with_features else None
+    fast = layers.SetAbstraction(64, 0.6, 16, 5 if with_features else 0, (8, 12, 10)).to(dtype).train(train)
+    ref = use_reference(layers.SetAbstraction(64, 0.6, 16, 5 if with_features else 0, (8, 12, 10))).to(dtype)
+    ref.train(train)
     ref.load_state_dict(fast.state_dict())
     _same_indices(xyz, fast.select(xyz)[0], 0.6, 16)
     c1, out1 = fast(xyz, feats)
@@ -300,9 +304,10 @@ def _net(name="tiny", seed=0):
 
 
 def test_network_fast_equals_reference_in_training_and_inference():
-    clouds = _pair(2, 300, 100)
-    fast = _net()
-    ref = use_reference(_net())
+    # float64: see test_set_abstraction_fast_equals_reference
+    clouds = [c.double() for c in _pair(2, 300, 100)]
+    fast = _net().double()
+    ref = use_reference(_net()).double()
     torch.manual_seed(5)
     r1 = fast.train()(*clouds)
     torch.manual_seed(5)

@@ -9,11 +9,16 @@ part, so the feature part is computed once per *point* and gathered (once) for e
 member, and only the 3 (or 4) offset channels are computed per member. At inference the MLP runs
 in blocks that stay in cache (:meth:`SharedMLP.pool_groups`), and
 :func:`~kittiodom.estimators.deep.runtime.fold_batchnorm` merges batch norm into the weights.
-The result equals the direct definition (``tests/deep_reference.py``) up to float rounding.
+A sparse ball repeats its first member to fill its ``nsample`` slots, and the copies give the same
+rows through every layer; set abstraction computes each distinct member once (:class:`Members`),
+with batch norm's statistics weighted by the copies (:class:`WeightedBatchNorm`) and the max over
+each group's rows. The result equals the direct definition (``tests/deep_reference.py``) up to
+float rounding, gradients and batch-norm running statistics included.
 """
 
 from __future__ import annotations
 
+import bisect
 import os
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -38,6 +43,141 @@ def _block_workers(n: int) -> ThreadPoolExecutor:
         _workers = (os.getpid(), n, pool)
     return _workers[2]
 
+
+
+class Members:
+    """The distinct members of ``G`` groups of ``k`` slots, in the groups' order.
+
+    ``rows`` (U,): each distinct member's position in the (G·k) slots; ``heavy`` (H,): the rows of
+    the first members that also fill the slots repeating them, ``extra`` (H,): how many such slots;
+    ``segment`` (U,): a row's group; ``starts``: the first row of every group and U at the end
+    (G + 1 ints).
+    """
+
+    def __init__(self, group: torch.Tensor):
+        """``group`` (..., k): member indices per group; slots equal to a group's first index are
+        its copies (a ball query's padding), every other slot is kept as it is."""
+        k = group.shape[-1]
+        idx = group.reshape(-1, k)
+        keep = idx != idx[:, :1]
+        keep[:, 0] = True
+        self.k = k
+        self.rows = keep.view(-1).nonzero().squeeze(1)
+        lengths = keep.sum(1)
+        starts = torch.zeros(len(idx) + 1, dtype=torch.long, device=group.device)
+        torch.cumsum(lengths, 0, out=starts[1:])
+        self.heavy = starts[:-1][lengths < k]
+        self.extra = (k - lengths[lengths < k]).float()
+        self.segment = torch.div(self.rows, k, rounding_mode="floor")
+        self.starts = starts.tolist()
+
+    @property
+    def groups(self) -> int:
+        return len(self.starts) - 1
+
+    def blocks(self, rows: int) -> list[tuple[int, int]]:
+        """Consecutive group ranges (g0, g1) of at most ``rows`` distinct members each (or of one group)."""
+        out, g0, G = [], 0, self.groups
+        while g0 < G:
+            g1 = bisect.bisect_right(self.starts, self.starts[g0] + rows, g0 + 1, G + 1) - 1
+            g1 = max(g1, g0 + 1)
+            out.append((g0, g1))
+            g0 = g1
+        return out
+
+
+class WeightedBatchNorm(torch.autograd.Function):
+    """Batch norm with batch statistics over rows of which some stand for several identical rows
+    (the same output, gradients, mean and variance as on the rows repeated).
+
+    ``apply(x (U, C), heavy (H,), extra (H,), gamma (C), beta (C), eps)`` → (y (U, C), mean (C),
+    biased variance (C)): row ``heavy[i]`` stands for ``1 + extra[i]`` rows, every other row for
+    one. Sums over all rows are torch's (cascaded) sums, plus the heavy rows' extra terms. Under
+    CUDA autocast it runs in float32 (as batch norm keeps float32 statistics).
+    """
+
+    @staticmethod
+    @torch.amp.custom_fwd(device_type="cuda", cast_inputs=torch.float32)
+    def forward(ctx, x, heavy, extra, gamma, beta, eps):
+        extra = extra.to(x.dtype)
+        total = x.shape[0] + float(extra.sum())
+        mean = (x.sum(0) + extra @ x.index_select(0, heavy)) / total
+        d = x - mean
+        dd = d * d
+        var = (dd.sum(0) + extra @ dd.index_select(0, heavy)) / total
+        invstd = torch.rsqrt(var + eps)
+        ctx.save_for_backward(d, heavy, extra, gamma, invstd)
+        ctx.total = total
+        ctx.mark_non_differentiable(mean, var)
+        return torch.addcmul(beta, d, gamma * invstd), mean, var
+
+    @staticmethod
+    @torch.amp.custom_bwd(device_type="cuda")
+    def backward(ctx, dy, _mean, _var):
+        d, heavy, extra, gamma, invstd = ctx.saved_tensors
+        n = ctx.total
+        dbeta = dy.sum(0)
+        dgamma = (dy * d).sum(0) * invstd
+        scale = gamma * invstd
+        # dx_r = γ/σ · (dy_r − w_r/N · Σ dy − w_r/N · x̂_r · Σ dy·x̂), w_r the rows that row r stands for
+        shift_of = (scale * dbeta / n, scale * invstd * dgamma / n)
+        dx = (dy * scale).sub_(torch.addcmul(shift_of[0], d, shift_of[1]))
+        heavy_shift = torch.addcmul(shift_of[0], d.index_select(0, heavy), shift_of[1])
+        dx.index_add_(0, heavy, heavy_shift.mul_(extra.unsqueeze(1)), alpha=-1)
+        return dx, None, None, dgamma, dbeta, None
+
+
+def _weighted_batch_norm(bn: nn.BatchNorm1d, x: torch.Tensor, heavy: torch.Tensor, extra: torch.Tensor) -> torch.Tensor:
+    """``bn`` (training mode) on rows of which ``heavy`` stand for ``1 + extra`` rows each, its
+    running statistics updated as ``BatchNorm1d`` updates them on the repeated rows."""
+    y, mean, var = WeightedBatchNorm.apply(x, heavy, extra, bn.weight, bn.bias, bn.eps)
+    if bn.training and bn.track_running_stats and bn.running_mean is not None:
+        with torch.no_grad():
+            bn.num_batches_tracked.add_(1)
+            m = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
+            n = x.shape[0] + float(extra.sum())
+            bn.running_mean.mul_(1 - m).add_(mean.to(bn.running_mean.dtype), alpha=m)
+            bn.running_var.mul_(1 - m).add_(var.to(bn.running_var.dtype), alpha=m * n / max(n - 1, 1.0))
+    return y
+
+
+def _weighted_statistics(mlp: SharedMLP) -> bool:
+    """Whether every batch norm of ``mlp`` that uses batch statistics can be weighted (plain
+    affine ``BatchNorm1d``; synchronised ones take the repeated rows)."""
+    return all(
+        type(m) is nn.BatchNorm1d and m.affine
+        for m in mlp.layers
+        if isinstance(m, nn.modules.batchnorm._BatchNorm) and (m.training or m.running_mean is None)
+    )
+
+
+class SegmentMax(torch.autograd.Function):
+    """``apply(h (U, C), segment (U,), groups)``: the max (groups, C) of the rows of each group
+    (``segment``: a row's group; every group has a row). The gradient goes to the rows that hold
+    the max, shared equally among ties, as ``scatter_reduce``'s (whose backward gathers and
+    scatters with an index per element; this one moves whole rows)."""
+
+    @staticmethod
+    def forward(ctx, h, segment, groups):
+        index = segment.unsqueeze(1).expand(-1, h.shape[1])
+        out = h.new_empty(groups, h.shape[1]).scatter_reduce_(0, index, h, "amax", include_self=False)
+        ctx.save_for_backward(h, segment, out)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        h, segment, out = ctx.saved_tensors
+        held = (h == out.index_select(0, segment)).to(grad.dtype)
+        ties = torch.zeros_like(out, dtype=grad.dtype).index_add_(0, segment, held)
+        return held.mul_((grad / ties).index_select(0, segment)), None, None
+
+
+def _segment_max(h: torch.Tensor, segment: torch.Tensor, groups: int) -> torch.Tensor:
+    """Max (groups, C) of the rows of ``h`` (U, C) of each group (``segment``: a row's group)."""
+    if torch.is_grad_enabled() and h.requires_grad:
+        return SegmentMax.apply(h, segment, groups)
+    index = segment.unsqueeze(1).expand(-1, h.shape[1])
+    return h.new_empty(groups, h.shape[1]).scatter_reduce_(0, index, h, "amax", include_self=False)
 
 
 class SharedMLP(nn.Module):
@@ -81,24 +221,39 @@ class SharedMLP(nn.Module):
         return any(isinstance(m, nn.modules.batchnorm._BatchNorm) and (m.training or m.running_mean is None)
                    for m in self.layers)
 
-    def pool(self, h: torch.Tensor, k: int) -> torch.Tensor:
+    def pool(self, h: torch.Tensor, k: int, members: Members | tuple[torch.Tensor, int] | None = None) -> torch.Tensor:
         """Max over groups of ``k`` rows of the layers after the first ``Linear``.
 
         ``h`` (G·k, width) is the first ``Linear``'s output for G groups of ``k`` members; returns
         (G, C_out). The last ``ReLU`` is applied after the max (ReLU is monotonic, so the result
-        is the same, on k times fewer values).
+        is the same, on k times fewer values). With ``members`` (:class:`Members`, or at inference
+        ``(segment, G)`` of a block of groups), ``h`` holds each group's distinct members only.
         """
         rest = list(self.layers[1:])
         last_relu = bool(rest) and isinstance(rest[-1], nn.ReLU)
         for layer in rest[:-1] if last_relu else rest:
-            h = layer(h)
-        h = h.view(-1, k, h.shape[-1])
-        # amax needs no argmax indices, but its backward is several passes over h; max's is one scatter
-        h = h.max(dim=1).values if torch.is_grad_enabled() and h.requires_grad else h.amax(dim=1)
+            if members is not None and isinstance(layer, nn.BatchNorm1d) and (
+                layer.training or layer.running_mean is None
+            ):
+                h = _weighted_batch_norm(layer, h, members.heavy, members.extra)
+            else:
+                h = layer(h)
+        if members is not None:
+            segment, groups = (members.segment, members.groups) if isinstance(members, Members) else members
+            h = _segment_max(h, segment, groups)
+        else:
+            h = h.view(-1, k, h.shape[-1])
+            # amax needs no argmax indices, but its backward is several passes over h; max's is one scatter
+            h = h.max(dim=1).values if torch.is_grad_enabled() and h.requires_grad else h.amax(dim=1)
         return torch.relu(h) if last_relu else h
 
-    def pool_groups(self, first: Callable[[int, int], torch.Tensor], groups: int, k: int) -> torch.Tensor:
+    def pool_groups(
+        self, first: Callable[[int, int], torch.Tensor], groups: int, k: int, members: Members | None = None
+    ) -> torch.Tensor:
         """:meth:`pool` of ``first(g0, g1)`` (the first ``Linear``'s output for groups g0..g1−1), (groups, C_out).
+
+        With ``members``, ``first(g0, g1)`` gives the rows of those groups' distinct members only
+        (``members.starts[g0]`` to ``members.starts[g1]``).
 
         Without batch statistics (eval mode, or folded) the groups go through in blocks of about
         ``POOL_ROWS`` rows: every intermediate stays small (in cache, and its memory is reused
@@ -107,10 +262,27 @@ class SharedMLP(nn.Module):
         running torch single-threaded (:func:`_block_workers`): no thread waits for the others
         after every operation, which on a busy machine costs a scheduling delay each time.
         """
+        if members is not None:
+            return self._pool_members(first, members)
         step = groups if self._batch_statistics() else max(1, self.POOL_ROWS // k)
         if step >= groups:
             return self.pool(first(0, groups), k)
         blocks = [(g0, min(groups, g0 + step)) for g0 in range(0, groups, step)]
+        return self._pool_blocks(blocks, lambda g0, g1: self.pool(first(g0, g1), k))
+
+    def _pool_members(self, first: Callable[[int, int], torch.Tensor], members: Members) -> torch.Tensor:
+        G, k = members.groups, members.k
+        if self._batch_statistics():
+            return self.pool(first(0, G), k, members)
+        blocks = members.blocks(self.POOL_ROWS)
+
+        def block(g0: int, g1: int) -> torch.Tensor:
+            r0, r1 = members.starts[g0], members.starts[g1]
+            return self.pool(first(g0, g1), k, (members.segment[r0:r1] - g0, g1 - g0))
+
+        return block(0, G) if len(blocks) == 1 else self._pool_blocks(blocks, block)
+
+    def _pool_blocks(self, blocks: list[tuple[int, int]], pooled: Callable[[int, int], torch.Tensor]) -> torch.Tensor:
         threads = torch.get_num_threads()
         if threads > 1 and not torch.is_grad_enabled() and self.first.weight.device.type == "cpu":
 
@@ -118,10 +290,10 @@ class SharedMLP(nn.Module):
 
             def block(bounds: tuple[int, int]) -> torch.Tensor:
                 with torch.inference_mode(inference), torch.no_grad():  # grad modes are per thread
-                    return self.pool(first(*bounds), k)
+                    return pooled(*bounds)
 
             return torch.cat(list(_block_workers(threads).map(block, blocks)))
-        return torch.cat([self.pool(first(g0, g1), k) for g0, g1 in blocks])
+        return torch.cat([pooled(g0, g1) for g0, g1 in blocks])
 
 
 def shared_mlp(in_channels: int, widths: tuple[int, ...] | list[int]) -> SharedMLP:
@@ -158,6 +330,11 @@ class SetAbstraction(nn.Module):
     """
 
     GROUPINGS = ("ball", "knn")
+
+    distinct_members = True
+    """Run the MLP on each ball's distinct members only (:class:`Members`; the same result). Off:
+    on every slot, a sparse ball's copies included (the direct definition, for comparison). kNN
+    groups have no copies and always run on every slot."""
 
     def __init__(
         self, npoint: int, radius: float, nsample: int, in_channels: int, mlp: tuple[int, ...],
@@ -200,7 +377,13 @@ class SetAbstraction(nn.Module):
         centres, group = selection if selection is not None else self.select(xyz, fps_ordered)
         S, K = self.npoint, self.nsample
         flat = flat_index(group, N)
-        offsets = (gather_rows(xyz, flat).view(B, S, K, 3) - centres.unsqueeze(2)).view(-1, 3)
+        members = None
+        if self.distinct_members and self.grouping == "ball" and _weighted_statistics(self.mlp):
+            members = Members(group)
+            flat = flat.view(-1)[members.rows]
+            offsets = gather_rows(xyz, flat) - centres.reshape(-1, 3)[members.segment]
+        else:
+            offsets = (gather_rows(xyz, flat).view(B, S, K, 3) - centres.unsqueeze(2)).view(-1, 3)
         lin = self.mlp.first
         w_xyz = lin.weight[:, :3]
         per_point = None
@@ -209,14 +392,14 @@ class SetAbstraction(nn.Module):
         w_offsets = _narrow_part(w_xyz, offsets.dtype if per_point is None else per_point.dtype)
 
         def first(g0: int, g1: int) -> torch.Tensor:
-            rows = slice(g0 * K, g1 * K)
+            rows = slice(g0 * K, g1 * K) if members is None else slice(members.starts[g0], members.starts[g1])
             if per_point is None:
                 h = offsets[rows] @ w_offsets
                 return h if lin.bias is None else h.add_(lin.bias)
             h = per_point.index_select(0, flat[rows])
             return h.addmm_(offsets[rows].to(h.dtype), w_offsets)
 
-        return centres, self.mlp.pool_groups(first, B * S, K).view(B, S, -1)
+        return centres, self.mlp.pool_groups(first, B * S, K, members).view(B, S, -1)
 
 
 def _cosine_normalize(f: torch.Tensor, eps: float) -> torch.Tensor:
