@@ -8,6 +8,7 @@ weighted by the copies and a max per group; these tests hold it to the computati
 from __future__ import annotations
 
 import copy
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -71,7 +72,7 @@ def test_weighted_batch_norm_equals_batch_norm_on_the_repeated_rows(extra_scale)
     ref_bn = copy.deepcopy(bn)
     dy = torch.randn(60, 5, dtype=torch.float64)
 
-    y = layers._weighted_batch_norm(bn, x, heavy, extra)
+    y = layers._weighted_batch_norm(bn, x, SimpleNamespace(heavy=heavy, extra=extra, slots=int(counts.sum())))
     (y * dy).sum().backward()
     got = (y.detach(), x.grad.clone(), bn.weight.grad, bn.bias.grad)
     x.grad = None
@@ -96,7 +97,7 @@ def test_weighted_batch_norm_float32_is_nearer_exact_than_native():
     bn = torch.nn.BatchNorm1d(8)
     exact = copy.deepcopy(bn).double()(torch.repeat_interleave(x.double(), counts, 0))[first]
     native = copy.deepcopy(bn)(torch.repeat_interleave(x, counts, 0))[first]
-    ours = WeightedBatchNorm.apply(x, heavy, extra, bn.weight, bn.bias, bn.eps)[0]
+    ours = WeightedBatchNorm.apply(x, heavy, extra, int(counts.sum()), bn.weight, bn.bias, bn.eps)[0]
     assert (ours.double() - exact).abs().max() <= (native.double() - exact).abs().max()
 
 
@@ -162,8 +163,8 @@ def test_network_training_step_on_distinct_members_equals_every_slot(name):
     (out0, g0, b0), (out1, g1, b1) = _both(net, *clouds)
     for a, b in zip(out0, out1, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-11)
-    for key in g0:
-        torch.testing.assert_close(g1[key], g0[key], rtol=1e-7, atol=1e-9 * float(g0[key].abs().max()), msg=key)
+    for key in g0:  # relative to each gradient's scale (sums of many terms in another order)
+        torch.testing.assert_close(g1[key], g0[key], rtol=1e-9, atol=1e-10 * float(g0[key].abs().max()), msg=key)
     for key in b0:
         torch.testing.assert_close(b1[key].double(), b0[key].double(), rtol=1e-10, atol=1e-12, msg=key)
 
@@ -175,3 +176,27 @@ def test_synchronised_batch_norm_takes_every_slot():
     convert_global_batchnorm(sa)
     assert not layers._weighted_statistics(sa.mlp)
     assert layers._weighted_statistics(sa.mlp.eval())  # eval mode: running statistics, any rows
+
+
+def test_float32_training_is_float64_training_rounded():
+    """In float32 (as training runs) distinct members give the float64 result to float32 rounding."""
+    xyz = _sparse_cloud(2, 500, 5)
+    feats = torch.randn(2, 500, 4, dtype=torch.float64)
+    sa = layers.SetAbstraction(96, 1.0, 16, 4, (8, 12, 10)).double().train()
+    sa32 = copy.deepcopy(sa).float()
+    want = sa(xyz, feats)[1]
+    got = sa32(xyz.float(), feats.float())[1]
+    torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-5)
+    for name, b in sa32.named_buffers():
+        torch.testing.assert_close(b.double(), dict(sa.named_buffers())[name].double(), rtol=1e-5, atol=1e-6)
+
+
+def test_half_precision_rows_keep_float32_statistics():
+    """float16 rows (no autocast) whose sum overflows float16: statistics in float32, finite output."""
+    x = (torch.randn(30000, 4) * 2 + 60).half()
+    bn = torch.nn.BatchNorm1d(4).half()
+    y = WeightedBatchNorm.apply(x, torch.tensor([0]), torch.tensor([3.0]), 30003, bn.weight, bn.bias, bn.eps)[0]
+    assert y.dtype == torch.float16 and torch.isfinite(y).all()
+    torch.testing.assert_close(y.float().std(0), torch.ones(4), rtol=1e-2, atol=1e-2)
+    with pytest.raises(ValueError, match="more than 1 value"):
+        WeightedBatchNorm.apply(x[:1], torch.tensor([], dtype=torch.long), torch.tensor([]), 1, bn.weight, bn.bias, 1e-5)

@@ -51,7 +51,7 @@ class Members:
     ``rows`` (U,): each distinct member's position in the (G·k) slots; ``heavy`` (H,): the rows of
     the first members that also fill the slots repeating them, ``extra`` (H,): how many such slots;
     ``segment`` (U,): a row's group; ``starts``: the first row of every group and U at the end
-    (G + 1 ints).
+    (G + 1 ints); ``slots``: G·k.
     """
 
     def __init__(self, group: torch.Tensor):
@@ -61,7 +61,7 @@ class Members:
         idx = group.reshape(-1, k)
         keep = idx != idx[:, :1]
         keep[:, 0] = True
-        self.k = k
+        self.k, self.slots = k, idx.numel()
         self.rows = keep.view(-1).nonzero().squeeze(1)
         lengths = keep.sum(1)
         starts = torch.zeros(len(idx) + 1, dtype=torch.long, device=group.device)
@@ -86,58 +86,70 @@ class Members:
         return out
 
 
+if hasattr(torch.amp, "custom_fwd"):
+    _float32_in_cuda_autocast = torch.amp.custom_fwd(device_type="cuda", cast_inputs=torch.float32)
+    _backward_in_cuda_autocast = torch.amp.custom_bwd(device_type="cuda")
+else:  # torch < 2.4
+    _float32_in_cuda_autocast = torch.cuda.amp.custom_fwd(cast_inputs=torch.float32)
+    _backward_in_cuda_autocast = torch.cuda.amp.custom_bwd
+
+
 class WeightedBatchNorm(torch.autograd.Function):
     """Batch norm with batch statistics over rows of which some stand for several identical rows
     (the same output, gradients, mean and variance as on the rows repeated).
 
-    ``apply(x (U, C), heavy (H,), extra (H,), gamma (C), beta (C), eps)`` → (y (U, C), mean (C),
-    biased variance (C)): row ``heavy[i]`` stands for ``1 + extra[i]`` rows, every other row for
-    one. Sums over all rows are torch's (cascaded) sums, plus the heavy rows' extra terms. Under
-    CUDA autocast it runs in float32 (as batch norm keeps float32 statistics).
+    ``apply(x (U, C), heavy (H,), extra (H,), total, gamma (C), beta (C), eps)`` → (y (U, C),
+    mean (C), biased variance (C)): row ``heavy[i]`` stands for ``1 + extra[i]`` rows, every other
+    row for one, ``total`` rows in all (an int, U + Σ extra). Sums over all rows are torch's
+    (cascaded) sums, plus the heavy rows' extra terms, in float32 at least (as native batch norm
+    keeps float32 statistics of half-precision inputs; under CUDA autocast too).
     """
 
     @staticmethod
-    @torch.amp.custom_fwd(device_type="cuda", cast_inputs=torch.float32)
-    def forward(ctx, x, heavy, extra, gamma, beta, eps):
-        extra = extra.to(x.dtype)
-        total = x.shape[0] + float(extra.sum())
-        mean = (x.sum(0) + extra @ x.index_select(0, heavy)) / total
-        d = x - mean
+    @_float32_in_cuda_autocast
+    def forward(ctx, x, heavy, extra, total, gamma, beta, eps):
+        if total <= 1:
+            raise ValueError(f"batch norm in training needs more than 1 value per channel, got {total}")
+        dtype = torch.promote_types(x.dtype, torch.float32)
+        xf, extra = x.to(dtype), extra.to(dtype)
+        mean = (xf.sum(0) + extra @ xf.index_select(0, heavy)) / total
+        d = xf - mean
         dd = d * d
         var = (dd.sum(0) + extra @ dd.index_select(0, heavy)) / total
         invstd = torch.rsqrt(var + eps)
         ctx.save_for_backward(d, heavy, extra, gamma, invstd)
-        ctx.total = total
+        ctx.total, ctx.dtypes = total, (x.dtype, gamma.dtype, beta.dtype)
         ctx.mark_non_differentiable(mean, var)
-        return torch.addcmul(beta, d, gamma * invstd), mean, var
+        return torch.addcmul(beta.to(dtype), d, gamma.to(dtype) * invstd).to(x.dtype), mean, var
 
     @staticmethod
-    @torch.amp.custom_bwd(device_type="cuda")
+    @_backward_in_cuda_autocast
     def backward(ctx, dy, _mean, _var):
         d, heavy, extra, gamma, invstd = ctx.saved_tensors
-        n = ctx.total
+        n, (x_dtype, gamma_dtype, beta_dtype) = ctx.total, ctx.dtypes
+        dy = dy.to(d.dtype)
         dbeta = dy.sum(0)
         dgamma = (dy * d).sum(0) * invstd
-        scale = gamma * invstd
+        scale = gamma.to(d.dtype) * invstd
         # dx_r = γ/σ · (dy_r − w_r/N · Σ dy − w_r/N · x̂_r · Σ dy·x̂), w_r the rows that row r stands for
         shift_of = (scale * dbeta / n, scale * invstd * dgamma / n)
         dx = (dy * scale).sub_(torch.addcmul(shift_of[0], d, shift_of[1]))
         heavy_shift = torch.addcmul(shift_of[0], d.index_select(0, heavy), shift_of[1])
         dx.index_add_(0, heavy, heavy_shift.mul_(extra.unsqueeze(1)), alpha=-1)
-        return dx, None, None, dgamma, dbeta, None
+        return dx.to(x_dtype), None, None, None, dgamma.to(gamma_dtype), dbeta.to(beta_dtype), None
 
 
-def _weighted_batch_norm(bn: nn.BatchNorm1d, x: torch.Tensor, heavy: torch.Tensor, extra: torch.Tensor) -> torch.Tensor:
-    """``bn`` (training mode) on rows of which ``heavy`` stand for ``1 + extra`` rows each, its
-    running statistics updated as ``BatchNorm1d`` updates them on the repeated rows."""
-    y, mean, var = WeightedBatchNorm.apply(x, heavy, extra, bn.weight, bn.bias, bn.eps)
+def _weighted_batch_norm(bn: nn.BatchNorm1d, x: torch.Tensor, members: Members) -> torch.Tensor:
+    """``bn`` (training mode) on the distinct members' rows ``x``, as on every slot: its running
+    statistics updated as ``BatchNorm1d`` updates them on the repeated rows."""
+    n = members.slots
+    y, mean, var = WeightedBatchNorm.apply(x, members.heavy, members.extra, n, bn.weight, bn.bias, bn.eps)
     if bn.training and bn.track_running_stats and bn.running_mean is not None:
         with torch.no_grad():
             bn.num_batches_tracked.add_(1)
             m = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
-            n = x.shape[0] + float(extra.sum())
             bn.running_mean.mul_(1 - m).add_(mean.to(bn.running_mean.dtype), alpha=m)
-            bn.running_var.mul_(1 - m).add_(var.to(bn.running_var.dtype), alpha=m * n / max(n - 1, 1.0))
+            bn.running_var.mul_(1 - m).add_(var.to(bn.running_var.dtype), alpha=m * n / (n - 1))
     return y
 
 
@@ -235,7 +247,7 @@ class SharedMLP(nn.Module):
             if members is not None and isinstance(layer, nn.BatchNorm1d) and (
                 layer.training or layer.running_mean is None
             ):
-                h = _weighted_batch_norm(layer, h, members.heavy, members.extra)
+                h = _weighted_batch_norm(layer, h, members)
             else:
                 h = layer(h)
         if members is not None:
