@@ -153,14 +153,16 @@ def _weighted_batch_norm(bn: nn.BatchNorm1d, x: torch.Tensor, members: Members) 
     return y
 
 
+def _normalises_by_batch(m: nn.Module) -> bool:
+    """Whether ``m`` is a batch norm that normalises by the statistics of its batch (training
+    mode, or no running statistics)."""
+    return isinstance(m, nn.modules.batchnorm._BatchNorm) and (m.training or m.running_mean is None)
+
+
 def _weighted_statistics(mlp: SharedMLP) -> bool:
     """Whether every batch norm of ``mlp`` that uses batch statistics can be weighted (plain
     affine ``BatchNorm1d``; synchronised ones take the repeated rows)."""
-    return all(
-        type(m) is nn.BatchNorm1d and m.affine
-        for m in mlp.layers
-        if isinstance(m, nn.modules.batchnorm._BatchNorm) and (m.training or m.running_mean is None)
-    )
+    return all(type(m) is nn.BatchNorm1d and m.affine for m in mlp.layers if _normalises_by_batch(m))
 
 
 class SegmentMax(torch.autograd.Function):
@@ -182,14 +184,6 @@ class SegmentMax(torch.autograd.Function):
         held = (h == out.index_select(0, segment)).to(grad.dtype)
         ties = torch.zeros_like(out, dtype=grad.dtype).index_add_(0, segment, held)
         return held.mul_((grad / ties).index_select(0, segment)), None, None
-
-
-def _segment_max(h: torch.Tensor, segment: torch.Tensor, groups: int) -> torch.Tensor:
-    """Max (groups, C) of the rows of ``h`` (U, C) of each group (``segment``: a row's group)."""
-    if torch.is_grad_enabled() and h.requires_grad:
-        return SegmentMax.apply(h, segment, groups)
-    index = segment.unsqueeze(1).expand(-1, h.shape[1])
-    return h.new_empty(groups, h.shape[1]).scatter_reduce_(0, index, h, "amax", include_self=False)
 
 
 class SharedMLP(nn.Module):
@@ -230,8 +224,7 @@ class SharedMLP(nn.Module):
         return x.view(*shape, x.shape[-1])
 
     def _batch_statistics(self) -> bool:
-        return any(isinstance(m, nn.modules.batchnorm._BatchNorm) and (m.training or m.running_mean is None)
-                   for m in self.layers)
+        return any(_normalises_by_batch(m) for m in self.layers)
 
     def pool(self, h: torch.Tensor, k: int, members: Members | tuple[torch.Tensor, int] | None = None) -> torch.Tensor:
         """Max over groups of ``k`` rows of the layers after the first ``Linear``.
@@ -244,15 +237,13 @@ class SharedMLP(nn.Module):
         rest = list(self.layers[1:])
         last_relu = bool(rest) and isinstance(rest[-1], nn.ReLU)
         for layer in rest[:-1] if last_relu else rest:
-            if members is not None and isinstance(layer, nn.BatchNorm1d) and (
-                layer.training or layer.running_mean is None
-            ):
+            if members is not None and _normalises_by_batch(layer):
                 h = _weighted_batch_norm(layer, h, members)
             else:
                 h = layer(h)
         if members is not None:
             segment, groups = (members.segment, members.groups) if isinstance(members, Members) else members
-            h = _segment_max(h, segment, groups)
+            h = SegmentMax.apply(h, segment, groups)
         else:
             h = h.view(-1, k, h.shape[-1])
             # amax needs no argmax indices, but its backward is several passes over h; max's is one scatter
