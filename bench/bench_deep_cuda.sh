@@ -20,8 +20,10 @@ if not torch.cuda.is_available():
 print("torch", torch.__version__, "CUDA", torch.version.cuda, "device", torch.cuda.get_device_name(0))
 EOF
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv || true
-# CUDA vs CPU layer equality, AMP training with resume (each test skips itself without CUDA)
+# CUDA vs CPU layer equality, distinct members against every slot on CUDA (float64 and autocast),
+# AMP training with resume (each test skips itself without CUDA)
 python -m pytest -q tests/test_deep_layers.py::test_cuda_matches_cpu \
+    tests/test_deep_members.py::test_cuda_training_on_distinct_members_equals_every_slot \
     tests/test_deep_train.py::test_cuda_mixed_precision_training_and_resume -p no:cacheprovider
 python bench/bench_deep.py --device cuda --batch 1 8 16 --repeats 5 --json "$out/bench_deep_cuda_fp32.json"
 python bench/bench_deep.py --device cuda --batch 1 8 16 --repeats 5 --amp --json "$out/bench_deep_cuda_amp.json"

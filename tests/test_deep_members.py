@@ -40,7 +40,7 @@ def _both(module, *inputs, seed: int = 3):
         finally:
             layers.SetAbstraction.distinct_members = True
         tensors = [t for t in (result if isinstance(result, tuple) else (result,))]
-        loss = sum((t * torch.linspace(-1, 2, t.numel(), dtype=t.dtype).view_as(t)).sum() for t in tensors)
+        loss = sum((t * torch.linspace(-1, 2, t.numel(), dtype=t.dtype, device=t.device).view_as(t)).sum() for t in tensors)
         loss.backward()
         grads = {n: p.grad.clone() for n, p in m.named_parameters() if p.grad is not None}
         out.append((tensors, grads, {n: b.clone() for n, b in m.named_buffers()}))
@@ -200,3 +200,32 @@ def test_half_precision_rows_keep_float32_statistics():
     torch.testing.assert_close(y.float().std(0), torch.ones(4), rtol=1e-2, atol=1e-2)
     with pytest.raises(ValueError, match="more than 1 value"):
         WeightedBatchNorm.apply(x[:1], torch.tensor([], dtype=torch.long), torch.tensor([]), 1, bn.weight, bn.bias, 1e-5)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_training_on_distinct_members_equals_every_slot():
+    """On CUDA: a set abstraction's training step equals the computation on every slot (float64),
+    and under autocast (float16) its weighted statistics stay float32 and near every slot's."""
+    cuda = torch.device("cuda")
+    xyz = _sparse_cloud(2, 500, 6).to(cuda)
+    feats = torch.randn(2, 500, 4, dtype=torch.float64).to(cuda)
+    sa = layers.SetAbstraction(96, 1.0, 16, 4, (8, 12, 10)).double().train().to(cuda)
+    (out0, g0, b0), (out1, g1, b1) = _both(sa, xyz, feats)
+    torch.testing.assert_close(out1[1], out0[1], rtol=1e-9, atol=1e-10)
+    for name in g0:
+        torch.testing.assert_close(g1[name], g0[name], rtol=1e-8, atol=1e-10, msg=name)
+    for name in b0:
+        torch.testing.assert_close(b1[name].double(), b0[name].double(), rtol=1e-10, atol=1e-12, msg=name)
+
+    sa32 = copy.deepcopy(sa).float()
+    with torch.autocast("cuda", dtype=torch.float16):
+        (amp0, ga, ba), (amp1, gb, bb) = _both(sa32, xyz.float(), feats.float())
+    assert amp1[1].dtype == torch.float16 and torch.isfinite(amp1[1]).all()
+    torch.testing.assert_close(amp1[1].float(), amp0[1].float(), rtol=2e-2, atol=2e-2)
+    for name in ga:
+        assert torch.isfinite(gb[name]).all(), name
+        scale = float(ga[name].abs().max())
+        torch.testing.assert_close(gb[name], ga[name], rtol=5e-2, atol=5e-2 * scale, msg=name)
+    for name in ba:
+        assert bb[name].dtype == ba[name].dtype, name
+        torch.testing.assert_close(bb[name].double(), ba[name].double(), rtol=1e-2, atol=1e-3, msg=name)
