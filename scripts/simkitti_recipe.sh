@@ -1,7 +1,6 @@
 #!/usr/bin/env bash
-# The shipped model's recipe, end to end on a 2-core CPU machine (about 1 h 50 min: 2 h 20 min measured end to end,
-# of which the evaluation step's 25 min now take 15, its rows sharing one network pass, and the training epochs 1.37x
-# less, set abstraction running on each ball's distinct members; FULL=1 about 1 h 30 min more):
+# The shipped model's recipe, end to end on a 2-core CPU machine (about 2 hours: 2 h 1.5 min measured end to end;
+# FULL=1 about 1 h 30 min more):
 #   SimKITTI-v1 (simulate) -> shards (prepare) -> the `small` model, 2 hierarchical iterations with
 #   motion augmentation (train, stage 1) -> 2 more epochs of each iteration at a quarter of the
 #   learning rate, without augmentation (train --init-from, stage 2: the shipped model's network) ->
