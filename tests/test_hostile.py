@@ -551,7 +551,7 @@ def test_ctrl_c_while_workers_start_ends_the_run_without_doing_the_queued_work(b
     sometimes): the run ends at once, not after its workers have done every queued frame (minutes)."""
     argv = _long_job_with_workers(base, tmp_path, command, {"simulate": 4000, "prepare": 20000, "evaluate": 20000}[command])
     proc = subprocess.Popen([sys.executable, "-c", _CTRL_C_AS_WORKERS_START, *argv], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True, preexec_fn=_as_from_a_terminal,
                             env={**os.environ, "KITTIODOM_NO_PROGRESS": "1"})
     try:
         _, err = proc.communicate(timeout=60)

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import KITTI
+from test_hostile import _as_from_a_terminal
 
 from kittiodom.app.cli import main
 
@@ -187,7 +188,8 @@ def test_ctrl_c_in_the_first_milliseconds_is_one_line(tmp_path):
         "sys.meta_path.insert(0, Finder())\n")
     env = {**ENV, "PYTHONPATH": str(hook)}
     result = subprocess.run([sys.executable, "-c", "import sys; from kittiodom.app.cli import main; sys.exit(main())",
-                             "estimators"], capture_output=True, text=True, env=env, timeout=120)
+                             "estimators"], capture_output=True, text=True, env=env, timeout=120,
+                            preexec_fn=_as_from_a_terminal)
     assert result.returncode == 130 and one_line(result) == "interrupted"
 
 
