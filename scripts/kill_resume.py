@@ -48,6 +48,7 @@ VOLATILE = {
     # run's when the killed run had finished no epoch
     "runtime_ms_per_frame", "fps",  # evaluate's metrics.json / metrics.csv / comparison.*: measured speed
     "step_s", "load_s",  # evaluate's NN_timings.csv: measured durations
+    "timings",  # evaluate's .estimates/KEY/NN.json (kept for --reuse): the same durations
     "seconds", "best_seconds",  # train's metrics.csv, run.json and checkpoint histories: epoch durations
 }
 """Fields that hold timestamps or measured durations: they differ between any two runs."""
@@ -113,7 +114,7 @@ def _close(a, b) -> bool:
         return len(a) == len(b) and all(_close(x, y) for x, y in zip(a, b, strict=True))
     if isinstance(a, float) or isinstance(b, float):
         return isinstance(a, (int, float)) and isinstance(b, (int, float)) and math.isclose(a, b, rel_tol=RTOL,
-                                                                                              abs_tol=1e-12)
+                                                                                              abs_tol=ATOL)
     return a == b
 
 
@@ -130,6 +131,9 @@ def _numbers(text: str) -> list:
 RTOL = 1e-9
 """How close the figures of ``icp`` runs must be: Open3D's multi-threaded reductions make them
 differ in the 12th digit between any two runs (docs: README, "What each command guarantees")."""
+ATOL = 1e-9
+"""The same in absolute terms (metres, degrees): a rotation error is an arccosine, which turns a
+12th-digit difference of a pose into one of about 1e-10° on an angle of a few hundredths of a degree."""
 
 
 def same_file(a: Path, b: Path, tolerant: bool = False) -> str | None:

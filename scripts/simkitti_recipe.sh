@@ -53,13 +53,14 @@ finish() { if ! wait "$1"; then cat "$2"; exit 1; fi; }
 resume_flag() { if [ -f "$1/run.json" ]; then echo --resume; fi; }
 resume_flag_refine() { if [ -f "$REFINE/last.pt" ]; then echo --resume; fi; }
 # evaluate_once OUT ARGS...: `evaluate ARGS --out OUT`, unless OUT was already written by the same
-# arguments (an interrupted evaluation resumes by itself; a finished one is not redone)
+# arguments (an interrupted evaluation resumes by itself; a finished one is not redone, and of one
+# with other arguments --reuse keeps the estimates of the rows that did not change)
 evaluate_once() {
   local out=$1; shift
   if [ -f "$out.args" ] && [ "$(cat "$out.args")" = "$*" ] && [ -f "$out/comparison.json" ]; then
     echo "$out: already evaluated with these arguments"; return 0
   fi
-  $K evaluate "$@" --out "$out" || return 1
+  $K evaluate "$@" --out "$out" --reuse || return 1
   printf '%s' "$*" > "$out.args"
 }
 stage1() {   # stage1 ITERATIONS

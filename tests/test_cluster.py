@@ -218,6 +218,9 @@ def _without_timing(name: str, data: bytes):
 
     if name.endswith("_timings.csv"):
         return None
+    if name.startswith(".estimates/") and name.endswith(".json"):  # evaluate --reuse's store: frames, not seconds
+        doc = json.loads(data)
+        return {**doc, "timings": [row[0] for row in doc["timings"] or []]}
     if name.endswith(".csv"):
         table = pd.read_csv(io.BytesIO(data), dtype=str)
         return table.drop(columns=[c for c in TIMING if c in table]).to_csv(index=False)

@@ -115,15 +115,21 @@ def test_a_resumed_evaluation_does_not_reuse_estimates_of_a_model_trained_furthe
 
 def test_the_resume_key_covers_checkpoint_content_and_files_that_parameters_name(base, tmp_path):
     """The same path and the same size but other bytes (a retrained iteration, a replaced file
-    named by a parameter) give another key; an untouched input gives the same."""
+    named by a parameter) give another key, for the request and for the row (``--reuse``); an
+    untouched input gives the same."""
     from kittiodom.app.evaluation import EvaluateRequest, plan
     from kittiodom.estimators.base import Estimator, configuration
 
     run = tmp_path / "run"
     shutil.copytree(base / "run", run)
     request = EvaluateRequest([(f"deep:{run}", {})], str(base / "sim"), ["00"], str(tmp_path / "ev"))
-    first = plan(request).state_key()
-    assert plan(request).state_key() == first
+
+    def row_key() -> str:
+        planned = plan(request)
+        return planned.row_key(planned.methods[0])
+
+    first, first_row = plan(request).state_key(), row_key()
+    assert plan(request).state_key() == first and row_key() == first_row
     best = run / "iter_1" / "best.pt"
     stat = best.stat()
     other = tmp_path / "other"
@@ -132,6 +138,7 @@ def test_the_resume_key_covers_checkpoint_content_and_files_that_parameters_name
     shutil.copy(other / "iter_1" / "best.pt", best)
     os.utime(best, ns=(stat.st_atime_ns, stat.st_mtime_ns))  # a copy that keeps the old time stamp
     assert plan(request).state_key() != first
+    assert row_key() != first_row  # --reuse runs it again too
 
     @configuration
     class WithInit:

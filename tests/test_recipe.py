@@ -79,6 +79,10 @@ def test_recipe_runs_end_to_end_at_toy_size_split_training_equals_one_run_and_fu
     out = _run_recipe(work, report, FULL="1")
     assert f"{work / 'eval' / 'baselines'}: already evaluated" in (work / "baselines.log").read_text()
     assert {run: _weights_mtimes(work / run) for run in trained} == trained
+    # the rows already evaluated are taken from the default run's results (evaluate --reuse): 4 of
+    # iteration 1 and 7 of the shipped model, on 09 and 10; only the new rows run
+    assert "reusing 8 finished estimates" in (work / "evaluate-iteration1.log").read_text()
+    assert "reusing 14 finished estimates" in out.stderr
     assert "== train-temporal" in out.stdout
     assert _estimators(work / "eval" / "baselines") == BASELINES
     assert _estimators(work / "eval" / "deep-it1") == ["deep-it1", "deep-it1-refined", "deep-it1-s2", "deep-it1-level",

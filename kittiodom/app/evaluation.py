@@ -9,7 +9,9 @@ A sequence of small steps over plain values:
 
 Estimates are cached in ``.OUT_DIR.partial-KEY`` beside ``OUT_DIR`` as they complete, so an
 interrupted run resumes; the results are written into a temporary folder that replaces
-``OUT_DIR`` only when complete (:func:`kittiodom.atomic.atomic_dir`).
+``OUT_DIR`` only when complete (:func:`kittiodom.atomic.atomic_dir`). ``OUT_DIR/.estimates``
+keeps each estimate under its row's key (:meth:`Plan.row_key`), from which ``--reuse`` takes the
+estimates of unchanged rows.
 """
 
 from __future__ import annotations
@@ -46,6 +48,8 @@ from kittiodom.validate import files_identity
 
 KIND = "evaluate"
 """The output-folder kind of this command (:func:`kittiodom.atomic.claim_output_dir`)."""
+STORE = ".estimates"
+"""The folder inside ``OUT_DIR`` that keeps each estimate by row key, for ``--reuse`` (not a label)."""
 
 
 @dataclass
@@ -73,6 +77,9 @@ class EvaluateRequest:
     """Processes running the (estimator, sequence) estimates (:func:`estimate_task`)."""
     scheduler: str | None = None
     """Dask scheduler address or ``local:N`` running them instead (:mod:`kittiodom.executor`)."""
+    reuse: bool = False
+    """Take the estimates of rows unchanged since ``out``'s results (same :meth:`Plan.row_key`, same
+    scans) from ``out/.estimates`` instead of running them again."""
 
 
 @dataclass
@@ -102,6 +109,7 @@ class Plan:
     methods: list[Method]
     frames: tuple[int, int] | None
     _key: str | None = field(default=None, repr=False, compare=False)
+    _states: list[dict] | None = field(default=None, repr=False, compare=False)
 
     def state_key(self) -> str:
         """Identifies the cached estimates: the same estimators, data and frames resume.
@@ -118,10 +126,31 @@ class Plan:
                 "dataset": dataset_ref(self.request.dataset),
                 "frames": self.request.frames,
                 "keep_going": self.request.keep_going,
-                "producers": [producer_state(m.producer) for m in self.methods if not m.reads_files],
+                "producers": [s for m, s in zip(self.methods, self._producer_states(), strict=True)
+                              if not m.reads_files],
             }
             self._key = sha256_json(state)[:16]
         return self._key
+
+    def row_key(self, method: Method) -> str:
+        """Identifies one estimator's estimates whatever the other rows of the request: its spec and
+        parameters, its producer's state (:func:`producer_state`), the dataset, ``--frames`` and
+        ``--keep-going``; not its label. The scans are keyed per sequence (:func:`estimate`)."""
+        known = [s for m, s in zip(self.methods, self._producer_states(), strict=True) if m is method]
+        state = {
+            "estimator": [method.spec, method.params],
+            "dataset": dataset_ref(self.request.dataset),
+            "frames": self.request.frames,
+            "keep_going": self.request.keep_going,
+            "producer": known[0] if known else producer_state(method.producer),
+        }
+        return sha256_json(state)[:16]
+
+    def _producer_states(self) -> list[dict]:
+        """:func:`producer_state` of every method (``{}`` for trajectory files), computed once."""
+        if self._states is None:
+            self._states = [{} if m.reads_files else producer_state(m.producer) for m in self.methods]
+        return self._states
 
 
 @dataclass
@@ -219,9 +248,9 @@ def plan(request: EvaluateRequest) -> Plan:
     labels = labels_for([spec for spec, _ in request.estimators])
     for i, given in enumerate(request.labels or []):
         if given is not None:
-            if not re.fullmatch(r"[A-Za-z0-9_.+-]+", given) or set(given) == {"."}:
+            if not re.fullmatch(r"[A-Za-z0-9_.+-]+", given) or set(given) == {"."} or given == STORE:
                 raise InputError(f"--label {given!r}: use letters, digits and . _ + - only, not . or .. alone "
-                                 "(it names a folder inside --out)")
+                                 f"and not {STORE} (it names a folder inside --out)")
             labels[i] = given
     if len(set(labels)) != len(labels):
         raise InputError(f"--label: two estimators are called the same ({', '.join(labels)})")
@@ -267,24 +296,21 @@ def producer_state(producer: Any) -> dict[str, Any]:
 
 
 
-class EstimateCache:
-    """Finished estimates of an interrupted run, in ``.OUT_DIR.partial-KEY`` beside ``OUT_DIR``."""
+class EstimateStore:
+    """Estimates in a folder, ``NAME/NN.txt`` (poses with frame numbers) and ``NAME/NN.json``
+    (timings, failures, gaps, the inputs' identity); ``NAME`` is a label or a row key."""
 
-    def __init__(self, out: Path, key: str):
-        self.folder = out.parent / f".{out.name}.partial-{key}"
-        for old in out.parent.glob(f".{out.name}.partial-*"):
-            if old != self.folder and output_kind(old) == "evaluate-cache":
-                shutil.rmtree(old, ignore_errors=True)
-        self.folder.mkdir(parents=True, exist_ok=True)
-        mark_output_dir(self.folder, "evaluate-cache")
+    def __init__(self, entries: Path):
+        self.entries = entries
 
-    def _paths(self, label: str, seq: str) -> tuple[Path, Path]:
-        return self.folder / "cache" / label / f"{seq}.txt", self.folder / "cache" / label / f"{seq}.json"
+    def paths(self, name: str, seq: str) -> tuple[Path, Path]:
+        """The trajectory and metadata files of ``name``'s estimate of ``seq``."""
+        return self.entries / name / f"{seq}.txt", self.entries / name / f"{seq}.json"
 
     def get(self, label: str, seq: str, inputs: str | None = None) -> Estimate | None:
         """The cached estimate, if there is one computed from inputs of identity ``inputs``
         (:func:`kittiodom.validate.files_identity`: a scan replaced since is estimated afresh)."""
-        traj_file, meta_file = self._paths(label, seq)
+        traj_file, meta_file = self.paths(label, seq)
         if not (traj_file.is_file() and meta_file.is_file()):
             return None
         meta = read_json(meta_file, "cached run")
@@ -294,12 +320,25 @@ class EstimateCache:
         return Estimate(kitti.read_poses(traj_file), timings, meta["failures"], gaps=meta.get("gaps", []))
 
     def put(self, label: str, seq: str, estimate: Estimate, inputs: str | None = None) -> Estimate:
-        traj_file, meta_file = self._paths(label, seq)
+        traj_file, meta_file = self.paths(label, seq)
         kitti.write_poses(traj_file, estimate.trajectory, with_index=True)
         timings = None if estimate.timings is None else estimate.timings.tolist()
         write_json(meta_file, {"timings": timings, "failures": estimate.failures, "gaps": estimate.gaps,
                                "inputs": inputs})
         return self.get(label, seq, inputs)  # exactly what a resumed run reads back
+
+
+class EstimateCache(EstimateStore):
+    """Finished estimates of an interrupted run, in ``.OUT_DIR.partial-KEY`` beside ``OUT_DIR``."""
+
+    def __init__(self, out: Path, key: str):
+        self.folder = out.parent / f".{out.name}.partial-{key}"
+        super().__init__(self.folder / "cache")
+        for old in out.parent.glob(f".{out.name}.partial-*"):
+            if old != self.folder and output_kind(old) == "evaluate-cache":
+                shutil.rmtree(old, ignore_errors=True)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        mark_output_dir(self.folder, "evaluate-cache")
 
     def remove(self) -> None:
         shutil.rmtree(self.folder, ignore_errors=True)
@@ -316,6 +355,63 @@ def network_key(producer: Any) -> str | None:
     ``None`` for an estimator without one."""
     key = getattr(producer, "network_key", None)
     return key() if callable(key) else None
+
+
+def scan_selection(seq: Sequence, plan_: Plan) -> np.ndarray:
+    """The frames of ``seq``'s scans an estimator runs on (``--frames`` of them)."""
+    sel = seq.scan_frames
+    if plan_.frames is not None:
+        sel = sel[(sel >= plan_.frames[0]) & (sel < plan_.frames[1])]
+        if len(sel) < 2:
+            raise InputError(f"sequence {seq.id}: fewer than two scans in frames {plan_.request.frames}", seq.velodyne_dir)
+    return sel
+
+
+def inputs_identity(seq: Sequence, sel: np.ndarray) -> str:
+    """What the cached estimates of ``seq`` are keyed on besides the row: the scans of ``sel``, the
+    calibration and the times (:func:`kittiodom.validate.files_identity`), so that files replaced
+    since are estimated afresh."""
+    return files_identity([*(seq.scan_file(int(f)) for f in sel), seq.calib_file, seq.times_file])
+
+
+def reuse_previous(plan_: Plan, cache: EstimateCache) -> int:
+    """Copy into ``cache`` the estimates that ``plan_.out``'s results hold for an unchanged row
+    (:meth:`Plan.row_key`) on unchanged scans; returns how many. Nothing when ``out`` is not an
+    evaluation's results or was written without ``.estimates``."""
+    store = plan_.out / STORE
+    if not store.is_dir() or output_kind(plan_.out) != KIND:
+        return 0
+    previous = EstimateStore(store)
+    reused = 0
+    for m in plan_.methods:
+        if m.reads_files:
+            continue
+        key = plan_.row_key(m)
+        for seq in plan_.sequences:
+            if not seq.has_scans:
+                continue
+            inputs = inputs_identity(seq, scan_selection(seq, plan_))
+            if cache.get(m.label, seq.id, inputs) is not None:
+                continue
+            found = previous.get(key, seq.id, inputs)
+            if found is not None:
+                cache.put(m.label, seq.id, found, inputs)
+                reused += 1
+    return reused
+
+
+def keep_estimates(folder: Path, plan_: Plan, cache: EstimateCache) -> None:
+    """``folder/.estimates/ROW_KEY/NN.{txt,json}``: this run's estimates, for a later ``--reuse``."""
+    for m in plan_.methods:
+        if m.reads_files:
+            continue
+        key = plan_.row_key(m)
+        for seq in plan_.sequences:
+            for source, target in zip(cache.paths(m.label, seq.id), EstimateStore(folder / STORE).paths(key, seq.id),
+                                      strict=True):
+                if source.is_file():
+                    target.parent.mkdir(parents=True, exist_ok=True)
+                    shutil.copyfile(source, target)
 
 
 def estimate(method: Method, seq: Sequence, plan_: Plan, cache: EstimateCache) -> Estimate:
@@ -337,13 +433,8 @@ def estimate(method: Method, seq: Sequence, plan_: Plan, cache: EstimateCache) -
         return Estimate(traj, source_file=source, association=association)
     if not seq.has_scans:
         raise InputError(f"sequence {seq.id} has no scans for estimator {method.label!r}", seq.velodyne_dir)
-    sel = seq.scan_frames
-    if plan_.frames is not None:
-        sel = sel[(sel >= plan_.frames[0]) & (sel < plan_.frames[1])]
-        if len(sel) < 2:
-            raise InputError(f"sequence {seq.id}: fewer than two scans in frames {plan_.request.frames}", seq.velodyne_dir)
-    # the resume key covers the inputs' identity: scans (or the calibration) replaced since are estimated afresh
-    inputs = files_identity([*(seq.scan_file(int(f)) for f in sel), seq.calib_file, seq.times_file])
+    sel = scan_selection(seq, plan_)
+    inputs = inputs_identity(seq, sel)
     cached = cache.get(method.label, seq.id, inputs)
     if cached is not None:
         return cached
@@ -632,6 +723,10 @@ def _evaluate_planned(request: EvaluateRequest) -> dict[str, dict]:
 
     plan_ = plan(request)
     cache = EstimateCache(plan_.out, plan_.state_key())
+    if request.reuse:
+        reused = reuse_previous(plan_, cache)
+        print(f"{plan_.out}: reusing {reused} finished estimate{'s' if reused != 1 else ''} of unchanged "
+              "estimators (--reuse)", file=sys.stderr)
     if request.workers > 1 or request.scheduler is not None:
         _estimate_in_parallel(plan_, cache)  # into the cache, read back below as a resumed run would
     scored: dict[str, list[Scored]] = {m.label: [] for m in plan_.methods}
@@ -644,6 +739,7 @@ def _evaluate_planned(request: EvaluateRequest) -> dict[str, dict]:
                 for m in plan_.methods}
         if multi:
             write_comparison(build, docs, scored, plan_)
+        keep_estimates(build, plan_, cache)
         mark_output_dir(build, KIND)
     cache.remove()
     print_warnings(scored)

@@ -73,6 +73,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", metavar="A:B", help="only frames A..B-1 of each sequence (the scans run, or a file: estimate's "
                    "poses scored)")
     p.add_argument("--keep-going", action="store_true", help="record failed frames and go on instead of stopping")
+    p.add_argument("--reuse", action="store_true",
+                   help="take the estimates of estimators unchanged since the results already in --out (same "
+                        "estimator, parameters, resolved configuration, versions, model files, scans, --frames) "
+                        "instead of running them again; their timings are those of the run that made them")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--devkit", default="float64", choices=("float64", "float32"),
@@ -93,7 +97,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                 "(runtime_ms_per_frame, fps, *_timings.csv); icp and kiss-icp run multi-threaded (Open3D, "
                 "kiss-icp's max_num_threads=0), so their poses agree to about 1e-12, not bit for bit "
                 "(kiss-icp: --param max_num_threads=1 makes it bit-identical). An interrupted run resumes "
-                "from the estimates it finished, unless their scans changed since.")
+                "from the estimates it finished, unless their scans changed since; --reuse also takes those of "
+                "a finished run in --out for every estimator unchanged since.")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -125,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
         save_format=tuple(dict.fromkeys(args.save_format)),
         workers=args.workers,
         scheduler=args.scheduler,
+        reuse=args.reuse,
     )
     evaluate(request)
     return 0
