@@ -54,7 +54,8 @@ resume_flag() { if [ -f "$1/run.json" ]; then echo --resume; fi; }
 resume_flag_refine() { if [ -f "$REFINE/last.pt" ]; then echo --resume; fi; }
 # evaluate_once OUT ARGS...: `evaluate ARGS --out OUT`, unless OUT was already written by the same
 # arguments (an interrupted evaluation resumes by itself; a finished one is not redone, and of one
-# with other arguments --reuse keeps the estimates of the rows that did not change)
+# with other arguments --reuse keeps the estimates of the rows that did not change; after editing
+# kittiodom's estimators without a new version, remove WORK/eval to evaluate them afresh)
 evaluate_once() {
   local out=$1; shift
   if [ -f "$out.args" ] && [ "$(cat "$out.args")" = "$*" ] && [ -f "$out/comparison.json" ]; then

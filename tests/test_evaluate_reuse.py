@@ -124,3 +124,62 @@ def test_the_estimates_folder_is_not_a_label(sim, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "--label '.estimates'" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "ev").exists()
+
+
+def _break(scan: Path) -> bytes:
+    good = scan.read_bytes()
+    scan.write_bytes(b"")  # an unreadable scan: the run stops there, keeping what it finished
+    return good
+
+
+def test_estimates_reused_by_a_failed_run_are_not_resumed_by_a_run_without_reuse(sim, tmp_path, capsys):
+    data = tmp_path / "data"
+    shutil.copytree(sim, data)
+    out = tmp_path / "ev"
+    assert evaluate(data, out, *ICP, *CV) == 0
+    before = files(out / "icp")
+    scan = data / "sequences" / "01" / "velodyne" / "000003.bin"
+    good = _break(scan)
+    assert evaluate(data, out, *ICP, *CV, extra=("--reuse",)) == 2  # 00 reused, 01 fails
+    assert list(tmp_path.glob(".ev.partial-*"))
+    scan.write_bytes(good)
+    capsys.readouterr()
+    assert evaluate(data, out, *ICP, *CV) == 0  # resumes the failed run, but runs what it reused
+    assert files(out / "icp")["00_timings.csv"] != before["00_timings.csv"]
+
+
+def test_a_resumed_run_with_the_labels_swapped_gives_each_estimator_its_own_estimate(sim, tmp_path):
+    data = tmp_path / "data"
+    shutil.copytree(sim, data)
+    scan = data / "sequences" / "01" / "velodyne" / "000003.bin"
+    good = _break(scan)
+    out = tmp_path / "ev"
+    assert evaluate(data, out, *ICP, "--label", "A", *CV, "--label", "B") == 2  # 00 of both finished, 01 fails
+    scan.write_bytes(good)
+    assert evaluate(data, out, *ICP, "--label", "B", *CV, "--label", "A") == 0
+    fresh = tmp_path / "fresh"
+    assert evaluate(data, fresh, *ICP, *CV) == 0
+    for label, alone in (("B", "icp"), ("A", "constant-velocity")):
+        got = json.loads((out / label / "metrics.json").read_text())["sequences"]["00"]["ate_m"]
+        want = json.loads((fresh / alone / "metrics.json").read_text())["sequences"]["00"]["ate_m"]
+        assert got == pytest.approx(want, rel=1e-6), label
+
+
+def test_an_estimate_with_failed_frames_is_run_again(sim, tmp_path, capsys):
+    out = tmp_path / "ev"
+    kiss = ["--estimator", "kiss-icp", "--param", "max_range=1"]  # no point left: every frame after the first fails
+    assert evaluate(sim, out, *kiss, *CV, extra=("--keep-going",)) == 0
+    assert json.loads((out / "kiss-icp" / "metrics.json").read_text())["sequences"]["00"]["failed_frames"] > 0
+    capsys.readouterr()
+    assert evaluate(sim, out, *kiss, *CV, extra=("--keep-going", "--reuse")) == 0
+    assert reused(capsys) == 2  # constant velocity's; kiss-icp's failed frames may pass on a rerun
+
+
+def test_the_key_holds_the_versions_of_the_packages_an_estimator_wraps():
+    from importlib.metadata import version
+
+    from kittiodom.app.evaluation import producer_state
+    from kittiodom.estimators import registry
+
+    assert producer_state(registry.create("icp", {}))["packages"] == f"open3d {version('open3d')}"
+    assert producer_state(registry.create("kiss-icp", {}))["packages"] == f"kiss-icp {version('kiss-icp')}"

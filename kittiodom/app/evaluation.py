@@ -115,7 +115,7 @@ class Plan:
         """Identifies the cached estimates: the same estimators, data and frames resume.
 
         Beside the request it covers what else changes an estimate: each estimator's resolved
-        configuration (defaults included), its package's and kittiodom's versions, and the content
+        configuration (defaults included), the versions of kittiodom and of the packages it wraps, and the content
         (SHA-256, read once per run) of the files it reads besides the scans
         (:meth:`~kittiodom.estimators.base.Configurable.input_files`: a deep model's checkpoints and
         refinement, a file a parameter names). The scans and calibration are keyed per sequence
@@ -288,44 +288,46 @@ def producer_state(producer: Any) -> dict[str, Any]:
     """What of an estimator decides its estimates, for the resume key: its resolved configuration,
     the versions of kittiodom and of the package it wraps, and the content of its input files."""
     from kittiodom import __version__
-    from kittiodom.estimators.registry import package_version
+    from kittiodom.estimators.registry import installed_packages
 
     files = {str(p): sha256_file(p) for p in sorted({Path(p).resolve() for p in producer.input_files()})}
     return {"name": producer.name, "config": producer.describe_config(), "kittiodom": __version__,
-            "package": package_version(producer.name), "files": files}
+            "packages": installed_packages(producer.name), "files": files}
 
 
 
 class EstimateStore:
-    """Estimates in a folder, ``NAME/NN.txt`` (poses with frame numbers) and ``NAME/NN.json``
-    (timings, failures, gaps, the inputs' identity); ``NAME`` is a label or a row key."""
+    """Estimates in a folder by row key (:meth:`Plan.row_key`): ``KEY/NN.txt`` (poses with frame
+    numbers) and ``KEY/NN.json`` (timings, failures, gaps, the inputs' identity, whether it was
+    taken from an earlier run's results by ``--reuse``)."""
 
     def __init__(self, entries: Path):
         self.entries = entries
 
-    def paths(self, name: str, seq: str) -> tuple[Path, Path]:
-        """The trajectory and metadata files of ``name``'s estimate of ``seq``."""
-        return self.entries / name / f"{seq}.txt", self.entries / name / f"{seq}.json"
+    def paths(self, key: str, seq: str) -> tuple[Path, Path]:
+        """The trajectory and metadata files of row ``key``'s estimate of ``seq``."""
+        return self.entries / key / f"{seq}.txt", self.entries / key / f"{seq}.json"
 
-    def get(self, label: str, seq: str, inputs: str | None = None) -> Estimate | None:
-        """The cached estimate, if there is one computed from inputs of identity ``inputs``
-        (:func:`kittiodom.validate.files_identity`: a scan replaced since is estimated afresh)."""
-        traj_file, meta_file = self.paths(label, seq)
+    def get(self, key: str, seq: str, inputs: str | None = None, reused: bool = True) -> Estimate | None:
+        """The stored estimate, if there is one computed from inputs of identity ``inputs``
+        (:func:`kittiodom.validate.files_identity`: a scan replaced since is estimated afresh);
+        with ``reused=False`` not one that ``--reuse`` took from an earlier run."""
+        traj_file, meta_file = self.paths(key, seq)
         if not (traj_file.is_file() and meta_file.is_file()):
             return None
         meta = read_json(meta_file, "cached run")
-        if inputs is not None and meta.get("inputs") != inputs:
+        if (inputs is not None and meta.get("inputs") != inputs) or (meta.get("reused") and not reused):
             return None
         timings = np.array(meta["timings"]) if meta.get("timings") is not None else None
         return Estimate(kitti.read_poses(traj_file), timings, meta["failures"], gaps=meta.get("gaps", []))
 
-    def put(self, label: str, seq: str, estimate: Estimate, inputs: str | None = None) -> Estimate:
-        traj_file, meta_file = self.paths(label, seq)
+    def put(self, key: str, seq: str, estimate: Estimate, inputs: str | None = None, reused: bool = False) -> Estimate:
+        traj_file, meta_file = self.paths(key, seq)
         kitti.write_poses(traj_file, estimate.trajectory, with_index=True)
         timings = None if estimate.timings is None else estimate.timings.tolist()
-        write_json(meta_file, {"timings": timings, "failures": estimate.failures, "gaps": estimate.gaps,
-                               "inputs": inputs})
-        return self.get(label, seq, inputs)  # exactly what a resumed run reads back
+        meta = {"timings": timings, "failures": estimate.failures, "gaps": estimate.gaps, "inputs": inputs}
+        write_json(meta_file, {**meta, "reused": True} if reused else meta)
+        return self.get(key, seq, inputs)  # exactly what a resumed run reads back
 
 
 class EstimateCache(EstimateStore):
@@ -391,11 +393,11 @@ def reuse_previous(plan_: Plan, cache: EstimateCache) -> int:
             if not seq.has_scans:
                 continue
             inputs = inputs_identity(seq, scan_selection(seq, plan_))
-            if cache.get(m.label, seq.id, inputs) is not None:
+            if cache.get(key, seq.id, inputs) is not None:
                 continue
             found = previous.get(key, seq.id, inputs)
-            if found is not None:
-                cache.put(m.label, seq.id, found, inputs)
+            if found is not None and not found.failures:  # a failed frame may pass on a rerun
+                cache.put(key, seq.id, found, inputs, reused=True)
                 reused += 1
     return reused
 
@@ -407,15 +409,16 @@ def keep_estimates(folder: Path, plan_: Plan, cache: EstimateCache) -> None:
             continue
         key = plan_.row_key(m)
         for seq in plan_.sequences:
-            for source, target in zip(cache.paths(m.label, seq.id), EstimateStore(folder / STORE).paths(key, seq.id),
+            for source, target in zip(cache.paths(key, seq.id), EstimateStore(folder / STORE).paths(key, seq.id),
                                       strict=True):
                 if source.is_file():
                     target.parent.mkdir(parents=True, exist_ok=True)
                     shutil.copyfile(source, target)
 
 
-def estimate(method: Method, seq: Sequence, plan_: Plan, cache: EstimateCache) -> Estimate:
-    """The estimate of ``seq``: read afresh from trajectory files, from the cache, or by running."""
+def estimate(method: Method, seq: Sequence, plan_: Plan, cache: EstimateCache, key: str | None = None) -> Estimate:
+    """The estimate of ``seq``: read afresh from trajectory files, from the cache, or by running.
+    ``key`` is the method's :meth:`Plan.row_key` (computed when not given)."""
     from kittiodom.estimators.runner import run_sequence
 
     if method.reads_files:
@@ -435,21 +438,21 @@ def estimate(method: Method, seq: Sequence, plan_: Plan, cache: EstimateCache) -
         raise InputError(f"sequence {seq.id} has no scans for estimator {method.label!r}", seq.velodyne_dir)
     sel = scan_selection(seq, plan_)
     inputs = inputs_identity(seq, sel)
-    cached = cache.get(method.label, seq.id, inputs)
+    row = key if key is not None else plan_.row_key(method)
+    cached = cache.get(row, seq.id, inputs, reused=plan_.request.reuse)
     if cached is not None:
         return cached
-    key = network_key(method.producer)
-    if key is not None:
-        method.producer.shared_network = _SHARED.setdefault((key, seq.id, inputs), {})
+    shared = network_key(method.producer)
+    if shared is not None:
+        method.producer.shared_network = _SHARED.setdefault((shared, seq.id, inputs), {})
     try:
         result = run_sequence(method.producer, seq, sel, keep_going=plan_.request.keep_going,
                               show_progress=plan_.request.progress)
     finally:
-        if key is not None:
+        if shared is not None:
             method.producer.shared_network = None
     timings = np.stack([result.trajectory.frames, result.step_seconds, result.load_seconds], axis=1)
-    return cache.put(method.label, seq.id, Estimate(result.trajectory, timings, result.failures, gaps=result.gaps),
-                     inputs)
+    return cache.put(row, seq.id, Estimate(result.trajectory, timings, result.failures, gaps=result.gaps), inputs)
 
 
 # --- 3. score -------------------------------------------------------------------------------
@@ -732,7 +735,8 @@ def _evaluate_planned(request: EvaluateRequest) -> dict[str, dict]:
     scored: dict[str, list[Scored]] = {m.label: [] for m in plan_.methods}
     runs = [(m, seq) for m in plan_.methods for seq in plan_.sequences]
     for m, seq in progress(runs, "evaluate", unit="run", leave=True) if request.progress else runs:
-        scored[m.label].append(score(estimate(m, seq, plan_, cache), seq, request.align, request.devkit))
+        key = None if m.reads_files else plan_.row_key(m)
+        scored[m.label].append(score(estimate(m, seq, plan_, cache, key), seq, request.align, request.devkit))
     multi = len(plan_.methods) > 1
     with atomic_dir(plan_.out, remove_stale=True) as build:  # under the output lock
         docs = {m.label: write_results(build / m.label if multi else build, m, scored[m.label], plan_)
@@ -749,13 +753,13 @@ def _evaluate_planned(request: EvaluateRequest) -> dict[str, dict]:
 
 
 
-Rows = tuple[tuple[str, int], ...]
-"""The (label, estimator index) of each estimate of one worker task."""
+Rows = tuple[tuple[str, int, str], ...]
+"""The (label, estimator index, row key) of each estimate of one worker task."""
 
 
 def estimate_task(task: tuple[EvaluateRequest, Rows, str, str, str]) -> str:
-    """Worker task ``(request, ((label, index), ...), sequence id, out, cache key)``: the estimates
-    of estimators ``index`` (``label``) on one sequence over ``--frames``, one after the other,
+    """Worker task ``(request, ((label, index, row key), ...), sequence id, out, cache key)``: the
+    estimates of estimators ``index`` (``label``) on one sequence over ``--frames``, one after the other,
     written to the job's cache (an odometry estimator is a chain over consecutive frames, so a
     sequence is not cut further). The estimators of one task share a network
     (:func:`tasks_of`): the first predicts each pair, the others reuse its estimates."""
@@ -769,13 +773,13 @@ def estimate_task(task: tuple[EvaluateRequest, Rows, str, str, str]) -> str:
         frames = parse_frame_range(request.frames, "--frames", open_ended=True, min_frames=2)
     quiet = dataclasses.replace(request, progress=False)
     try:
-        for label, index in rows:
+        for label, index, row in rows:
             spec, params = request.estimators[index]
             method = Method(label, spec, dict(params), registry.create(spec, params))
-            estimate(method, seq, Plan(quiet, Path(out), [seq], [method], frames), EstimateCache(Path(out), key))
+            estimate(method, seq, Plan(quiet, Path(out), [seq], [method], frames), EstimateCache(Path(out), key), row)
     finally:
         _SHARED.clear()
-    return " ".join(label for label, _ in rows) + f" {seq_id}"
+    return " ".join(label for label, _, _ in rows) + f" {seq_id}"
 
 
 def tasks_of(todo: list[tuple[int, str, Sequence, str | None]], workers: int) -> list[tuple[Rows, Sequence]]:
@@ -807,12 +811,18 @@ def _estimate_in_parallel(plan_: Plan, cache: EstimateCache) -> None:
     from kittiodom.folder_dataset import dataset_root
 
     request = plan_.request
-    todo = [(i, m.label, seq, network_key(m.producer)) for i, m in enumerate(plan_.methods) if not m.reads_files
-            for seq in plan_.sequences if cache.get(m.label, seq.id) is None]
+    keys = {i: plan_.row_key(m) for i, m in enumerate(plan_.methods) if not m.reads_files}
+    todo, seen = [], set()
+    for i, m in enumerate(plan_.methods):
+        for seq in plan_.sequences if i in keys else ():
+            # rows of equal key (the same estimator under two labels) are estimated once
+            if (keys[i], seq.id) not in seen and cache.get(keys[i], seq.id, reused=request.reuse) is None:
+                seen.add((keys[i], seq.id))
+                todo.append((i, m.label, seq, network_key(m.producer)))
     for _, label, seq, _ in todo:
         if not seq.has_scans:  # the serial run's error, before any task starts
             raise InputError(f"sequence {seq.id} has no scans for estimator {label!r}", seq.velodyne_dir)
-    tasks = [(request, rows, seq.id, str(plan_.out), plan_.state_key())
+    tasks = [(request, tuple((label, i, keys[i]) for label, i in rows), seq.id, str(plan_.out), plan_.state_key())
              for rows, seq in tasks_of(todo, request.workers)]
     shared = {"--dataset": (dataset_root(request.dataset), "dir"), "--out (write)": (plan_.out.parent, "dir")}
     with scheduled(request.scheduler if tasks else None, shared) as client, \
