@@ -45,13 +45,22 @@ WRAPPED: dict[str, tuple[str, ...]] = {
 }
 """The distributions a built-in estimator runs on (the optional ones: :data:`OPTIONAL`)."""
 
+OPTIONAL_RUNS_ON: dict[str, tuple[str, ...]] = {
+    "kiss-slam": ("kiss-icp", "map_closures"),
+}
+"""Distributions whose code an :data:`OPTIONAL` estimator's package runs besides its own (KISS-SLAM's
+odometry is kiss-icp, its loop closures map_closures)."""
+
 
 def wrapped_packages(name: str) -> tuple[str, ...]:
     """The distributions whose code computes the estimates of estimator ``name`` (none for the floors
-    and ``file``, whose trajectories kittiodom computes or only reads)."""
+    and ``file``, whose trajectories kittiodom computes or only reads; a plugin's own distribution)."""
     if name in OPTIONAL:
-        return (OPTIONAL[name][2],)
-    return WRAPPED.get(name, ())
+        return (OPTIONAL[name][2], *OPTIONAL_RUNS_ON.get(name, ()))
+    if name in BUILTIN:
+        return WRAPPED.get(name, ())
+    dist = next((ep.dist for ep in entry_points(group=ENTRY_POINT_GROUP) if ep.name == name), None)
+    return (dist.name,) if dist is not None else ()
 
 
 def installed_packages(name: str) -> str | None:

@@ -75,6 +75,22 @@ def test_plugin_is_listed_and_usable(plugin_on_path, capsys, tmp_path):
     assert result["info"]["centroid_distance_m"] == pytest.approx(np.linalg.norm(T[:3, 3]))
 
 
+def test_the_plugins_distribution_is_recorded_and_keys_its_estimates(plugin_on_path, tmp_path):
+    """benchmark.csv's packages and the resume / --reuse key hold the plugin's distribution and
+    version: an upgraded plugin is estimated afresh."""
+    from kittiodom.app.evaluation import producer_state
+
+    assert registry.wrapped_packages("example-centroid") == ("kittiodom-plugin-example",)
+    before = producer_state(registry.create("example-centroid", {}))
+    assert before["packages"] == "kittiodom-plugin-example 0.1.0"
+    metadata = next(plugin_on_path.glob("*.dist-info")) / "METADATA"
+    metadata.write_text(metadata.read_text().replace("0.1.0", "0.2.0"))
+    importlib.invalidate_caches()
+    assert producer_state(registry.create("example-centroid", {}))["packages"] == "kittiodom-plugin-example 0.2.0"
+    # an optional system records the packages its own runs on
+    assert registry.wrapped_packages("kiss-slam") == ("kiss-slam", "kiss-icp", "map_closures")
+
+
 def test_broken_plugin_is_reported_not_fatal(plugin_on_path, capsys):
     dist = next(plugin_on_path.glob("*.dist-info"))
     with dist.joinpath("entry_points.txt").open("a") as f:

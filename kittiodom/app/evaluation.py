@@ -812,11 +812,13 @@ def _estimate_in_parallel(plan_: Plan, cache: EstimateCache) -> None:
 
     request = plan_.request
     keys = {i: plan_.row_key(m) for i, m in enumerate(plan_.methods) if not m.reads_files}
+    inputs = {seq.id: inputs_identity(seq, scan_selection(seq, plan_)) if seq.has_scans and keys else None
+              for seq in plan_.sequences}
     todo, seen = [], set()
     for i, m in enumerate(plan_.methods):
         for seq in plan_.sequences if i in keys else ():
             # rows of equal key (the same estimator under two labels) are estimated once
-            if (keys[i], seq.id) not in seen and cache.get(keys[i], seq.id, reused=request.reuse) is None:
+            if (keys[i], seq.id) not in seen and cache.get(keys[i], seq.id, inputs[seq.id], reused=request.reuse) is None:
                 seen.add((keys[i], seq.id))
                 todo.append((i, m.label, seq, network_key(m.producer)))
     for _, label, seq, _ in todo:
