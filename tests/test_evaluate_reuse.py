@@ -23,6 +23,13 @@ def sim(tmp_path_factory) -> Path:
     return root
 
 
+@pytest.fixture
+def data(sim, tmp_path) -> Path:
+    """A copy of ``sim`` that a test may change."""
+    shutil.copytree(sim, tmp_path / "data")
+    return tmp_path / "data"
+
+
 ICP = ["--estimator", "icp"]
 CV = ["--estimator", "constant-velocity"]
 
@@ -77,9 +84,7 @@ def test_reuse_takes_the_unchanged_rows_estimates_and_runs_the_new_ones(sim, tmp
     assert files(out / "icp")["00_timings.csv"] != icp_before["00_timings.csv"]
 
 
-def test_reuse_runs_again_a_row_whose_parameters_or_scans_changed(sim, tmp_path, capsys):
-    data = tmp_path / "data"
-    shutil.copytree(sim, data)
+def test_reuse_runs_again_a_row_whose_parameters_or_scans_changed(data, tmp_path, capsys):
     out = tmp_path / "ev"
     assert evaluate(data, out, *ICP, *CV) == 0
     before = files(out / "icp")
@@ -132,9 +137,7 @@ def _break(scan: Path) -> bytes:
     return good
 
 
-def test_estimates_reused_by_a_failed_run_are_not_resumed_by_a_run_without_reuse(sim, tmp_path, capsys):
-    data = tmp_path / "data"
-    shutil.copytree(sim, data)
+def test_estimates_reused_by_a_failed_run_are_not_resumed_by_a_run_without_reuse(data, tmp_path, capsys):
     out = tmp_path / "ev"
     assert evaluate(data, out, *ICP, *CV) == 0
     before = files(out / "icp")
@@ -148,9 +151,7 @@ def test_estimates_reused_by_a_failed_run_are_not_resumed_by_a_run_without_reuse
     assert files(out / "icp")["00_timings.csv"] != before["00_timings.csv"]
 
 
-def test_a_resumed_run_with_the_labels_swapped_gives_each_estimator_its_own_estimate(sim, tmp_path):
-    data = tmp_path / "data"
-    shutil.copytree(sim, data)
+def test_a_resumed_run_with_the_labels_swapped_gives_each_estimator_its_own_estimate(data, tmp_path):
     scan = data / "sequences" / "01" / "velodyne" / "000003.bin"
     good = _break(scan)
     out = tmp_path / "ev"
