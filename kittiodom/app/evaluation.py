@@ -110,6 +110,7 @@ class Plan:
     frames: tuple[int, int] | None
     _key: str | None = field(default=None, repr=False, compare=False)
     _states: list[dict] | None = field(default=None, repr=False, compare=False)
+    _row_keys: list[str] | None = field(default=None, repr=False, compare=False)
 
     def state_key(self) -> str:
         """Identifies the cached estimates: the same estimators, data and frames resume.
@@ -135,16 +136,14 @@ class Plan:
     def row_key(self, method: Method) -> str:
         """Identifies one estimator's estimates whatever the other rows of the request: its spec and
         parameters, its producer's state (:func:`producer_state`), the dataset, ``--frames`` and
-        ``--keep-going``; not its label. The scans are keyed per sequence (:func:`estimate`)."""
-        known = [s for m, s in zip(self.methods, self._producer_states(), strict=True) if m is method]
-        state = {
-            "estimator": [method.spec, method.params],
-            "dataset": dataset_ref(self.request.dataset),
-            "frames": self.request.frames,
-            "keep_going": self.request.keep_going,
-            "producer": known[0] if known else producer_state(method.producer),
-        }
-        return sha256_json(state)[:16]
+        ``--keep-going``; not its label. The scans are keyed per sequence (:func:`estimate`).
+        ``method`` is one of :attr:`methods`; the keys are computed once."""
+        if self._row_keys is None:
+            common = {"dataset": dataset_ref(self.request.dataset), "frames": self.request.frames,
+                      "keep_going": self.request.keep_going}
+            self._row_keys = [sha256_json({"estimator": [m.spec, m.params], **common, "producer": state})[:16]
+                              for m, state in zip(self.methods, self._producer_states(), strict=True)]
+        return next(key for m, key in zip(self.methods, self._row_keys, strict=True) if m is method)
 
     def _producer_states(self) -> list[dict]:
         """:func:`producer_state` of every method (``{}`` for trajectory files), computed once."""
@@ -381,18 +380,18 @@ def reuse_previous(plan_: Plan, cache: EstimateCache) -> int:
     (:meth:`Plan.row_key`) on unchanged scans; returns how many. Nothing when ``out`` is not an
     evaluation's results or was written without ``.estimates``."""
     store = plan_.out / STORE
-    if not store.is_dir() or output_kind(plan_.out) != KIND:
+    if not store.is_dir() or output_kind(plan_.out) != KIND or all(m.reads_files for m in plan_.methods):
         return 0
     previous = EstimateStore(store)
     reused = 0
-    for m in plan_.methods:
-        if m.reads_files:
+    for seq in plan_.sequences:
+        if not seq.has_scans:
             continue
-        key = plan_.row_key(m)
-        for seq in plan_.sequences:
-            if not seq.has_scans:
+        inputs = inputs_identity(seq, scan_selection(seq, plan_))
+        for m in plan_.methods:
+            if m.reads_files:
                 continue
-            inputs = inputs_identity(seq, scan_selection(seq, plan_))
+            key = plan_.row_key(m)
             if cache.get(key, seq.id, inputs) is not None:
                 continue
             found = previous.get(key, seq.id, inputs)
@@ -404,13 +403,13 @@ def reuse_previous(plan_: Plan, cache: EstimateCache) -> int:
 
 def keep_estimates(folder: Path, plan_: Plan, cache: EstimateCache) -> None:
     """``folder/.estimates/ROW_KEY/NN.{txt,json}``: this run's estimates, for a later ``--reuse``."""
+    store = EstimateStore(folder / STORE)
     for m in plan_.methods:
         if m.reads_files:
             continue
         key = plan_.row_key(m)
         for seq in plan_.sequences:
-            for source, target in zip(cache.paths(key, seq.id), EstimateStore(folder / STORE).paths(key, seq.id),
-                                      strict=True):
+            for source, target in zip(cache.paths(key, seq.id), store.paths(key, seq.id), strict=True):
                 if source.is_file():
                     target.parent.mkdir(parents=True, exist_ok=True)
                     shutil.copyfile(source, target)
@@ -418,7 +417,7 @@ def keep_estimates(folder: Path, plan_: Plan, cache: EstimateCache) -> None:
 
 def estimate(method: Method, seq: Sequence, plan_: Plan, cache: EstimateCache, key: str | None = None) -> Estimate:
     """The estimate of ``seq``: read afresh from trajectory files, from the cache, or by running.
-    ``key`` is the method's :meth:`Plan.row_key` (computed when not given)."""
+    ``key`` is the method's :meth:`Plan.row_key` (a worker task is given it; computed when not)."""
     from kittiodom.estimators.runner import run_sequence
 
     if method.reads_files:
@@ -735,8 +734,7 @@ def _evaluate_planned(request: EvaluateRequest) -> dict[str, dict]:
     scored: dict[str, list[Scored]] = {m.label: [] for m in plan_.methods}
     runs = [(m, seq) for m in plan_.methods for seq in plan_.sequences]
     for m, seq in progress(runs, "evaluate", unit="run", leave=True) if request.progress else runs:
-        key = None if m.reads_files else plan_.row_key(m)
-        scored[m.label].append(score(estimate(m, seq, plan_, cache, key), seq, request.align, request.devkit))
+        scored[m.label].append(score(estimate(m, seq, plan_, cache), seq, request.align, request.devkit))
     multi = len(plan_.methods) > 1
     with atomic_dir(plan_.out, remove_stale=True) as build:  # under the output lock
         docs = {m.label: write_results(build / m.label if multi else build, m, scored[m.label], plan_)
